@@ -1,0 +1,174 @@
+"""One-step Q-learning with epsilon-greedy or softmax exploration (SPEC step 1), compiled.
+
+Every function here works on numpy arrays and a random stream of :mod:`sb3_incrl.core.rng`
+(its state is an array, updated in place, so one seeded stream drives both the SB3 adapter
+and the batch engine). ``TabularQ`` calls ``act_batch`` / ``learn_batch`` once per vectorised
+environment step; the batch engine calls ``run_episodes`` for whole runs: both end in the
+same ``select_action``, ``q_update`` and ``record_transition``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba as nb
+import numpy as np
+
+from sb3_incrl.core.model import SLOTS_FULL, ModelArrays, record_transition
+from sb3_incrl.core.rng import random_uniform
+
+EPSILON_GREEDY = 0
+SOFTMAX = 1
+#: Exploration names accepted by the public API, mapped to the compiled codes.
+EXPLORATIONS = {"epsilon_greedy": EPSILON_GREEDY, "softmax": SOFTMAX}
+
+
+@nb.njit(cache=True)
+def uniform_action(n_actions: int, rng: np.ndarray) -> int:
+    """A uniformly random action (the detector-agent's and epsilon's choice)."""
+    return min(int(random_uniform(rng) * n_actions), n_actions - 1)
+
+
+@nb.njit(cache=True)
+def greedy_action(q_row: np.ndarray, rng: np.ndarray) -> int:
+    """argmax of ``q_row`` with ties broken uniformly at random.
+
+    A first-index argmax never leaves the corner of a maze while Q is all zeros.
+    A random number is drawn only when there is a tie.
+    """
+    best = q_row[0]
+    n_best = 1
+    for a in range(1, q_row.shape[0]):
+        if q_row[a] > best:
+            best = q_row[a]
+            n_best = 1
+        elif q_row[a] == best:
+            n_best += 1
+    if n_best == 1:
+        for a in range(q_row.shape[0]):
+            if q_row[a] == best:
+                return a
+    pick = min(int(random_uniform(rng) * n_best), n_best - 1)
+    for a in range(q_row.shape[0]):
+        if q_row[a] == best:
+            if pick == 0:
+                return a
+            pick -= 1
+    return 0  # unreachable: the loop always returns
+
+
+@nb.njit(cache=True)
+def softmax_action(q_row: np.ndarray, temperature: float, rng: np.ndarray) -> int:
+    """Boltzmann choice, p(a) proportional to exp(Q(s, a) / temperature)."""
+    top = q_row.max()
+    total = 0.0
+    for a in range(q_row.shape[0]):
+        total += math.exp((q_row[a] - top) / temperature)
+    u = random_uniform(rng) * total
+    acc = 0.0
+    for a in range(q_row.shape[0]):
+        acc += math.exp((q_row[a] - top) / temperature)
+        if u < acc:
+            return a
+    return q_row.shape[0] - 1
+
+
+@nb.njit(cache=True)
+def select_action(
+    q: np.ndarray, s: int, exploration: int, param: float, rng: np.ndarray
+) -> int:
+    """The behaviour policy: epsilon-greedy (``param`` = epsilon) or softmax (``param`` = temperature)."""
+    if exploration == EPSILON_GREEDY:
+        if random_uniform(rng) < param:
+            return uniform_action(q.shape[1], rng)
+        return greedy_action(q[s], rng)
+    return softmax_action(q[s], param, rng)
+
+
+@nb.njit(cache=True)
+def q_update(
+    q: np.ndarray, s: int, a: int, r: float, s_next: int, terminal: bool, alpha: float, gamma: float
+) -> float:
+    """Q(s,a) += alpha (r + gamma max Q(s',.) - Q(s,a)), no bootstrap past a terminal s'; returns the TD error."""
+    target = r if terminal else r + gamma * q[s_next].max()
+    td = target - q[s, a]
+    q[s, a] += alpha * td
+    return td
+
+
+@nb.njit(cache=True)
+def act_batch(
+    q: np.ndarray, obs: np.ndarray, exploration: int, param: float, rng: np.ndarray
+) -> np.ndarray:
+    """``select_action`` for each environment of a VecEnv step."""
+    actions = np.empty(obs.shape[0], np.int64)
+    for i in range(obs.shape[0]):
+        actions[i] = select_action(q, obs[i], exploration, param, rng)
+    return actions
+
+
+@nb.njit(cache=True)
+def learn_batch(
+    q: np.ndarray,
+    model: ModelArrays,
+    obs: np.ndarray,
+    actions: np.ndarray,
+    rewards: np.ndarray,
+    next_obs: np.ndarray,
+    terminals: np.ndarray,
+    alpha: float,
+    gamma: float,
+) -> tuple[float, int]:
+    """Record and learn from one VecEnv step, environment by environment, in order.
+
+    Returns (sum of |TD error|, index of the first environment whose transition did not
+    fit the model's successor slots, or -1). Environments from that index on are left
+    untouched so that the caller can grow the model and call again on the rest.
+    """
+    abs_td = 0.0
+    for i in range(obs.shape[0]):
+        if record_transition(model, obs[i], actions[i], rewards[i], next_obs[i], terminals[i]) == SLOTS_FULL:
+            return abs_td, i
+        abs_td += abs(q_update(q, obs[i], actions[i], rewards[i], next_obs[i], terminals[i], alpha, gamma))
+    return abs_td, -1
+
+
+@nb.njit(cache=True)
+def run_episodes(
+    q: np.ndarray,
+    model: ModelArrays,
+    next_state: np.ndarray,
+    reward: np.ndarray,
+    terminal: np.ndarray,
+    start: int,
+    exploration: int,
+    params: np.ndarray,
+    alpha: float,
+    gamma: float,
+    max_episode_steps: int,
+    rng: np.ndarray,
+) -> np.ndarray:
+    """Q-learning over a deterministic transition table, one episode per entry of ``params``.
+
+    ``params[e]`` is the exploration parameter of episode ``e`` (a per-episode schedule).
+    Episodes start at ``start``, end at a terminal transition or after ``max_episode_steps``
+    (then truncated: the last step still bootstraps). Returns the steps of each episode.
+    A deterministic table needs one successor slot per pair and layout the model has seen.
+    """
+    steps = np.zeros(params.shape[0], np.int64)
+    for e in range(params.shape[0]):
+        s = start
+        for t in range(max_episode_steps):
+            a = select_action(q, s, exploration, params[e], rng)
+            s_next = next_state[s, a]
+            done = terminal[s, a]
+            if record_transition(model, s, a, reward[s, a], s_next, done) == SLOTS_FULL:
+                raise ValueError("the model has too few successor slots for this table")
+            q_update(q, s, a, reward[s, a], s_next, done, alpha, gamma)
+            s = s_next
+            if done:
+                steps[e] = t + 1
+                break
+        else:
+            steps[e] = max_episode_steps
+    return steps

@@ -1,0 +1,64 @@
+"""Prioritized sweeping of the drift environment, Algorithm 2 of the paper (SPEC step 4)."""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numba as nb
+import numpy as np
+
+from sb3_incrl.core.model import ModelArrays
+
+
+class SweepResult(NamedTuple):
+    """``q`` is Q_dn on the swept pairs and the old Q elsewhere; ``converged`` is Delta_max < theta."""
+
+    q: np.ndarray
+    sweeps: int
+    backups: int
+    delta_max: float
+    converged: bool
+
+
+@nb.njit(cache=True)
+def expected_backup(q: np.ndarray, model: ModelArrays, s: int, a: int, gamma: float) -> float:
+    """sum_s' p(s'|s,a) [r(s,a) + gamma max_a' Q(s',a')], with no bootstrap past a terminal s'."""
+    total = model.count[s, a]
+    value = model.reward_sum[s, a] / total
+    for k in range(model.successor.shape[2]):
+        n = model.successor_count[s, a, k]
+        if n > 0 and not model.successor_terminal[s, a, k]:
+            value += gamma * (n / total) * q[model.successor[s, a, k]].max()
+    return value
+
+
+@nb.njit(cache=True)
+def _sweep(q, model, order, gamma, theta, max_sweeps):
+    n_actions = q.shape[1]
+    sweeps = 0
+    delta_max = np.inf
+    while sweeps < max_sweeps and delta_max >= theta:
+        delta_max = 0.0
+        for idx in order:
+            s = idx // n_actions
+            a = idx % n_actions
+            new = expected_backup(q, model, s, a, gamma)
+            delta_max = max(delta_max, abs(new - q[s, a]))
+            q[s, a] = new
+        sweeps += 1
+    return sweeps, delta_max
+
+
+def prioritized_sweeping(
+    q_old: np.ndarray, model: ModelArrays, order: np.ndarray, gamma: float, theta: float, max_sweeps: int
+) -> SweepResult:
+    """In-place sweeps over ``order`` (E_dn^m by increasing NEI) until Delta_max < theta.
+
+    Starts from the old Q, reads the old Q outside the neighbourhood, backs up with the
+    newest ``model``. ``max_sweeps`` bounds the work; the result says whether theta was met.
+    """
+    q = q_old.copy()
+    if order.size == 0:
+        return SweepResult(q, 0, 0, 0.0, True)
+    sweeps, delta_max = _sweep(q, model, order, gamma, theta, max_sweeps)
+    return SweepResult(q, int(sweeps), int(sweeps * order.size), float(delta_max), bool(delta_max < theta))
