@@ -1,0 +1,380 @@
+"""Deterministic grid maze of the paper, with the drifts its experiments apply.
+
+Rewards follow the paper: +100 on entering the goal (the episode ends), -100 when a move
+hits a wall, an obstacle or the border (the agent stays), 0 otherwise. The dynamics are a
+precomputed table, rebuilt at every drift, so ``step()`` is one list lookup.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from importlib import resources
+from pathlib import Path
+from typing import Any, SupportsFloat
+
+import gymnasium
+import numpy as np
+from gymnasium import spaces
+from gymnasium.error import ResetNeeded
+
+UP, DOWN, LEFT, RIGHT = 0, 1, 2, 3
+ACTION_NAMES = ("up", "down", "left", "right")
+# (row, col) displacement of each action, indexed by action.
+_MOVES = np.array([(-1, 0), (1, 0), (0, -1), (0, 1)], dtype=np.int64)
+
+Cell = tuple[int, int]
+
+_LAYOUT_PACKAGE = "sb3_incrl.envs.layouts"
+_CHARS = "'#' wall, '.' free, 'S' start, 'G' goal"
+
+# Palette of render_image, indexed by the codes below.
+_FREE, _WALL, _PATH, _START, _GOAL, _AGENT = range(6)
+_PALETTE = np.array(
+    [
+        (235, 235, 235),  # free
+        (40, 40, 40),  # wall / obstacle
+        (255, 165, 0),  # path
+        (60, 110, 230),  # start
+        (0, 170, 0),  # goal
+        (220, 30, 30),  # agent
+    ],
+    dtype=np.uint8,
+)
+
+
+def packaged_layouts() -> list[str]:
+    """Names accepted as a bare ``layout_file`` (the ``.txt`` files shipped in the package)."""
+    root = resources.files(_LAYOUT_PACKAGE)
+    return sorted(p.name[:-4] for p in root.iterdir() if p.name.endswith(".txt"))
+
+
+def _read_layout_file(layout_file: str | os.PathLike) -> tuple[str, str]:
+    """Return (text, source name); a bare name that is not a file is a packaged layout."""
+    name = os.fspath(layout_file)
+    bare = isinstance(layout_file, str) and os.sep not in name and "/" not in name
+    if bare and not Path(name).is_file():
+        resource = resources.files(_LAYOUT_PACKAGE).joinpath(
+            name if name.endswith(".txt") else name + ".txt"
+        )
+        if not resource.is_file():
+            raise ValueError(
+                f"layout_file {name!r} is neither a file nor a packaged layout; "
+                f"packaged layouts: {packaged_layouts()}"
+            )
+        return resource.read_text(encoding="utf-8"), name
+    try:
+        return Path(name).read_text(encoding="utf-8"), name
+    except OSError as err:
+        raise ValueError(f"cannot read layout_file {name!r}: {err}") from err
+
+
+def _parse_layout(text: str, source: str) -> tuple[np.ndarray, Cell, Cell]:
+    """Parse ASCII text into (walls, start, goal); comment lines start with '# '."""
+    if not isinstance(text, str):
+        raise ValueError(f"{source}: the layout must be a str, got {type(text).__name__}")
+    rows: list[str] = []
+    line_numbers: list[int] = []
+    for number, raw in enumerate(text.splitlines(), start=1):
+        # Checked before rstrip: grid rows start with '#' too, only '# ' marks a comment.
+        if raw.startswith("# "):
+            continue
+        line = raw.rstrip()
+        if not line:
+            continue
+        if rows and len(line) != len(rows[0]):
+            raise ValueError(
+                f"{source}: line {number} has {len(line)} columns, expected {len(rows[0])} "
+                f"like line {line_numbers[0]} (rows must all have the same length)"
+            )
+        for col, char in enumerate(line):
+            if char not in "#.SG":
+                raise ValueError(
+                    f"{source}: line {number}, column {col + 1}: unknown character {char!r} "
+                    f"at cell ({len(rows)}, {col}); allowed: {_CHARS}"
+                )
+        rows.append(line)
+        line_numbers.append(number)
+    if not rows:
+        raise ValueError(f"{source}: no grid rows (only blank or '# ' comment lines)")
+    grid = np.array([list(row) for row in rows])
+    for char, what in (("S", "start"), ("G", "goal")):
+        found = np.argwhere(grid == char)
+        if len(found) != 1:
+            where = ", ".join(
+                f"line {line_numbers[r]} column {c + 1}" for r, c in found.tolist()
+            )
+            raise ValueError(
+                f"{source}: exactly one {char!r} ({what}) is required, found {len(found)}"
+                + (f" (at {where})" if where else "")
+            )
+    start = tuple(int(x) for x in np.argwhere(grid == "S")[0])
+    goal = tuple(int(x) for x in np.argwhere(grid == "G")[0])
+    return grid == "#", start, goal
+
+
+class GridMaze(gymnasium.Env):
+    """Deterministic 4-action grid maze whose layout can drift between or during episodes.
+
+    State ``s = row * cols + col``. Wall cells are states too (the observation space is the
+    whole grid, so drifts never change it) but are never visited.
+    """
+
+    metadata = {"render_modes": ["ansi", "rgb_array"], "render_fps": 8}
+    drift_kinds = ("add_obstacle", "remove_obstacle", "move_goal", "set_layout")
+
+    def __init__(
+        self,
+        layout: str | None = None,
+        layout_file: str | os.PathLike | None = None,
+        goal_reward: float = 100.0,
+        wall_reward: float = -100.0,
+        step_reward: float = 0.0,
+        render_mode: str | None = None,
+    ) -> None:
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(
+                f"render_mode {render_mode!r} is not supported; "
+                f"allowed: {self.metadata['render_modes']} or None"
+            )
+        self.render_mode = render_mode
+        self.goal_reward = float(goal_reward)
+        self.wall_reward = float(wall_reward)
+        self.step_reward = float(step_reward)
+        walls, start, goal = _parse_layout(*self._layout_source(layout, layout_file))
+        self.rows, self.cols = (int(n) for n in walls.shape)
+        self.observation_space = spaces.Discrete(self.rows * self.cols)
+        self.action_space = spaces.Discrete(len(ACTION_NAMES))
+        self._agent: int | None = None
+        self._set(walls, start, goal)
+
+    # ------------------------------------------------------------------ layout state
+    @staticmethod
+    def _layout_source(
+        layout: str | None, layout_file: str | os.PathLike | None
+    ) -> tuple[str, str]:
+        """(text, source name for error messages) from exactly one of the two arguments."""
+        if (layout is None) == (layout_file is None):
+            raise ValueError("give exactly one of layout (ASCII text) or layout_file")
+        if layout is not None:
+            return layout, "layout"
+        return _read_layout_file(layout_file)
+
+    def _set(self, walls: np.ndarray, start: Cell, goal: Cell) -> None:
+        """Install a layout and rebuild the transition table used by step()."""
+        self._walls = walls
+        self._start = start
+        self._goal = goal
+        next_state, reward, terminal = self._build_table()
+        self._next_state, self._reward, self._terminal = next_state, reward, terminal
+        # Nested Python lists of (s', r, terminal): the fastest lookup from step().
+        self._table = [
+            list(zip(n, r, t))
+            for n, r, t in zip(next_state.tolist(), reward.tolist(), terminal.tolist())
+        ]
+
+    def _build_table(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        rows, cols = self.rows, self.cols
+        r, c = np.divmod(np.arange(rows * cols), cols)
+        tr = r[:, None] + _MOVES[None, :, 0]
+        tc = c[:, None] + _MOVES[None, :, 1]
+        inside = (tr >= 0) & (tr < rows) & (tc >= 0) & (tc < cols)
+        target = np.where(inside, tr * cols + tc, 0)
+        blocked = ~inside | self._walls.ravel()[target]
+        here = np.arange(rows * cols)[:, None]
+        next_state = np.where(blocked, here, target)
+        goal_state = self.cell_to_state(self._goal)
+        into_goal = next_state == goal_state
+        reward = np.where(
+            blocked, self.wall_reward, np.where(into_goal, self.goal_reward, self.step_reward)
+        )
+        terminal = into_goal.copy()
+        # The goal and wall cells are never left (nor, for walls, entered): absorbing rows.
+        absorbing = self._walls.ravel().copy()
+        absorbing[goal_state] = True
+        next_state[absorbing] = here[absorbing]
+        reward[absorbing] = 0.0
+        terminal[absorbing] = True
+        return next_state.astype(np.int64), reward.astype(np.float64), terminal
+
+    @property
+    def start(self) -> Cell:
+        return self._start
+
+    @property
+    def goal(self) -> Cell:
+        return self._goal
+
+    @property
+    def walls(self) -> np.ndarray:
+        """Read-only bool (rows, cols) view: walls and obstacles (change them via drifts)."""
+        view = self._walls.view()
+        view.flags.writeable = False
+        return view
+
+    @property
+    def layout(self) -> str:
+        """Current layout as ASCII text, accepted by ``GridMaze(layout=...)``."""
+        grid = np.where(self._walls, "#", ".")
+        grid[self._start] = "S"
+        grid[self._goal] = "G"
+        return "".join("".join(row) + "\n" for row in grid)
+
+    @property
+    def agent_blocked(self) -> bool:
+        """True when a drift walled in the agent's cell (DriftSchedule defers such drifts)."""
+        return self._agent is not None and bool(self._walls.flat[self._agent])
+
+    def transition_table(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Copies of (next_state int64[S, A], reward float64[S, A], terminal bool[S, A])."""
+        return self._next_state.copy(), self._reward.copy(), self._terminal.copy()
+
+    # ------------------------------------------------------------------ cells and states
+    def _cell(self, cell: Any, what: str) -> Cell:
+        """Validate a (row, col) given as tuple, list or array of two ints inside the grid."""
+        try:
+            items = tuple(cell)
+        except TypeError:
+            items = ()
+        if len(items) != 2 or not all(
+            isinstance(x, (int, np.integer)) and not isinstance(x, (bool, np.bool_))
+            for x in items
+        ):
+            raise ValueError(f"{what}: cell must be (row, col), two ints; got {cell!r}")
+        row, col = int(items[0]), int(items[1])
+        if not (0 <= row < self.rows and 0 <= col < self.cols):
+            raise ValueError(
+                f"{what}: cell ({row}, {col}) is outside the grid; "
+                f"rows 0..{self.rows - 1}, cols 0..{self.cols - 1}"
+            )
+        return row, col
+
+    def cell_to_state(self, cell: Sequence[int]) -> int:
+        row, col = self._cell(cell, "cell_to_state")
+        return row * self.cols + col
+
+    def state_to_cell(self, s: int) -> Cell:
+        if not (isinstance(s, (int, np.integer)) and 0 <= s < self.rows * self.cols):
+            raise ValueError(
+                f"state_to_cell: state {s!r} is not an int in 0..{self.rows * self.cols - 1}"
+            )
+        row, col = divmod(int(s), self.cols)
+        return row, col
+
+    # ------------------------------------------------------------------ drifts
+    def add_obstacle(self, cell: Sequence[int]) -> None:
+        """Turn a free cell (not the start nor the goal) into an obstacle."""
+        cell = self._cell(cell, "add_obstacle")
+        if self._walls[cell]:
+            raise ValueError(f"add_obstacle: cell {cell} is already a wall; pick a free cell")
+        if cell in (self._start, self._goal):
+            raise ValueError(
+                f"add_obstacle: cell {cell} is the {'start' if cell == self._start else 'goal'}; "
+                f"pick a free cell other than start {self._start} and goal {self._goal}"
+            )
+        walls = self._walls.copy()
+        walls[cell] = True
+        self._set(walls, self._start, self._goal)
+
+    def remove_obstacle(self, cell: Sequence[int]) -> None:
+        """Free a wall or obstacle cell; the outer ring stays, so the maze stays enclosed."""
+        cell = self._cell(cell, "remove_obstacle")
+        if not self._walls[cell]:
+            raise ValueError(
+                f"remove_obstacle: cell {cell} is not a wall; pick a wall or obstacle cell"
+            )
+        row, col = cell
+        if row in (0, self.rows - 1) or col in (0, self.cols - 1):
+            raise ValueError(
+                f"remove_obstacle: cell {cell} is on the outer edge of the grid; only walls "
+                f"with rows 1..{self.rows - 2} and cols 1..{self.cols - 2} can be removed"
+            )
+        walls = self._walls.copy()
+        walls[cell] = False
+        self._set(walls, self._start, self._goal)
+
+    def move_goal(self, cell: Sequence[int]) -> None:
+        """Move the goal to a free cell other than the start; the old goal becomes free."""
+        cell = self._cell(cell, "move_goal")
+        if self._walls[cell]:
+            raise ValueError(f"move_goal: cell {cell} is a wall; pick a free cell")
+        if cell == self._start:
+            raise ValueError(
+                f"move_goal: cell {cell} is the start; pick a free cell other than the start"
+            )
+        self._set(self._walls, self._start, cell)
+
+    def set_layout(
+        self, layout: str | None = None, layout_file: str | os.PathLike | None = None
+    ) -> None:
+        """Replace the whole layout; it must keep rows x cols (the observation space is fixed)."""
+        walls, start, goal = _parse_layout(*self._layout_source(layout, layout_file))
+        if walls.shape != (self.rows, self.cols):
+            raise ValueError(
+                f"set_layout: the new layout is {walls.shape[0]} x {walls.shape[1]}, but it must "
+                f"be {self.rows} x {self.cols} like the current one (the observation space is "
+                "fixed)"
+            )
+        self._set(walls, start, goal)
+
+    # ------------------------------------------------------------------ gymnasium API
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[int, dict[str, Any]]:
+        super().reset(seed=seed)
+        self._agent = self._start[0] * self.cols + self._start[1]
+        return self._agent, {}
+
+    def step(self, action: int) -> tuple[int, SupportsFloat, bool, bool, dict[str, Any]]:
+        try:
+            row = self._table[self._agent]
+        except TypeError:
+            raise ResetNeeded("call reset() before step()") from None
+        if not 0 <= action < 4:
+            raise ValueError(f"action {action!r} is not in 0..3 ({', '.join(ACTION_NAMES)})")
+        state, reward, terminated = row[action]
+        self._agent = state
+        return state, reward, terminated, False, {}
+
+    def render(self) -> str | np.ndarray | None:
+        if self.render_mode is None:
+            gymnasium.logger.warn("render() called with render_mode=None; nothing to render")
+            return None
+        if self.render_mode == "ansi":
+            lines = self.layout.splitlines()
+            if self._agent is not None:
+                row, col = self.state_to_cell(self._agent)
+                lines[row] = lines[row][:col] + "A" + lines[row][col + 1 :]
+            return "\n".join(lines) + "\n"
+        codes = self._codes(None)
+        if self._agent is not None:
+            codes[self.state_to_cell(self._agent)] = _AGENT
+        return self._paint(codes, 12)
+
+    def render_image(
+        self, path: Sequence[Sequence[int] | int] | None = None, cell_px: int = 12
+    ) -> np.ndarray:
+        """RGB uint8 (rows*cell_px, cols*cell_px, 3) picture of the maze with an optional path.
+
+        ``path`` holds cells (row, col) or states (ints, as returned by ``greedy_path``).
+        """
+        if not (isinstance(cell_px, (int, np.integer)) and cell_px >= 1):
+            raise ValueError(f"render_image: cell_px must be an int >= 1, got {cell_px!r}")
+        return self._paint(self._codes(path), int(cell_px))
+
+    def _codes(self, path: Sequence[Sequence[int] | int] | None) -> np.ndarray:
+        codes = np.where(self._walls, _WALL, _FREE)
+        for item in path or ():
+            cell = (
+                self.state_to_cell(item)
+                if isinstance(item, (int, np.integer))
+                else self._cell(item, "render_image path")
+            )
+            codes[cell] = _PATH
+        codes[self._start] = _START
+        codes[self._goal] = _GOAL
+        return codes
+
+    @staticmethod
+    def _paint(codes: np.ndarray, cell_px: int) -> np.ndarray:
+        return _PALETTE[codes].repeat(cell_px, axis=0).repeat(cell_px, axis=1)
