@@ -49,7 +49,7 @@ def packaged_layouts() -> list[str]:
     return sorted(p.name[:-4] for p in root.iterdir() if p.name.endswith(".txt"))
 
 
-def _read_layout_file(layout_file: str | os.PathLike) -> tuple[str, str]:
+def read_layout_file(layout_file: str | os.PathLike) -> tuple[str, str]:
     """Return (text, source name); a bare name that is not a file is a packaged layout."""
     name = os.fspath(layout_file)
     bare = isinstance(layout_file, str) and os.sep not in name and "/" not in name
@@ -69,8 +69,13 @@ def _read_layout_file(layout_file: str | os.PathLike) -> tuple[str, str]:
         raise ValueError(f"cannot read layout_file {name!r}: {err}") from err
 
 
-def _parse_layout(text: str, source: str) -> tuple[np.ndarray, Cell, Cell]:
-    """Parse ASCII text into (walls, start, goal); comment lines start with '# '."""
+def parse_grid(text: str, source: str, allowed: str, legend: str) -> tuple[np.ndarray, list[int]]:
+    """Characters of an ASCII layout as a (rows, cols) array, and each row's line number.
+
+    Comment lines start with '# ' and blank lines are skipped; rows must all have the same
+    length and use only ``allowed`` characters (``legend`` describes them in errors).
+    Shared by every grid environment so that they all report errors by line and column.
+    """
     if not isinstance(text, str):
         raise ValueError(f"{source}: the layout must be a str, got {type(text).__name__}")
     rows: list[str] = []
@@ -88,16 +93,21 @@ def _parse_layout(text: str, source: str) -> tuple[np.ndarray, Cell, Cell]:
                 f"like line {line_numbers[0]} (rows must all have the same length)"
             )
         for col, char in enumerate(line):
-            if char not in "#.SG":
+            if char not in allowed:
                 raise ValueError(
                     f"{source}: line {number}, column {col + 1}: unknown character {char!r} "
-                    f"at cell ({len(rows)}, {col}); allowed: {_CHARS}"
+                    f"at cell ({len(rows)}, {col}); allowed: {legend}"
                 )
         rows.append(line)
         line_numbers.append(number)
     if not rows:
         raise ValueError(f"{source}: no grid rows (only blank or '# ' comment lines)")
-    grid = np.array([list(row) for row in rows])
+    return np.array([list(row) for row in rows]), line_numbers
+
+
+def _parse_layout(text: str, source: str) -> tuple[np.ndarray, Cell, Cell]:
+    """Parse ASCII text into (walls, start, goal); comment lines start with '# '."""
+    grid, line_numbers = parse_grid(text, source, "#.SG", _CHARS)
     for char, what in (("S", "start"), ("G", "goal")):
         found = np.argwhere(grid == char)
         if len(found) != 1:
@@ -111,6 +121,60 @@ def _parse_layout(text: str, source: str) -> tuple[np.ndarray, Cell, Cell]:
     start = tuple(int(x) for x in np.argwhere(grid == "S")[0])
     goal = tuple(int(x) for x in np.argwhere(grid == "G")[0])
     return grid == "#", start, goal
+
+
+def grid_table(
+    walls: np.ndarray, goal: Cell, goal_reward: float, wall_reward: float, step_reward: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(next_state, reward, terminal) of a 4-action grid with state ``row * cols + col``.
+
+    A move into a wall or the border gives ``wall_reward`` and stays; entering ``goal``
+    gives ``goal_reward`` and ends the episode. The goal and wall rows are absorbing.
+    """
+    rows, cols = walls.shape
+    r, c = np.divmod(np.arange(rows * cols), cols)
+    tr = r[:, None] + _MOVES[None, :, 0]
+    tc = c[:, None] + _MOVES[None, :, 1]
+    inside = (tr >= 0) & (tr < rows) & (tc >= 0) & (tc < cols)
+    target = np.where(inside, tr * cols + tc, 0)
+    blocked = ~inside | walls.ravel()[target]
+    here = np.arange(rows * cols)[:, None]
+    next_state = np.where(blocked, here, target)
+    goal_state = goal[0] * cols + goal[1]
+    into_goal = next_state == goal_state
+    reward = np.where(blocked, wall_reward, np.where(into_goal, goal_reward, step_reward))
+    terminal = into_goal.copy()
+    # The goal and wall cells are never left (nor, for walls, entered): absorbing rows.
+    absorbing = walls.ravel().copy()
+    absorbing[goal_state] = True
+    next_state[absorbing] = here[absorbing]
+    reward[absorbing] = 0.0
+    terminal[absorbing] = True
+    return next_state.astype(np.int64), reward.astype(np.float64), terminal
+
+
+def check_cell(cell: Any, rows: int, cols: int, what: str) -> Cell:
+    """Validate a (row, col) given as tuple, list or array of two ints inside a rows x cols grid."""
+    try:
+        items = tuple(cell)
+    except TypeError:
+        items = ()
+    if len(items) != 2 or not all(
+        isinstance(x, (int, np.integer)) and not isinstance(x, (bool, np.bool_)) for x in items
+    ):
+        raise ValueError(f"{what}: cell must be (row, col), two ints; got {cell!r}")
+    row, col = int(items[0]), int(items[1])
+    if not (0 <= row < rows and 0 <= col < cols):
+        raise ValueError(
+            f"{what}: cell ({row}, {col}) is outside the grid; "
+            f"rows 0..{rows - 1}, cols 0..{cols - 1}"
+        )
+    return row, col
+
+
+def paint_cells(codes: np.ndarray, palette: np.ndarray, cell_px: int) -> np.ndarray:
+    """RGB picture of a grid of palette indices, each cell a cell_px x cell_px square."""
+    return palette[codes].repeat(cell_px, axis=0).repeat(cell_px, axis=1)
 
 
 class GridMaze(gymnasium.Env):
@@ -158,44 +222,22 @@ class GridMaze(gymnasium.Env):
             raise ValueError("give exactly one of layout (ASCII text) or layout_file")
         if layout is not None:
             return layout, "layout"
-        return _read_layout_file(layout_file)
+        return read_layout_file(layout_file)
 
     def _set(self, walls: np.ndarray, start: Cell, goal: Cell) -> None:
         """Install a layout and rebuild the transition table used by step()."""
         self._walls = walls
         self._start = start
         self._goal = goal
-        next_state, reward, terminal = self._build_table()
+        next_state, reward, terminal = grid_table(
+            walls, goal, self.goal_reward, self.wall_reward, self.step_reward
+        )
         self._next_state, self._reward, self._terminal = next_state, reward, terminal
         # Nested Python lists of (s', r, terminal): the fastest lookup from step().
         self._table = [
             list(zip(n, r, t))
             for n, r, t in zip(next_state.tolist(), reward.tolist(), terminal.tolist())
         ]
-
-    def _build_table(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        rows, cols = self.rows, self.cols
-        r, c = np.divmod(np.arange(rows * cols), cols)
-        tr = r[:, None] + _MOVES[None, :, 0]
-        tc = c[:, None] + _MOVES[None, :, 1]
-        inside = (tr >= 0) & (tr < rows) & (tc >= 0) & (tc < cols)
-        target = np.where(inside, tr * cols + tc, 0)
-        blocked = ~inside | self._walls.ravel()[target]
-        here = np.arange(rows * cols)[:, None]
-        next_state = np.where(blocked, here, target)
-        goal_state = self.cell_to_state(self._goal)
-        into_goal = next_state == goal_state
-        reward = np.where(
-            blocked, self.wall_reward, np.where(into_goal, self.goal_reward, self.step_reward)
-        )
-        terminal = into_goal.copy()
-        # The goal and wall cells are never left (nor, for walls, entered): absorbing rows.
-        absorbing = self._walls.ravel().copy()
-        absorbing[goal_state] = True
-        next_state[absorbing] = here[absorbing]
-        reward[absorbing] = 0.0
-        terminal[absorbing] = True
-        return next_state.astype(np.int64), reward.astype(np.float64), terminal
 
     @property
     def start(self) -> Cell:
@@ -231,23 +273,7 @@ class GridMaze(gymnasium.Env):
 
     # ------------------------------------------------------------------ cells and states
     def _cell(self, cell: Any, what: str) -> Cell:
-        """Validate a (row, col) given as tuple, list or array of two ints inside the grid."""
-        try:
-            items = tuple(cell)
-        except TypeError:
-            items = ()
-        if len(items) != 2 or not all(
-            isinstance(x, (int, np.integer)) and not isinstance(x, (bool, np.bool_))
-            for x in items
-        ):
-            raise ValueError(f"{what}: cell must be (row, col), two ints; got {cell!r}")
-        row, col = int(items[0]), int(items[1])
-        if not (0 <= row < self.rows and 0 <= col < self.cols):
-            raise ValueError(
-                f"{what}: cell ({row}, {col}) is outside the grid; "
-                f"rows 0..{self.rows - 1}, cols 0..{self.cols - 1}"
-            )
-        return row, col
+        return check_cell(cell, self.rows, self.cols, what)
 
     def cell_to_state(self, cell: Sequence[int]) -> int:
         row, col = self._cell(cell, "cell_to_state")
@@ -349,7 +375,7 @@ class GridMaze(gymnasium.Env):
         codes = self._codes(None)
         if self._agent is not None:
             codes[self.state_to_cell(self._agent)] = _AGENT
-        return self._paint(codes, 12)
+        return paint_cells(codes, _PALETTE, 12)
 
     def render_image(
         self, path: Sequence[Sequence[int] | int] | None = None, cell_px: int = 12
@@ -360,7 +386,7 @@ class GridMaze(gymnasium.Env):
         """
         if not (isinstance(cell_px, (int, np.integer)) and cell_px >= 1):
             raise ValueError(f"render_image: cell_px must be an int >= 1, got {cell_px!r}")
-        return self._paint(self._codes(path), int(cell_px))
+        return paint_cells(self._codes(path), _PALETTE, int(cell_px))
 
     def _codes(self, path: Sequence[Sequence[int] | int] | None) -> np.ndarray:
         codes = np.where(self._walls, _WALL, _FREE)
@@ -374,7 +400,3 @@ class GridMaze(gymnasium.Env):
         codes[self._start] = _START
         codes[self._goal] = _GOAL
         return codes
-
-    @staticmethod
-    def _paint(codes: np.ndarray, cell_px: int) -> np.ndarray:
-        return _PALETTE[codes].repeat(cell_px, axis=0).repeat(cell_px, axis=1)
