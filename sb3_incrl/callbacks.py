@@ -42,8 +42,10 @@ class IncrementalAdapt(BaseCallback):
     :param rho: coverage threshold N_e / N_sum in (0, 1]. 0.95 leaves room for the pairs a
         drift seals off (1.3 % of Maze-v0's pairs with the paper's obstacle), which no
         detector can ever take again.
-    :param m: neighbourhood degree. 6 covers the 43-step detour of the paper's drift on
-        Maze-v0 so that the greedy policy is optimal right after adaptation.
+    :param m: neighbourhood degree. On Maze-v0 with the paper's drift, after the paper's
+        alpha = 0.01 pre-training, the greedy policy is optimal right after adaptation for
+        m >= 10 and not for m <= 8 (10 of 10 seeds each); SimpleMaze-v0 needs m >= 3. 12 keeps
+        a margin of two degrees and still sweeps under a third of Maze-v0's pairs.
     :param theta: sweep threshold on Delta_max; with rewards of +-100, 0.01 is 1e-4 of the
         reward scale, far below the gaps between actions' values.
     :param max_sweeps: cap on the sweeps (reported as ``sweep_converged = False`` when hit).
@@ -69,7 +71,7 @@ class IncrementalAdapt(BaseCallback):
     def __init__(
         self,
         rho: float = 0.95,
-        m: int = 6,
+        m: int = 12,
         theta: float = 0.01,
         max_sweeps: int = 10_000,
         max_detector_steps: int = 200_000,
