@@ -15,14 +15,19 @@ import numpy as np
 import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.env_util import is_wrapped
+from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.common.utils import LinearSchedule, safe_mean
+from stable_baselines3.common.vec_env import VecEnv
+from stable_baselines3.common.vec_env.patch_gym import _patch_env
 
 from sb3_incrl.core.qlearning import EXPLORATIONS, act_batch, learn_batch
 from sb3_incrl.core.rng import make_rng
 from sb3_incrl.env_model import EnvModel
 from sb3_incrl.policy import TabularPolicy
+from sb3_incrl.vec_env import TabularVecEnv
 
 SelfTabularQ = TypeVar("SelfTabularQ", bound="TabularQ")
 
@@ -164,6 +169,16 @@ class TabularQ(BaseAlgorithm):
         """The Q-table as a numpy ``(n_states, n_actions)`` view (writes go to the policy)."""
         return self.policy.q_numpy
 
+    @staticmethod
+    def _wrap_env(env: GymEnv, verbose: int = 0, monitor_wrapper: bool = True) -> VecEnv:
+        """As SB3, but a single env goes into a :class:`TabularVecEnv` (no per-step deep copies)."""
+        if not isinstance(env, VecEnv) and isinstance(env.observation_space, spaces.Discrete):
+            env = _patch_env(env)
+            if monitor_wrapper and not is_wrapped(env, Monitor):
+                env = Monitor(env)
+            env = TabularVecEnv([lambda: env])
+        return BaseAlgorithm._wrap_env(env, verbose, monitor_wrapper)
+
     def _exploration_code(self) -> int:
         return EXPLORATIONS[self.exploration]
 
@@ -195,14 +210,15 @@ class TabularQ(BaseAlgorithm):
             self.exploration_rate = self.exploration_schedule(self._current_progress_remaining)
             actions = act_batch(self.q_table, obs, code, self.exploration_rate, self._rng)
             new_obs, rewards, dones, infos = env.step(actions)
-            new_obs = np.asarray(new_obs, dtype=np.int64).reshape(-1)
+            new_obs = np.asarray(new_obs, dtype=np.int64)
             self.num_timesteps += env.num_envs
             callback.update_locals(locals())
             if not callback.on_step():
                 break
-            self._train_step(obs, actions, rewards, new_obs, dones, infos)
+            any_done = bool(dones.any())
+            self._train_step(obs, actions, rewards, new_obs, dones, infos, any_done)
             self._update_current_progress_remaining(self.num_timesteps, self._total_timesteps)
-            if dones.any():
+            if any_done:
                 self._update_info_buffer(infos, dones)
                 for _ in range(int(dones.sum())):
                     self._episode_num += 1
@@ -221,11 +237,12 @@ class TabularQ(BaseAlgorithm):
         new_obs: np.ndarray,
         dones: np.ndarray,
         infos: list[dict[str, Any]],
+        any_done: bool,
     ) -> None:
         """Record the transitions and apply the Q-learning update, for every environment."""
         next_obs = new_obs
         terminals = dones
-        if dones.any():
+        if any_done:
             # A finished episode's new_obs is the next episode's first state: bootstrap from the
             # true last state, and only past a time limit (SB3's ``TimeLimit.truncated``).
             next_obs = new_obs.copy()
@@ -233,19 +250,20 @@ class TabularQ(BaseAlgorithm):
             for i in np.flatnonzero(dones):
                 next_obs[i] = int(infos[i]["terminal_observation"])
                 terminals[i] = not infos[i].get("TimeLimit.truncated", False)
-        rewards = np.asarray(rewards, dtype=np.float64)
         alpha = self.lr_schedule(self._current_progress_remaining)
+        abs_td, stopped = learn_batch(
+            self.q_table, self.env_model.arrays, obs, actions, rewards, next_obs, terminals, alpha, self.gamma
+        )
         start = 0
-        while True:
-            abs_td, stopped = learn_batch(
+        while stopped >= 0:  # a pair met more next states than the model has slots: grow, go on
+            self.env_model.grow()
+            start += stopped
+            more, stopped = learn_batch(
                 self.q_table, self.env_model.arrays, obs[start:], actions[start:], rewards[start:],
                 next_obs[start:], terminals[start:], alpha, self.gamma,
             )
-            self._abs_td_sum += abs_td
-            if stopped < 0:
-                break
-            self.env_model.grow()
-            start += stopped
+            abs_td += more
+        self._abs_td_sum += abs_td
         self._n_td += obs.shape[0]
 
     def predict(

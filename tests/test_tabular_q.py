@@ -252,3 +252,38 @@ def test_predict_follows_sb3_conventions() -> None:
     assert actions.tolist() == [2, 2]
     with pytest.raises(ValueError, match=r"observation 64 is outside the state range \[0, 64\)"):
         model.predict(64)
+
+
+def test_tabular_vec_env_steps_like_dummy_vec_env() -> None:
+    """Same observations, rewards, dones and infos as SB3's DummyVecEnv, infos not aliased."""
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from sb3_incrl import TabularVecEnv
+
+    def make() -> gym.Env:
+        return gym.make("sb3_incrl/SimpleMaze-v0", max_episode_steps=15)
+
+    ours, stock = TabularVecEnv([make, make]), DummyVecEnv([make, make])
+    assert np.array_equal(ours.reset(), stock.reset())
+    actions = np.random.default_rng(0).integers(4, size=(200, 2))
+    seen: list[dict] = []
+    for step_actions in actions:
+        a, b = ours.step(step_actions), stock.step(step_actions)
+        for x, y in zip(a[:3], b[:3]):
+            assert np.array_equal(x, y)
+        assert a[3] == b[3]
+        seen.append(a[3][0])
+    assert sum(info.get("TimeLimit.truncated", False) for info in seen) >= 5
+    assert len({id(info) for info in seen}) == len(seen)
+
+
+def test_single_env_is_wrapped_in_tabular_vec_env() -> None:
+    from stable_baselines3.common.monitor import Monitor
+
+    from sb3_incrl import TabularVecEnv
+
+    model = TabularQ("TabularPolicy", gym.make("sb3_incrl/SimpleMaze-v0"))
+    assert isinstance(model.get_env(), TabularVecEnv)
+    assert isinstance(model.get_env().envs[0], Monitor)
+    with pytest.raises(ValueError, match="Discrete observation space"):
+        TabularVecEnv([lambda: gym.make("CartPole-v1")])

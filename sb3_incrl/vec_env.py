@@ -1,0 +1,49 @@
+"""``TabularVecEnv``: SB3's ``DummyVecEnv`` without the per-step deep copies.
+
+``DummyVecEnv`` deep-copies its observation buffer and its info dicts on every step so that
+an environment mutating its own arrays cannot change what the algorithm already holds. With
+Discrete observations (one integer per env) that costs more than the whole tabular update:
+measured on Maze-v0, two thirds of ``TabularQ.learn``'s time went to ``copy.deepcopy``.
+Here the observation buffer is copied as an array and each info dict shallowly (so a key
+added later by a wrapper does not leak into an earlier step's dict); nested values are shared,
+which is safe for envs that build a new info dict per step, as gymnasium's envs and ours do.
+Everything else (auto-reset, ``terminal_observation``, ``TimeLimit.truncated``, seeding,
+``env_method``/``get_attr``) is ``DummyVecEnv``'s own code.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import gymnasium as gym
+from gymnasium import spaces
+from stable_baselines3.common.vec_env import DummyVecEnv
+from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs
+
+
+class _ShallowCopiedInfos(list):
+    """The info buffer: ``DummyVecEnv.step_wait`` deep-copies it; this makes that a shallow copy."""
+
+    def __deepcopy__(self, memo: dict) -> list[dict[str, Any]]:
+        return [dict(info) for info in self]
+
+
+class TabularVecEnv(DummyVecEnv):
+    """A ``DummyVecEnv`` for Discrete observation spaces (the only kind ``TabularQ`` takes).
+
+    Use it with SB3's helper: ``make_vec_env(env_id, n_envs=4, vec_env_cls=TabularVecEnv)``.
+    ``TabularQ`` uses it itself when given an env id or a single gymnasium env.
+    """
+
+    def __init__(self, env_fns: list[Callable[[], gym.Env]]) -> None:
+        super().__init__(env_fns)
+        if not isinstance(self.observation_space, spaces.Discrete):
+            raise ValueError(
+                f"TabularVecEnv needs a Discrete observation space, got {self.observation_space}; "
+                "use SB3's DummyVecEnv for other spaces"
+            )
+        self.buf_infos = _ShallowCopiedInfos(self.buf_infos)
+
+    def _obs_from_buf(self) -> VecEnvObs:
+        return self.buf_obs[None].copy()
