@@ -1,0 +1,1 @@
+"""The paper's experimental protocol, batch runs and figures."""
