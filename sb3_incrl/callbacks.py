@@ -37,15 +37,18 @@ class IncrementalAdapt(BaseCallback):
     statistics and the current episode untouched (the training env is *not* reset: the
     detector never steps it).
 
-    Defaults (measured on both mazes, see ``docs/protocol.md``):
+    Defaults (measured on both mazes; tests/test_incremental.py holds the numbers):
 
     :param rho: coverage threshold N_e / N_sum in (0, 1]. 0.95 leaves room for the pairs a
         drift seals off (1.3 % of Maze-v0's pairs with the paper's obstacle), which no
         detector can ever take again.
     :param m: neighbourhood degree. On Maze-v0 with the paper's drift, after the paper's
         alpha = 0.01 pre-training, the greedy policy is optimal right after adaptation for
-        m >= 10 and not for m <= 8 (10 of 10 seeds each); SimpleMaze-v0 needs m >= 3. 12 keeps
-        a margin of two degrees and still sweeps under a third of Maze-v0's pairs.
+        m >= 10 and not for m <= 8 (10 of 10 seeds each); on SimpleMaze-v0 m = 1 fails and
+        m >= 2 works. 12 keeps a margin of two degrees and sweeps 388 pairs, 37 % of the 1040
+        pairs Maze-v0's model records. A second obstacle placed on the new 43-step path needs
+        far more (m = 30 in tests/test_incremental.py): old values just outside the
+        neighbourhood are then too high, a limit of the scheme, not of this code.
     :param theta: sweep threshold on Delta_max; with rewards of +-100, 0.01 is 1e-4 of the
         reward scale, far below the gaps between actions' values.
     :param max_sweeps: cap on the sweeps (reported as ``sweep_converged = False`` when hit).
@@ -88,11 +91,12 @@ class IncrementalAdapt(BaseCallback):
             raise ValueError(f"m={m!r} must be an integer >= 0")
         if not theta > 0.0:
             raise ValueError(f"theta={theta!r} must be > 0")
-        for name, value in (("max_sweeps", max_sweeps), ("max_detector_steps", max_detector_steps)):
+        counts = {"max_sweeps": max_sweeps, "max_detector_steps": max_detector_steps}
+        if max_detector_episode_steps is not None:
+            counts["max_detector_episode_steps"] = max_detector_episode_steps
+        for name, value in counts.items():
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
                 raise ValueError(f"{name}={value!r} must be an integer >= 1")
-        if max_detector_episode_steps is not None and max_detector_episode_steps < 1:
-            raise ValueError(f"max_detector_episode_steps={max_detector_episode_steps!r} must be >= 1 or None")
         if not reward_tolerance >= 0.0:
             raise ValueError(f"reward_tolerance={reward_tolerance!r} must be >= 0")
         if detector_env is not None and not (isinstance(detector_env, gym.Env) or callable(detector_env)):
