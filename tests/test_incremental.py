@@ -114,10 +114,17 @@ def test_incremental_reaches_the_new_optimum_far_sooner_than_q_learning() -> Non
         assert all(d > i for d, i in zip(direct, including))
 
 
-def test_paper_drift_is_met_inside_one_learn_and_adapted_at_once() -> None:
+EXPLORATION_KWARGS = {  # after the drift; a temperature of 1 against Q-values of tens is mostly greedy
+    "epsilon_greedy": {},
+    "softmax": {"exploration": "softmax", "exploration_initial_temperature": 1.0, "exploration_final_temperature": 1.0},
+}
+
+
+@pytest.mark.parametrize("exploration", list(EXPLORATION_KWARGS))
+def test_paper_drift_is_met_inside_one_learn_and_adapted_at_once(exploration: str) -> None:
     """at_timestep drift; the greedy path is the new 43-step one right after adaptation, before any update."""
     env = drifting(MAZE, [{"at_timestep": 10, "kind": "add_obstacle", "cell": [13, 10]}])
-    model = pretrained_model(env, MAZE)
+    model = pretrained_model(env, MAZE, **EXPLORATION_KWARGS[exploration])
     table = after(MAZE, PAPER_DRIFT)
     stop = StopOnOptimalPath(table, every=1)  # checks right after IncrementalAdapt, on the same step
     adapt = IncrementalAdapt(m=12)
