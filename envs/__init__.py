@@ -6,6 +6,7 @@ import gymnasium
 
 from sb3_incrl.envs.drift import DriftSchedule
 from sb3_incrl.envs.grid_maze import GridMaze
+from sb3_incrl.envs.warehouse import Warehouse, robot_env_fns
 from sb3_incrl.envs.tables import (
     greedy_path,
     reachable_states,
@@ -19,22 +20,27 @@ __all__ = [
     "greedy_path",
     "reachable_states",
     "register_envs",
+    "robot_env_fns",
     "shortest_path_lengths",
     "value_iteration",
+    "Warehouse",
 ]
 
 _ENTRY_POINT = "sb3_incrl.envs.grid_maze:GridMaze"
 # id -> packaged layout; 10_000 steps per episode bounds the random walks of early learning.
 _MAZES = {"sb3_incrl/Maze-v0": "maze22", "sb3_incrl/SimpleMaze-v0": "maze12"}
+_WAREHOUSES = {"sb3_incrl/Warehouse-v0": "warehouse"}
 
 
 def register_envs() -> None:
-    """Register the mazes with gymnasium; ids already registered are left alone."""
-    for env_id, layout_file in _MAZES.items():
+    """Register the mazes and the warehouse with gymnasium; ids already registered are left alone."""
+    entries = [(env_id, layout, _ENTRY_POINT) for env_id, layout in _MAZES.items()]
+    entries += [(env_id, layout, "sb3_incrl.envs.warehouse:Warehouse") for env_id, layout in _WAREHOUSES.items()]
+    for env_id, layout_file, entry_point in entries:
         if env_id not in gymnasium.registry:
             gymnasium.register(
                 id=env_id,
-                entry_point=_ENTRY_POINT,
+                entry_point=entry_point,
                 kwargs={"layout_file": layout_file},
                 max_episode_steps=10_000,
             )

@@ -194,7 +194,7 @@ def test_bad_constructor_arguments() -> None:
     with pytest.raises(ValueError, match="exactly one of layout"):
         GridMaze(layout=SMALL, layout_file="maze12")
     with pytest.raises(ValueError, match=r"'nomaze' is neither a file nor a packaged layout.*"
-                                         r"\['maze12', 'maze22'\]"):
+                                         r"\['maze12', 'maze22', 'warehouse'\]"):
         GridMaze(layout_file="nomaze")
     with pytest.raises(ValueError, match="render_mode 'human' is not supported"):
         GridMaze(layout=SMALL, render_mode="human")
