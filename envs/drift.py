@@ -30,6 +30,15 @@ def _jsonable(value: Any) -> Any:
     return value
 
 
+def apply_drift(env: gymnasium.Env, drift: Mapping[str, Any]) -> None:
+    """Call the drift's ``kind`` method on ``env`` (an unwrapped env) with the drift's other keys.
+
+    Public so that an env that must follow another's drifts (an eval env) replays them alike.
+    """
+    kwargs = {k: v for k, v in drift.items() if k not in (*_TRIGGERS, "kind")}
+    getattr(env, drift["kind"])(**kwargs)
+
+
 class DriftSchedule(gymnasium.Wrapper, gymnasium.utils.RecordConstructorArgs):
     """Apply drifts to the unwrapped env at given episodes or timesteps.
 
@@ -56,7 +65,7 @@ class DriftSchedule(gymnasium.Wrapper, gymnasium.utils.RecordConstructorArgs):
         trial = copy.deepcopy(env.unwrapped)
         for i, drift in enumerate(self.drifts):
             try:
-                self._call(trial, drift)
+                apply_drift(trial, drift)
             except (ValueError, TypeError) as err:
                 raise ValueError(f"drift {i} {drift}: {err}") from err
         self.applied: list[dict[str, Any]] = []
@@ -102,11 +111,6 @@ class DriftSchedule(gymnasium.Wrapper, gymnasium.utils.RecordConstructorArgs):
                     )
                 last = (i, drift[trigger])
 
-    @staticmethod
-    def _call(env: gymnasium.Env, drift: Mapping[str, Any]) -> None:
-        kwargs = {k: v for k, v in drift.items() if k not in (*_TRIGGERS, "kind")}
-        getattr(env, drift["kind"])(**kwargs)
-
     def _due(self, drift: Mapping[str, Any], in_episode: bool) -> bool:
         if "at_episode" in drift:
             return not in_episode and drift["at_episode"] <= self.episode
@@ -121,11 +125,11 @@ class DriftSchedule(gymnasium.Wrapper, gymnasium.utils.RecordConstructorArgs):
                 break
             if in_episode:
                 trial = copy.deepcopy(self.env.unwrapped)
-                self._call(trial, drift)
+                apply_drift(trial, drift)
                 if getattr(trial, "agent_blocked", False):
                     self._deferred = True
                     break
-            self._call(self.env.unwrapped, drift)
+            apply_drift(self.env.unwrapped, drift)
             record = {**drift, "episode": self.episode, "timestep": self.timestep}
             self.applied.append(record)
             reported.append(dict(record))
