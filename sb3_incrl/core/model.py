@@ -61,7 +61,7 @@ def with_more_slots(model: ModelArrays, slots: int) -> ModelArrays:
     return grown
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, _nrt=False)  # no allocation; see sb3_incrl.core.qlearning on _nrt
 def record_transition(
     model: ModelArrays, s: int, a: int, r: float, s_next: int, terminal: bool
 ) -> int:

@@ -5,6 +5,11 @@ Every function here works on numpy arrays and a random stream of :mod:`sb3_incrl
 and the batch engine). ``TabularQ`` calls ``act_batch`` / ``learn_batch`` once per vectorised
 environment step; the batch engine calls ``run_episodes`` for whole runs: both end in the
 same ``select_action``, ``q_update`` and ``record_transition``.
+
+The per-step leaf functions are compiled with ``_nrt=False``: they never allocate, and with
+numba's reference counting on, every call that passes an array costs a pair of atomic
+incref/decref that numba cannot prune across branches (measured: ~25 ns a call, 5x the
+whole step; numba issue #2350).
 """
 
 from __future__ import annotations
@@ -23,13 +28,13 @@ SOFTMAX = 1
 EXPLORATIONS = {"epsilon_greedy": EPSILON_GREEDY, "softmax": SOFTMAX}
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, _nrt=False)
 def uniform_action(n_actions: int, rng: np.ndarray) -> int:
     """A uniformly random action (the detector-agent's and epsilon's choice)."""
     return min(int(random_uniform(rng) * n_actions), n_actions - 1)
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, _nrt=False)
 def greedy_action(q_row: np.ndarray, rng: np.ndarray) -> int:
     """argmax of ``q_row`` with ties broken uniformly at random.
 
@@ -57,23 +62,27 @@ def greedy_action(q_row: np.ndarray, rng: np.ndarray) -> int:
     return 0  # unreachable: the loop always returns
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, _nrt=False)
 def softmax_action(q_row: np.ndarray, temperature: float, rng: np.ndarray) -> int:
-    """Boltzmann choice, p(a) proportional to exp(Q(s, a) / temperature)."""
-    top = q_row.max()
+    """Boltzmann choice, p(a) proportional to exp(Q(s, a) / temperature).
+
+    One pass (weighted reservoir sampling: keep action a with probability w_a / sum of the
+    weights so far), so each weight's exp is computed once: exp dominates the step's cost.
+    """
+    top = q_row[0]
+    for a in range(1, q_row.shape[0]):
+        top = max(top, q_row[a])
     total = 0.0
+    choice = 0
     for a in range(q_row.shape[0]):
-        total += math.exp((q_row[a] - top) / temperature)
-    u = random_uniform(rng) * total
-    acc = 0.0
-    for a in range(q_row.shape[0]):
-        acc += math.exp((q_row[a] - top) / temperature)
-        if u < acc:
-            return a
-    return q_row.shape[0] - 1
+        weight = math.exp((q_row[a] - top) / temperature)
+        total += weight
+        if random_uniform(rng) * total < weight:
+            choice = a
+    return choice
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, _nrt=False)
 def select_action(
     q: np.ndarray, s: int, exploration: int, param: float, rng: np.ndarray
 ) -> int:
@@ -85,12 +94,21 @@ def select_action(
     return softmax_action(q[s], param, rng)
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, _nrt=False)
+def row_max(q: np.ndarray, s: int) -> float:
+    """max_a Q(s, a) as a plain loop (numba's ``q[s].max()`` costs ~45 ns a call, a loop ~1 ns)."""
+    best = q[s, 0]
+    for a in range(1, q.shape[1]):
+        best = max(best, q[s, a])
+    return best
+
+
+@nb.njit(cache=True, _nrt=False)
 def q_update(
     q: np.ndarray, s: int, a: int, r: float, s_next: int, terminal: bool, alpha: float, gamma: float
 ) -> float:
     """Q(s,a) += alpha (r + gamma max Q(s',.) - Q(s,a)), no bootstrap past a terminal s'; returns the TD error."""
-    target = r if terminal else r + gamma * q[s_next].max()
+    target = r if terminal else r + gamma * row_max(q, s_next)
     td = target - q[s, a]
     q[s, a] += alpha * td
     return td
