@@ -1,0 +1,288 @@
+"""The batch engine: the paper's maze protocol over transition tables, compiled.
+
+One run is: pre-train Q-learning from Q = 0 in the original layout (a fixed number of
+episodes, then until the greedy path is optimal); apply the drift; then learn for ``Protocol.episodes`` episodes in the new layout
+with each method (RL without pi*_old, RL with pi*_old, incremental). The per-step work is
+``sb3_incrl.core.qlearning.run_episodes`` (the code ``TabularQ`` runs, compiled once), the
+scheme is ``detect_drift_on_table`` + ``adapt_q_table`` (what ``IncrementalAdapt`` runs): this
+module only sequences them, seeds them and records what happened. Runs are independent, so
+:mod:`sb3_incrl.experiments.dispatch` spreads them over processes.
+"""
+
+from __future__ import annotations
+
+import inspect
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numba as nb
+import numpy as np
+
+from sb3_incrl.callbacks import IncrementalAdapt
+from sb3_incrl.core.detection import detect_drift_on_table
+from sb3_incrl.core.model import ModelArrays, empty_model
+from sb3_incrl.core.qlearning import EXPLORATIONS, run_episodes
+from sb3_incrl.core.rng import make_rng
+from sb3_incrl.core.scheme import adapt_q_table
+from sb3_incrl.experiments.problems import Problem, Tables
+
+METHODS = ("without", "with", "incremental")
+#: what each method's line is called in tables and figures (the paper's names)
+METHOD_LABELS = {"without": "RL without pi*_old", "with": "RL with pi*_old", "incremental": "incremental learning"}
+#: random streams of a run: one per stage, so that a method's numbers do not depend on another's
+STAGES = ("pretrain", *METHODS, "detector")
+
+_ADAPT_DEFAULTS = {name: p.default for name, p in inspect.signature(IncrementalAdapt.__init__).parameters.items()}
+
+
+@dataclass(frozen=True)
+class Schedule:
+    """An exploration parameter per episode: linear from ``start`` to ``end`` over ``episodes``, then ``end``."""
+
+    start: float
+    end: float
+    episodes: int
+
+    def values(self, n: int) -> np.ndarray:
+        ramp = np.arange(n) / max(self.episodes, 1)
+        return self.start + (self.end - self.start) * np.minimum(ramp, 1.0)
+
+
+@dataclass(frozen=True)
+class Protocol:
+    """Every parameter of a run; ``docs/protocol.md`` says why each default is what it is.
+
+    Pre-training runs ``pretrain_episodes`` episodes (so that the old Q is well learned, as
+    after the paper's "the optimal path is learned"), then goes on at the schedule's final
+    value until the greedy path (first-index argmax, as ``TabularPolicy`` acts) is optimal,
+    or ``pretrain_max_episodes`` in all. The post-drift schedule is the same for the three
+    methods. The scheme's parameters default to ``IncrementalAdapt``'s.
+    """
+
+    episodes: int = 1000
+    pretrain_episodes: int = 5000
+    pretrain_max_episodes: int = 20_000
+    pretrain_epsilon: Schedule = Schedule(1.0, 0.1, 900)
+    pretrain_temperature: Schedule = Schedule(10.0, 0.3, 900)
+    epsilon: Schedule = Schedule(0.1, 0.0, 900)
+    temperature: Schedule = Schedule(0.3, 0.05, 900)
+    alpha: float = 0.01
+    gamma: float = 0.95
+    max_episode_steps: int = 10_000
+    rho: float = _ADAPT_DEFAULTS["rho"]
+    m: int = _ADAPT_DEFAULTS["m"]
+    theta: float = _ADAPT_DEFAULTS["theta"]
+    max_sweeps: int = _ADAPT_DEFAULTS["max_sweeps"]
+    max_detector_steps: int = _ADAPT_DEFAULTS["max_detector_steps"]
+    reward_tolerance: float = _ADAPT_DEFAULTS["reward_tolerance"]
+
+    def __post_init__(self) -> None:
+        for name in ("episodes", "pretrain_max_episodes", "max_episode_steps"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name}={getattr(self, name)!r} must be >= 1")
+        if not 0 <= self.pretrain_episodes <= self.pretrain_max_episodes:
+            raise ValueError(
+                f"pretrain_episodes={self.pretrain_episodes!r} must be in [0, pretrain_max_episodes="
+                f"{self.pretrain_max_episodes}]"
+            )
+
+    def schedule(self, exploration: str, pretrain: bool) -> Schedule:
+        """The exploration schedule of a stage (epsilon or softmax temperature)."""
+        if exploration not in EXPLORATIONS:
+            raise ValueError(f"exploration {exploration!r} is unknown; allowed: {sorted(EXPLORATIONS)}")
+        if exploration == "epsilon_greedy":
+            return self.pretrain_epsilon if pretrain else self.epsilon
+        return self.pretrain_temperature if pretrain else self.temperature
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> Protocol:
+        """The inverse of ``to_dict`` (schedules given as mappings)."""
+        fields = {k: Schedule(**v) if isinstance(v, Mapping) else v for k, v in data.items()}
+        return cls(**fields)
+
+
+def stage_seed(seed: int, run_index: int, exploration: str, stage: str) -> np.random.SeedSequence:
+    """The seed of one stage of one run: same arguments, same numbers; stages independent."""
+    code = EXPLORATIONS[exploration] * len(STAGES) + STAGES.index(stage)
+    return np.random.SeedSequence([seed, run_index, code])
+
+
+def stage_rng(seed: int, run_index: int, exploration: str, stage: str) -> np.ndarray:
+    """The random stream of one stage of one run."""
+    return make_rng(stage_seed(seed, run_index, exploration, stage))
+
+
+@nb.njit(cache=True, _nrt=False)  # no allocation; see sb3_incrl.core.qlearning on _nrt
+def greedy_path_length(q: np.ndarray, next_state: np.ndarray, terminal: np.ndarray, start: int, max_len: int) -> int:
+    """Steps of the greedy path (first-index argmax) from ``start`` to a terminal pair, -1 if longer than ``max_len``."""
+    s = start
+    for t in range(max_len):
+        a = 0
+        for b in range(1, q.shape[1]):
+            if q[s, b] > q[s, a]:
+                a = b
+        if terminal[s, a]:
+            return t + 1
+        s = next_state[s, a]
+    return -1
+
+
+@nb.njit(cache=True)
+def learn_tracked(
+    q: np.ndarray,
+    model: ModelArrays,
+    next_state: np.ndarray,
+    reward: np.ndarray,
+    terminal: np.ndarray,
+    start: int,
+    exploration: int,
+    params: np.ndarray,
+    alpha: float,
+    gamma: float,
+    max_episode_steps: int,
+    rng: np.ndarray,
+    optimal_steps: int,
+    stop_when_optimal: bool,
+) -> tuple[np.ndarray, int, int]:
+    """``run_episodes`` one episode at a time, checking after each whether the greedy path is optimal.
+
+    Returns (steps of each episode run, first k such that the greedy path is optimal after k
+    episodes, last k such that it is not; -1 when there is none), k = 0 being before learning.
+    With ``stop_when_optimal`` it stops at the first optimal greedy path (pre-training).
+    """
+    n = params.shape[0]
+    steps = np.zeros(n, np.int64)
+    optimal = greedy_path_length(q, next_state, terminal, start, optimal_steps) == optimal_steps
+    first = 0 if optimal else -1
+    last_bad = -1 if optimal else 0
+    if optimal and stop_when_optimal:
+        return steps[:0], first, last_bad
+    for e in range(n):
+        steps[e] = run_episodes(
+            q, model, next_state, reward, terminal, start, exploration, params[e:e + 1], alpha, gamma,
+            max_episode_steps, rng,
+        )[0]
+        if greedy_path_length(q, next_state, terminal, start, optimal_steps) == optimal_steps:
+            if first < 0:
+                first = e + 1
+                if stop_when_optimal:
+                    return steps[:e + 1], first, last_bad
+        else:
+            last_bad = e + 1
+    return steps, first, last_bad
+
+
+def _learn(q: np.ndarray, model: ModelArrays, tables: Tables, protocol: Protocol, exploration: str,
+           params: np.ndarray, rng: np.ndarray, stop_when_optimal: bool) -> dict[str, Any]:
+    """One stage of learning (in place on ``q`` and ``model``) and what it records."""
+    steps, first, last_bad = learn_tracked(
+        q, model, tables.next_state, tables.reward, tables.terminal, tables.start, EXPLORATIONS[exploration],
+        params, protocol.alpha, protocol.gamma, protocol.max_episode_steps, rng, tables.optimal_steps,
+        stop_when_optimal,
+    )
+    n = int(steps.size)
+    return {
+        "steps": steps,
+        "episodes": n,
+        "learning_steps": int(steps.sum()),
+        "optimal_at_start": first == 0,
+        "episodes_to_optimal": int(first),
+        # stays optimal from then on; -1: not optimal after the last episode
+        "episodes_to_stable_optimal": -1 if last_bad == n else int(last_bad + 1),
+    }
+
+
+def pretrain(tables: Tables, protocol: Protocol, exploration: str, rng: np.ndarray) -> tuple[np.ndarray, ModelArrays, dict[str, Any]]:
+    """Q-learning from Q = 0 in the original layout: ``pretrain_episodes``, then on until the greedy path is optimal."""
+    n_states, n_actions = tables.next_state.shape
+    q = np.zeros((n_states, n_actions))
+    model = empty_model(n_states, n_actions)
+    params = protocol.schedule(exploration, pretrain=True).values(protocol.pretrain_max_episodes)
+    fixed = protocol.pretrain_episodes
+    first = _learn(q, model, tables, protocol, exploration, params[:fixed], rng, stop_when_optimal=False)
+    steps = first["steps"]
+    if first["episodes_to_stable_optimal"] < 0:
+        rest = _learn(q, model, tables, protocol, exploration, params[fixed:], rng, stop_when_optimal=True)
+        steps = np.concatenate([steps, rest["steps"]])
+    optimal = greedy_path_length(q, tables.next_state, tables.terminal, tables.start, tables.optimal_steps)
+    record = {
+        "steps": steps,
+        "episodes": int(steps.size),
+        "learning_steps": int(steps.sum()),
+        "optimal": bool(optimal == tables.optimal_steps),
+    }
+    return q, model, record
+
+
+def adapt(q_old: np.ndarray, model: ModelArrays, tables: Tables, protocol: Protocol, rng: np.ndarray
+          ) -> tuple[np.ndarray, ModelArrays, dict[str, Any]]:
+    """The scheme on the new layout: detector-agent, neighbourhood, sweeping, fusion -> (Q_n, newest model, record)."""
+    detection = detect_drift_on_table(
+        tables.next_state, tables.reward, tables.terminal, tables.start, model, protocol.rho,
+        protocol.max_detector_steps, protocol.max_episode_steps, protocol.reward_tolerance, rng,
+    )
+    adaptation = adapt_q_table(q_old, model, detection, protocol.m, protocol.gamma, protocol.theta, protocol.max_sweeps)
+    record = {
+        "detector_steps": detection.steps,
+        "detector_episodes": detection.episodes,
+        "detector_coverage": detection.coverage,
+        "coverage_reached": detection.reached,
+        "drift_pairs": int(np.count_nonzero(detection.drift)),
+        "neighbourhood_pairs": adaptation.neighbourhood_pairs,
+        "sweeps": adaptation.sweep.sweeps,
+        "sweep_backups": adaptation.sweep.backups,
+        "sweep_converged": adaptation.sweep.converged,
+    }
+    return adaptation.q, adaptation.model, record
+
+
+def copy_model(model: ModelArrays) -> ModelArrays:
+    """An independent copy (each method learns on its own copy of the pre-trained model)."""
+    return ModelArrays(*(a.copy() for a in model))
+
+
+def after_drift(method: str, q_old: np.ndarray, model_old: ModelArrays, drifted: Tables, protocol: Protocol,
+                exploration: str, seed: int, run_index: int) -> dict[str, Any]:
+    """One method's learning in the new layout, from the pre-trained ``q_old`` / ``model_old`` (left untouched)."""
+    detector: dict[str, Any] = {"detector_steps": 0}
+    if method == "without":
+        q, model = np.zeros_like(q_old), empty_model(*q_old.shape)
+    elif method == "with":
+        q, model = q_old.copy(), copy_model(model_old)
+    elif method == "incremental":
+        q, model, detector = adapt(q_old, model_old, drifted, protocol, stage_rng(seed, run_index, exploration, "detector"))
+    else:
+        raise ValueError(f"method {method!r} is unknown; allowed: {list(METHODS)}")
+    params = protocol.schedule(exploration, pretrain=False).values(protocol.episodes)
+    record = _learn(q, model, drifted, protocol, exploration, params, stage_rng(seed, run_index, exploration, method),
+                    stop_when_optimal=False)
+    record.update(detector)
+    record["total_steps"] = record["learning_steps"] + detector["detector_steps"]
+    return record
+
+
+def run_one(problem: Problem, protocol: Protocol, exploration: str, seed: int, run_index: int) -> dict[str, Any]:
+    """One run of the protocol (pre-training, drift, the three methods); JSON-able except the step arrays."""
+    original, drifted = problem.tables(drifted=False), problem.tables(drifted=True)
+    q_old, model_old, pre = pretrain(original, protocol, exploration, stage_rng(seed, run_index, exploration, "pretrain"))
+    methods = {method: after_drift(method, q_old, model_old, drifted, protocol, exploration, seed, run_index)
+               for method in METHODS}
+    return run_record(problem, exploration, seed, run_index, original, drifted, pre, methods)
+
+
+def run_record(problem: Problem, exploration: str, seed: int, run_index: int, original: Tables, drifted: Tables,
+               pretrained: dict[str, Any], methods: dict[str, dict[str, Any]]) -> dict[str, Any]:
+    """The record of one run, the same for the batch engine and the SB3 path."""
+    return {
+        "problem": problem.name,
+        "exploration": exploration,
+        "seed": int(seed),
+        "run": int(run_index),
+        "optimal_steps": {"original": original.optimal_steps, "drifted": drifted.optimal_steps},
+        "pretrain": pretrained,
+        "methods": methods,
+    }

@@ -1,0 +1,173 @@
+"""The protocol of :mod:`~sb3_incrl.experiments.engine` through Stable-Baselines3 (``--engine sb3``).
+
+Each stage is a ``TabularQ`` model learning with ``model.learn`` in a gymnasium environment;
+the incremental method adds the ``IncrementalAdapt`` callback, which adapts when it first sees
+a reward that departs from the model (so, unlike the batch engine, the steps until the drift
+is noticed are in the first episode). Slow (a VecEnv step per environment step), it exists to
+check the batch engine: the records have the same keys, and ``tests/test_engine.py`` compares
+the learning curves.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from stable_baselines3.common.callbacks import BaseCallback
+
+from sb3_incrl.algorithm import TabularQ
+from sb3_incrl.callbacks import IncrementalAdapt
+from sb3_incrl.core.model import ModelArrays
+from sb3_incrl.experiments.engine import (
+    METHODS, Protocol, copy_model, greedy_path_length, run_record, stage_seed,
+)
+from sb3_incrl.experiments.problems import Problem, Tables
+
+
+class EpisodeTracker(BaseCallback):
+    """Per-episode exploration schedule, steps per episode, greedy-path checks, and when to stop.
+
+    TabularQ calls callbacks before the update of the step, so an episode's greedy check is
+    done at the next step (or at the end of training), once its last update is in the table.
+    Stops at the first check with at least ``min_episodes`` episodes and an optimal greedy
+    path when ``stop_when_optimal``, and after ``max_episodes`` in any case.
+    """
+
+    def __init__(self, tables: Tables, params: np.ndarray, min_episodes: int, max_episodes: int,
+                 stop_when_optimal: bool) -> None:
+        super().__init__()
+        self.tables = tables
+        self.params = params
+        self.min_episodes = min_episodes
+        self.max_episodes = max_episodes
+        self.stop_when_optimal = stop_when_optimal
+        self.steps: list[int] = []
+        self.first = -1
+        self.last_bad = -1
+        self._current = 0
+        self._pending = False
+
+    def optimal(self) -> bool:
+        t = self.tables
+        return greedy_path_length(self.model.q_table, t.next_state, t.terminal, t.start, t.optimal_steps) == t.optimal_steps
+
+    def _exploration(self, _progress_remaining: float) -> float:
+        return float(self.params[min(len(self.steps), len(self.params) - 1)])
+
+    def _on_training_start(self) -> None:
+        self.model.exploration_schedule = self._exploration
+        optimal = self.optimal()
+        self.first, self.last_bad = (0, -1) if optimal else (-1, 0)
+
+    def _check(self) -> bool:
+        """Greedy check after the episode just finished; False when learning should stop."""
+        self._pending = False
+        n = len(self.steps)
+        optimal = self.optimal()
+        if optimal and self.first < 0:
+            self.first = n
+        if not optimal:
+            self.last_bad = n
+        if self.stop_when_optimal and optimal and n >= self.min_episodes:
+            return False
+        return n < self.max_episodes
+
+    def _on_step(self) -> bool:
+        if self._pending and not self._check():
+            return False
+        self._current += 1
+        if self.locals["dones"][0]:
+            self.steps.append(self._current)
+            self._current = 0
+            self._pending = True
+        return True
+
+    def _on_training_end(self) -> None:
+        if self._pending:
+            self._check()
+
+    def record(self) -> dict[str, Any]:
+        steps = np.array(self.steps, np.int64)
+        n = int(steps.size)
+        return {
+            "steps": steps,
+            "episodes": n,
+            "learning_steps": int(steps.sum()),
+            "optimal_at_start": self.first == 0,
+            "episodes_to_optimal": int(self.first),
+            "episodes_to_stable_optimal": -1 if self.last_bad == n else int(self.last_bad + 1),
+        }
+
+
+def _model(problem: Problem, protocol: Protocol, exploration: str, drifted: bool, seed: np.random.SeedSequence
+           ) -> TabularQ:
+    env = problem.make_env(drifted, max_episode_steps=protocol.max_episode_steps)
+    return TabularQ("TabularPolicy", env, learning_rate=protocol.alpha, gamma=protocol.gamma,
+                    exploration=exploration, seed=int(seed.generate_state(1)[0]))
+
+
+def _learn(model: TabularQ, tracker: EpisodeTracker, protocol: Protocol, extra: list[BaseCallback]) -> None:
+    model.learn(tracker.max_episodes * protocol.max_episode_steps + 1, callback=[tracker, *extra])
+
+
+def pretrain_sb3(problem: Problem, protocol: Protocol, exploration: str, seed: int, run_index: int
+                 ) -> tuple[np.ndarray, ModelArrays, dict[str, Any]]:
+    """The engine's ``pretrain`` through ``model.learn``: (old Q, old model, record)."""
+    model = _model(problem, protocol, exploration, False, stage_seed(seed, run_index, exploration, "pretrain"))
+    params = protocol.schedule(exploration, pretrain=True).values(protocol.pretrain_max_episodes)
+    tracker = EpisodeTracker(problem.tables(drifted=False), params, protocol.pretrain_episodes,
+                             protocol.pretrain_max_episodes, stop_when_optimal=True)
+    _learn(model, tracker, protocol, [])
+    record = tracker.record()
+    pre = {"steps": record["steps"], "episodes": record["episodes"], "learning_steps": record["learning_steps"],
+           "optimal": tracker.optimal()}
+    return model.q_table.copy(), copy_model(model.env_model.arrays), pre
+
+
+def after_drift_sb3(method: str, q_old: np.ndarray, model_old: ModelArrays, problem: Problem, protocol: Protocol,
+                    exploration: str, seed: int, run_index: int) -> dict[str, Any]:
+    """The engine's ``after_drift`` through ``model.learn`` (and ``IncrementalAdapt`` for the scheme)."""
+    if method not in METHODS:
+        raise ValueError(f"method {method!r} is unknown; allowed: {list(METHODS)}")
+    model = _model(problem, protocol, exploration, True, stage_seed(seed, run_index, exploration, method))
+    if method != "without":
+        model.q_table[:] = q_old
+        model.env_model.arrays = copy_model(model_old)
+    extra: list[BaseCallback] = []
+    if method == "incremental":
+        extra.append(IncrementalAdapt(
+            rho=protocol.rho, m=protocol.m, theta=protocol.theta, max_sweeps=protocol.max_sweeps,
+            max_detector_steps=protocol.max_detector_steps, max_detector_episode_steps=protocol.max_episode_steps,
+            reward_tolerance=protocol.reward_tolerance,
+        ))
+    params = protocol.schedule(exploration, pretrain=False).values(protocol.episodes)
+    tracker = EpisodeTracker(problem.tables(drifted=True), params, protocol.episodes, protocol.episodes,
+                             stop_when_optimal=False)
+    _learn(model, tracker, protocol, extra)
+    record = tracker.record()
+    record["detector_steps"] = int(model.detector_timesteps)
+    if method == "incremental":
+        history = model.adaptation_history
+        first = history[0] if history else {}
+        record.update({
+            "detector_episodes": int(sum(h["detector_episodes"] for h in history)),
+            "detector_coverage": float(first.get("detector_coverage", 0.0)),
+            "coverage_reached": bool(first.get("coverage_reached", False)),
+            "drift_pairs": int(first.get("n_drift_pairs", 0)),
+            "neighbourhood_pairs": int(first.get("neighbourhood_pairs", 0)),
+            "sweeps": int(sum(h["sweeps"] for h in history)),
+            "sweep_backups": int(sum(h["sweep_backups"] for h in history)),
+            "sweep_converged": all(h["sweep_converged"] for h in history),
+            "adaptations": len(history),
+        })
+    record["total_steps"] = record["learning_steps"] + record["detector_steps"]
+    return record
+
+
+def run_one_sb3(problem: Problem, protocol: Protocol, exploration: str, seed: int, run_index: int) -> dict[str, Any]:
+    """One run of the protocol through SB3; the same record as ``engine.run_one``."""
+    q_old, model_old, pre = pretrain_sb3(problem, protocol, exploration, seed, run_index)
+    methods = {method: after_drift_sb3(method, q_old, model_old, problem, protocol, exploration, seed, run_index)
+               for method in METHODS}
+    return run_record(problem, exploration, seed, run_index, problem.tables(drifted=False),
+                      problem.tables(drifted=True), pre, methods)
