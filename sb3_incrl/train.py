@@ -19,6 +19,7 @@ before the run folder exists; a run folder is never reused.
 from __future__ import annotations
 
 import argparse
+import importlib.resources
 import os
 import sys
 import tempfile
@@ -46,7 +47,8 @@ from sb3_incrl.config import (
     wrapper_function,
 )
 
-DEFAULT_CONFIG = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "zoo_configs", "tabular_q.yml")
+#: the shipped config (zoo_configs/ is installed as sb3_incrl.zoo_configs, editable or not)
+DEFAULT_CONFIG = str(importlib.resources.files("sb3_incrl.zoo_configs").joinpath("tabular_q.yml"))
 VEC_ENVS = {"dummy": DummyVecEnv, "subproc": SubprocVecEnv}
 HISTORY_FILE = "adaptation_history.json"
 
