@@ -1,8 +1,9 @@
 """The batch engine: the paper's maze protocol over transition tables, compiled.
 
 One run is: pre-train Q-learning from Q = 0 in the original layout (a fixed number of
-episodes, then until the greedy path is optimal); apply the drift; then learn for ``Protocol.episodes`` episodes in the new layout
-with each method (RL without pi*_old, RL with pi*_old, incremental). The per-step work is
+episodes, then until the greedy route is optimal, i.e. its return is V*(start)); apply the
+drift; then learn for ``Protocol.episodes`` episodes in the new layout with each method
+(RL without pi*_old, RL with pi*_old, incremental). The per-step work is
 ``sb3_incrl.core.qlearning.run_episodes`` (the code ``TabularQ`` runs, compiled once), the
 scheme is ``detect_drift_on_table`` + ``adapt_q_table`` (what ``IncrementalAdapt`` runs): this
 module only sequences them, seeds them and records what happened. Runs are independent, so
@@ -25,7 +26,8 @@ from sb3_incrl.core.model import ModelArrays, empty_model
 from sb3_incrl.core.qlearning import EXPLORATIONS, run_episodes
 from sb3_incrl.core.rng import make_rng
 from sb3_incrl.core.scheme import adapt_q_table
-from sb3_incrl.experiments.problems import Problem, Tables
+from sb3_incrl.envs import greedy_path
+from sb3_incrl.experiments.problems import GAMMA, Problem, Tables
 
 METHODS = ("without", "with", "incremental")
 #: what each method's line is called in tables and figures (the paper's names)
@@ -55,9 +57,9 @@ class Protocol:
 
     Pre-training runs ``pretrain_episodes`` episodes (so that the old Q is well learned, as
     after the paper's "the optimal path is learned"), then goes on at the schedule's final
-    value until the greedy path (first-index argmax, as ``TabularPolicy`` acts) is optimal,
-    or ``pretrain_max_episodes`` in all. The post-drift schedule is the same for the three
-    methods. The scheme's parameters default to ``IncrementalAdapt``'s.
+    value until the greedy route (first-index argmax, as ``TabularPolicy`` acts) is optimal
+    (its discounted return is V*(start)), or ``pretrain_max_episodes`` in all. The post-drift
+    schedule is the same for the three methods. The scheme's parameters default to ``IncrementalAdapt``'s.
     """
 
     episodes: int = 1000
@@ -68,7 +70,7 @@ class Protocol:
     epsilon: Schedule = Schedule(0.1, 0.0, 900)
     temperature: Schedule = Schedule(0.3, 0.05, 900)
     alpha: float = 0.01
-    gamma: float = 0.95
+    gamma: float = GAMMA
     max_episode_steps: int = 10_000
     rho: float = _ADAPT_DEFAULTS["rho"]
     m: int = _ADAPT_DEFAULTS["m"]
@@ -116,19 +118,45 @@ def stage_rng(seed: int, run_index: int, exploration: str, stage: str) -> np.nda
     return make_rng(stage_seed(seed, run_index, exploration, stage))
 
 
+#: relative tolerance of "the greedy route's return is V*(start)" (value iteration converges to ~1e-9)
+RETURN_RTOL = 1e-6
+
+
 @nb.njit(cache=True, _nrt=False)  # no allocation; see sb3_incrl.core.qlearning on _nrt
-def greedy_path_length(q: np.ndarray, next_state: np.ndarray, terminal: np.ndarray, start: int, max_len: int) -> int:
-    """Steps of the greedy path (first-index argmax) from ``start`` to a terminal pair, -1 if longer than ``max_len``."""
+def greedy_route_return(q: np.ndarray, next_state: np.ndarray, reward: np.ndarray, terminal: np.ndarray, start: int,
+                        gamma: float) -> float:
+    """Discounted return of the greedy route (first-index argmax) from ``start``, -inf if it never ends.
+
+    A deterministic route longer than the number of states has visited a state twice, so it loops.
+    """
     s = start
-    for t in range(max_len):
+    value = 0.0
+    discount = 1.0
+    for _ in range(next_state.shape[0]):
         a = 0
         for b in range(1, q.shape[1]):
             if q[s, b] > q[s, a]:
                 a = b
+        value += discount * reward[s, a]
         if terminal[s, a]:
-            return t + 1
+            return value
+        discount *= gamma
         s = next_state[s, a]
-    return -1
+    return -np.inf
+
+
+@nb.njit(cache=True, _nrt=False)
+def greedy_route_is_optimal(q: np.ndarray, next_state: np.ndarray, reward: np.ndarray, terminal: np.ndarray,
+                            start: int, gamma: float, optimal_return: float) -> bool:
+    """Whether the greedy route's return is V*(start): judged by value, not length (a congestion
+    zone keeps the shortest route as short, but makes it worse)."""
+    value = greedy_route_return(q, next_state, reward, terminal, start, gamma)
+    return abs(value - optimal_return) <= RETURN_RTOL * abs(optimal_return) + 1e-12
+
+
+def greedy_route(q: np.ndarray, tables: Tables) -> list[int]:
+    """States of the greedy route from the start (at most one step per state: a longer one loops)."""
+    return greedy_path(tables.next_state, tables.terminal, q, tables.start, tables.next_state.shape[0])
 
 
 @nb.njit(cache=True)
@@ -145,18 +173,18 @@ def learn_tracked(
     gamma: float,
     max_episode_steps: int,
     rng: np.ndarray,
-    optimal_steps: int,
+    optimal_return: float,
     stop_when_optimal: bool,
 ) -> tuple[np.ndarray, int, int]:
-    """``run_episodes`` one episode at a time, checking after each whether the greedy path is optimal.
+    """``run_episodes`` one episode at a time, checking after each whether the greedy route is optimal.
 
-    Returns (steps of each episode run, first k such that the greedy path is optimal after k
+    Returns (steps of each episode run, first k such that the greedy route is optimal after k
     episodes, last k such that it is not; -1 when there is none), k = 0 being before learning.
     With ``stop_when_optimal`` it stops at the first optimal greedy path (pre-training).
     """
     n = params.shape[0]
     steps = np.zeros(n, np.int64)
-    optimal = greedy_path_length(q, next_state, terminal, start, optimal_steps) == optimal_steps
+    optimal = greedy_route_is_optimal(q, next_state, reward, terminal, start, gamma, optimal_return)
     first = 0 if optimal else -1
     last_bad = -1 if optimal else 0
     if optimal and stop_when_optimal:
@@ -166,7 +194,7 @@ def learn_tracked(
             q, model, next_state, reward, terminal, start, exploration, params[e:e + 1], alpha, gamma,
             max_episode_steps, rng,
         )[0]
-        if greedy_path_length(q, next_state, terminal, start, optimal_steps) == optimal_steps:
+        if greedy_route_is_optimal(q, next_state, reward, terminal, start, gamma, optimal_return):
             if first < 0:
                 first = e + 1
                 if stop_when_optimal:
@@ -181,7 +209,7 @@ def _learn(q: np.ndarray, model: ModelArrays, tables: Tables, protocol: Protocol
     """One stage of learning (in place on ``q`` and ``model``) and what it records."""
     steps, first, last_bad = learn_tracked(
         q, model, tables.next_state, tables.reward, tables.terminal, tables.start, EXPLORATIONS[exploration],
-        params, protocol.alpha, protocol.gamma, protocol.max_episode_steps, rng, tables.optimal_steps,
+        params, protocol.alpha, protocol.gamma, protocol.max_episode_steps, rng, tables.optimal_return,
         stop_when_optimal,
     )
     n = int(steps.size)
@@ -208,12 +236,13 @@ def pretrain(tables: Tables, protocol: Protocol, exploration: str, rng: np.ndarr
     if first["episodes_to_stable_optimal"] < 0:
         rest = _learn(q, model, tables, protocol, exploration, params[fixed:], rng, stop_when_optimal=True)
         steps = np.concatenate([steps, rest["steps"]])
-    optimal = greedy_path_length(q, tables.next_state, tables.terminal, tables.start, tables.optimal_steps)
     record = {
         "steps": steps,
         "episodes": int(steps.size),
         "learning_steps": int(steps.sum()),
-        "optimal": bool(optimal == tables.optimal_steps),
+        "optimal": bool(greedy_route_is_optimal(q, tables.next_state, tables.reward, tables.terminal, tables.start,
+                                                protocol.gamma, tables.optimal_return)),
+        "route": greedy_route(q, tables),
     }
     return q, model, record
 
@@ -260,6 +289,7 @@ def after_drift(method: str, q_old: np.ndarray, model_old: ModelArrays, drifted:
     params = protocol.schedule(exploration, pretrain=False).values(protocol.episodes)
     record = _learn(q, model, drifted, protocol, exploration, params, stage_rng(seed, run_index, exploration, method),
                     stop_when_optimal=False)
+    record["route"] = greedy_route(q, drifted)
     record.update(detector)
     record["total_steps"] = record["learning_steps"] + detector["detector_steps"]
     return record
@@ -267,7 +297,7 @@ def after_drift(method: str, q_old: np.ndarray, model_old: ModelArrays, drifted:
 
 def run_one(problem: Problem, protocol: Protocol, exploration: str, seed: int, run_index: int) -> dict[str, Any]:
     """One run of the protocol (pre-training, drift, the three methods); JSON-able except the step arrays."""
-    original, drifted = problem.tables(drifted=False), problem.tables(drifted=True)
+    original, drifted = problem.tables(False, protocol.gamma), problem.tables(True, protocol.gamma)
     q_old, model_old, pre = pretrain(original, protocol, exploration, stage_rng(seed, run_index, exploration, "pretrain"))
     methods = {method: after_drift(method, q_old, model_old, drifted, protocol, exploration, seed, run_index)
                for method in METHODS}
@@ -283,6 +313,7 @@ def run_record(problem: Problem, exploration: str, seed: int, run_index: int, or
         "seed": int(seed),
         "run": int(run_index),
         "optimal_steps": {"original": original.optimal_steps, "drifted": drifted.optimal_steps},
+        "optimal_return": {"original": original.optimal_return, "drifted": drifted.optimal_return},
         "pretrain": pretrained,
         "methods": methods,
     }

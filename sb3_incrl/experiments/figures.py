@@ -1,9 +1,11 @@
-"""Figures in the style of the paper's Fig. 2: learning steps of each episode after the drift."""
+"""Figures in the style of the paper's Fig. 2 (learning steps of each episode after the drift),
+and pictures of learned routes before and after the drift."""
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import NamedTuple
 
 import matplotlib
 
@@ -26,23 +28,64 @@ def binned_means(steps: np.ndarray, bin_size: int = BIN) -> tuple[np.ndarray, np
     return ends, np.array([per_episode[a:b].mean() for a, b in zip(starts, ends)])
 
 
-def plot_learning_steps(steps_by_method: Mapping[str, np.ndarray], optimal_steps: int, title: str,
-                        path: Path) -> None:
+class Panel(NamedTuple):
+    """One plot of learning curves: steps ``(runs, episodes)`` per method, the optimum, a title."""
+
+    steps_by_method: Mapping[str, np.ndarray]
+    optimal_steps: float
+    title: str
+
+
+def _draw_panel(ax: plt.Axes, panel: Panel) -> None:
     """Log-scale steps per episode vs episodes, one line per method, the new optimum dotted."""
-    fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=100)
-    for method, steps in steps_by_method.items():
+    for method, steps in panel.steps_by_method.items():
         x, y = binned_means(steps)
         color, style = _STYLES[method]
         ax.plot(x, y, style, color=color, label=METHOD_LABELS[method], linewidth=1.6)
-    ax.axhline(optimal_steps, color="grey", linestyle=":", linewidth=1, label=f"optimal path ({optimal_steps} steps)")
+    label = (f"optimal path ({panel.optimal_steps:g} steps)" if float(panel.optimal_steps).is_integer()
+             else f"optimal path (mean over robots: {panel.optimal_steps:.1f} steps)")
+    ax.axhline(panel.optimal_steps, color="grey", linestyle=":", linewidth=1, label=label)
     ax.set_yscale("log")
     ax.set_xlabel(f"episodes after the drift (means over bins of {BIN})")
     ax.set_ylabel("learning steps per episode")
-    ax.set_title(title, fontsize=10)
+    ax.set_title(panel.title, fontsize=10)
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8)
+
+
+def _save(fig: plt.Figure, path: Path) -> None:
+    """Write the figure under a temporary name, then rename: ``path`` is whole or absent."""
     fig.tight_layout()
     tmp = path.with_name(f".{path.name}.tmp.png")
     fig.savefig(tmp)
     plt.close(fig)
     tmp.replace(path)
+
+
+def plot_learning_steps(steps_by_method: Mapping[str, np.ndarray], optimal_steps: float, title: str,
+                        path: Path) -> None:
+    """One panel of learning curves (the maze's figure per exploration)."""
+    plot_panels([Panel(steps_by_method, optimal_steps, title)], path)
+
+
+def plot_panels(panels: Sequence[Panel], path: Path) -> None:
+    """Panels of learning curves side by side (the warehouse's figure per drift type: one per exploration)."""
+    fig, axes = plt.subplots(1, len(panels), figsize=(6.4 * len(panels), 4.0), dpi=100, squeeze=False)
+    for ax, panel in zip(axes[0], panels):
+        _draw_panel(ax, panel)
+    _save(fig, path)
+
+
+def plot_pictures(rows: Sequence[Sequence[tuple[str, np.ndarray]]], title: str, path: Path) -> None:
+    """A grid of RGB pictures (e.g. a layout with routes before and after the drift), each with its caption."""
+    n_cols = max(len(row) for row in rows)
+    fig, axes = plt.subplots(len(rows), n_cols, figsize=(2.6 * n_cols, 2.2 * len(rows) + 0.4), dpi=100,
+                             squeeze=False)
+    for ax_row, row in zip(axes, rows):
+        for ax in ax_row:
+            ax.axis("off")
+        for ax, (caption, image) in zip(ax_row, row):
+            ax.imshow(image, interpolation="nearest")
+            ax.set_title(caption, fontsize=8)
+    fig.suptitle(title, fontsize=10)
+    _save(fig, path)

@@ -4,7 +4,11 @@ A problem is a name, a gymnasium id whose unwrapped env exposes ``transition_tab
 ``start`` (a state, or a cell the env maps with ``cell_to_state``), and a list of drifts in
 ``DriftSchedule``'s form without the trigger (``{"kind": "add_obstacle", "cell": [13, 10]}``:
 ``kind`` names a method of the unwrapped env). The engine reads the two tables, the SB3 path
-steps the two environments, so a new problem (e.g. a warehouse) only needs registering here.
+steps the two environments, so a new problem only needs registering here.
+
+An experiment (what ``sb3-incrl reproduce NAME`` runs) is a group of problems in parts: the
+maze is one part of one problem; the warehouse is one part per drift type, each holding one
+problem per robot the drift affects, and its results are averaged over a part's problems.
 """
 
 from __future__ import annotations
@@ -16,18 +20,39 @@ from typing import Any, NamedTuple
 import gymnasium as gym
 import numpy as np
 
-import sb3_incrl.envs  # noqa: F401  (registers the mazes)
-from sb3_incrl.envs import shortest_path_lengths
+import sb3_incrl.envs  # noqa: F401  (registers the mazes and the warehouse)
+from sb3_incrl.envs import greedy_path, value_iteration
+
+#: the paper's discount factor, ``Protocol.gamma``'s default
+GAMMA = 0.95
 
 
 class Tables(NamedTuple):
-    """A deterministic layout: transition table, start state and the optimal episode length."""
+    """A deterministic layout: transition table, start state and what an optimal route is worth.
+
+    ``optimal_return`` is V*(start) by value iteration; ``optimal_steps`` is the length of the
+    value-optimal route (first-index argmax of Q*), the reference line of the figures. The
+    greedy route is judged by its return, not its length: a pure reward change (a congestion
+    zone) leaves the shortest route as short as before but no longer optimal.
+    """
 
     next_state: np.ndarray
     reward: np.ndarray
     terminal: np.ndarray
     start: int
     optimal_steps: int
+    optimal_return: float
+
+
+def optimal_route(next_state: np.ndarray, reward: np.ndarray, terminal: np.ndarray, start: int, gamma: float
+                  ) -> tuple[int, float]:
+    """(steps of the value-optimal route from ``start``, V*(start)); ValueError if that route never ends."""
+    q_star, v_star = value_iteration(next_state, reward, terminal, gamma)
+    path = greedy_path(next_state, terminal, q_star, start, next_state.shape[0])
+    last = path[-2] if len(path) > 1 else start
+    if not terminal[last, int(np.argmax(q_star[last]))]:
+        raise ValueError(f"the value-optimal route from state {start} never ends an episode (V* = {v_star[start]:g})")
+    return len(path) - 1, float(v_star[start])
 
 
 @dataclass(frozen=True)
@@ -50,22 +75,23 @@ class Problem:
                 getattr(env.unwrapped, drift["kind"])(**kwargs)
         return env
 
-    def tables(self, drifted: bool) -> Tables:
-        """The layout's transition table, start state and optimal episode length.
+    def tables(self, drifted: bool, gamma: float = GAMMA) -> Tables:
+        """The layout's transition table, start state and optimal route (for discount ``gamma``).
 
-        Cached per process (building the env costs ~20 ms, a maze run ~150 ms); callers
-        only read the arrays.
+        Cached per process (building the env and value iteration cost ~20 ms, a maze run
+        ~150 ms); callers only read the arrays.
         """
-        key = (repr(self), drifted)
+        key = (repr(self), drifted, float(gamma))
         if key not in _TABLES:
             env = self.make_env(drifted).unwrapped
             next_state, reward, terminal = env.transition_table()
             start = start_state(env)
-            _TABLES[key] = Tables(next_state, reward, terminal, start, shortest_path_lengths(next_state, terminal, start))
+            steps, value = optimal_route(next_state, reward, terminal, start, gamma)
+            _TABLES[key] = Tables(next_state, reward, terminal, start, steps, value)
         return _TABLES[key]
 
 
-_TABLES: dict[tuple[str, bool], Tables] = {}
+_TABLES: dict[tuple[str, bool, float], Tables] = {}
 
 
 def start_state(env: gym.Env) -> int:
@@ -74,12 +100,46 @@ def start_state(env: gym.Env) -> int:
     return int(env.cell_to_state(start)) if isinstance(start, tuple) else int(start)
 
 
+@dataclass(frozen=True)
+class Experiment:
+    """What ``sb3-incrl reproduce NAME`` runs: parts (e.g. drift types), each a group of problems.
+
+    Results are averaged over a part's problems and runs; a part is one figure (one panel per
+    exploration when there are several parts). ``route_pictures``: the env has
+    ``render_image(routes={k: path})`` (the warehouse), so the routes before and after the
+    drift are drawn too.
+    """
+
+    name: str
+    parts: Mapping[str, tuple[Problem, ...]]
+    description: str = ""
+    route_pictures: bool = False
+
+    @property
+    def problems(self) -> tuple[Problem, ...]:
+        return tuple(p for problems in self.parts.values() for p in problems)
+
+    @property
+    def single(self) -> bool:
+        """One problem: results keep the maze's flat layout (``runs/<exploration>/``, one summary)."""
+        return len(self.problems) == 1
+
+
 PROBLEMS: dict[str, Problem] = {}
+EXPERIMENTS: dict[str, Experiment] = {}
 
 
 def register_problem(problem: Problem) -> None:
-    """Make a problem available to the engine and to ``sb3-incrl reproduce``."""
+    """Make a problem available to the engine and, as an experiment of its own, to ``sb3-incrl reproduce``."""
     PROBLEMS[problem.name] = problem
+    register_experiment(Experiment(problem.name, {problem.name: (problem,)}, problem.description))
+
+
+def register_experiment(experiment: Experiment) -> None:
+    """Make a group of problems available to ``sb3-incrl reproduce``."""
+    for problem in experiment.problems:
+        PROBLEMS[problem.name] = problem
+    EXPERIMENTS[experiment.name] = experiment
 
 
 register_problem(Problem(
@@ -93,4 +153,24 @@ register_problem(Problem(
     env_id="sb3_incrl/SimpleMaze-v0",
     drifts=({"kind": "add_obstacle", "cell": [7, 4]}, {"kind": "add_obstacle", "cell": [8, 4]}),
     description="12x12 maze of the journal version; cells (7, 4) and (8, 4) become obstacles",
+))
+
+#: the warehouse experiment's drift of each type (docs/warehouse.md): (drift, robots whose optimal return it changes)
+WAREHOUSE_DRIFTS: dict[str, tuple[dict[str, Any], tuple[int, ...]]] = {
+    "pod": ({"kind": "leave_pod", "cell": [7, 6]}, (0, 1, 2)),
+    "aisle": ({"kind": "close_aisle", "cells": [[8, 11], [9, 11], [10, 11], [11, 11]]}, (0, 1, 3)),
+    "station": ({"kind": "move_station", "station": "C", "cell": [12, 16]}, (0, 1)),
+    "congestion": ({"kind": "add_congestion", "cells": [[r, c] for r in (10, 11) for c in (10, 11, 12)]}, (0, 1, 3)),
+}
+register_experiment(Experiment(
+    name="warehouse",
+    parts={
+        part: tuple(Problem(name=f"warehouse-{part}-r{robot}", env_id="sb3_incrl/Warehouse-v0", drifts=(drift,),
+                            env_kwargs={"robot": robot},
+                            description=f"Warehouse-v0, robot {robot}: {drift['kind']}")
+                    for robot in robots)
+        for part, (drift, robots) in WAREHOUSE_DRIFTS.items()
+    },
+    description="Kiva-like warehouse (docs/warehouse.md): one drift of each type, over the robots it affects",
+    route_pictures=True,
 ))

@@ -1,9 +1,13 @@
-"""``sb3-incrl reproduce maze|simple-maze``: the paper's maze experiment, its CSV, JSON and figures.
+"""``sb3-incrl reproduce maze|simple-maze|warehouse``: the paper's experiments, their CSV, JSON and figures.
 
-Runs ``--runs`` independent runs of the protocol (``docs/protocol.md``) per exploration,
-spread over ``--jobs`` processes, writes each finished run at once (so a restart with the
-same arguments and ``--out`` resumes), then the steps CSV, the JSON summary and one figure
-per exploration, and prints the summary table.
+Runs ``--runs`` independent runs of the protocol (``docs/protocol.md``) per exploration and
+problem, spread over ``--jobs`` processes, writes each finished run at once (so a restart
+with the same arguments and ``--out`` resumes), then the steps CSV, the JSON summary and the
+figures, and prints the summary table. A maze is one problem: one figure per exploration.
+The warehouse is one part per drift type, each with one problem per robot it affects:
+results are averaged over a part's robots and runs, one figure per part (a panel per
+exploration), and one picture per part of the layout before and after the drift with the
+robots' greedy routes of run 0 drawn on it.
 """
 
 from __future__ import annotations
@@ -21,14 +25,14 @@ from tqdm import tqdm
 from sb3_incrl.core.qlearning import EXPLORATIONS
 from sb3_incrl.experiments import results
 from sb3_incrl.experiments.dispatch import BACKENDS, run_tasks
-from sb3_incrl.experiments.engine import METHODS, Protocol, run_one
-from sb3_incrl.experiments.figures import plot_learning_steps
-from sb3_incrl.experiments.problems import PROBLEMS
+from sb3_incrl.experiments.engine import METHOD_LABELS, METHODS, Protocol, run_one
+from sb3_incrl.experiments.figures import Panel, plot_learning_steps, plot_panels, plot_pictures
+from sb3_incrl.experiments.problems import EXPERIMENTS, Experiment, Problem
 
 #: ``--engine`` choices: both give the same record per run (see ``_runner``)
 ENGINES = ("batch", "sb3")
 #: bumped when the run files change meaning, so that an old folder is not resumed by mistake
-FORMAT = 1
+FORMAT = 2  # 2: greedy routes judged by return and recorded
 
 
 def _positive_int(text: str) -> int:
@@ -59,7 +63,7 @@ def _out_dir(text: str) -> Path:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("problem", choices=sorted(PROBLEMS), help="which experiment")
+    parser.add_argument("problem", choices=sorted(EXPERIMENTS), help="which experiment")
     parser.add_argument("--runs", type=_positive_int, default=100, help="independent runs per exploration (default 100)")
     parser.add_argument("--episodes", type=_positive_int, default=Protocol.episodes,
                         help=f"episodes after the drift (default {Protocol.episodes})")
@@ -107,8 +111,11 @@ def _check_resumable(out: Path, config: dict[str, Any]) -> str | None:
     return None
 
 
+Records = dict[str, dict[str, list[dict[str, Any]]]]  # problem -> exploration -> runs
+
+
 def run(args: argparse.Namespace) -> int:
-    problem = PROBLEMS[args.problem]
+    experiment = EXPERIMENTS[args.problem]
     protocol = Protocol(episodes=args.episodes)
     out = args.out if args.out is not None else Path("results") / args.problem
     explorations = list(EXPLORATIONS) if args.exploration == "both" else [args.exploration]
@@ -122,30 +129,86 @@ def run(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     results.write_json_atomic(out / "config.json", config)
 
-    todo = [(e, i) for e in explorations for i in range(args.runs) if results.load_run(out, e, i) is None]
-    done = len(explorations) * args.runs - len(todo)
+    nested = not experiment.single
+    folder = {p.name: (p.name if nested else None) for p in experiment.problems}
+    everything = [(p, e, i) for p in experiment.problems for e in explorations for i in range(args.runs)]
+    todo = [(p, e, i) for p, e, i in everything if results.load_run(out, e, i, folder[p.name]) is None]
+    done = len(everything) - len(todo)
     started = time.perf_counter()
-    tasks = [(problem, protocol, e, args.seed, i) for e, i in todo]
-    bar = tqdm(total=len(explorations) * args.runs, initial=done, unit="run", desc=f"reproduce {args.problem}",
+    tasks = [(p, protocol, e, args.seed, i) for p, e, i in todo]
+    bar = tqdm(total=len(everything), initial=done, unit="run", desc=f"reproduce {args.problem}",
                disable=args.no_progress, file=sys.stderr)
     with bar:
         for record in run_tasks(_runner(args.engine), tasks, args.jobs, args.backend):
-            results.save_run(out, record)
+            results.save_run(out, record, nested)
             bar.update()
     elapsed = time.perf_counter() - started
 
-    records = {e: [results.load_run(out, e, i) for i in range(args.runs)] for e in explorations}
-    results.write_steps_csv(out / "steps.csv", records)
-    summary = results.summarize(records)
-    results.write_json_atomic(out / "summary.json", {"config": config, "runs": args.runs,
-                                                     "computed_runs": len(todo), "resumed_runs": done,
-                                                     "seconds": elapsed, "summary": summary})
-    for exploration, recs in records.items():
-        steps = {m: results.steps_matrix(recs, m) for m in METHODS}
-        title = (f"{problem.env_id} after the drift, {exploration.replace('_', '-')}, "
-                 f"{args.runs} runs ({args.engine} engine)")
-        plot_learning_steps(steps, recs[0]["optimal_steps"]["drifted"], title,
-                            out / f"{args.problem}_{exploration}.png")
-    print(results.summary_table(summary))
+    records: Records = {p.name: {e: [results.load_run(out, e, i, folder[p.name]) for i in range(args.runs)]
+                                 for e in explorations} for p in experiment.problems}
+    pooled = {part: _pool(records, problems) for part, problems in experiment.parts.items()}
+    results.write_steps_csv(out / "steps.csv", _pool(records, experiment.problems), with_problem=nested)
+    report: dict[str, Any] = {"config": config, "runs": args.runs, "computed_runs": len(todo), "resumed_runs": done,
+                              "seconds": elapsed}
+    if nested:
+        summaries = {part: results.summarize(recs) for part, recs in pooled.items()}
+        report["summary"] = summaries
+        report["problems"] = {name: results.summarize(recs) for name, recs in records.items()}
+        table = results.parts_table(summaries)
+    else:
+        report["summary"] = results.summarize(next(iter(pooled.values())))
+        table = results.summary_table(report["summary"])
+    results.write_json_atomic(out / "summary.json", report)
+    _figures(experiment, pooled, records, args, out)
+    print(table)
     print(f"\n{len(todo)} runs computed in {elapsed:.1f} s ({done} resumed); results in {out}/")
     return 0
+
+
+def _pool(records: Records, problems: tuple[Problem, ...]) -> dict[str, list[dict[str, Any]]]:
+    """Per exploration, the runs of all ``problems`` (a part: the robots a drift affects)."""
+    explorations = next(iter(records.values()))
+    return {e: [r for p in problems for r in records[p.name][e]] for e in explorations}
+
+
+def _figures(experiment: Experiment, pooled: dict[str, dict[str, list[dict[str, Any]]]], records: Records,
+             args: argparse.Namespace, out: Path) -> None:
+    """The learning curves (one figure per exploration for one problem, else one per part) and the route pictures."""
+    def panel(recs: list[dict[str, Any]], exploration: str, title: str, sep: str = ", ") -> Panel:
+        steps = {m: results.steps_matrix(recs, m) for m in METHODS}
+        runs = f"{args.runs} runs" + (f" x {len(recs) // args.runs} robots" if len(recs) > args.runs else "")
+        return Panel(steps, results.optimal_steps(recs)["drifted"],
+                     f"{title}{sep}{exploration.replace('_', '-')}, {runs} ({args.engine} engine)")
+
+    if experiment.single:
+        problem = experiment.problems[0]
+        for exploration, recs in pooled[problem.name].items():
+            p = panel(recs, exploration, f"{problem.env_id} after the drift")
+            plot_learning_steps(p.steps_by_method, p.optimal_steps, p.title, out / f"{args.problem}_{exploration}.png")
+        return
+    for part, by_exploration in pooled.items():
+        drift = experiment.parts[part][0].drifts[0]["kind"]
+        plot_panels([panel(recs, e, f"{args.problem}: {part} ({drift})", "\n") for e, recs in by_exploration.items()],
+                    out / f"{args.problem}_{part}.png")
+        if experiment.route_pictures:
+            plot_pictures(route_pictures(experiment.parts[part], records),
+                          f"{args.problem}, {part} ({drift}): greedy routes of run 0 before and after the drift",
+                          out / f"{args.problem}_{part}_routes.png")
+
+
+def route_pictures(problems: tuple[Problem, ...], records: Records) -> list[list[tuple[str, Any]]]:
+    """Per exploration: the layout with the robots' routes after pre-training, then the drifted
+    layout with each method's route after the episodes (run 0; ``render_image(routes=...)``)."""
+    original = problems[0].make_env(drifted=False).unwrapped
+    drifted = problems[0].make_env(drifted=True).unwrapped
+    robot = {p.name: p.env_kwargs.get("robot", 0) for p in problems}
+    rows = []
+    for exploration in records[problems[0].name]:
+        runs = {p.name: records[p.name][exploration][0] for p in problems}
+        before = {robot[n]: r["pretrain"]["route"] for n, r in runs.items()}
+        row = [(f"before the drift ({exploration.replace('_', '-')})", original.render_image(routes=before))]
+        for method in METHODS:
+            after = {robot[n]: r["methods"][method]["route"] for n, r in runs.items()}
+            row.append((f"after: {METHOD_LABELS[method]}", drifted.render_image(routes=after)))
+        rows.append(row)
+    return rows

@@ -8,6 +8,10 @@ Layout of an output folder::
     summary.json                    the numbers of the summary table, per exploration and method
     <problem>_<exploration>.png     the figures
 
+An experiment of several problems (the warehouse: drift types x robots) puts each problem's
+runs in ``runs/<problem>/<exploration>/``, adds a ``problem`` column to ``steps.csv``, and
+summarizes per part (drift type, pooling its robots' runs) and per problem.
+
 A run file exists only once its run is complete (written to a temporary name, then renamed),
 so an interrupted reproduction restarted with the same ``--out`` recomputes exactly the
 missing runs.
@@ -49,19 +53,22 @@ def jsonable(value: Any) -> Any:
     return value
 
 
-def run_path(out: Path, exploration: str, run_index: int) -> Path:
-    return out / "runs" / exploration / f"run_{run_index:04d}.json"
+def run_path(out: Path, exploration: str, run_index: int, problem: str | None = None) -> Path:
+    """Where a run is saved: ``runs/[<problem>/]<exploration>/run_0007.json`` (no problem folder for one problem)."""
+    folder = out / "runs" if problem is None else out / "runs" / problem
+    return folder / exploration / f"run_{run_index:04d}.json"
 
 
-def save_run(out: Path, record: Mapping[str, Any]) -> None:
-    path = run_path(out, record["exploration"], record["run"])
+def save_run(out: Path, record: Mapping[str, Any], nested: bool = False) -> None:
+    """Save a finished run; ``nested``: in its problem's folder (experiments of several problems)."""
+    path = run_path(out, record["exploration"], record["run"], record["problem"] if nested else None)
     path.parent.mkdir(parents=True, exist_ok=True)
     write_json_atomic(path, jsonable(record))
 
 
-def load_run(out: Path, exploration: str, run_index: int) -> dict[str, Any] | None:
+def load_run(out: Path, exploration: str, run_index: int, problem: str | None = None) -> dict[str, Any] | None:
     """A finished run's record, or None if it has not been written yet."""
-    path = run_path(out, exploration, run_index)
+    path = run_path(out, exploration, run_index, problem)
     if not path.is_file():
         return None
     with open(path) as handle:
@@ -73,9 +80,11 @@ def steps_matrix(records: Sequence[Mapping[str, Any]], method: str) -> np.ndarra
     return np.array([r["methods"][method]["steps"] for r in records], dtype=np.int64)
 
 
-def write_steps_csv(path: Path, records_by_exploration: Mapping[str, Sequence[Mapping[str, Any]]]) -> None:
-    """One row per (exploration, method, run): the steps of episodes 1..N after the drift."""
+def write_steps_csv(path: Path, records_by_exploration: Mapping[str, Sequence[Mapping[str, Any]]],
+                    with_problem: bool = False) -> None:
+    """One row per ([problem,] exploration, method, run): the steps of episodes 1..N after the drift."""
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    first = ["problem"] if with_problem else []
     with open(tmp, "w", newline="") as handle:
         writer = csv.writer(handle)
         header_written = False
@@ -84,9 +93,10 @@ def write_steps_csv(path: Path, records_by_exploration: Mapping[str, Sequence[Ma
                 for record in records:
                     steps = record["methods"][method]["steps"]
                     if not header_written:
-                        writer.writerow(["exploration", "method", "run", *range(1, len(steps) + 1)])
+                        writer.writerow([*first, "exploration", "method", "run", *range(1, len(steps) + 1)])
                         header_written = True
-                    writer.writerow([exploration, method, record["run"], *steps])
+                    problem = [record["problem"]] if with_problem else []
+                    writer.writerow([*problem, exploration, method, record["run"], *steps])
     os.replace(tmp, path)
 
 
@@ -123,14 +133,26 @@ def summarize_method(records: Sequence[Mapping[str, Any]], method: str) -> dict[
     return summary
 
 
+def optimal_steps(records: Sequence[Mapping[str, Any]]) -> dict[str, float]:
+    """The optimal route's length before and after the drift: the runs' own if they share it (one
+    problem), else its mean over the runs (a part pooling several robots)."""
+    values = [r["optimal_steps"] for r in records]
+    if all(v == values[0] for v in values):
+        return dict(values[0])
+    return {key: float(np.mean([v[key] for v in values])) for key in values[0]}
+
+
 def summarize(records_by_exploration: Mapping[str, Sequence[Mapping[str, Any]]]) -> dict[str, Any]:
-    """Per exploration: pre-training and each method's summary."""
+    """Per exploration: pre-training and each method's summary (means over the records given:
+    the runs of one problem, or of all the problems of a part)."""
     out: dict[str, Any] = {}
     for exploration, records in records_by_exploration.items():
         pre = [r["pretrain"] for r in records]
+        problems = sorted({r["problem"] for r in records})
         out[exploration] = {
             "runs": len(records),
-            "optimal_steps": records[0]["optimal_steps"],
+            **({"problems": problems} if len(problems) > 1 else {}),
+            "optimal_steps": optimal_steps(records),
             "pretrain": {
                 "episodes": float(np.mean([p["episodes"] for p in pre])),
                 "learning_steps": float(np.mean([p["learning_steps"] for p in pre])),
@@ -145,20 +167,33 @@ def _fmt(value: float | None, digits: int = 0) -> str:
     return "never" if value is None else f"{value:,.{digits}f}"
 
 
-def summary_table(summary: Mapping[str, Any]) -> str:
-    """The summary as a Markdown table (printed, and pasted in the README)."""
-    lines = [
-        "| exploration | method | mean steps/episode, first 100 | episodes to optimal path "
-        "| learning steps | detector steps | total steps |",
-        "|---|---|---:|---:|---:|---:|---:|",
-    ]
+def _table_rows(summary: Mapping[str, Any]) -> list[str]:
+    """The rows of one summary (per exploration and method), without the leading ``| ``."""
+    rows = []
     for exploration, part in summary.items():
         for method, m in part["methods"].items():
             reach = _fmt(m["episodes_to_optimal"], 1)
             if m["runs_never_optimal"]:
                 reach += f" ({m['runs_never_optimal']}/{m['runs']} never)"
-            lines.append(
-                f"| {exploration} | {m['label']} | {_fmt(m['mean_steps_early'], 1)} | {reach} "
+            rows.append(
+                f"{exploration} | {m['label']} | {_fmt(m['mean_steps_early'], 1)} | {reach} "
                 f"| {_fmt(m['learning_steps'])} | {_fmt(m['detector_steps'])} | {_fmt(m['total_steps'])} |"
             )
-    return "\n".join(lines)
+    return rows
+
+
+_HEADER = ("exploration | method | mean steps/episode, first 100 | episodes to optimal path "
+           "| learning steps | detector steps | total steps |")
+
+
+def summary_table(summary: Mapping[str, Any]) -> str:
+    """The summary as a Markdown table (printed, and pasted in the README)."""
+    lines = [f"| {_HEADER}", "|---|---|---:|---:|---:|---:|---:|"]
+    return "\n".join(lines + [f"| {row}" for row in _table_rows(summary)])
+
+
+def parts_table(summaries: Mapping[str, Mapping[str, Any]], part_name: str = "drift") -> str:
+    """The summaries of several parts (e.g. the warehouse's drift types) as one Markdown table."""
+    lines = [f"| {part_name} | {_HEADER}", "|---|---|---|---:|---:|---:|---:|---:|"]
+    return "\n".join(lines + [f"| {part} | {row}" for part, summary in summaries.items()
+                              for row in _table_rows(summary)])

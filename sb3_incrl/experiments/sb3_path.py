@@ -19,7 +19,7 @@ from sb3_incrl.algorithm import TabularQ
 from sb3_incrl.callbacks import IncrementalAdapt
 from sb3_incrl.core.model import ModelArrays
 from sb3_incrl.experiments.engine import (
-    METHODS, Protocol, copy_model, greedy_path_length, run_record, stage_seed,
+    METHODS, Protocol, copy_model, greedy_route, greedy_route_is_optimal, run_record, stage_seed,
 )
 from sb3_incrl.experiments.problems import Problem, Tables
 
@@ -33,10 +33,11 @@ class EpisodeTracker(BaseCallback):
     path when ``stop_when_optimal``, and after ``max_episodes`` in any case.
     """
 
-    def __init__(self, tables: Tables, params: np.ndarray, min_episodes: int, max_episodes: int,
+    def __init__(self, tables: Tables, gamma: float, params: np.ndarray, min_episodes: int, max_episodes: int,
                  stop_when_optimal: bool) -> None:
         super().__init__()
         self.tables = tables
+        self.gamma = gamma
         self.params = params
         self.min_episodes = min_episodes
         self.max_episodes = max_episodes
@@ -49,7 +50,8 @@ class EpisodeTracker(BaseCallback):
 
     def optimal(self) -> bool:
         t = self.tables
-        return greedy_path_length(self.model.q_table, t.next_state, t.terminal, t.start, t.optimal_steps) == t.optimal_steps
+        return bool(greedy_route_is_optimal(self.model.q_table, t.next_state, t.reward, t.terminal, t.start, self.gamma,
+                                            t.optimal_return))
 
     def _exploration(self, _progress_remaining: float) -> float:
         return float(self.params[min(len(self.steps), len(self.params) - 1)])
@@ -96,6 +98,7 @@ class EpisodeTracker(BaseCallback):
             "optimal_at_start": self.first == 0,
             "episodes_to_optimal": int(self.first),
             "episodes_to_stable_optimal": -1 if self.last_bad == n else int(self.last_bad + 1),
+            "route": greedy_route(self.model.q_table, self.tables),
         }
 
 
@@ -115,12 +118,12 @@ def pretrain_sb3(problem: Problem, protocol: Protocol, exploration: str, seed: i
     """The engine's ``pretrain`` through ``model.learn``: (old Q, old model, record)."""
     model = _model(problem, protocol, exploration, False, stage_seed(seed, run_index, exploration, "pretrain"))
     params = protocol.schedule(exploration, pretrain=True).values(protocol.pretrain_max_episodes)
-    tracker = EpisodeTracker(problem.tables(drifted=False), params, protocol.pretrain_episodes,
+    tracker = EpisodeTracker(problem.tables(False, protocol.gamma), protocol.gamma, params, protocol.pretrain_episodes,
                              protocol.pretrain_max_episodes, stop_when_optimal=True)
     _learn(model, tracker, protocol, [])
     record = tracker.record()
     pre = {"steps": record["steps"], "episodes": record["episodes"], "learning_steps": record["learning_steps"],
-           "optimal": tracker.optimal()}
+           "optimal": tracker.optimal(), "route": record["route"]}
     return model.q_table.copy(), copy_model(model.env_model.arrays), pre
 
 
@@ -141,8 +144,8 @@ def after_drift_sb3(method: str, q_old: np.ndarray, model_old: ModelArrays, prob
             reward_tolerance=protocol.reward_tolerance,
         ))
     params = protocol.schedule(exploration, pretrain=False).values(protocol.episodes)
-    tracker = EpisodeTracker(problem.tables(drifted=True), params, protocol.episodes, protocol.episodes,
-                             stop_when_optimal=False)
+    tracker = EpisodeTracker(problem.tables(True, protocol.gamma), protocol.gamma, params, protocol.episodes,
+                             protocol.episodes, stop_when_optimal=False)
     _learn(model, tracker, protocol, extra)
     record = tracker.record()
     record["detector_steps"] = int(model.detector_timesteps)
@@ -169,5 +172,5 @@ def run_one_sb3(problem: Problem, protocol: Protocol, exploration: str, seed: in
     q_old, model_old, pre = pretrain_sb3(problem, protocol, exploration, seed, run_index)
     methods = {method: after_drift_sb3(method, q_old, model_old, problem, protocol, exploration, seed, run_index)
                for method in METHODS}
-    return run_record(problem, exploration, seed, run_index, problem.tables(drifted=False),
-                      problem.tables(drifted=True), pre, methods)
+    return run_record(problem, exploration, seed, run_index, problem.tables(False, protocol.gamma),
+                      problem.tables(True, protocol.gamma), pre, methods)
