@@ -14,20 +14,10 @@ from collections.abc import Mapping, Sequence
 from typing import Any, SupportsFloat
 
 import gymnasium
-import numpy as np
+
+from sb3_incrl.jsonio import jsonable
 
 _TRIGGERS = ("at_episode", "at_timestep")
-
-
-def _jsonable(value: Any) -> Any:
-    """Lists, dicts and plain scalars only, so drifts and ``applied`` dump to JSON/YAML."""
-    if isinstance(value, Mapping):
-        return {str(k): _jsonable(v) for k, v in value.items()}
-    if isinstance(value, (tuple, list, np.ndarray)):
-        return [_jsonable(v) for v in value]
-    if isinstance(value, np.generic):
-        return value.item()
-    return value
 
 
 def apply_drift(env: gymnasium.Env, drift: Mapping[str, Any]) -> None:
@@ -78,7 +68,7 @@ class DriftSchedule(gymnasium.Wrapper, gymnasium.utils.RecordConstructorArgs):
     def _validate(i: int, drift: Any, kinds: tuple[str, ...]) -> dict[str, Any]:
         if not isinstance(drift, Mapping):
             raise ValueError(f"drift {i}: must be a mapping, got {drift!r}")
-        drift = _jsonable(drift)
+        drift = jsonable(drift)
         triggers = [key for key in _TRIGGERS if key in drift]
         if len(triggers) != 1:
             raise ValueError(

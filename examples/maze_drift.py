@@ -2,7 +2,7 @@
 
 import gymnasium as gym
 
-import sb3_incrl  # registers sb3_incrl/Maze-v0 and sb3_incrl/SimpleMaze-v0
+import sb3_incrl  # noqa: F401  (registers sb3_incrl/Maze-v0 and sb3_incrl/SimpleMaze-v0)
 from sb3_incrl import IncrementalAdapt, TabularQ
 from sb3_incrl.envs import DriftSchedule, greedy_path
 

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import copy
-import json
 import os
 import time
 from collections.abc import Callable
@@ -18,6 +17,7 @@ from sb3_incrl.core.detection import detect_drift
 from sb3_incrl.core.model import any_reward_differs, reward_differs
 from sb3_incrl.core.rng import make_rng
 from sb3_incrl.core.scheme import adapt_q_table
+from sb3_incrl.jsonio import write_json_atomic
 
 #: per-episode cap of the detector when the training env has no time limit to copy
 DEFAULT_DETECTOR_EPISODE_STEPS = 10_000
@@ -211,10 +211,7 @@ class IncrementalAdapt(BaseCallback):
 
     def save_history(self, path: str | os.PathLike) -> None:
         """Write the per-drift history as JSON (atomically: a crash never leaves half a file)."""
-        tmp = f"{os.fspath(path)}.tmp"
-        with open(tmp, "w") as handle:
-            json.dump(self.history, handle, indent=2)
-        os.replace(tmp, path)
+        write_json_atomic(path, self.history, indent=2)
 
     def _on_training_end(self) -> None:
         # rl-zoo3 calls on_training_end twice: writing the same history twice is harmless.

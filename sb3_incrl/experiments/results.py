@@ -28,29 +28,11 @@ from typing import Any
 
 import numpy as np
 
+from sb3_incrl.jsonio import jsonable, write_json_atomic
 from sb3_incrl.experiments.engine import METHOD_LABELS, METHODS
 
 #: episodes after the drift averaged in the summary's first column (the paper's early phase)
 EARLY_EPISODES = 100
-
-
-def write_json_atomic(path: Path, data: Any) -> None:
-    """Write JSON so that ``path`` holds either nothing or the whole file, never a part."""
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    with open(tmp, "w") as handle:
-        json.dump(data, handle, indent=1)
-    os.replace(tmp, path)
-
-
-def jsonable(value: Any) -> Any:
-    """Nested dicts/lists with numpy arrays and scalars turned into JSON types."""
-    if isinstance(value, Mapping):
-        return {str(k): jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple, np.ndarray)):
-        return [jsonable(v) for v in value]
-    if isinstance(value, np.generic):
-        return value.item()
-    return value
 
 
 def run_path(out: Path, exploration: str, run_index: int, problem: str | None = None) -> Path:
