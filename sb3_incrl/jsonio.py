@@ -22,10 +22,14 @@ def jsonable(value: Any) -> Any:
     return value
 
 
-def write_json_atomic(path: str | os.PathLike, data: Any, indent: int = 1) -> None:
-    """Write JSON so that ``path`` holds either its old content or the whole new file, never a part."""
+def write_json_atomic(path: str | os.PathLike, data: Any, indent: int | None = 1) -> None:
+    """Write JSON so that ``path`` holds either its old content or the whole new file, never a part.
+
+    ``indent=None`` writes it compact (no spaces), for large machine-read files.
+    """
     path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    separators = (",", ":") if indent is None else None
     with open(tmp, "w") as handle:
-        json.dump(data, handle, indent=indent)
+        json.dump(data, handle, indent=indent, separators=separators)
     os.replace(tmp, path)

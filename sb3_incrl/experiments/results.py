@@ -45,7 +45,7 @@ def save_run(out: Path, record: Mapping[str, Any], nested: bool = False) -> None
     """Save a finished run; ``nested``: in its problem's folder (experiments of several problems)."""
     path = run_path(out, record["exploration"], record["run"], record["problem"] if nested else None)
     path.parent.mkdir(parents=True, exist_ok=True)
-    write_json_atomic(path, jsonable(record))
+    write_json_atomic(path, jsonable(record), indent=None)  # ~6 bytes a number: runs hold every episode
 
 
 def load_run(out: Path, exploration: str, run_index: int, problem: str | None = None) -> dict[str, Any] | None:
