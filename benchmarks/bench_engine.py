@@ -6,7 +6,7 @@
 Rows: environment steps per second of one Q-learning run on Maze-v0 (one core), for the
 engine (``run_episodes``, the code TabularQ runs) and for ``qlearning_reference.c`` compiled
 with ``cc -O3`` and fed the same table and the same random stream (so both take exactly the
-same steps: the table checks it); whole runs of the protocol on all cores; and the wall time
+same steps: the table checks it), each the best of REPEATS runs taken in turn; whole runs of the protocol on all cores; and the wall time
 of ``sb3-incrl reproduce maze`` with its defaults (100 runs x 2 explorations x 3 methods,
 pre-training included), once with an empty numba cache (compile time included) and once warm.
 """
@@ -20,6 +20,8 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -32,8 +34,8 @@ from sb3_incrl.experiments.engine import Protocol, run_one
 from sb3_incrl.experiments.problems import PROBLEMS
 
 HERE = Path(__file__).resolve().parent
-#: the C figure the issue quotes for this kind of machine, used when no C compiler is found
-DOCUMENTED_C_STEPS_PER_S = 61e6
+#: the C loop's steps/s by epsilon, measured on this project's 2-core machine; used when no C compiler is found
+DOCUMENTED_C_STEPS_PER_S = {1.0: 112e6, 0.1: 49e6}
 REPEATS = 5
 
 
@@ -47,32 +49,37 @@ def write_table(path: Path, problem: str = "maze") -> None:
     path.write_text("\n".join(lines) + "\n")
 
 
-def c_loop(binary: Path, table: Path, episodes: int, epsilon: float, seed: int) -> tuple[int, float]:
-    """(steps, best steps/s of REPEATS) of the C reference; its stream starts where make_rng(seed) does."""
-    state = int(make_rng(seed)[0])
-    best, steps = 0.0, 0
-    for _ in range(REPEATS):
-        out = subprocess.run([str(binary), str(table), str(episodes), repr(epsilon), str(state)],
-                             check=True, capture_output=True, text=True).stdout.split()
-        steps, seconds = int(out[0]), float(out[1])
-        best = max(best, steps / seconds)
-    return steps, best
+def c_run(binary: Path, table: Path, episodes: int, epsilon: float, seed: int) -> tuple[int, float]:
+    """(steps, steps/s) of one run of the C reference; its stream starts where make_rng(seed) does."""
+    out = subprocess.run([str(binary), str(table), str(episodes), repr(epsilon), str(int(make_rng(seed)[0]))],
+                         check=True, capture_output=True, text=True).stdout.split()
+    return int(out[0]), int(out[0]) / float(out[1])
 
 
-def engine_loop(episodes: int, exploration: int, param: float, seed: int) -> tuple[int, float]:
-    """(steps, best steps/s of REPEATS) of run_episodes from Q = 0 on Maze-v0."""
+def engine_run(episodes: int, exploration: int, param: float, seed: int) -> tuple[int, float]:
+    """(steps, steps/s) of one run_episodes call from Q = 0 on Maze-v0."""
     t = PROBLEMS["maze"].tables(drifted=False)
-    best, steps = 0.0, 0
-    for _ in range(REPEATS + 1):  # the first call also loads the compiled code
-        q = np.zeros(t.next_state.shape)
-        model = empty_model(*q.shape)
-        started = time.perf_counter()
-        per_episode = run_episodes(q, model, t.next_state, t.reward, t.terminal, t.start, exploration,
-                                   np.full(episodes, param), 0.01, 0.95, 10_000, make_rng(seed))
-        seconds = time.perf_counter() - started
-        steps = int(per_episode.sum())
-        best = max(best, steps / seconds)
-    return steps, best
+    q = np.zeros(t.next_state.shape)
+    model = empty_model(*q.shape)
+    started = time.perf_counter()
+    per_episode = run_episodes(q, model, t.next_state, t.reward, t.terminal, t.start, exploration,
+                               np.full(episodes, param), 0.01, 0.95, 10_000, make_rng(seed))
+    seconds = time.perf_counter() - started
+    return int(per_episode.sum()), per_episode.sum() / seconds
+
+
+def best_of(runs: list[Callable[[], tuple[int, float]]]) -> list[tuple[int, float]]:
+    """(steps, best steps/s of REPEATS) of each run, the runs taken in turn REPEATS times.
+
+    In turn, so that a burst of load from other jobs on the shared cores slows both the
+    engine and the C loop instead of biasing their ratio.
+    """
+    best = [(0, 0.0)] * len(runs)
+    for _ in range(REPEATS):
+        for i, run in enumerate(runs):
+            steps, speed = run()
+            best[i] = (steps, max(best[i][1], speed))
+    return best
 
 
 def run_steps(record: dict) -> int:
@@ -115,18 +122,23 @@ def main() -> None:
         binary = Path(tmp) / "qlearning_reference"
         if compiler:
             subprocess.run([compiler, "-O3", "-o", str(binary), str(HERE / "qlearning_reference.c")], check=True)
+        engine_run(1, EPSILON_GREEDY, 1.0, seed=3)  # load the compiled code outside the timings
         for label, episodes, epsilon in (("epsilon 1.0 (random walk), 200 episodes", 200, 1.0),
                                          ("epsilon 0.1 from Q = 0, 3000 episodes", 3000, 0.1)):
-            steps, speed = engine_loop(episodes, EPSILON_GREEDY, epsilon, seed=3)
+            runs = [partial(engine_run, episodes, EPSILON_GREEDY, epsilon, 3)]
             if compiler:
-                c_steps, c_speed = c_loop(binary, table, episodes, epsilon, seed=3)
+                runs.append(partial(c_run, binary, table, episodes, epsilon, 3))
+            (steps, speed), *c_best = best_of(runs)
+            if c_best:
+                (c_steps, c_speed), = c_best
                 assert c_steps == steps, f"the C loop took {c_steps} steps, the engine {steps}: not the same work"
                 c_text = f"{c_speed / 1e6:.1f}"
             else:
-                c_speed, c_text = DOCUMENTED_C_STEPS_PER_S, f"{DOCUMENTED_C_STEPS_PER_S / 1e6:.0f} (documented)"
+                c_speed = DOCUMENTED_C_STEPS_PER_S[epsilon]
+                c_text = f"{c_speed / 1e6:.0f} (documented)"
             rows.append((f"one run, 1 core: {label}", f"{steps:,}", f"{speed / 1e6:.1f}", c_text,
                          f"{speed / c_speed:.2f}"))
-        steps, speed = engine_loop(200, SOFTMAX, 1.0, seed=3)
+        (steps, speed), = best_of([partial(engine_run, 200, SOFTMAX, 1.0, 3)])
         rows.append(("one run, 1 core: softmax T = 1 from Q = 0, 200 episodes", f"{steps:,}", f"{speed / 1e6:.1f}",
                      "-", "-"))
     steps, speed = many_runs(args.runs, cores)

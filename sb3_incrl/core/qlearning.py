@@ -9,7 +9,10 @@ same ``select_action``, ``q_update`` and ``record_transition``.
 The per-step leaf functions are compiled with ``_nrt=False``: they never allocate, and with
 numba's reference counting on, every call that passes an array costs a pair of atomic
 incref/decref that numba cannot prune across branches (measured: ~25 ns a call, 5x the
-whole step; numba issue #2350).
+whole step; numba issue #2350). The leaves of a step are also inlined by numba itself
+(``inline="always"``): LLVM declines to inline them into ``run_episodes``' long loop, and a
+call passing ~20 array fields and returning an error status costs ~15% of a random-walk
+step there (measured).
 """
 
 from __future__ import annotations
@@ -34,7 +37,7 @@ def uniform_action(n_actions: int, rng: np.ndarray) -> int:
     return min(int(random_uniform(rng) * n_actions), n_actions - 1)
 
 
-@nb.njit(cache=True, _nrt=False)
+@nb.njit(cache=True, _nrt=False, inline="always")
 def greedy_action(q_row: np.ndarray, rng: np.ndarray) -> int:
     """argmax of ``q_row`` with ties broken uniformly at random.
 
@@ -82,7 +85,7 @@ def softmax_action(q_row: np.ndarray, temperature: float, rng: np.ndarray) -> in
     return choice
 
 
-@nb.njit(cache=True, _nrt=False)
+@nb.njit(cache=True, _nrt=False, inline="always")
 def select_action(
     q: np.ndarray, s: int, exploration: int, param: float, rng: np.ndarray
 ) -> int:
@@ -94,7 +97,7 @@ def select_action(
     return softmax_action(q[s], param, rng)
 
 
-@nb.njit(cache=True, _nrt=False)
+@nb.njit(cache=True, _nrt=False, inline="always")
 def row_max(q: np.ndarray, s: int) -> float:
     """max_a Q(s, a) as a plain loop (numba's ``q[s].max()`` costs ~45 ns a call, a loop ~1 ns)."""
     best = q[s, 0]
@@ -103,7 +106,7 @@ def row_max(q: np.ndarray, s: int) -> float:
     return best
 
 
-@nb.njit(cache=True, _nrt=False)
+@nb.njit(cache=True, _nrt=False, inline="always")
 def q_update(
     q: np.ndarray, s: int, a: int, r: float, s_next: int, terminal: bool, alpha: float, gamma: float
 ) -> float:
@@ -114,14 +117,22 @@ def q_update(
     return td
 
 
+@nb.njit(cache=True, _nrt=False)
+def actions_into(
+    actions: np.ndarray, q: np.ndarray, obs: np.ndarray, exploration: int, param: float, rng: np.ndarray
+) -> None:
+    """The loop of ``act_batch``, apart for the reason ``episodes_into`` is (the inlined row view)."""
+    for i in range(obs.shape[0]):
+        actions[i] = select_action(q, obs[i], exploration, param, rng)
+
+
 @nb.njit(cache=True)
 def act_batch(
     q: np.ndarray, obs: np.ndarray, exploration: int, param: float, rng: np.ndarray
 ) -> np.ndarray:
     """``select_action`` for each environment of a VecEnv step."""
     actions = np.empty(obs.shape[0], np.int64)
-    for i in range(obs.shape[0]):
-        actions[i] = select_action(q, obs[i], exploration, param, rng)
+    actions_into(actions, q, obs, exploration, param, rng)
     return actions
 
 
@@ -151,6 +162,60 @@ def learn_batch(
     return abs_td, -1
 
 
+@nb.njit(cache=True, _nrt=False)
+def episodes_into(
+    steps: np.ndarray,
+    q: np.ndarray,
+    model: ModelArrays,
+    next_state: np.ndarray,
+    reward: np.ndarray,
+    terminal: np.ndarray,
+    start: int,
+    exploration: int,
+    params: np.ndarray,
+    alpha: float,
+    gamma: float,
+    max_episode_steps: int,
+    rng: np.ndarray,
+) -> None:
+    """The loop of ``run_episodes``; writes the steps of episode ``e`` to ``steps[e]``.
+
+    Compiled apart, with ``_nrt=False``, so that the inlined ``select_action``'s row view
+    costs no reference counting. States and actions travel as ``uint64``: numba wraps every
+    signed index around (a compare and an add per dimension of every access), never an
+    unsigned one. The shape check up front also lets LLVM share one ``s * A`` among all the
+    arrays instead of one multiply each. Measured on the random walk, next to the C loop of
+    ``benchmarks/bench_engine.py``: 0.52x as one reference-counted function, 0.60x compiled
+    apart with ``select_action`` inlined, 0.80x with unsigned indices, ~0.87x with the shape
+    check and the other leaves inlined.
+    """
+    if not 0 <= start < q.shape[0]:
+        raise ValueError("start must be a state of the Q-table (0 <= start < number of states)")
+    pairs = q.shape
+    with_slots = (pairs[0], pairs[1], model.successor.shape[2])
+    if not (next_state.shape == pairs and reward.shape == pairs and terminal.shape == pairs
+            and model.count.shape == pairs and model.reward_sum.shape == pairs
+            and model.reward_last.shape == pairs and model.successor.shape == with_slots
+            and model.successor_count.shape == with_slots and model.successor_terminal.shape == with_slots):
+        raise ValueError("the tables and the model must have the (states, actions) shape of the Q-table")
+    for e in range(params.shape[0]):
+        s = np.uint64(start)
+        for t in range(max_episode_steps):
+            a = np.uint64(select_action(q, s, exploration, params[e], rng))
+            s_next = next_state[s, a]
+            done = terminal[s, a]
+            if record_transition(model, s, a, reward[s, a], s_next, done) == SLOTS_FULL:
+                raise ValueError("the model has too few successor slots for this table")
+            s_next = np.uint64(s_next)
+            q_update(q, s, a, reward[s, a], s_next, done, alpha, gamma)
+            s = s_next
+            if done:
+                steps[e] = t + 1
+                break
+        else:
+            steps[e] = max_episode_steps
+
+
 @nb.njit(cache=True)
 def run_episodes(
     q: np.ndarray,
@@ -171,22 +236,10 @@ def run_episodes(
     ``params[e]`` is the exploration parameter of episode ``e`` (a per-episode schedule).
     Episodes start at ``start``, end at a terminal transition or after ``max_episode_steps``
     (then truncated: the last step still bootstraps). Returns the steps of each episode.
-    A deterministic table needs one successor slot per pair and layout the model has seen.
+    A deterministic table needs one successor slot per pair and layout the model has seen;
+    ``next_state`` must hold states of ``q`` (0 <= state < S), as the tables built here do.
     """
     steps = np.zeros(params.shape[0], np.int64)
-    for e in range(params.shape[0]):
-        s = start
-        for t in range(max_episode_steps):
-            a = select_action(q, s, exploration, params[e], rng)
-            s_next = next_state[s, a]
-            done = terminal[s, a]
-            if record_transition(model, s, a, reward[s, a], s_next, done) == SLOTS_FULL:
-                raise ValueError("the model has too few successor slots for this table")
-            q_update(q, s, a, reward[s, a], s_next, done, alpha, gamma)
-            s = s_next
-            if done:
-                steps[e] = t + 1
-                break
-        else:
-            steps[e] = max_episode_steps
+    episodes_into(steps, q, model, next_state, reward, terminal, start, exploration, params, alpha, gamma,
+                  max_episode_steps, rng)
     return steps
