@@ -78,7 +78,9 @@ def zoo_arguments(argv: Sequence[str]) -> list[str]:
     env_id = require_env(known.env)
     conf = known.conf_file or DEFAULT_CONFIG
     config = load_config(conf, env_id, literal_overrides(known.hyperparams))
-    check_buildable(config, config.env_kwargs)
+    if known.env_kwargs:  # rl-zoo3 lets --env-kwargs replace the section's env_kwargs
+        config.env_kwargs = literal_overrides(known.env_kwargs)
+    check_buildable(config, literal_overrides(known.eval_env_kwargs) if known.eval_env_kwargs else config.env_kwargs)
     packages = [*known.gym_packages, "sb3_incrl", *([module] if module else [])]
     args += ["--env", env_id, "-conf", conf, "--gym-packages", *dict.fromkeys(packages)]
     for flag, values in (("--env-kwargs", known.env_kwargs), ("--eval-env-kwargs", known.eval_env_kwargs),

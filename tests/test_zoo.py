@@ -52,6 +52,8 @@ def test_launcher_rewrites_env_id_and_eval_env_kwargs(tmp_path: pathlib.Path) ->
     (["--algo", "tabular_q", "--env", SIMPLE, "-params", "gama:0.9"], "-params: unknown key 'gama'"),
     (["--algo", "tabular_q", "--env", SIMPLE, "-params", "normalize:True"], "normalize=True cannot apply"),
     (["--algo", "tabular_q", "--env", "CartPole-v1"], "no section for env id 'CartPole-v1'"),
+    (["--algo", "tabular_q", "--env", SIMPLE, "--env-kwargs", "bogus:1"], "unexpected keyword argument 'bogus'"),
+    (["--algo", "tabular_q", "--env", SIMPLE, "--eval-env-kwargs", "bogus:1"], "unexpected keyword argument 'bogus'"),
 ])
 def test_launcher_errors_before_rl_zoo3_starts(tmp_path, capsys, argv, message) -> None:
     assert main(["train", *argv, "-f", str(tmp_path)]) == 2
