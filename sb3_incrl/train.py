@@ -29,11 +29,12 @@ import numpy as np
 import yaml
 from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback, EvalCallback
 from stable_baselines3.common.env_util import make_vec_env
-from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv
+from stable_baselines3.common.vec_env import SubprocVecEnv, VecEnv
 
 import sb3_incrl  # noqa: F401  (registers the environments)
 from sb3_incrl.algorithm import TabularQ
 from sb3_incrl.callbacks import IncrementalAdapt
+from sb3_incrl.vec_env import TabularVecEnv
 from sb3_incrl.envs.drift import DriftSchedule, apply_drift
 from sb3_incrl.config import (
     ALGO_NAME,
@@ -49,7 +50,8 @@ from sb3_incrl.config import (
 
 #: the shipped config (zoo_configs/ is installed as sb3_incrl.zoo_configs, editable or not)
 DEFAULT_CONFIG = str(importlib.resources.files("sb3_incrl.zoo_configs").joinpath("tabular_q.yml"))
-VEC_ENVS = {"dummy": DummyVecEnv, "subproc": SubprocVecEnv}
+#: "dummy" is SB3's DummyVecEnv without its per-step deep copies (integer observations)
+VEC_ENVS = {"dummy": TabularVecEnv, "subproc": SubprocVecEnv}
 HISTORY_FILE = "adaptation_history.json"
 
 
@@ -94,7 +96,7 @@ def prepare(args: argparse.Namespace) -> tuple[RunConfig, dict[str, Any]]:
 
 def make_envs(
     config: RunConfig, n_envs: int, seed: int | None, env_kwargs: dict[str, Any],
-    monitor_dir: str | None = None, vec_env_cls: type[VecEnv] = DummyVecEnv, follow_drifts: bool = False,
+    monitor_dir: str | None = None, vec_env_cls: type[VecEnv] = TabularVecEnv, follow_drifts: bool = False,
 ) -> VecEnv:
     """The VecEnv rl-zoo3's ExperimentManager.create_envs would build (Monitor, then wrappers).
 
