@@ -37,7 +37,7 @@ class IncrementalAdapt(BaseCallback):
     statistics and the current episode untouched (the training env is *not* reset: the
     detector never steps it).
 
-    Defaults (measured on both mazes; tests/test_incremental.py holds the numbers):
+    Defaults (measured on both mazes with the batch engine, 10 seeds each; see README):
 
     :param rho: coverage threshold N_e / N_sum in (0, 1]. 0.95 leaves room for the pairs a
         drift seals off (1.3 % of Maze-v0's pairs with the paper's obstacle), which no
@@ -96,7 +96,8 @@ class IncrementalAdapt(BaseCallback):
             counts["max_detector_episode_steps"] = max_detector_episode_steps
         for name, value in counts.items():
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-                raise ValueError(f"{name}={value!r} must be an integer >= 1")
+                or_none = " or None" if name == "max_detector_episode_steps" else ""
+                raise ValueError(f"{name}={value!r} must be an integer >= 1{or_none}")
         if not reward_tolerance >= 0.0:
             raise ValueError(f"reward_tolerance={reward_tolerance!r} must be >= 0")
         if detector_env is not None and not (isinstance(detector_env, gym.Env) or callable(detector_env)):
@@ -121,10 +122,9 @@ class IncrementalAdapt(BaseCallback):
         self._rng = make_rng(None if seed is None else np.random.SeedSequence([seed, 0x1D5]))
 
     def _on_step(self) -> bool:
-        rewards = np.asarray(self.locals["rewards"], dtype=np.float64)
-        obs, actions = self.locals["obs"], self.locals["actions"]
+        obs, actions, rewards = self.locals["obs"], self.locals["actions"], self.locals["rewards"]
         if any_reward_differs(self.model.env_model.arrays, obs, actions, rewards, self.reward_tolerance):
-            self.adapt(obs, actions, rewards)
+            self.adapt(obs, actions, np.asarray(rewards, dtype=np.float64))
         return True
 
     def _make_detector_env(self) -> tuple[gym.Env, int]:
