@@ -17,7 +17,8 @@ import gymnasium
 
 from sb3_incrl.jsonio import jsonable
 
-_TRIGGERS = ("at_episode", "at_timestep")
+#: the keys that say when a drift applies; the other keys are the drift itself
+TRIGGERS = ("at_episode", "at_timestep")
 
 
 def apply_drift(env: gymnasium.Env, drift: Mapping[str, Any]) -> None:
@@ -25,7 +26,7 @@ def apply_drift(env: gymnasium.Env, drift: Mapping[str, Any]) -> None:
 
     Public so that an env that must follow another's drifts (an eval env) replays them alike.
     """
-    kwargs = {k: v for k, v in drift.items() if k not in (*_TRIGGERS, "kind")}
+    kwargs = {k: v for k, v in drift.items() if k not in (*TRIGGERS, "kind")}
     getattr(env, drift["kind"])(**kwargs)
 
 
@@ -69,7 +70,7 @@ class DriftSchedule(gymnasium.Wrapper, gymnasium.utils.RecordConstructorArgs):
         if not isinstance(drift, Mapping):
             raise ValueError(f"drift {i}: must be a mapping, got {drift!r}")
         drift = jsonable(drift)
-        triggers = [key for key in _TRIGGERS if key in drift]
+        triggers = [key for key in TRIGGERS if key in drift]
         if len(triggers) != 1:
             raise ValueError(
                 f"drift {i} {drift}: give exactly one of at_episode or at_timestep, "
@@ -89,7 +90,7 @@ class DriftSchedule(gymnasium.Wrapper, gymnasium.utils.RecordConstructorArgs):
 
     def _check_order(self) -> None:
         """Drifts of the same trigger must be listed chronologically (they apply in list order)."""
-        for trigger in _TRIGGERS:
+        for trigger in TRIGGERS:
             last: tuple[int, int] | None = None
             for i, drift in enumerate(self.drifts):
                 if trigger not in drift:

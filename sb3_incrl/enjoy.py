@@ -35,7 +35,7 @@ from sb3_incrl.config import (
     require_env,
     validate_section,
 )
-from sb3_incrl.envs.drift import DriftSchedule
+from sb3_incrl.envs.drift import TRIGGERS, DriftSchedule
 from sb3_incrl.train import latest_run_id
 
 OUTPUT_FORMATS = (".png", ".gif")
@@ -108,8 +108,7 @@ def run_section(run_dir: str | None, env_name: str) -> tuple[dict[str, Any], str
 
 def drifts_now(spec: ObjectSpec) -> ObjectSpec:
     """The DriftSchedule spec with every drift due at the first reset: the final layout."""
-    triggers = ("at_episode", "at_timestep")
-    drifts = [{**{k: v for k, v in d.items() if k not in triggers}, "at_episode": 0} for d in spec.kwargs.get("drifts", [])]
+    drifts = [{**{k: v for k, v in d.items() if k not in TRIGGERS}, "at_episode": 0} for d in spec.kwargs.get("drifts", [])]
     return ObjectSpec(spec.path, {**spec.kwargs, "drifts": drifts}, spec.target)
 
 

@@ -22,6 +22,7 @@ import numpy as np
 
 import sb3_incrl.envs  # noqa: F401  (registers the mazes and the warehouse)
 from sb3_incrl.envs import greedy_path, value_iteration
+from sb3_incrl.envs.drift import apply_drift
 
 #: the paper's discount factor, ``Protocol.gamma``'s default
 GAMMA = 0.95
@@ -71,8 +72,7 @@ class Problem:
         env = gym.make(self.env_id, **limit, **self.env_kwargs)
         if drifted:
             for drift in self.drifts:
-                kwargs = {k: v for k, v in drift.items() if k != "kind"}
-                getattr(env.unwrapped, drift["kind"])(**kwargs)
+                apply_drift(env.unwrapped, drift)
         return env
 
     def tables(self, drifted: bool, gamma: float = GAMMA) -> Tables:
