@@ -1,10 +1,11 @@
-"""Plain JSON for everything the project writes (histories, drifts, results): no pickle."""
+"""Plain files for everything the project writes (JSON histories, drifts, results): no pickle, no half files."""
 
 from __future__ import annotations
 
 import json
 import os
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -22,14 +23,22 @@ def jsonable(value: Any) -> Any:
     return value
 
 
-def write_json_atomic(path: str | os.PathLike, data: Any, indent: int | None = 1) -> None:
-    """Write JSON so that ``path`` holds either its old content or the whole new file, never a part.
+@contextmanager
+def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
+    """A temporary path to write to; on success it replaces ``path`` in one step.
 
-    ``indent=None`` writes it compact (no spaces), for large machine-read files.
+    ``path`` then holds either its old content or the whole new file, never a part (a crash
+    or Ctrl-C mid-write leaves the temporary file, never a truncated result). The temporary
+    name keeps the suffix (writers such as matplotlib choose the format by it).
     """
     path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    separators = (",", ":") if indent is None else None
-    with open(tmp, "w") as handle:
-        json.dump(data, handle, indent=indent, separators=separators)
+    tmp = path.with_name(f".{path.stem}.tmp{os.getpid()}{path.suffix}")
+    yield tmp
     os.replace(tmp, path)
+
+
+def write_json_atomic(path: str | os.PathLike, data: Any, indent: int | None = 1) -> None:
+    """Write JSON atomically (see :func:`atomic_path`); ``indent=None`` writes it compact."""
+    separators = (",", ":") if indent is None else None
+    with atomic_path(path) as tmp, open(tmp, "w") as handle:
+        json.dump(data, handle, indent=indent, separators=separators)

@@ -14,6 +14,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from sb3_incrl.experiments.engine import METHOD_LABELS  # noqa: E402
+from sb3_incrl.jsonio import atomic_path  # noqa: E402
 
 #: episodes per point of the curves (the paper plots bins of 10 episodes)
 BIN = 10
@@ -56,10 +57,9 @@ def _draw_panel(ax: plt.Axes, panel: Panel) -> None:
 def _save(fig: plt.Figure, path: Path) -> None:
     """Write the figure under a temporary name, then rename: ``path`` is whole or absent."""
     fig.tight_layout()
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp)
     plt.close(fig)
-    tmp.replace(path)
 
 
 def plot_learning_steps(steps_by_method: Mapping[str, np.ndarray], optimal_steps: float, title: str,

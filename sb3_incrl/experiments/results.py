@@ -21,14 +21,13 @@ from __future__ import annotations
 
 import csv
 import json
-import os
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from sb3_incrl.jsonio import jsonable, write_json_atomic
+from sb3_incrl.jsonio import atomic_path, jsonable, write_json_atomic
 from sb3_incrl.experiments.engine import METHOD_LABELS, METHODS
 
 #: episodes after the drift averaged in the summary's first column (the paper's early phase)
@@ -65,9 +64,8 @@ def steps_matrix(records: Sequence[Mapping[str, Any]], method: str) -> np.ndarra
 def write_steps_csv(path: Path, records_by_exploration: Mapping[str, Sequence[Mapping[str, Any]]],
                     with_problem: bool = False) -> None:
     """One row per ([problem,] exploration, method, run): the steps of episodes 1..N after the drift."""
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
     first = ["problem"] if with_problem else []
-    with open(tmp, "w", newline="") as handle:
+    with atomic_path(path) as tmp, open(tmp, "w", newline="") as handle:
         writer = csv.writer(handle)
         header_written = False
         for exploration, records in records_by_exploration.items():
@@ -79,7 +77,6 @@ def write_steps_csv(path: Path, records_by_exploration: Mapping[str, Sequence[Ma
                         header_written = True
                     problem = [record["problem"]] if with_problem else []
                     writer.writerow([*problem, exploration, method, record["run"], *steps])
-    os.replace(tmp, path)
 
 
 def _mean(values: Iterable[float]) -> float | None:
