@@ -39,9 +39,9 @@ DOCUMENTED_C_STEPS_PER_S = {1.0: 112e6, 0.1: 49e6}
 REPEATS = 5
 
 
-def write_table(path: Path, problem: str = "maze") -> None:
+def write_table(path: Path) -> None:
     """The maze table in the C program's text format."""
-    t = PROBLEMS[problem].tables(drifted=False)
+    t = PROBLEMS["maze"].tables(drifted=False)
     n_states, n_actions = t.next_state.shape
     lines = [f"{n_states} {n_actions} {t.start}"]
     lines += [f"{int(t.next_state[s, a])} {float(t.reward[s, a])!r} {int(t.terminal[s, a])}"

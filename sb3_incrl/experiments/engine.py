@@ -13,7 +13,6 @@ module only sequences them, seeds them and records what happened. Runs are indep
 from __future__ import annotations
 
 import inspect
-from collections.abc import Mapping
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -99,12 +98,6 @@ class Protocol:
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
-
-    @classmethod
-    def from_dict(cls, data: Mapping[str, Any]) -> Protocol:
-        """The inverse of ``to_dict`` (schedules given as mappings)."""
-        fields = {k: Schedule(**v) if isinstance(v, Mapping) else v for k, v in data.items()}
-        return cls(**fields)
 
 
 def stage_seed(seed: int, run_index: int, exploration: str, stage: str) -> np.random.SeedSequence:

@@ -132,7 +132,7 @@ def run(args: argparse.Namespace) -> int:
     nested = not experiment.single
     folder = {p.name: (p.name if nested else None) for p in experiment.problems}
     everything = [(p, e, i) for p in experiment.problems for e in explorations for i in range(args.runs)]
-    todo = [(p, e, i) for p, e, i in everything if results.load_run(out, e, i, folder[p.name]) is None]
+    todo = [(p, e, i) for p, e, i in everything if not results.run_path(out, e, i, folder[p.name]).is_file()]
     done = len(everything) - len(todo)
     started = time.perf_counter()
     tasks = [(p, protocol, e, args.seed, i) for p, e, i in todo]
