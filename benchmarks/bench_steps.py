@@ -21,7 +21,7 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 import sb3_incrl  # noqa: F401  (registers the mazes)
-from sb3_incrl import TabularQ
+from sb3_incrl import TabularQ, TabularVecEnv
 
 EPSILON, ALPHA, GAMMA = 0.2, 0.1, 0.95
 ENVS = {
@@ -70,8 +70,8 @@ def plain_loop(env_id: str, env_kwargs: dict, steps: int) -> None:
 
 
 def naive_torch(env_id: str, env_kwargs: dict, steps: int) -> None:
-    """An SB3-style loop (same VecEnv as TabularQ) that keeps the table as a torch tensor."""
-    env = make_vec_env(env_id, n_envs=1, env_kwargs=env_kwargs, seed=0)
+    """An SB3-style loop over the same VecEnv as TabularQ's row, the table a torch tensor."""
+    env = make_vec_env(env_id, n_envs=1, env_kwargs=env_kwargs, seed=0, vec_env_cls=TabularVecEnv)
     q = torch.zeros((env.observation_space.n, env.action_space.n), dtype=torch.float64)
     generator = torch.Generator().manual_seed(0)
     obs = torch.as_tensor(env.reset(), dtype=torch.long)
