@@ -205,6 +205,11 @@ def _learn(q: np.ndarray, model: ModelArrays, tables: Tables, protocol: Protocol
         params, protocol.alpha, protocol.gamma, protocol.max_episode_steps, rng, tables.optimal_return,
         stop_when_optimal,
     )
+    return stage_record(steps, first, last_bad)
+
+
+def stage_record(steps: np.ndarray, first: int, last_bad: int) -> dict[str, Any]:
+    """What a stage records, from its episodes' steps and ``learn_tracked``'s first / last_bad."""
     n = int(steps.size)
     return {
         "steps": steps,

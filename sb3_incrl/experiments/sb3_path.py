@@ -19,7 +19,7 @@ from sb3_incrl.algorithm import TabularQ
 from sb3_incrl.callbacks import IncrementalAdapt
 from sb3_incrl.core.model import ModelArrays
 from sb3_incrl.experiments.engine import (
-    METHODS, Protocol, copy_model, greedy_route, greedy_route_is_optimal, run_record, stage_seed,
+    METHODS, Protocol, copy_model, greedy_route, greedy_route_is_optimal, run_record, stage_record, stage_seed,
 )
 from sb3_incrl.experiments.problems import Problem, Tables
 
@@ -89,17 +89,9 @@ class EpisodeTracker(BaseCallback):
             self._check()
 
     def record(self) -> dict[str, Any]:
-        steps = np.array(self.steps, np.int64)
-        n = int(steps.size)
-        return {
-            "steps": steps,
-            "episodes": n,
-            "learning_steps": int(steps.sum()),
-            "optimal_at_start": self.first == 0,
-            "episodes_to_optimal": int(self.first),
-            "episodes_to_stable_optimal": -1 if self.last_bad == n else int(self.last_bad + 1),
-            "route": greedy_route(self.model.q_table, self.tables),
-        }
+        record = stage_record(np.array(self.steps, np.int64), self.first, self.last_bad)
+        record["route"] = greedy_route(self.model.q_table, self.tables)
+        return record
 
 
 def _model(problem: Problem, protocol: Protocol, exploration: str, drifted: bool, seed: np.random.SeedSequence
