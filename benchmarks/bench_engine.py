@@ -30,7 +30,8 @@ from sb3_incrl.core.model import empty_model
 from sb3_incrl.core.qlearning import EPSILON_GREEDY, SOFTMAX, run_episodes
 from sb3_incrl.core.rng import make_rng
 from sb3_incrl.experiments.dispatch import run_tasks
-from sb3_incrl.experiments.engine import Protocol, run_one
+from sb3_incrl.experiments.engine import Protocol
+from sb3_incrl.experiments.methods import run_one
 from sb3_incrl.experiments.problems import PROBLEMS
 
 HERE = Path(__file__).resolve().parent

@@ -9,7 +9,8 @@ from sb3_incrl import TabularQ
 from sb3_incrl.core.model import empty_model
 from sb3_incrl.core.qlearning import EXPLORATIONS, run_episodes, softmax_action
 from sb3_incrl.core.rng import make_rng
-from sb3_incrl.experiments.engine import METHODS, Protocol, after_drift, pretrain, run_one, stage_rng
+from sb3_incrl.experiments.engine import Protocol, pretrain, stage_rng
+from sb3_incrl.experiments.methods import PAPER_METHODS, after_drift, run_one
 from sb3_incrl.experiments.problems import PROBLEMS
 from sb3_incrl.experiments.sb3_path import after_drift_sb3, run_one_sb3
 
@@ -61,7 +62,7 @@ def test_sb3_path_gives_the_engine_curves_on_simple_maze() -> None:
     pre_s = np.array([r["pretrain"]["learning_steps"] for r in sb3], float)
     assert _z(pre_e, pre_s) < 4
     assert all(r["pretrain"]["optimal"] for r in engine + sb3)
-    for method in METHODS:
+    for method in PAPER_METHODS:
         for first, last in ((0, 5), (5, 20)):  # the early and the late part of the curve
             e = np.array([np.mean(r["methods"][method]["steps"][first:last]) for r in engine])
             s = np.array([np.mean(r["methods"][method]["steps"][first:last]) for r in sb3])
@@ -100,7 +101,7 @@ def test_runs_are_reproducible_and_independent() -> None:
     a = run_one(problem, protocol, "softmax", 3, 1)
     b = run_one(problem, protocol, "softmax", 3, 1)
     c = run_one(problem, protocol, "softmax", 3, 2)
-    for method in METHODS:
+    for method in PAPER_METHODS:
         np.testing.assert_array_equal(a["methods"][method]["steps"], b["methods"][method]["steps"])
     assert a["methods"]["incremental"]["detector_steps"] == b["methods"]["incremental"]["detector_steps"]
     assert not np.array_equal(a["methods"]["without"]["steps"], c["methods"]["without"]["steps"])

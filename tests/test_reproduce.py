@@ -15,7 +15,8 @@ import pytest
 
 from sb3_incrl.cli import main
 from sb3_incrl.experiments.dispatch import run_tasks
-from sb3_incrl.experiments.engine import Protocol, run_one
+from sb3_incrl.experiments.engine import Protocol
+from sb3_incrl.experiments.methods import run_one
 from sb3_incrl.experiments.problems import PROBLEMS
 
 

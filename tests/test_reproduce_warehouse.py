@@ -12,7 +12,8 @@ import pytest
 
 from sb3_incrl.cli import main
 from sb3_incrl.envs import shortest_path_lengths
-from sb3_incrl.experiments.engine import METHODS, Protocol, greedy_route, greedy_route_is_optimal, pretrain, stage_rng
+from sb3_incrl.experiments.engine import Protocol, greedy_route, greedy_route_is_optimal, pretrain, stage_rng
+from sb3_incrl.experiments.methods import PAPER_METHODS
 from sb3_incrl.experiments.problems import EXPERIMENTS, PROBLEMS, WAREHOUSE_DRIFTS, Problem, Tables
 
 RUNS, EPISODES = 4, 200
@@ -79,7 +80,7 @@ def test_incremental_learning_beats_both_direct_methods_on_every_drift_type(repr
         for exploration, summary in by_exploration.items():
             assert summary["runs"] == RUNS * robots and summary["pretrain"]["optimal_runs"] == RUNS * robots
             m = summary["methods"]
-            early = {k: m[k]["mean_steps_early"] for k in METHODS}
+            early = {k: m[k]["mean_steps_early"] for k in PAPER_METHODS}
             inc = m["incremental"]
             assert inc["detector_steps"] > 0 == m["with"]["detector_steps"]
             # measured: 0-2 episodes, against 8-182 (or never) for the direct methods
@@ -119,7 +120,7 @@ def test_outputs_exist_load_back_and_resume(reproduction) -> None:
     with open(out / "steps.csv") as handle:
         rows = list(csv.reader(handle))
     assert rows[0][:5] == ["problem", "exploration", "method", "run", "1"] and len(rows[0]) == 4 + EPISODES
-    assert len(rows) == 1 + len(problems) * 2 * len(METHODS) * RUNS
+    assert len(rows) == 1 + len(problems) * 2 * len(PAPER_METHODS) * RUNS
     assert {r[0] for r in rows[1:]} == {p.name for p in problems}
     assert sorted(data["problems"]) == sorted(p.name for p in problems)
     for part in WAREHOUSE_DRIFTS:

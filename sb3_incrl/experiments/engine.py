@@ -3,7 +3,7 @@
 One run is: pre-train Q-learning from Q = 0 in the original layout (a fixed number of
 episodes, then until the greedy route is optimal, i.e. its return is V*(start)); apply the
 drift; then learn for ``Protocol.episodes`` episodes in the new layout with each method
-(RL without pi*_old, RL with pi*_old, incremental). The per-step work is
+(``sb3_incrl.experiments.methods``). The per-step work is
 ``sb3_incrl.core.qlearning.run_episodes`` (the code ``TabularQ`` runs, compiled once), the
 scheme is ``detect_drift_on_table`` + ``adapt_q_table`` (what ``IncrementalAdapt`` runs): this
 module only sequences them, seeds them and records what happened. Runs are independent, so
@@ -13,6 +13,7 @@ module only sequences them, seeds them and records what happened. Runs are indep
 from __future__ import annotations
 
 import inspect
+import zlib
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -28,11 +29,9 @@ from sb3_incrl.core.scheme import adapt_q_table
 from sb3_incrl.envs import greedy_path
 from sb3_incrl.experiments.problems import GAMMA, Problem, Tables
 
-METHODS = ("without", "with", "incremental")
-#: what each method's line is called in tables and figures (the paper's names)
-METHOD_LABELS = {"without": "RL without pi*_old", "with": "RL with pi*_old", "incremental": "incremental learning"}
 #: random streams of a run: one per stage, so that a method's numbers do not depend on another's
-STAGES = ("pretrain", *METHODS, "detector")
+#: (the paper's methods keep these codes; any other stage name, e.g. a newer method's, is hashed)
+STAGES = ("pretrain", "without", "with", "incremental", "detector")
 
 _ADAPT_DEFAULTS = {name: p.default for name, p in inspect.signature(IncrementalAdapt.__init__).parameters.items()}
 
@@ -102,6 +101,8 @@ class Protocol:
 
 def stage_seed(seed: int, run_index: int, exploration: str, stage: str) -> np.random.SeedSequence:
     """The seed of one stage of one run: same arguments, same numbers; stages independent."""
+    if stage not in STAGES:
+        return np.random.SeedSequence([seed, run_index, EXPLORATIONS[exploration], zlib.crc32(stage.encode())])
     code = EXPLORATIONS[exploration] * len(STAGES) + STAGES.index(stage)
     return np.random.SeedSequence([seed, run_index, code])
 
@@ -197,7 +198,7 @@ def learn_tracked(
     return steps, first, last_bad
 
 
-def _learn(q: np.ndarray, model: ModelArrays, tables: Tables, protocol: Protocol, exploration: str,
+def learn_stage(q: np.ndarray, model: ModelArrays, tables: Tables, protocol: Protocol, exploration: str,
            params: np.ndarray, rng: np.ndarray, stop_when_optimal: bool) -> dict[str, Any]:
     """One stage of learning (in place on ``q`` and ``model``) and what it records."""
     steps, first, last_bad = learn_tracked(
@@ -229,10 +230,10 @@ def pretrain(tables: Tables, protocol: Protocol, exploration: str, rng: np.ndarr
     model = empty_model(n_states, n_actions)
     params = protocol.schedule(exploration, pretrain=True).values(protocol.pretrain_max_episodes)
     fixed = protocol.pretrain_episodes
-    first = _learn(q, model, tables, protocol, exploration, params[:fixed], rng, stop_when_optimal=False)
+    first = learn_stage(q, model, tables, protocol, exploration, params[:fixed], rng, stop_when_optimal=False)
     steps = first["steps"]
     if first["episodes_to_stable_optimal"] < 0:
-        rest = _learn(q, model, tables, protocol, exploration, params[fixed:], rng, stop_when_optimal=True)
+        rest = learn_stage(q, model, tables, protocol, exploration, params[fixed:], rng, stop_when_optimal=True)
         steps = np.concatenate([steps, rest["steps"]])
     record = {
         "steps": steps,
@@ -270,36 +271,6 @@ def adapt(q_old: np.ndarray, model: ModelArrays, tables: Tables, protocol: Proto
 def copy_model(model: ModelArrays) -> ModelArrays:
     """An independent copy (each method learns on its own copy of the pre-trained model)."""
     return ModelArrays(*(a.copy() for a in model))
-
-
-def after_drift(method: str, q_old: np.ndarray, model_old: ModelArrays, drifted: Tables, protocol: Protocol,
-                exploration: str, seed: int, run_index: int) -> dict[str, Any]:
-    """One method's learning in the new layout, from the pre-trained ``q_old`` / ``model_old`` (left untouched)."""
-    detector: dict[str, Any] = {"detector_steps": 0}
-    if method == "without":
-        q, model = np.zeros_like(q_old), empty_model(*q_old.shape)
-    elif method == "with":
-        q, model = q_old.copy(), copy_model(model_old)
-    elif method == "incremental":
-        q, model, detector = adapt(q_old, model_old, drifted, protocol, stage_rng(seed, run_index, exploration, "detector"))
-    else:
-        raise ValueError(f"method {method!r} is unknown; allowed: {list(METHODS)}")
-    params = protocol.schedule(exploration, pretrain=False).values(protocol.episodes)
-    record = _learn(q, model, drifted, protocol, exploration, params, stage_rng(seed, run_index, exploration, method),
-                    stop_when_optimal=False)
-    record["route"] = greedy_route(q, drifted)
-    record.update(detector)
-    record["total_steps"] = record["learning_steps"] + detector["detector_steps"]
-    return record
-
-
-def run_one(problem: Problem, protocol: Protocol, exploration: str, seed: int, run_index: int) -> dict[str, Any]:
-    """One run of the protocol (pre-training, drift, the three methods); JSON-able except the step arrays."""
-    original, drifted = problem.tables(False, protocol.gamma), problem.tables(True, protocol.gamma)
-    q_old, model_old, pre = pretrain(original, protocol, exploration, stage_rng(seed, run_index, exploration, "pretrain"))
-    methods = {method: after_drift(method, q_old, model_old, drifted, protocol, exploration, seed, run_index)
-               for method in METHODS}
-    return run_record(problem, exploration, seed, run_index, original, drifted, pre, methods)
 
 
 def run_record(problem: Problem, exploration: str, seed: int, run_index: int, original: Tables, drifted: Tables,

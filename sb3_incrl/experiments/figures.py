@@ -13,7 +13,7 @@ matplotlib.use("Agg")  # files only: no display needed (CI, servers)
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from sb3_incrl.experiments.engine import METHOD_LABELS  # noqa: E402
+from sb3_incrl.experiments.methods import METHOD_LABELS  # noqa: E402
 from sb3_incrl.jsonio import atomic_path  # noqa: E402
 
 #: episodes per point of the curves (the paper plots bins of 10 episodes)

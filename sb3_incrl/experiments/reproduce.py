@@ -25,7 +25,8 @@ from tqdm import tqdm
 from sb3_incrl.core.qlearning import EXPLORATIONS
 from sb3_incrl.experiments import results
 from sb3_incrl.experiments.dispatch import BACKENDS, run_tasks
-from sb3_incrl.experiments.engine import METHOD_LABELS, METHODS, Protocol, run_one
+from sb3_incrl.experiments.engine import Protocol
+from sb3_incrl.experiments.methods import METHOD_LABELS, PAPER_METHODS, run_one
 from sb3_incrl.experiments.figures import Panel, plot_learning_steps, plot_panels, plot_pictures
 from sb3_incrl.experiments.problems import EXPERIMENTS, Experiment, Problem
 
@@ -175,7 +176,7 @@ def _figures(experiment: Experiment, pooled: dict[str, dict[str, list[dict[str, 
              args: argparse.Namespace, out: Path) -> None:
     """The learning curves (one figure per exploration for one problem, else one per part) and the route pictures."""
     def panel(recs: list[dict[str, Any]], exploration: str, title: str, sep: str = ", ") -> Panel:
-        steps = {m: results.steps_matrix(recs, m) for m in METHODS}
+        steps = {m: results.steps_matrix(recs, m) for m in PAPER_METHODS}
         runs = f"{args.runs} runs" + (f" x {len(recs) // args.runs} robots" if len(recs) > args.runs else "")
         return Panel(steps, results.optimal_steps(recs)["drifted"],
                      f"{title}{sep}{exploration.replace('_', '-')}, {runs} ({args.engine} engine)")
@@ -207,7 +208,7 @@ def route_pictures(problems: tuple[Problem, ...], records: Records) -> list[list
         runs = {p.name: records[p.name][exploration][0] for p in problems}
         before = {robot[n]: r["pretrain"]["route"] for n, r in runs.items()}
         row = [(f"before the drift ({exploration.replace('_', '-')})", original.render_image(routes=before))]
-        for method in METHODS:
+        for method in PAPER_METHODS:
             after = {robot[n]: r["methods"][method]["route"] for n, r in runs.items()}
             row.append((f"after: {METHOD_LABELS[method]}", drifted.render_image(routes=after)))
         rows.append(row)

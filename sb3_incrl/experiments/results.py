@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 
 from sb3_incrl.jsonio import atomic_path, jsonable, write_json_atomic
-from sb3_incrl.experiments.engine import METHOD_LABELS, METHODS
+from sb3_incrl.experiments.methods import METHOD_LABELS, PAPER_METHODS
 
 #: episodes after the drift averaged in the summary's first column (the paper's early phase)
 EARLY_EPISODES = 100
@@ -69,7 +69,7 @@ def write_steps_csv(path: Path, records_by_exploration: Mapping[str, Sequence[Ma
         writer = csv.writer(handle)
         header_written = False
         for exploration, records in records_by_exploration.items():
-            for method in METHODS:
+            for method in PAPER_METHODS:
                 for record in records:
                     steps = record["methods"][method]["steps"]
                     if not header_written:
@@ -137,7 +137,7 @@ def summarize(records_by_exploration: Mapping[str, Sequence[Mapping[str, Any]]])
                 "learning_steps": float(np.mean([p["learning_steps"] for p in pre])),
                 "optimal_runs": int(sum(bool(p["optimal"]) for p in pre)),
             },
-            "methods": {method: summarize_method(records, method) for method in METHODS},
+            "methods": {method: summarize_method(records, method) for method in PAPER_METHODS},
         }
     return out
 

@@ -19,8 +19,9 @@ from sb3_incrl.algorithm import TabularQ
 from sb3_incrl.callbacks import IncrementalAdapt
 from sb3_incrl.core.model import ModelArrays
 from sb3_incrl.experiments.engine import (
-    METHODS, Protocol, copy_model, greedy_route, greedy_route_is_optimal, run_record, stage_record, stage_seed,
+    Protocol, copy_model, greedy_route, greedy_route_is_optimal, run_record, stage_record, stage_seed,
 )
+from sb3_incrl.experiments.methods import PAPER_METHODS
 from sb3_incrl.experiments.problems import Problem, Tables
 
 
@@ -122,8 +123,8 @@ def pretrain_sb3(problem: Problem, protocol: Protocol, exploration: str, seed: i
 def after_drift_sb3(method: str, q_old: np.ndarray, model_old: ModelArrays, problem: Problem, protocol: Protocol,
                     exploration: str, seed: int, run_index: int) -> dict[str, Any]:
     """The engine's ``after_drift`` through ``model.learn`` (and ``IncrementalAdapt`` for the scheme)."""
-    if method not in METHODS:
-        raise ValueError(f"method {method!r} is unknown; allowed: {list(METHODS)}")
+    if method not in PAPER_METHODS:
+        raise ValueError(f"method {method!r} is unknown; allowed: {list(PAPER_METHODS)}")
     model = _model(problem, protocol, exploration, True, stage_seed(seed, run_index, exploration, method))
     if method != "without":
         model.q_table[:] = q_old
@@ -160,9 +161,9 @@ def after_drift_sb3(method: str, q_old: np.ndarray, model_old: ModelArrays, prob
 
 
 def run_one_sb3(problem: Problem, protocol: Protocol, exploration: str, seed: int, run_index: int) -> dict[str, Any]:
-    """One run of the protocol through SB3; the same record as ``engine.run_one``."""
+    """One run of the protocol through SB3; the same record as ``methods.run_one``."""
     q_old, model_old, pre = pretrain_sb3(problem, protocol, exploration, seed, run_index)
     methods = {method: after_drift_sb3(method, q_old, model_old, problem, protocol, exploration, seed, run_index)
-               for method in METHODS}
+               for method in PAPER_METHODS}
     return run_record(problem, exploration, seed, run_index, problem.tables(False, protocol.gamma),
                       problem.tables(True, protocol.gamma), pre, methods)
