@@ -34,7 +34,11 @@ class DetectionResult(NamedTuple):
     ``drift`` marks the drift pairs E_d; ``observed`` is the detector's own model of every
     pair it took (the newest model of those pairs); ``steps`` / ``episodes`` its interaction;
     ``covered`` = N_e, ``n_sum`` = N_sum, ``coverage`` = N_e / N_sum; ``reached`` whether
-    coverage >= rho before the step budget ran out.
+    coverage >= rho before the step budget ran out (for the local detector: whether its
+    neighbourhood was covered). ``taken`` (flat pair indices s * A + a of the pairs the detector
+    took) and ``region`` (the states it set out to cover) are given by the detectors of
+    :mod:`sb3_incrl.core.local_detection`, so that the newest model can be written in
+    O(pairs taken) instead of over every array; None from the paper's detector.
     """
 
     drift: np.ndarray
@@ -45,6 +49,8 @@ class DetectionResult(NamedTuple):
     n_sum: int
     coverage: float
     reached: bool
+    taken: np.ndarray | None = None
+    region: np.ndarray | None = None
 
 
 @nb.njit(cache=True)

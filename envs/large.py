@@ -1,0 +1,293 @@
+"""Generated large grid worlds (up to 1000 x 1000 cells) and a well-learned start without pre-training.
+
+``sb3_incrl/LargeGrid-v0`` takes ``size`` (the grid is size x size cells, walls included)
+and ``seed``, and ``kind``:
+
+- ``"warehouse"``: a floor of storage shelves two cells deep, one-cell aisles between the
+  shelf rows and a cross aisle every 11 columns; the seed opens ``gap`` of the shelf cells
+  (gaps robots can pass), so that routes are not all Manhattan-equal.
+- ``"maze"``: a binary-tree maze (every cell opens north or east, so every cell is reachable)
+  whose seed then knocks down a fraction ``loops`` of the remaining inner walls: a maze with
+  loops, where a blocked corridor has a real detour.
+
+The start is the top-left free cell, the goal the bottom-right one; rewards follow
+:class:`~sb3_incrl.envs.grid_maze.GridMaze` (+100 goal, -100 bump, 0 otherwise), whose drifts
+(``add_obstacle``, ``remove_obstacle``, ...) apply, plus :meth:`LargeGrid.close_segment`
+(a run of cells closed at once: a closed aisle segment). Layouts and tables are built with
+whole-array numpy operations, never a Python loop over cells.
+
+Starting well-learned without millions of episodes: :func:`solve_table` gives the optimal Q
+of the true table (value iteration, compiled, Gauss-Seidel in backward breadth-first order
+from the terminal pairs) and :func:`model_of_table` a recorded model of every pair the agent
+can take (each pair seen once, as if pre-training had visited every reachable pair). That is
+what a long pre-training converges to; it is not what a finite one records.
+"""
+
+from __future__ import annotations
+
+from typing import Any, SupportsFloat
+
+import gymnasium
+import numba as nb
+import numpy as np
+from gymnasium import spaces
+from gymnasium.error import ResetNeeded
+
+from sb3_incrl.core.model import ModelArrays
+from sb3_incrl.core.table import TransitionTable, transition_table
+from sb3_incrl.envs.grid_maze import ACTION_NAMES, Cell, GridMaze, grid_table
+
+KINDS = ("warehouse", "maze")
+MAX_SIZE = 1000
+#: spacing of the warehouse's cross aisles and shelf rows (two shelf rows, one aisle row)
+AISLE_EVERY_COLS, AISLE_EVERY_ROWS = 11, 3
+
+
+def warehouse_walls(size: int, rng: np.random.Generator, gap: float) -> np.ndarray:
+    """Border, shelves two rows deep between aisle rows, a cross aisle every 11 columns; ``gap`` of shelves open.
+
+    Every open shelf cell touches an aisle row; below the last aisle row is wall, so the goal
+    (the last free cell) is that row's right end.
+    """
+    r, c = np.ogrid[:size, :size]
+    walls = (r % AISLE_EVERY_ROWS != 1) & (c % AISLE_EVERY_COLS != 1)
+    walls &= rng.random((size, size)) >= gap
+    last_aisle = 1 + (size - 3) // AISLE_EVERY_ROWS * AISLE_EVERY_ROWS
+    walls[last_aisle + 1 :, :] = True
+    walls[[0, -1], :] = True
+    walls[:, [0, -1]] = True
+    return walls
+
+
+def maze_walls(size: int, rng: np.random.Generator, loops: float) -> np.ndarray:
+    """A binary-tree maze on the odd cells (each opens north or east), then ``loops`` of the inner walls removed."""
+    n = (size - 1) // 2  # rooms per side, at odd coordinates 1, 3, ..., 2n - 1
+    walls = np.ones((size, size), np.bool_)
+    rooms = np.arange(n) * 2 + 1
+    walls[np.ix_(rooms, rooms)] = False
+    north = rng.random((n, n)) < 0.5
+    north[0, :] = False  # the top row can only open east
+    north[:, -1] = True  # the right column can only open north
+    north[0, -1] = False  # the top-right room opens neither way
+    ri, ci = np.nonzero(north)
+    walls[rooms[ri] - 1, rooms[ci]] = False
+    ri, ci = np.nonzero(~north)
+    east = ci < n - 1
+    walls[rooms[ri[east]], rooms[ci[east]] + 1] = False
+    inner = np.zeros((size, size), np.bool_)
+    inner[1 : 2 * n, 1 : 2 * n] = True
+    r, c = np.ogrid[:size, :size]
+    between_rooms = inner & ((r % 2 == 1) ^ (c % 2 == 1))  # a wall cell separating two rooms
+    walls &= ~(between_rooms & (rng.random((size, size)) < loops))
+    return walls
+
+
+def corner_cells(walls: np.ndarray) -> tuple[Cell, Cell]:
+    """The first free cell in row-major order (start) and the last one (goal)."""
+    free = np.flatnonzero(~walls.ravel())
+    cols = walls.shape[1]
+    return divmod(int(free[0]), cols), divmod(int(free[-1]), cols)
+
+
+class LargeGrid(GridMaze):
+    """A generated ``size`` x ``size`` grid world; the dynamics are arrays (no per-cell Python objects).
+
+    :param size: cells per side, 5..1000 (border walls included).
+    :param seed: the layout's seed (the same seed, the same floor).
+    :param kind: ``"warehouse"`` or ``"maze"``.
+    :param gap: warehouse: fraction of shelf cells left open, in [0, 1).
+    :param loops: maze: fraction of the inner walls between rooms knocked down, in [0, 1].
+    """
+
+    drift_kinds = (*GridMaze.drift_kinds, "close_segment")
+
+    def __init__(
+        self,
+        size: int = 100,
+        seed: int = 0,
+        kind: str = "warehouse",
+        gap: float = 0.05,
+        loops: float = 0.1,
+        goal_reward: float = 100.0,
+        wall_reward: float = -100.0,
+        step_reward: float = 0.0,
+        render_mode: str | None = None,
+    ) -> None:
+        if isinstance(size, bool) or not isinstance(size, (int, np.integer)) or not 5 <= size <= MAX_SIZE:
+            raise ValueError(f"size={size!r} must be an integer in 5..{MAX_SIZE}")
+        if kind not in KINDS:
+            raise ValueError(f"kind={kind!r} is not one of {KINDS}")
+        if not 0.0 <= gap < 1.0:
+            raise ValueError(f"gap={gap!r} must be in [0, 1)")
+        if not 0.0 <= loops <= 1.0:
+            raise ValueError(f"loops={loops!r} must be in [0, 1]")
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(
+                f"render_mode {render_mode!r} is not supported; allowed: {self.metadata['render_modes']} or None"
+            )
+        self.render_mode = render_mode
+        self.goal_reward, self.wall_reward, self.step_reward = float(goal_reward), float(wall_reward), float(step_reward)
+        rng = np.random.default_rng(seed)
+        walls = warehouse_walls(size, rng, gap) if kind == "warehouse" else maze_walls(size, rng, loops)
+        self.kind = kind
+        self.rows = self.cols = int(size)
+        self.observation_space = spaces.Discrete(self.rows * self.cols)
+        self.action_space = spaces.Discrete(len(ACTION_NAMES))
+        self._agent = None
+        self._set(walls, *corner_cells(walls))
+
+    def _set(self, walls: np.ndarray, start: Cell, goal: Cell) -> None:
+        """Install a layout; the table stays numpy arrays (a million cells as Python lists would cost GBs)."""
+        self._walls, self._start, self._goal = walls, start, goal
+        self._next_state, self._reward, self._terminal = grid_table(
+            walls, goal, self.goal_reward, self.wall_reward, self.step_reward
+        )
+
+    def table(self) -> TransitionTable:
+        """The current dynamics as a checked :class:`~sb3_incrl.core.table.TransitionTable` (copies)."""
+        return transition_table(*self.transition_table(), self.cell_to_state(self._start))
+
+    def close_segment(self, cell: Any, length: int, direction: str = "right") -> None:
+        """Close ``length`` cells from ``cell`` going ``direction`` ("right" or "down"); walls on the way stay."""
+        row, col = self._cell(cell, "close_segment")
+        if direction not in ("right", "down"):
+            raise ValueError(f"close_segment: direction={direction!r} must be 'right' or 'down'")
+        if isinstance(length, bool) or not isinstance(length, (int, np.integer)) or length < 1:
+            raise ValueError(f"close_segment: length={length!r} must be an integer >= 1")
+        cells = [(row, col + i) if direction == "right" else (row + i, col) for i in range(int(length))]
+        for closed in cells:
+            self._cell(closed, "close_segment")
+            if closed in (self._start, self._goal):
+                raise ValueError(f"close_segment: cell {closed} is the start or the goal; pick another segment")
+        walls = self._walls.copy()
+        for closed in cells:
+            walls[closed] = True
+        self._set(walls, self._start, self._goal)
+
+    def step(self, action: int) -> tuple[int, SupportsFloat, bool, bool, dict[str, Any]]:
+        if self._agent is None:
+            raise ResetNeeded("call reset() before step()")
+        if not 0 <= action < 4:
+            raise ValueError(f"action {action!r} is not in 0..3 ({', '.join(ACTION_NAMES)})")
+        s = self._agent
+        self._agent = int(self._next_state[s, action])
+        return self._agent, float(self._reward[s, action]), bool(self._terminal[s, action]), False, {}
+
+
+@nb.njit(cache=True)
+def _decision_states(next_state: np.ndarray, terminal: np.ndarray, start: int) -> np.ndarray:
+    """States reached from ``start`` through transitions that do not end the episode (where the agent acts)."""
+    n_states, n_actions = next_state.shape
+    seen = np.zeros(n_states, np.bool_)
+    queue = np.empty(n_states, np.int64)
+    seen[start] = True
+    queue[0] = start
+    head, tail = 0, 1
+    while head < tail:
+        s = queue[head]
+        head += 1
+        for a in range(n_actions):
+            x = next_state[s, a]
+            if not terminal[s, a] and not seen[x]:
+                seen[x] = True
+                queue[tail] = x
+                tail += 1
+    return seen
+
+
+def model_of_table(table: TransitionTable) -> ModelArrays:
+    """A recorded model holding every pair of every state the agent can act in, each seen once (one slot)."""
+    acting = _decision_states(table.next_state, table.terminal, table.start)
+    shape = table.next_state.shape
+    seen = np.broadcast_to(acting[:, None], shape)
+    return ModelArrays(
+        count=seen.astype(np.int64),
+        reward_sum=np.where(seen, table.reward, 0.0),
+        reward_last=np.where(seen, table.reward, 0.0),
+        successor=np.where(seen, table.next_state, -1)[:, :, None],
+        successor_count=seen.astype(np.int64)[:, :, None],
+        successor_terminal=(seen & table.terminal)[:, :, None],
+    )
+
+
+@nb.njit(cache=True)
+def _backward_order(next_state: np.ndarray, terminal: np.ndarray) -> np.ndarray:
+    """States by breadth-first distance backwards from the pairs that end an episode (others after)."""
+    n_states, n_actions = next_state.shape
+    indptr = np.zeros(n_states + 1, np.int64)
+    for s in range(n_states):
+        for a in range(n_actions):
+            indptr[next_state[s, a] + 1] += 1
+    for x in range(n_states):
+        indptr[x + 1] += indptr[x]
+    fill = indptr[:-1].copy()
+    preds = np.empty(indptr[-1], np.int64)
+    for s in range(n_states):
+        for a in range(n_actions):
+            preds[fill[next_state[s, a]]] = s
+            fill[next_state[s, a]] += 1
+    order = np.empty(n_states, np.int64)
+    placed = np.zeros(n_states, np.bool_)
+    tail = 0
+    for s in range(n_states):
+        for a in range(n_actions):
+            if terminal[s, a] and not placed[s]:
+                placed[s] = True
+                order[tail] = s
+                tail += 1
+    head = 0
+    while head < tail:
+        x = order[head]
+        head += 1
+        for j in range(indptr[x], indptr[x + 1]):
+            p = preds[j]
+            if not placed[p]:
+                placed[p] = True
+                order[tail] = p
+                tail += 1
+    for s in range(n_states):
+        if not placed[s]:
+            order[tail] = s
+            tail += 1
+    return order
+
+
+@nb.njit(cache=True)
+def _gauss_seidel(next_state, reward, terminal, gamma, theta, max_sweeps, order, q, v):
+    n_actions = next_state.shape[1]
+    for sweep in range(max_sweeps):
+        delta = 0.0
+        for s in order:
+            best = -np.inf
+            for a in range(n_actions):
+                value = reward[s, a]
+                if not terminal[s, a]:
+                    value += gamma * v[next_state[s, a]]
+                q[s, a] = value
+                best = max(best, value)
+            delta = max(delta, abs(best - v[s]))
+            v[s] = best
+        if delta < theta:
+            return sweep + 1
+    return -1
+
+
+def solve_table(table: TransitionTable, gamma: float, theta: float = 1e-10, max_sweeps: int = 100_000
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """Optimal ``(Q[S, A], V[S])`` of a deterministic table: value iteration, Gauss-Seidel, compiled.
+
+    Sweeping states in backward breadth-first order from the terminal pairs makes a
+    shortest-route world converge in a handful of sweeps instead of one per step of its
+    longest route (the synchronous :func:`~sb3_incrl.envs.tables.value_iteration`). Stops when
+    no V changes by ``theta`` or more; raises RuntimeError after ``max_sweeps``.
+    """
+    if not 0.0 <= gamma < 1.0:
+        raise ValueError(f"gamma={gamma!r} must be in [0, 1)")
+    n_states, n_actions = table.next_state.shape
+    q = np.zeros((n_states, n_actions))
+    v = np.zeros(n_states)
+    order = _backward_order(table.next_state, table.terminal)
+    if _gauss_seidel(table.next_state, table.reward, table.terminal, float(gamma), float(theta), int(max_sweeps),
+                     order, q, v) < 0:
+        raise RuntimeError(f"solve_table did not converge in {max_sweeps} sweeps")
+    return q, v

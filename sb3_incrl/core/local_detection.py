@@ -1,0 +1,369 @@
+"""Drift detectors whose cost follows the drift, not the world: online and local (issues 10 and 12).
+
+The paper's detector (:mod:`sb3_incrl.core.detection`) walks at random until it has retaken
+a fraction rho of *all* recorded pairs, so its cost is a random walk's cover time of the whole
+state space. Two detectors here look only where the learner was surprised:
+
+- **online** (:func:`detect_online`): the learner's surprising step *is* the drift pair; the
+  detector's model holds that one transition; no extra interaction.
+- **local** (:func:`detect_local_on_table`, :func:`detect_local`): a directed detector-agent.
+  The neighbourhood to check is every recorded pair whose state lies within ``radius`` steps
+  of the surprise on the recorded model (and, as drift pairs turn up, within ``radius`` of
+  each of them and of their recorded successors, so that a drift spanning several cells,
+  such as a row of new obstacles, is followed along). The agent walks, really
+  stepping the table / environment, along routes planned on the newest knowledge (its own
+  observations where it has them, the recorded model elsewhere) to the nearest untaken pair
+  of the neighbourhood, takes it, and so on. A step that does not go where the plan said
+  (the drift itself) is recorded and the route replanned. It stops when no untaken pair of
+  the neighbourhood can be reached (pairs a drift sealed off stay untaken) or when the step
+  budget runs out. Pairs whose recorded transition ends the episode are taken last, because
+  after them the agent starts over from the start state.
+
+Every step goes through :func:`~sb3_incrl.core.detection.observe_detector_step`, the same
+record-and-drift-test rule as the paper's detector. Scratch arrays over the states are
+allocated with ``np.zeros`` / ``np.empty`` (pages the search never touches cost nothing), so
+a search touches memory in proportion to the states it visits.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import gymnasium as gym
+import numba as nb
+import numpy as np
+
+from sb3_incrl.core.detection import NEW_PAIR, DetectionResult, observe_detector_step
+from sb3_incrl.core.model import SLOTS_FULL, ModelArrays, empty_model
+from sb3_incrl.core.table import TransitionTable
+
+#: ``plan_route`` found no untaken pair of the neighbourhood within reach
+NO_ROUTE = -1
+
+
+class LocalSearch(NamedTuple):
+    """Scratch state of the directed detector; ``S`` states.
+
+    ``in_region[s]`` whether s is in the neighbourhood; ``region[:size[0]]`` its states;
+    ``stamp`` / ``parent`` / ``parent_action`` / ``depth`` the breadth-first searches' marks
+    (a search owns the states whose stamp equals its number, so nothing is ever cleared);
+    ``queue`` their queue; ``route`` the actions of the current route; ``taken[:size[1]]`` the
+    flat indices s * A + a of the pairs the detector took, in first-visit order;
+    ``size = [region size, taken count, search number]``.
+    """
+
+    in_region: np.ndarray
+    region: np.ndarray
+    stamp: np.ndarray
+    parent: np.ndarray
+    parent_action: np.ndarray
+    depth: np.ndarray
+    queue: np.ndarray
+    route: np.ndarray
+    taken: np.ndarray
+    size: np.ndarray
+
+
+def local_search(n_states: int, n_actions: int) -> LocalSearch:
+    """Fresh scratch arrays (lazily backed: untouched pages are never allocated by the OS)."""
+    return LocalSearch(
+        in_region=np.zeros(n_states, np.bool_),
+        region=np.empty(n_states, np.int64),
+        stamp=np.zeros(n_states, np.int64),
+        parent=np.empty(n_states, np.int64),
+        parent_action=np.empty(n_states, np.int64),
+        depth=np.empty(n_states, np.int64),
+        queue=np.empty(n_states, np.int64),
+        route=np.empty(n_states, np.int64),
+        taken=np.empty(n_states * n_actions, np.int64),
+        size=np.zeros(3, np.int64),
+    )
+
+
+@nb.njit(cache=True)
+def predicted_step(original: ModelArrays, observed: ModelArrays, s: int, a: int) -> tuple[int, bool]:
+    """Where (s, a) leads by the newest knowledge: the most seen successor and whether it ends the episode.
+
+    The detector's own observation wins over the recorded model; (-1, False) for a pair neither took.
+    """
+    model = observed if observed.count[s, a] > 0 else original
+    if model.count[s, a] == 0:
+        return -1, False
+    best = 0
+    for k in range(1, model.successor.shape[2]):
+        if model.successor_count[s, a, k] > model.successor_count[s, a, best]:
+            best = k
+    return model.successor[s, a, best], model.successor_terminal[s, a, best]
+
+
+@nb.njit(cache=True)
+def _untaken_target(original: ModelArrays, observed: ModelArrays, s: int, terminal: bool) -> int:
+    """An action a with (s, a) recorded, not yet taken by the detector, ending the episode iff ``terminal``."""
+    for a in range(original.count.shape[1]):
+        if original.count[s, a] > 0 and observed.count[s, a] == 0:
+            if predicted_step(original, original, s, a)[1] == terminal:
+                return a
+    return -1
+
+
+@nb.njit(cache=True)
+def expand_region(original: ModelArrays, search: LocalSearch, centre: int, radius: int) -> None:
+    """Add to the neighbourhood every state within ``radius`` steps of ``centre`` on the recorded model."""
+    search.size[2] += 1
+    mark = search.size[2]
+    search.stamp[centre] = mark
+    search.depth[centre] = 0
+    search.queue[0] = centre
+    head, tail = 0, 1
+    while head < tail:
+        x = search.queue[head]
+        head += 1
+        if not search.in_region[x]:
+            search.in_region[x] = True
+            search.region[search.size[0]] = x
+            search.size[0] += 1
+        if search.depth[x] == radius:
+            continue
+        for a in range(original.count.shape[1]):
+            y, ends = predicted_step(original, original, x, a)
+            if y >= 0 and not ends and search.stamp[y] != mark:
+                search.stamp[y] = mark
+                search.depth[y] = search.depth[x] + 1
+                search.queue[tail] = y
+                tail += 1
+
+
+@nb.njit(cache=True)
+def plan_route(original: ModelArrays, observed: ModelArrays, search: LocalSearch, current: int) -> tuple[int, int]:
+    """Breadth-first on the newest knowledge from ``current`` to the nearest untaken pair of the neighbourhood.
+
+    Returns ``(route length, action to take at its end)``; the route's actions are
+    ``search.route[:length]``. A pair that ends the episode is chosen only when no other is in
+    reach. ``(NO_ROUTE, -1)`` when no untaken pair of the neighbourhood can be reached.
+    """
+    search.size[2] += 1
+    mark = search.size[2]
+    search.stamp[current] = mark
+    search.queue[0] = current
+    head, tail = 0, 1
+    goal, goal_action = -1, -1
+    fallback, fallback_action = -1, -1
+    while head < tail:
+        x = search.queue[head]
+        head += 1
+        if search.in_region[x]:
+            goal_action = _untaken_target(original, observed, x, False)
+            if goal_action >= 0:
+                goal = x
+                break
+            if fallback < 0:
+                fallback_action = _untaken_target(original, observed, x, True)
+                if fallback_action >= 0:
+                    fallback = x
+        for a in range(original.count.shape[1]):
+            y, ends = predicted_step(original, observed, x, a)
+            if y >= 0 and not ends and search.stamp[y] != mark:
+                search.stamp[y] = mark
+                search.parent[y] = x
+                search.parent_action[y] = a
+                search.queue[tail] = y
+                tail += 1
+    if goal < 0:
+        goal, goal_action = fallback, fallback_action
+    if goal < 0:
+        return NO_ROUTE, -1
+    length = 0
+    x = goal
+    while x != current:
+        search.route[length] = search.parent_action[x]
+        x = search.parent[x]
+        length += 1
+    search.route[:length] = search.route[:length][::-1].copy()
+    return length, goal_action
+
+
+@nb.njit(cache=True)
+def observe_local_step(
+    original: ModelArrays, observed: ModelArrays, drift: np.ndarray, search: LocalSearch,
+    s: int, a: int, r: float, s_next: int, terminal: bool, radius: int, reward_tolerance: float,
+) -> int:
+    """One real step of the local detector: the paper's per-step rule, then grow the neighbourhood around a new drift pair.
+
+    It grows around the drift pair's state and around its recorded successors (the changed
+    cell, as the model knew it), so that a drift spanning several cells is followed along.
+
+    Returns the code of ``observe_detector_step`` (``SLOTS_FULL``: nothing recorded).
+    """
+    was_drift = drift[s, a]
+    code = observe_detector_step(original, observed, drift, s, a, r, s_next, terminal, reward_tolerance)
+    if code == SLOTS_FULL:
+        return code
+    if observed.count[s, a] == 1:
+        search.taken[search.size[1]] = s * original.count.shape[1] + a
+        search.size[1] += 1
+    if drift[s, a] and not was_drift:
+        expand_region(original, search, s, radius)
+        for k in range(original.successor.shape[2]):  # the cell that changed, as the model knew it
+            if original.successor[s, a, k] >= 0:
+                expand_region(original, search, original.successor[s, a, k], radius)
+    return code
+
+
+@nb.njit(cache=True)
+def _local_on_table(table, original, observed, drift, search, current, radius, max_steps, reward_tolerance):
+    steps = 0
+    episodes = 1
+    while steps < max_steps:
+        length, final = plan_route(original, observed, search, current)
+        if length == NO_ROUTE:
+            return steps, episodes, True
+        search.route[length] = final
+        for i in range(length + 1):
+            a = search.route[i]
+            expected, _ = predicted_step(original, observed, current, a)
+            s_next = table.next_state[current, a]
+            done = table.terminal[current, a]
+            if observe_local_step(original, observed, drift, search, current, a, table.reward[current, a], s_next,
+                                  done, radius, reward_tolerance) == SLOTS_FULL:
+                raise ValueError("the detector's model has too few successor slots for this table")
+            steps += 1
+            current = table.start if done else s_next
+            episodes += done
+            if done or s_next != expected or steps >= max_steps:
+                break
+    return steps, episodes, False
+
+
+def _start_search(original: ModelArrays, trigger_states: np.ndarray, radius: int) -> tuple[LocalSearch, np.ndarray]:
+    n_states, n_actions = original.count.shape
+    trigger_states = np.asarray(trigger_states, dtype=np.int64).reshape(-1)
+    if trigger_states.size == 0:
+        raise ValueError("trigger_states is empty: give the state(s) where the learner was surprised")
+    if trigger_states.min() < 0 or trigger_states.max() >= n_states:
+        raise ValueError(f"trigger_states {trigger_states.tolist()} hold states outside [0, {n_states})")
+    if isinstance(radius, bool) or not isinstance(radius, (int, np.integer)) or radius < 0:
+        raise ValueError(f"radius={radius!r} must be an integer >= 0")
+    search = local_search(n_states, n_actions)
+    for centre in trigger_states:
+        expand_region(original, search, int(centre), int(radius))
+    return search, trigger_states
+
+
+def _check_budget(max_steps: int, reward_tolerance: float) -> None:
+    if isinstance(max_steps, bool) or not isinstance(max_steps, (int, np.integer)) or max_steps < 1:
+        raise ValueError(f"max_steps={max_steps!r} must be an integer >= 1")
+    if not reward_tolerance >= 0.0:
+        raise ValueError(f"reward_tolerance={reward_tolerance!r} must be >= 0")
+
+
+def _local_result(original, observed, drift, search, steps, episodes, finished) -> DetectionResult:
+    """Coverage of the neighbourhood: N_sum its recorded pairs, N_e those the detector took."""
+    region = search.region[: search.size[0]]
+    recorded = original.count[region] > 0
+    covered = int(np.count_nonzero(recorded & (observed.count[region] > 0)))
+    n_sum = int(np.count_nonzero(recorded))
+    return DetectionResult(
+        drift=drift, observed=observed, steps=int(steps), episodes=int(episodes), covered=covered, n_sum=n_sum,
+        coverage=covered / n_sum if n_sum else 1.0, reached=bool(finished),
+        taken=search.taken[: search.size[1]].copy(), region=region.copy(),
+    )
+
+
+def detect_local_on_table(
+    table: TransitionTable,
+    original: ModelArrays,
+    trigger_states: np.ndarray,
+    radius: int = 3,
+    max_steps: int = 10_000,
+    reward_tolerance: float = 0.0,
+    start_state: int | None = None,
+) -> DetectionResult:
+    """The directed detector on a deterministic table, starting at ``start_state`` (default: the first trigger state).
+
+    After a transition that ends an episode it goes on from ``table.start``. ``reached``
+    says whether the neighbourhood was covered (every reachable pair of it taken) within
+    ``max_steps``; ``region`` lists the neighbourhood's states and ``taken`` the pairs taken.
+    """
+    _check_budget(max_steps, reward_tolerance)
+    search, trigger_states = _start_search(original, trigger_states, radius)
+    n_states, n_actions = original.count.shape
+    current = int(trigger_states[0]) if start_state is None else int(start_state)
+    if not 0 <= current < n_states:
+        raise ValueError(f"start_state={start_state!r} is outside the state range [0, {n_states})")
+    if table.next_state.shape != (n_states, n_actions):
+        raise ValueError(f"the table is {table.next_state.shape} (states, actions), the model {(n_states, n_actions)}")
+    observed = empty_model(n_states, n_actions, original.successor.shape[2])
+    drift = np.zeros((n_states, n_actions), np.bool_)
+    steps, episodes, finished = _local_on_table(
+        table, original, observed, drift, search, current, int(radius), int(max_steps), float(reward_tolerance)
+    )
+    return _local_result(original, observed, drift, search, steps, episodes, finished)
+
+
+def detect_local(
+    env: gym.Env,
+    original: ModelArrays,
+    trigger_states: np.ndarray,
+    radius: int = 3,
+    max_steps: int = 10_000,
+    reward_tolerance: float = 0.0,
+    seed: int | None = None,
+) -> DetectionResult:
+    """The directed detector in a gymnasium environment (Discrete spaces): it starts where ``env.reset`` puts it.
+
+    The environment cannot be placed at the surprise, so the first route leads from the
+    reset state to the neighbourhood; those steps count (they are real interaction). A
+    truncated episode (time limit) starts over like a terminal one.
+    """
+    _check_budget(max_steps, reward_tolerance)
+    search, _ = _start_search(original, trigger_states, radius)
+    n_states, n_actions = original.count.shape
+    observed = empty_model(n_states, n_actions, original.successor.shape[2])
+    drift = np.zeros((n_states, n_actions), np.bool_)
+    current = int(env.reset(seed=seed)[0])
+    steps, episodes, finished = 0, 1, False
+    while steps < max_steps:
+        length, final = plan_route(original, observed, search, current)
+        if length == NO_ROUTE:
+            finished = True
+            break
+        for a in [*search.route[:length].tolist(), final]:
+            expected, _ = predicted_step(original, observed, current, a)
+            s_next, r, terminated, truncated, _ = env.step(a)
+            s_next = int(s_next)
+            if observe_local_step(original, observed, drift, search, current, a, float(r), s_next, bool(terminated),
+                                  int(radius), float(reward_tolerance)) == SLOTS_FULL:
+                raise ValueError("the detector's model has too few successor slots for this environment")
+            steps += 1
+            current = s_next
+            if terminated or truncated:
+                current = int(env.reset()[0])
+                episodes += 1
+            if terminated or truncated or s_next != expected or steps >= max_steps:
+                break
+    return _local_result(original, observed, drift, search, steps, episodes, finished)
+
+
+def detect_online(
+    original: ModelArrays, s: int, a: int, r: float, s_next: int, terminal: bool, reward_tolerance: float = 0.0
+) -> DetectionResult:
+    """The learner's surprising step as the detector's only observation: no extra interaction.
+
+    (s, a) is a drift pair if the drift test says its transition departs from the record.
+    """
+    n_states, n_actions = original.count.shape
+    for name, value, high in (("s", s, n_states), ("a", a, n_actions), ("s_next", s_next, n_states)):
+        if not 0 <= int(value) < high:
+            raise ValueError(f"{name}={value!r} is outside [0, {high})")
+    if not np.isfinite(r):
+        raise ValueError(f"r={r!r} is not finite")
+    observed = empty_model(n_states, n_actions, original.successor.shape[2])
+    drift = np.zeros((n_states, n_actions), np.bool_)
+    s, a, s_next = int(s), int(a), int(s_next)
+    covered = observe_detector_step(original, observed, drift, s, a, float(r), s_next, bool(terminal),
+                                    float(reward_tolerance))
+    n_sum = int(original.count[s, a] > 0)
+    return DetectionResult(
+        drift=drift, observed=observed, steps=0, episodes=0, covered=int(covered == NEW_PAIR), n_sum=n_sum,
+        coverage=1.0, reached=True, taken=np.array([s * n_actions + a], np.int64), region=np.array([s], np.int64),
+    )
