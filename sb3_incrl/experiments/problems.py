@@ -21,7 +21,7 @@ import gymnasium as gym
 import numpy as np
 
 import sb3_incrl.envs  # noqa: F401  (registers the mazes and the warehouse)
-from sb3_incrl.envs import greedy_path, value_iteration
+from sb3_incrl.envs import greedy_path, sutton_barto, value_iteration
 from sb3_incrl.envs.drift import apply_drift
 
 #: the paper's discount factor, ``Protocol.gamma``'s default
@@ -154,6 +154,14 @@ register_problem(Problem(
     drifts=({"kind": "add_obstacle", "cell": [7, 4]}, {"kind": "add_obstacle", "cell": [8, 4]}),
     description="12x12 maze of the journal version; cells (7, 4) and (8, 4) become obstacles",
 ))
+for _maze, _what in (("blocking", "the right gap closes, a longer route opens on the left"),
+                     ("shortcut", "a shortcut opens on the right; the old route stays open")):
+    register_problem(Problem(
+        name=f"{_maze}-maze",
+        env_id=f"sb3_incrl/{_maze.capitalize()}Maze-v0",
+        drifts=tuple(sutton_barto.DRIFTS[_maze]),
+        description=f"Sutton & Barto's {_maze} maze (6x9, book rewards +1 goal, 0 else): {_what}",
+    ))
 
 #: the warehouse experiment's drift of each type (docs/warehouse.md): (drift, robots whose optimal return it changes)
 WAREHOUSE_DRIFTS: dict[str, tuple[dict[str, Any], tuple[int, ...]]] = {
