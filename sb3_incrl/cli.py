@@ -1,4 +1,4 @@
-"""``sb3-incrl`` command line: ``train``, ``enjoy`` and ``reproduce``.
+"""``sb3-incrl`` command line: ``train``, ``enjoy``, ``reproduce`` and ``benchmark``.
 
 Each subcommand lives in its own module, which provides ``add_arguments(parser)`` and
 ``run(args) -> int``; they are imported only when chosen, so ``--help`` stays fast.
@@ -17,6 +17,7 @@ SUBCOMMANDS = {
     "train": ("sb3_incrl.train", "train TabularQ from an rl-zoo style YAML config"),
     "enjoy": ("sb3_incrl.enjoy", "load a trained model and show or save its greedy path"),
     "reproduce": ("sb3_incrl.experiments.reproduce", "reproduce the paper's experiments (CSV, JSON, figures)"),
+    "benchmark": ("sb3_incrl.experiments.benchmark", "every method on every problem against the physical limit"),
 }
 
 

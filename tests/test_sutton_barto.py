@@ -53,7 +53,8 @@ def test_the_book_rewards_and_the_papers_on_request() -> None:
 
 def test_the_shortcut_leaves_the_old_route_unchanged_the_blocking_drift_cuts_it() -> None:
     """Why the shortcut is hard: no pair of the old optimal route changes, so following it shows nothing."""
-    for name, cut in (("shortcut-maze", False), ("blocking-maze", True)):
+    for name, cut in (("shortcut-maze", False), ("blocking-maze", True), ("shortcut-maze-book", False),
+                      ("blocking-maze-book", True)):
         old, new = PROBLEMS[name].tables(False, GAMMA), PROBLEMS[name].tables(True, GAMMA)
         q, _ = value_iteration(old.next_state, old.reward, old.terminal, GAMMA)
         route = greedy_path(old.next_state, old.terminal, q, old.start, 100)

@@ -41,7 +41,7 @@ def _draw_panel(ax: plt.Axes, panel: Panel) -> None:
     """Log-scale steps per episode vs episodes, one line per method, the new optimum dotted."""
     for method, steps in panel.steps_by_method.items():
         x, y = binned_means(steps)
-        color, style = _STYLES[method]
+        color, style = _STYLES.get(method, (None, "-."))  # other methods: matplotlib's next colour
         ax.plot(x, y, style, color=color, label=METHOD_LABELS[method], linewidth=1.6)
     label = (f"optimal path ({panel.optimal_steps:g} steps)" if float(panel.optimal_steps).is_integer()
              else f"optimal path (mean over robots: {panel.optimal_steps:.1f} steps)")
@@ -88,4 +88,24 @@ def plot_pictures(rows: Sequence[Sequence[tuple[str, np.ndarray]]], title: str, 
             ax.imshow(image, interpolation="nearest")
             ax.set_title(caption, fontsize=8)
     fig.suptitle(title, fontsize=10)
+    _save(fig, path)
+
+
+def plot_ratios(ratios: Mapping[tuple[str, str], float], title: str, path: Path) -> None:
+    """Grouped bars, log scale: a method's total interaction / the physical limit, per problem (1 = the limit)."""
+    problems = list(dict.fromkeys(p for p, _ in ratios))
+    methods = list(dict.fromkeys(m for _, m in ratios))
+    width = 0.8 / len(methods)
+    fig, ax = plt.subplots(figsize=(max(6.4, 1.4 * len(problems) * max(1, len(methods) / 3)), 4.0), dpi=100)
+    for k, method in enumerate(methods):
+        x = np.arange(len(problems)) + (k - (len(methods) - 1) / 2) * width
+        ax.bar(x, [ratios.get((p, method), np.nan) for p in problems], width, label=METHOD_LABELS[method],
+               color=_STYLES.get(method, (None,))[0])
+    ax.axhline(1.0, color="grey", linestyle=":", linewidth=1, label="physical limit")
+    ax.set_yscale("log")
+    ax.set_xticks(np.arange(len(problems)), problems, rotation=20, fontsize=8)
+    ax.set_ylabel("total interaction / physical limit")
+    ax.set_title(title, fontsize=10)
+    ax.grid(True, axis="y", which="both", alpha=0.3)
+    ax.legend(fontsize=7)
     _save(fig, path)

@@ -154,14 +154,21 @@ register_problem(Problem(
     drifts=({"kind": "add_obstacle", "cell": [7, 4]}, {"kind": "add_obstacle", "cell": [8, 4]}),
     description="12x12 maze of the journal version; cells (7, 4) and (8, 4) become obstacles",
 ))
+#: Sutton & Barto's mazes with the paper's reward scale (what the protocol's temperatures are
+#: set for, and a bump that costs something), and with the book's rewards (+1 goal, 0 else: the
+#: drift changes only where a move leads)
+_PAPER_REWARDS = {"goal_reward": 100.0, "wall_reward": -100.0, "step_reward": 0.0}
 for _maze, _what in (("blocking", "the right gap closes, a longer route opens on the left"),
                      ("shortcut", "a shortcut opens on the right; the old route stays open")):
-    register_problem(Problem(
-        name=f"{_maze}-maze",
-        env_id=f"sb3_incrl/{_maze.capitalize()}Maze-v0",
-        drifts=tuple(sutton_barto.DRIFTS[_maze]),
-        description=f"Sutton & Barto's {_maze} maze (6x9, book rewards +1 goal, 0 else): {_what}",
-    ))
+    for _suffix, _rewards, _which in (("", _PAPER_REWARDS, "the paper's rewards +-100"),
+                                      ("-book", sutton_barto.BOOK_REWARDS, "the book's rewards +1 goal, 0 else")):
+        register_problem(Problem(
+            name=f"{_maze}-maze{_suffix}",
+            env_id=f"sb3_incrl/{_maze.capitalize()}Maze-v0",
+            drifts=tuple(sutton_barto.DRIFTS[_maze]),
+            description=f"Sutton & Barto's {_maze} maze (6x9, {_which}): {_what}",
+            env_kwargs=_rewards,
+        ))
 
 #: the warehouse experiment's drift of each type (docs/warehouse.md): (drift, robots whose optimal return it changes)
 WAREHOUSE_DRIFTS: dict[str, tuple[dict[str, Any], tuple[int, ...]]] = {

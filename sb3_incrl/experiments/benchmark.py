@@ -1,0 +1,246 @@
+"""``sb3-incrl benchmark``: every method on every problem, against the physical limit.
+
+A matrix of problems x methods x explorations. Each run pre-trains once in the original
+world (the protocol of ``docs/protocol.md``), applies the problem's drift, then runs every
+method from that same pre-trained Q-table and model for ``--episodes`` episodes. Per cell
+(problem, exploration, method), over the runs:
+
+- **total interaction** (learning + detector steps) and its ratio to the **physical limit**
+  (the exact expected interaction of the new optimal Q* under the same exploration schedule,
+  :mod:`sb3_incrl.experiments.limits`; random tie-breaking, the first-index limit beside it);
+- **episodes until the greedy policy is optimal** (its return is V*(start));
+- **planning backups** (model backups: the method's compute) and **wall seconds**.
+
+Runs are spread over processes like ``reproduce`` (``--jobs``, ``--backend``), every finished
+run is written at once (``runs/<problem>/<exploration>/run_0007.json``), so the same command
+with the same ``--out`` resumes; the limits are written once per problem and exploration
+(``limits/``). Then ``matrix.csv`` (one row per cell), ``runs.csv`` (one row per run and
+method), ``summary.json`` and the figures (``ratio_<exploration>.png``, one learning-curve
+figure per problem) are written and the matrix is printed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import importlib.util
+import json
+import sys
+import time
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from sb3_incrl.core.qlearning import EXPLORATIONS
+from sb3_incrl.experiments import results
+from sb3_incrl.experiments.dispatch import BACKENDS, run_tasks
+from sb3_incrl.experiments.engine import Protocol
+from sb3_incrl.experiments.figures import Panel, plot_panels, plot_ratios
+from sb3_incrl.experiments.limits import physical_limit
+from sb3_incrl.experiments.methods import METHODS, run_one
+from sb3_incrl.experiments.problems import PROBLEMS, Problem
+from sb3_incrl.experiments.reproduce import _check_resumable, _jobs, _out_dir, _positive_int
+from sb3_incrl.jsonio import atomic_path, jsonable, write_json_atomic
+
+#: the problems of the matrix when ``--problems`` is not given
+DEFAULT_PROBLEMS = ("maze", "simple-maze", "blocking-maze", "shortcut-maze", "warehouse-pod-r0", "warehouse-aisle-r0")
+#: bumped when the files change meaning, so that an old folder is not resumed by mistake
+FORMAT = 1
+#: the per-run numbers of ``runs.csv`` (and the cells' means)
+RUN_KEYS = ("total_steps", "learning_steps", "detector_steps", "episodes_to_optimal", "planning_backups", "seconds")
+
+
+def _names(allowed: Sequence[str], what: str):
+    """An argparse type: a comma-separated list of names from ``allowed`` (or ``all``)."""
+    def parse(text: str) -> list[str]:
+        names = list(allowed) if text == "all" else [n.strip() for n in text.split(",") if n.strip()]
+        unknown = [n for n in names if n not in allowed]
+        if unknown or not names:
+            why = f"unknown {what} {unknown[0]!r}" if unknown else f"no {what} given"
+            raise argparse.ArgumentTypeError(f"{why}; allowed: all, or a comma-separated list of {', '.join(allowed)}")
+        return list(dict.fromkeys(names))
+    return parse
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--problems", type=_names(list(PROBLEMS), "problem"), default=list(DEFAULT_PROBLEMS),
+                        help=f"comma-separated problems, or all (default {','.join(DEFAULT_PROBLEMS)})")
+    parser.add_argument("--methods", type=_names(list(METHODS), "method"), default=list(METHODS),
+                        help=f"comma-separated methods, or all (default all: {','.join(METHODS)})")
+    parser.add_argument("--exploration", choices=[*EXPLORATIONS, "both"], default="both",
+                        help="exploration of every stage (default both)")
+    parser.add_argument("--runs", type=_positive_int, default=10, help="independent runs per cell (default 10)")
+    parser.add_argument("--episodes", type=_positive_int, default=Protocol.episodes,
+                        help=f"episodes after the drift (default {Protocol.episodes})")
+    parser.add_argument("--jobs", type=_jobs, default=-1, help="worker processes (default -1: all cores)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the benchmark (default 0)")
+    parser.add_argument("--out", type=_out_dir, default=Path("results") / "benchmark",
+                        help="output folder (default results/benchmark)")
+    parser.add_argument("--backend", choices=BACKENDS, default="loky",
+                        help="loky: local processes; ray: a Ray cluster (pip install 'sb3-incrl[ray]')")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def limit_record(problem: Problem, protocol: Protocol, exploration: str) -> dict[str, Any]:
+    """The physical limit of one problem and exploration (random ties; first-index ties for epsilon-greedy)."""
+    tables = problem.tables(True, protocol.gamma)
+    limit = physical_limit(tables, protocol, exploration)
+    record = {"problem": problem.name, "exploration": exploration, "total": limit.total,
+              "per_episode": limit.per_episode, "cap_bound": limit.cap_bound, "optimal_steps": limit.optimal_steps}
+    if exploration == "epsilon_greedy":
+        record["total_first_index_ties"] = physical_limit(tables, protocol, exploration, ties="first").total
+    return record
+
+
+def _limit_path(out: Path, problem: str, exploration: str) -> Path:
+    return out / "limits" / f"{problem}_{exploration}.json"
+
+
+def _load(path: Path) -> dict[str, Any]:
+    with open(path) as handle:
+        return json.load(handle)
+
+
+def cell_summary(records: Sequence[Mapping[str, Any]], method: str, limit: Mapping[str, Any]) -> dict[str, Any]:
+    """One cell of the matrix: means over runs (standard error of the total), ratios to the limit."""
+    items = [r["methods"][method] for r in records]
+    total = np.array([m["total_steps"] for m in items], float)
+    reached = [m["episodes_to_optimal"] for m in items if m["episodes_to_optimal"] >= 0]
+    early = min(results.EARLY_EPISODES, len(items[0]["steps"]))
+    cell = {
+        "method": method,
+        "label": METHODS[method].label,
+        "runs": len(items),
+        "total_steps": float(total.mean()),
+        "total_steps_se": float(total.std(ddof=1) / np.sqrt(total.size)) if total.size > 1 else 0.0,
+        "limit": limit["total"],
+        "ratio_to_limit": float(total.mean() / limit["total"]),
+        "mean_steps_early": float(np.mean([np.mean(m["steps"][:early]) for m in items])),
+        "episodes_to_optimal": float(np.mean(reached)) if reached else None,
+        "runs_never_optimal": len(items) - len(reached),
+    }
+    if "total_first_index_ties" in limit:
+        cell["ratio_to_first_index_limit"] = float(total.mean() / limit["total_first_index_ties"])
+    for key in ("learning_steps", "detector_steps", "planning_backups", "seconds"):
+        cell[key] = float(np.mean([m[key] for m in items]))
+    return cell
+
+
+def write_runs_csv(path: Path, records: Sequence[Mapping[str, Any]], methods: Sequence[str]) -> None:
+    """One row per (problem, exploration, run, method): the scalar numbers of ``RUN_KEYS``."""
+    with atomic_path(path) as tmp, open(tmp, "w", newline="") as handle:
+        writer = csv.writer(handle)
+        writer.writerow(["problem", "exploration", "run", "method", *RUN_KEYS])
+        for r in records:
+            for method in methods:
+                writer.writerow([r["problem"], r["exploration"], r["run"], method,
+                                 *(r["methods"][method][k] for k in RUN_KEYS)])
+
+
+_MATRIX_COLUMNS = ("problem", "exploration", "method", "runs", "total_steps", "total_steps_se", "limit",
+                   "ratio_to_limit", "ratio_to_first_index_limit", "mean_steps_early", "episodes_to_optimal",
+                   "runs_never_optimal", "learning_steps", "detector_steps", "planning_backups", "seconds")
+
+
+def write_matrix_csv(path: Path, cells: Sequence[Mapping[str, Any]]) -> None:
+    with atomic_path(path) as tmp, open(tmp, "w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=_MATRIX_COLUMNS, extrasaction="ignore")
+        writer.writeheader()
+        writer.writerows(cells)
+
+
+def _fmt(value: float | None, digits: int = 0) -> str:
+    return "never" if value is None else f"{value:,.{digits}f}"
+
+
+def matrix_table(cells: Sequence[Mapping[str, Any]]) -> str:
+    """The matrix as Markdown (printed, pasted in docs/benchmark.md)."""
+    lines = ["| problem | exploration | method | total interaction | / limit | episodes to optimal "
+             "| detector steps | planning backups | seconds |",
+             "|---|---|---|---:|---:|---:|---:|---:|---:|"]
+    for c in cells:
+        reach = _fmt(c["episodes_to_optimal"], 1)
+        if c["runs_never_optimal"]:
+            reach += f" ({c['runs_never_optimal']}/{c['runs']} never)"
+        lines.append(f"| {c['problem']} | {c['exploration']} | {c['method']} | {_fmt(c['total_steps'])} "
+                     f"+- {_fmt(c['total_steps_se'])} | {c['ratio_to_limit']:.3f} | {reach} "
+                     f"| {_fmt(c['detector_steps'])} | {_fmt(c['planning_backups'])} | {c['seconds']:.3f} |")
+    return "\n".join(lines)
+
+
+def _config(args: argparse.Namespace, protocol: Protocol, explorations: list[str]) -> dict[str, Any]:
+    return {"format": FORMAT, "seed": args.seed, "problems": args.problems, "methods": args.methods,
+            "explorations": explorations, "protocol": protocol.to_dict()}
+
+
+def _error(message: str) -> int:
+    print(f"sb3-incrl benchmark: error: {message}", file=sys.stderr)
+    return 2
+
+
+def run(args: argparse.Namespace) -> int:
+    protocol = Protocol(episodes=args.episodes)
+    explorations = list(EXPLORATIONS) if args.exploration == "both" else [args.exploration]
+    config = _config(args, protocol, explorations)
+    why = _check_resumable(args.out, config)
+    if args.backend == "ray" and importlib.util.find_spec("ray") is None:
+        why = "--backend ray needs Ray: pip install 'sb3-incrl[ray]'"
+    if why:
+        return _error(why)
+    out: Path = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(out / "config.json", config)
+    problems = [PROBLEMS[name] for name in args.problems]
+    started = time.perf_counter()
+
+    limit_tasks = [(p, protocol, e) for p in problems for e in explorations
+                   if not _limit_path(out, p.name, e).is_file()]
+    for record in run_tasks(limit_record, limit_tasks, args.jobs, args.backend):
+        path = _limit_path(out, record["problem"], record["exploration"])
+        path.parent.mkdir(parents=True, exist_ok=True)
+        write_json_atomic(path, jsonable(record), indent=None)
+
+    everything = [(p, e, i) for p in problems for e in explorations for i in range(args.runs)]
+    todo = [(p, protocol, e, args.seed, i, args.methods) for p, e, i in everything
+            if not results.run_path(out, e, i, p.name).is_file()]
+    bar = tqdm(total=len(everything), initial=len(everything) - len(todo), unit="run", desc="benchmark",
+               disable=args.no_progress, file=sys.stderr)
+    with bar:
+        for record in run_tasks(run_one, todo, args.jobs, args.backend):
+            results.save_run(out, record, nested=True)
+            bar.update()
+    elapsed = time.perf_counter() - started
+
+    limits = {(p.name, e): _load(_limit_path(out, p.name, e)) for p in problems for e in explorations}
+    records = {(p.name, e): [results.load_run(out, e, i, p.name) for i in range(args.runs)]
+               for p in problems for e in explorations}
+    cells = [{"problem": p, "exploration": e, **cell_summary(records[p, e], m, limits[p, e])}
+             for (p, e) in records for m in args.methods]
+    write_matrix_csv(out / "matrix.csv", cells)
+    write_runs_csv(out / "runs.csv", [r for recs in records.values() for r in recs], args.methods)
+    write_json_atomic(out / "summary.json", {
+        "config": config, "runs": args.runs, "computed_runs": len(todo), "resumed_runs": len(everything) - len(todo),
+        "seconds": elapsed, "cells": cells,
+        "limits": {f"{p}/{e}": {k: v for k, v in lim.items() if k != "per_episode"} for (p, e), lim in limits.items()},
+    })
+    _figures(problems, explorations, records, cells, args, out)
+    print(matrix_table(cells))
+    print(f"\n{len(todo)} runs computed in {elapsed:.1f} s ({len(everything) - len(todo)} resumed); results in {out}/")
+    return 0
+
+
+def _figures(problems: list[Problem], explorations: list[str], records: Mapping[tuple[str, str], list[dict[str, Any]]],
+             cells: list[dict[str, Any]], args: argparse.Namespace, out: Path) -> None:
+    """Per exploration the ratios to the limit (problem x method), per problem the learning curves."""
+    for e in explorations:
+        ratios = {(c["problem"], c["method"]): c["ratio_to_limit"] for c in cells if c["exploration"] == e}
+        plot_ratios(ratios, f"total interaction / physical limit, {e.replace('_', '-')}, {args.runs} runs",
+                    out / f"ratio_{e}.png")
+    for p in problems:
+        panels = [Panel({m: results.steps_matrix(records[p.name, e], m) for m in args.methods},
+                        records[p.name, e][0]["optimal_steps"]["drifted"],
+                        f"{p.env_id} after the drift, {e.replace('_', '-')}, {args.runs} runs") for e in explorations]
+        plot_panels(panels, out / f"{p.name}.png")
