@@ -1,0 +1,102 @@
+"""False drifts of the statistical change test in stationary worlds, and the drift it must find.
+
+Runs Q-learning (epsilon 0.1, alpha 0.1) in the batch engine (``learn_steps``: the per-step
+functions of ``TabularQ.learn`` plus ``change_test``) and counts the change test's alarms:
+
+* slippery FrozenLake 8x8 (gymnasium's P), stationary, ``--steps`` steps per seed;
+* Maze-v0 with Gaussian reward noise (sd 10 on the +-100 scale), stationary;
+* Maze-v0 with the same noise and the paper's drift (obstacle at (13, 10)): a learner that
+  knows the old optimum (Q = Q* of the old maze, so that it walks the path the obstacle cuts)
+  learns ``--steps`` stationary steps, then the drift: whether it is found (an alarm on a pair
+  whose outcome the obstacle changed) and how many steps after the drift.
+
+Prints one table row per world and false-alarm rate; run ``python benchmarks/bench_false_drift.py``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import gymnasium as gym
+import numpy as np
+
+import sb3_incrl.envs  # noqa: F401  (registers Maze-v0)
+from sb3_incrl.core.change_test import empty_stats, threshold
+from sb3_incrl.core.model import empty_model
+from sb3_incrl.core.qlearning import EPSILON_GREEDY
+from sb3_incrl.core.rng import make_rng
+from sb3_incrl.core.stochastic import (
+    StochasticTable, from_deterministic, learn_steps, new_cursor, optimal_values, table_from_env,
+)
+
+ALPHA, EPSILON = 0.1, 0.1
+
+
+def frozen_lake() -> tuple[StochasticTable, float, int]:
+    return table_from_env(gym.make("FrozenLake-v1", map_name="8x8", is_slippery=True)), 0.99, 200
+
+
+def maze(drifted: bool) -> tuple[StochasticTable, float, int]:
+    env = gym.make("sb3_incrl/Maze-v0").unwrapped
+    if drifted:
+        env.add_obstacle([13, 10])
+    next_state, reward, terminal = env.transition_table()
+    return from_deterministic(next_state, reward, terminal, env.cell_to_state(env.start), reward_sd=10.0), 0.95, 10_000
+
+
+def alarms(table, gamma, episode_steps, h, steps, seed, q=None, model=None, stats=None):
+    """Alarms (state, action, step) of ``steps`` steps of learning; q / model / stats are updated in place."""
+    found = []
+    cursor = new_cursor(table)
+    rng = make_rng(seed)
+    while cursor[3] < steps:
+        verdict, s, a = learn_steps(q, model, stats, table, EPSILON_GREEDY, EPSILON, ALPHA, gamma, episode_steps, h,
+                                    steps - cursor[3], cursor, rng)
+        if verdict:
+            found.append((s, a, int(cursor[3])))
+    return found
+
+
+def fresh(table):
+    S, A, K = table.next_state.shape
+    return np.zeros((S, A)), empty_model(S, A, K + 2), empty_stats(S, A, K + 2)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seeds", type=int, default=10)
+    parser.add_argument("--steps", type=int, default=1_000_000)
+    parser.add_argument("--rates", type=float, nargs="+", default=[1e-6, 1e-7, 1e-8])
+    args = parser.parse_args()
+    print("| world | false_alarm_rate | seeds | steps per seed | false drifts per seed | drift found | steps to find (mean) | s |")
+    print("|---|---:|---:|---:|---|---|---:|---:|")
+    for rate in args.rates:
+        h = threshold(rate)
+        for name, build in (("slippery FrozenLake 8x8", frozen_lake), ("Maze-v0, reward sd 10", lambda: maze(False))):
+            table, gamma, cap = build()
+            started = time.perf_counter()
+            counts = [len(alarms(table, gamma, cap, h, args.steps, seed, *fresh(table))) for seed in range(args.seeds)]
+            print(f"| {name} | {rate:g} | {args.seeds} | {args.steps:,} | {counts} | | | {time.perf_counter() - started:.0f} |")
+        before, gamma, cap = maze(False)
+        after, _, _ = maze(True)
+        changed = (after.next_state != before.next_state) | (after.reward != before.reward)
+        found, delays, false_before = [], [], []
+        started = time.perf_counter()
+        for seed in range(args.seeds):
+            q, model, stats = fresh(before)
+            q[:] = optimal_values(before, gamma)[0]
+            false_before.append(len(alarms(before, gamma, cap, h, args.steps, seed, q, model, stats)))
+            hits = alarms(after, gamma, cap, h, 200_000, seed + 1000, q, model, stats)
+            true_hits = [step for s, a, step in hits if changed[s, a].any()]
+            found.append(bool(true_hits))
+            if true_hits:
+                delays.append(true_hits[0])
+        mean_delay = f"{np.mean(delays):,.0f}" if delays else "-"
+        print(f"| Maze-v0 sd 10, from Q*, + paper's drift | {rate:g} | {args.seeds} | {args.steps:,} then 200,000 | "
+              f"{false_before} before the drift | {sum(found)}/{args.seeds} | {mean_delay} | "
+              f"{time.perf_counter() - started:.0f} |")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,100 @@
+"""After a slip change made through NS-Gym: steps until the greedy policy is within 5 % of the new optimum.
+
+FrozenLake 8x8 in NS-Gym (``sb3_incrl.envs.nsgym.ns_frozen_lake``); Q-learning (epsilon 0.1,
+alpha 0.1, gamma 0.99) in the batch engine (``sb3_incrl.core.stochastic.learn_steps``) for the
+pre-training, then the slip distribution changes through NS-Gym's update function, and three
+methods learn on: from scratch (Q = 0), continuing (the old Q, no change test), and adapted (the
+old Q; each pair the change test flags gets its record replaced and its neighbourhood swept:
+``adapt_after_change``). The greedy policy's value is evaluated exactly on the true new P
+(``policy_values``) every ``--check`` steps. Prints a table; run:
+``python benchmarks/bench_slip_change.py [--seeds 10]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from sb3_incrl.core.change_test import empty_stats, threshold
+from sb3_incrl.core.model import ModelArrays, empty_model
+from sb3_incrl.core.qlearning import EPSILON_GREEDY
+from sb3_incrl.core.rng import make_rng
+from sb3_incrl.core.stochastic import (
+    adapt_after_change, greedy_policy, learn_steps, new_cursor, optimal_values, policy_values,
+)
+from sb3_incrl.envs.nsgym import ns_frozen_lake
+
+GAMMA, ALPHA, EPSILON, EPISODE_STEPS, THETA = 0.99, 0.1, 0.1, 200, 1e-4
+M = 12
+
+
+def tables(old: list[float], new: list[float]):
+    """The NS-Gym FrozenLake's table before and after its scheduled slip change (at its first step)."""
+    env = ns_frozen_lake(slip=old, changes={1: new})
+    env.reset(seed=0)
+    before = env.transition_table()
+    env.step(0)
+    env.step(0)  # NS-Gym's event at t applies to the step after t steps
+    return before, env.transition_table()
+
+
+def run(table, q, model, stats, h, steps, rng, target, check, adapt):
+    """Learn ``steps`` steps; return (first step at which V^greedy(start) >= target or -1, alarms)."""
+    cursor = new_cursor(table)
+    alarms, reached = 0, -1
+    while cursor[3] < steps:
+        chunk = min(check - cursor[3] % check, steps - cursor[3])
+        verdict, s, a = learn_steps(q, model, stats, table, EPSILON_GREEDY, EPSILON, ALPHA, GAMMA, EPISODE_STEPS, h,
+                                    chunk, cursor, rng)
+        if verdict:
+            alarms += 1
+            if adapt:
+                adaptation = adapt_after_change(q, model, s, a, M, GAMMA, THETA, 10_000)
+                q[:] = adaptation.q
+                model = adaptation.model
+        if cursor[3] % check == 0 and reached < 0 and target is not None:
+            if policy_values(table, greedy_policy(q), GAMMA)[table.start] >= target:
+                reached = int(cursor[3])
+                break
+    return reached, alarms, model
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seeds", type=int, default=3)
+    parser.add_argument("--pretrain", type=int, default=1_000_000)
+    parser.add_argument("--budget", type=int, default=3_000_000)
+    parser.add_argument("--check", type=int, default=1000)
+    parser.add_argument("--rate", type=float, default=1e-8)
+    parser.add_argument("--old", type=float, nargs=3, default=[0.8, 0.1, 0.1])
+    parser.add_argument("--new", type=float, nargs=3, default=[1 / 3, 1 / 3, 1 / 3])
+    args = parser.parse_args()
+    before, after = tables(args.old, args.new)
+    _, v_new = optimal_values(after, GAMMA)
+    _, v_old = optimal_values(before, GAMMA)
+    target = 0.95 * v_new[after.start]
+    print(f"V*(start): old {v_old[before.start]:.4f}, new {v_new[after.start]:.4f}; target {target:.4f}")
+    h = threshold(args.rate)
+    S, A, K = after.next_state.shape
+    for seed in range(args.seeds):
+        rng = make_rng(seed)
+        q0 = np.zeros((S, A)); m0 = empty_model(S, A, K + 2); s0 = empty_stats(S, A, K + 2)
+        _, pre_alarms, m0 = run(before, q0, m0, s0, h, args.pretrain, rng, None, args.check, True)
+        v_old_greedy = policy_values(after, greedy_policy(q0), GAMMA)[after.start]
+        row = [seed, pre_alarms, round(v_old_greedy / v_new[after.start], 3)]
+        for name, adapt in (("scratch", False), ("continue", False), ("adapted", True)):
+            t0 = time.perf_counter()
+            if name == "scratch":
+                q, m, st = np.zeros((S, A)), empty_model(S, A, K + 2), empty_stats(S, A, K + 2)
+            else:
+                q, m, st = q0.copy(), ModelArrays(*(x.copy() for x in m0)), type(s0)(*(x.copy() for x in s0))
+            reached, alarms, _ = run(after, q, m, st, h if adapt else np.inf, args.budget, make_rng([seed, 1]), target,
+                                     args.check, adapt)
+            row += [name, reached, alarms, round(time.perf_counter() - t0, 1)]
+        print(row)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,278 @@
+"""The statistical change test of each pair's recent outcomes against its record (issue 11).
+
+Stochastic pairs (slippery grids) and noisy rewards cannot be judged by comparing one step
+with the record. Each pair instead runs two adaptive CUSUM tests (Page 1954, with the
+non-anticipating plug-in alternative of Lorden & Pollak 2005) on the outcomes it gives:
+
+* **successors**: the null predicts the next slot (successor and termination) by the pair's
+  record, Chinese-restaurant smoothed (``N_k / (N + 1)``, a new successor ``1 / (N + 1)``);
+  the alternative by the outcomes since the CUSUM last restarted (its *cycle*), shrunk with
+  weight 1 to the uniform over the recorded successors and "a new one";
+* **rewards**, per successor slot (r(s, a, s') is what a slip does not change): Hawkins'
+  self-starting test (1987). With a Gaussian reward the studentized recursive residual
+  ``T = (r - mean) / (sd * sqrt(1 + 1/n))`` of the n previous rewards is exactly Student-t
+  with n - 1 degrees of freedom and independent of the past, whatever the unknown mean and
+  spread; the alternative is the t shifted by the cycle's mean residual. A record of equal
+  rewards is deterministic: a different reward after two equal ones is a change for sure.
+
+Both are likelihood-ratio CUSUMs ``W = max(0, W + log q(x)/p(x))`` with a predictable q, so
+each cycle's likelihood ratio is a non-negative martingale under "no change" and, by Ville's
+inequality, reaches ``e^h`` with probability at most ``e^-h``. A step starts at most one cycle
+per test, so the expected number of false alarms per step is at most ``2 e^-h``: the user
+gives that rate (``false_alarm_rate``) and ``h = log(2 / false_alarm_rate)``, no tolerances.
+(For rewards the bound is exact under Gaussian noise; for successors it holds as the record
+grows, since the record then estimates the null; ``benchmarks/bench_false_drift.py`` measures it.)
+
+On an alarm the pair's record is *replaced* by the cycle's outcomes (the outcomes since the
+estimated change), not averaged with the old ones: :func:`replace_record`.
+
+The statistics live in :class:`ChangeStats`, beside the model (no kernel that takes a
+``ModelArrays`` changes); the slots match the model's successor slots.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import numba as nb
+import numpy as np
+
+from sb3_incrl.core.model import ModelArrays
+
+#: no change found in this step
+NO_CHANGE = 0
+#: the successor distribution of the pair changed
+SUCCESSOR_CHANGE = 1
+#: the reward of one successor slot changed
+REWARD_CHANGE = 2
+
+#: concentration of the Chinese-restaurant null and of the alternative's shrinkage (a non-informative 1)
+_ALPHA = 1.0
+
+
+class ChangeStats(NamedTuple):
+    """What the change test keeps per pair ``(S, A)`` and per successor slot ``(S, A, K)``.
+
+    Successor test: ``successor_cusum`` W, ``cycle_total`` / ``cycle_count`` the outcomes of
+    the current cycle per slot. Reward test, per slot: the record's reward stream (``reward_n``,
+    Welford ``reward_mean`` / ``reward_m2``, ``reward_first`` and ``reward_varied``: whether
+    two rewards ever differed), ``reward_cusum`` W and the cycle's ``cycle_rewards``,
+    ``cycle_reward_sum`` / ``cycle_reward_sq`` (of the rewards) and ``cycle_residual_sum``
+    (of the residuals T, for the alternative's shift).
+    """
+
+    successor_cusum: np.ndarray
+    cycle_total: np.ndarray
+    cycle_count: np.ndarray
+    reward_n: np.ndarray
+    reward_mean: np.ndarray
+    reward_m2: np.ndarray
+    reward_first: np.ndarray
+    reward_varied: np.ndarray
+    reward_cusum: np.ndarray
+    cycle_rewards: np.ndarray
+    cycle_reward_sum: np.ndarray
+    cycle_reward_sq: np.ndarray
+    cycle_residual_sum: np.ndarray
+
+
+def empty_stats(n_states: int, n_actions: int, slots: int) -> ChangeStats:
+    """Statistics of a model in which no pair was taken yet."""
+    pair, slot = (n_states, n_actions), (n_states, n_actions, slots)
+    return ChangeStats(
+        successor_cusum=np.zeros(pair), cycle_total=np.zeros(pair, np.int64), cycle_count=np.zeros(slot, np.int64),
+        reward_n=np.zeros(slot, np.int64), reward_mean=np.zeros(slot), reward_m2=np.zeros(slot),
+        reward_first=np.zeros(slot), reward_varied=np.zeros(slot, np.bool_), reward_cusum=np.zeros(slot),
+        cycle_rewards=np.zeros(slot, np.int64), cycle_reward_sum=np.zeros(slot), cycle_reward_sq=np.zeros(slot),
+        cycle_residual_sum=np.zeros(slot),
+    )
+
+
+def stats_for(model: ModelArrays) -> ChangeStats:
+    """Statistics for an existing record: the successor test reads the model's counts; the reward
+    streams start empty (the model keeps one mean per pair, not per slot), so the reward test
+    starts itself from the next rewards."""
+    return empty_stats(*model.successor.shape)
+
+
+def with_more_stat_slots(stats: ChangeStats, slots: int) -> ChangeStats:
+    """A copy of ``stats`` with ``slots`` successor slots (grow it with the model)."""
+    n_states, n_actions, k = stats.cycle_count.shape
+    grown = empty_stats(n_states, n_actions, slots)
+    for old, new in zip(stats, grown):
+        if old.ndim == 3:
+            new[:, :, :k] = old
+        else:
+            new[:] = old
+    return grown
+
+
+def threshold(false_alarm_rate: float) -> float:
+    """The CUSUM threshold h with at most ``false_alarm_rate`` expected false alarms per step (two tests)."""
+    if not 0.0 < false_alarm_rate < 1.0:
+        raise ValueError(f"false_alarm_rate={false_alarm_rate!r} must be in (0, 1) (false alarms per step)")
+    return math.log(2.0 / false_alarm_rate)
+
+
+@nb.njit(cache=True, _nrt=False)
+def successor_slot(model: ModelArrays, s: int, a: int, s_next: int, terminal: bool) -> int:
+    """The slot an outcome takes in the record (its own, else the first free one), -1 when full."""
+    for k in range(model.successor.shape[2]):
+        occupant = model.successor[s, a, k]
+        if occupant == -1 or (occupant == s_next and model.successor_terminal[s, a, k] == terminal):
+            return k
+    return -1
+
+
+@nb.njit(cache=True, _nrt=False)
+def successor_log_ratio(model: ModelArrays, stats: ChangeStats, s: int, a: int, k: int) -> float:
+    """log q(k) / p(k): the cycle's predictive against the record's, for the outcome in slot ``k``.
+
+    The alternative is the cycle's counts shrunk to the uniform over the recorded successors and
+    "a new one", so that a new successor of a long deterministic record is strong evidence at once.
+    """
+    n = model.count[s, a]
+    kinds = 1
+    for j in range(model.successor.shape[2]):
+        if model.successor_count[s, a, j] > 0:
+            kinds += 1
+    n_k = model.successor_count[s, a, k] if model.successor[s, a, k] >= 0 else 0
+    null = (n_k if n_k > 0 else _ALPHA) / (n + _ALPHA)
+    c = stats.cycle_total[s, a]
+    alternative = (stats.cycle_count[s, a, k] + _ALPHA / kinds) / (c + _ALPHA)
+    return math.log(alternative / null)
+
+
+@nb.njit(cache=True, _nrt=False)
+def _log_t(x: float, dof: float) -> float:
+    """log of the Student-t density up to its constant (the constants cancel in a ratio)."""
+    return -0.5 * (dof + 1.0) * math.log1p(x * x / dof)
+
+
+@nb.njit(cache=True, _nrt=False)
+def reward_log_ratio(stats: ChangeStats, s: int, a: int, k: int, r: float) -> tuple[float, float, bool]:
+    """(log q/p of reward ``r`` in slot ``k``, its residual T, whether a deterministic record departs).
+
+    Fewer than two rewards recorded (or a new slot) give no evidence: the test is self-starting.
+    """
+    n = stats.reward_n[s, a, k]
+    if n == 0:
+        return 0.0, 0.0, False
+    if not stats.reward_varied[s, a, k]:
+        departs = r != stats.reward_first[s, a, k] and n >= 2
+        return 0.0, 0.0, departs
+    if n < 2:
+        return 0.0, 0.0, False
+    sd = math.sqrt(stats.reward_m2[s, a, k] / (n - 1))
+    if sd == 0.0:  # rewards that differed by less than rounding: nothing to judge by
+        return 0.0, 0.0, False
+    residual = (r - stats.reward_mean[s, a, k]) / (sd * math.sqrt(1.0 + 1.0 / n))
+    shift = stats.cycle_residual_sum[s, a, k] / (stats.cycle_rewards[s, a, k] + 1.0)
+    dof = float(n - 1)
+    return _log_t(residual - shift, dof) - _log_t(residual, dof), residual, False
+
+
+@nb.njit(cache=True, _nrt=False)
+def _add_reward(stats: ChangeStats, s: int, a: int, k: int, r: float) -> None:
+    """Welford's update of slot k's reward stream."""
+    n = stats.reward_n[s, a, k]
+    if n == 0:
+        stats.reward_first[s, a, k] = r
+    elif r != stats.reward_first[s, a, k]:
+        stats.reward_varied[s, a, k] = True
+    n += 1
+    delta = r - stats.reward_mean[s, a, k]
+    stats.reward_mean[s, a, k] += delta / n
+    stats.reward_m2[s, a, k] += delta * (r - stats.reward_mean[s, a, k])
+    stats.reward_n[s, a, k] = n
+
+
+@nb.njit(cache=True, _nrt=False)
+def change_test(
+    model: ModelArrays, stats: ChangeStats, s: int, a: int, r: float, s_next: int, terminal: bool, h: float
+) -> int:
+    """One step of both CUSUMs for an outcome of (s, a), before the model records it.
+
+    Returns ``NO_CHANGE``, ``SUCCESSOR_CHANGE`` or ``REWARD_CHANGE``; on a change, call
+    :func:`replace_record` once the model has recorded the step. The caller makes sure the
+    model has a free slot for a new successor (``successor_slot`` >= 0), as for recording.
+    """
+    k = successor_slot(model, s, a, s_next, terminal)
+    verdict = NO_CHANGE
+    w = stats.successor_cusum[s, a] + successor_log_ratio(model, stats, s, a, k)
+    if w <= 0.0:  # the cycle restarts at this outcome
+        stats.successor_cusum[s, a] = 0.0
+        stats.cycle_count[s, a, :] = 0
+        stats.cycle_total[s, a] = 0
+    else:
+        stats.successor_cusum[s, a] = w
+        if w >= h:
+            verdict = SUCCESSOR_CHANGE
+    stats.cycle_count[s, a, k] += 1
+    stats.cycle_total[s, a] += 1
+
+    log_ratio, residual, departs = reward_log_ratio(stats, s, a, k, r)
+    w = stats.reward_cusum[s, a, k] + log_ratio
+    if w <= 0.0 or departs:  # a departing deterministic record restarts at this reward alone
+        stats.reward_cusum[s, a, k] = 0.0
+        stats.cycle_rewards[s, a, k] = 0
+        stats.cycle_reward_sum[s, a, k] = 0.0
+        stats.cycle_reward_sq[s, a, k] = 0.0
+        stats.cycle_residual_sum[s, a, k] = 0.0
+    else:
+        stats.reward_cusum[s, a, k] = w
+    if departs or w >= h:
+        verdict = REWARD_CHANGE
+    stats.cycle_rewards[s, a, k] += 1
+    stats.cycle_reward_sum[s, a, k] += r
+    stats.cycle_reward_sq[s, a, k] += r * r
+    stats.cycle_residual_sum[s, a, k] += residual
+    _add_reward(stats, s, a, k, r)
+    return verdict
+
+
+@nb.njit(cache=True, _nrt=False)
+def _restart_reward_stream(stats: ChangeStats, s: int, a: int, k: int) -> None:
+    """Slot k's reward stream becomes its cycle's rewards alone."""
+    n = stats.cycle_rewards[s, a, k]
+    mean = stats.cycle_reward_sum[s, a, k] / n
+    stats.reward_n[s, a, k] = n
+    stats.reward_mean[s, a, k] = mean
+    stats.reward_m2[s, a, k] = max(stats.cycle_reward_sq[s, a, k] - n * mean * mean, 0.0)
+    stats.reward_first[s, a, k] = mean
+    stats.reward_varied[s, a, k] = stats.reward_m2[s, a, k] > 0.0
+    stats.reward_cusum[s, a, k] = 0.0
+    stats.cycle_residual_sum[s, a, k] = 0.0
+
+
+@nb.njit(cache=True, _nrt=False)
+def replace_record(model: ModelArrays, stats: ChangeStats, s: int, a: int, verdict: int, s_next: int,
+                   terminal: bool) -> None:
+    """Replace the record of a changed pair by its cycle's outcomes (the step that alarmed included).
+
+    A successor change: the slot counts become the cycle's; a reward change: the slot's
+    rewards and count become its cycle's. The pair's mean reward is rebuilt from the slots'
+    reward means weighted by their new counts (the old pair mean for a slot whose stream is
+    empty); the successor test restarts. Slots left with no count stay in place (so that
+    slot indices never move) and weigh nothing in the sweep.
+    """
+    if verdict == SUCCESSOR_CHANGE:
+        for j in range(model.successor.shape[2]):
+            model.successor_count[s, a, j] = stats.cycle_count[s, a, j]
+    else:
+        k = successor_slot(model, s, a, s_next, terminal)
+        model.successor_count[s, a, k] = min(model.successor_count[s, a, k], stats.cycle_rewards[s, a, k])
+        _restart_reward_stream(stats, s, a, k)
+    old_mean = model.reward_sum[s, a] / model.count[s, a]
+    total = 0
+    reward_sum = 0.0
+    for j in range(model.successor.shape[2]):
+        n_j = model.successor_count[s, a, j]
+        total += n_j
+        reward_sum += n_j * (stats.reward_mean[s, a, j] if stats.reward_n[s, a, j] > 0 else old_mean)
+    model.count[s, a] = total
+    model.reward_sum[s, a] = reward_sum
+    stats.successor_cusum[s, a] = 0.0
+    stats.cycle_count[s, a, :] = 0
+    stats.cycle_total[s, a] = 0
