@@ -15,8 +15,9 @@ non-anticipating plug-in alternative of Lorden & Pollak 2005) on the outcomes it
   spread; the alternative is the t shifted by the cycle's mean residual. A record of equal
   rewards is deterministic: a different reward after two equal ones is a change for sure.
 
-Both are likelihood-ratio CUSUMs ``W = max(0, W + log q(x)/p(x))`` with a predictable q, so
-each cycle's likelihood ratio is a non-negative martingale under "no change" and, by Ville's
+Both are likelihood-ratio CUSUMs ``W = max(0, W + log q(x)/p(x))`` with a predictable q
+(estimated from the last ``estimator_window(h)`` outcomes of the cycle), so each cycle's
+likelihood ratio is a non-negative martingale under "no change" and, by Ville's
 inequality, reaches ``e^h`` with probability at most ``e^-h``. A step starts at most one cycle
 per test, so the expected number of false alarms per step is at most ``2 e^-h``: the user
 gives that rate (``false_alarm_rate``) and ``h = log(2 / false_alarm_rate)``, no tolerances.
@@ -116,6 +117,18 @@ def threshold(false_alarm_rate: float) -> float:
 
 
 @nb.njit(cache=True, _nrt=False)
+def estimator_window(h: float) -> int:
+    """How many recent outcomes the alternative is estimated from (and a changed record keeps).
+
+    Any estimate from past outcomes keeps the false-alarm bound, so the window only sets the
+    power: a cycle as long as the record would make the alternative a copy of the null (a new
+    successor after 10^4 equal ones would then count for nothing). 4 h outcomes let a change
+    of 0.25 nats per outcome reach h within the window.
+    """
+    return max(16, int(4.0 * h))
+
+
+@nb.njit(cache=True, _nrt=False)
 def successor_slot(model: ModelArrays, s: int, a: int, s_next: int, terminal: bool) -> int:
     """The slot an outcome takes in the record (its own, else the first free one), -1 when full."""
     for k in range(model.successor.shape[2]):
@@ -200,22 +213,21 @@ def change_test(
     """
     k = successor_slot(model, s, a, s_next, terminal)
     verdict = NO_CHANGE
+    window = estimator_window(h)
     w = stats.successor_cusum[s, a] + successor_log_ratio(model, stats, s, a, k)
-    if w <= 0.0:  # the cycle restarts at this outcome
-        stats.successor_cusum[s, a] = 0.0
+    if w <= 0.0 or stats.cycle_total[s, a] >= window:  # the estimate restarts at this outcome
         stats.cycle_count[s, a, :] = 0
         stats.cycle_total[s, a] = 0
-    else:
-        stats.successor_cusum[s, a] = w
-        if w >= h:
-            verdict = SUCCESSOR_CHANGE
+    stats.successor_cusum[s, a] = max(w, 0.0)
+    if w >= h:
+        verdict = SUCCESSOR_CHANGE
     stats.cycle_count[s, a, k] += 1
     stats.cycle_total[s, a] += 1
 
     log_ratio, residual, departs = reward_log_ratio(stats, s, a, k, r)
     w = stats.reward_cusum[s, a, k] + log_ratio
-    if w <= 0.0 or departs:  # a departing deterministic record restarts at this reward alone
-        stats.reward_cusum[s, a, k] = 0.0
+    if w <= 0.0 or departs or stats.cycle_rewards[s, a, k] >= window:  # (departs: from this reward alone)
+        stats.reward_cusum[s, a, k] = max(w, 0.0) if not departs else 0.0
         stats.cycle_rewards[s, a, k] = 0
         stats.cycle_reward_sum[s, a, k] = 0.0
         stats.cycle_reward_sq[s, a, k] = 0.0

@@ -1,0 +1,88 @@
+"""The statistical change test: no alarm on stationary streams, alarms on real changes, records replaced."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numba as nb
+import numpy as np
+import pytest
+
+from sb3_incrl.core.change_test import (
+    NO_CHANGE, REWARD_CHANGE, SUCCESSOR_CHANGE, change_test, empty_stats, replace_record, threshold,
+)
+from sb3_incrl.core.model import empty_model, record_transition
+from sb3_incrl.core.rng import make_rng, random_uniform
+from sb3_incrl.core.stochastic import gaussian
+
+H = threshold(1e-8)
+
+
+@nb.njit
+def _stream(model, stats, probs, reward_mean, reward_sd, n, h, rng):
+    """One pair's outcomes: successor k with probs[k], reward reward_mean[k] + noise; returns the first alarm."""
+    for i in range(n):
+        u = random_uniform(rng)
+        k = 0
+        while u >= probs[k] and k < probs.shape[0] - 1:
+            u -= probs[k]
+            k += 1
+        r = reward_mean[k] + reward_sd * gaussian(rng)
+        verdict = change_test(model, stats, 0, 0, r, k, False, h)
+        record_transition(model, 0, 0, r, k, False)
+        if verdict != NO_CHANGE:
+            replace_record(model, stats, 0, 0, verdict, k, False)
+            return i, verdict
+    return -1, NO_CHANGE
+
+
+def _pair(slots=6):
+    return empty_model(1, 1, slots), empty_stats(1, 1, slots)
+
+
+def test_threshold_follows_the_false_alarm_rate_and_refuses_bad_rates():
+    assert threshold(2e-6) == pytest.approx(np.log(1e6))
+    for bad in (0.0, 1.0, -1e-3):
+        with pytest.raises(ValueError, match="false_alarm_rate"):
+            threshold(bad)
+
+
+@pytest.mark.parametrize("probs", [[1 / 3, 1 / 3, 1 / 3], [0.9, 0.05, 0.05], [1.0]])
+def test_no_alarm_on_a_stationary_pair(probs):
+    model, stats = _pair()
+    step, verdict = _stream(model, stats, np.array(probs), np.array([0.0, 1.0, -1.0]), 10.0, 200_000, H, make_rng(3))
+    assert (step, verdict) == (-1, NO_CHANGE)
+    assert model.count[0, 0] == 200_000
+
+
+def test_slip_change_is_found_and_the_record_replaced_by_the_new_outcomes():
+    model, stats = _pair()
+    _stream(model, stats, np.array([1 / 3, 1 / 3, 1 / 3]), np.zeros(3), 0.0, 5000, H, make_rng(0))
+    step, verdict = _stream(model, stats, np.array([0.8, 0.1, 0.1]), np.zeros(3), 0.0, 5000, H, make_rng(1))
+    assert verdict == SUCCESSOR_CHANGE and 0 <= step < 200
+    frequencies = model.successor_count[0, 0, :3] / model.count[0, 0]
+    assert model.count[0, 0] <= step + 1  # only outcomes after the change remain
+    assert frequencies[0] > 0.6  # the new distribution, not a mix with the old 1/3
+
+
+def test_a_new_successor_of_a_deterministic_record_is_found_within_a_few_outcomes():
+    model, stats = _pair()
+    _stream(model, stats, np.array([1.0, 0.0]), np.zeros(2), 0.0, 1000, H, make_rng(0))
+    step, verdict = _stream(model, stats, np.array([0.0, 1.0]), np.zeros(2), 0.0, 100, H, make_rng(1))
+    assert verdict == SUCCESSOR_CHANGE and step <= 4
+
+
+def test_noisy_reward_shift_is_found_and_its_mean_replaced():
+    model, stats = _pair()
+    _stream(model, stats, np.array([1.0]), np.array([0.0]), 10.0, 2000, H, make_rng(0))
+    step, verdict = _stream(model, stats, np.array([1.0]), np.array([-100.0]), 10.0, 100, H, make_rng(1))
+    assert verdict == REWARD_CHANGE and step <= 3
+    assert model.reward_sum[0, 0] / model.count[0, 0] < -60.0  # the new rewards only, not averaged with 2000 old
+
+
+def test_deterministic_reward_change_is_a_change_at_once_and_equal_rewards_never_are():
+    model, stats = _pair()
+    step, _ = _stream(model, stats, np.array([1.0]), np.array([-0.1]), 0.0, 1000, H, make_rng(0))
+    assert step == -1
+    step, verdict = _stream(model, stats, np.array([1.0]), np.array([-0.2]), 0.0, 10, H, make_rng(0))
+    assert (step, verdict) == (0, REWARD_CHANGE)
+    assert model.count[0, 0] == 1 and model.reward_sum[0, 0] == pytest.approx(-0.2)
