@@ -43,8 +43,10 @@ from sb3_incrl.config import (
     env_folder_name,
     instantiate,
     load_config,
+    load_yaml,
     parse_key_values,
     require_env,
+    select_section,
     wrapper_function,
 )
 
@@ -74,12 +76,36 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--eval-env-kwargs", nargs="+", metavar="KEY:VALUE", help="env kwargs of the eval env (default: env_kwargs)")
     parser.add_argument("-params", "--hyperparams", nargs="+", metavar="KEY:VALUE", help="override hyperparameters (YAML values)")
     parser.add_argument("-P", "--progress", action="store_true", help="show a progress bar (tqdm and rich)")
+    add_optimize_arguments(parser)
+
+
+def add_optimize_arguments(parser: argparse.ArgumentParser) -> None:
+    """rl-zoo3's Optuna flags: ``-optimize`` runs rl-zoo3's search (extra: zoo); ``--storage`` +
+    ``--study-name`` [+ ``--trial-id``] without ``-optimize`` train with a stored trial's parameters."""
+    group = parser.add_argument_group("hyperparameter search (rl-zoo3 + Optuna, see docs/configs.md)")
+    group.add_argument("-optimize", "--optimize-hyperparameters", action="store_true", help="run rl-zoo3's Optuna search")
+    group.add_argument("--n-trials", type=int, default=10, help="trials of the search")
+    group.add_argument("--n-jobs", type=int, default=1, help="parallel trials")
+    group.add_argument("--sampler", default="tpe", choices=["random", "tpe"], help="Optuna sampler")
+    group.add_argument("--pruner", default="median", choices=["halving", "median", "none"], help="Optuna pruner")
+    group.add_argument("--n-startup-trials", type=int, default=10, help="random trials before the sampler's own")
+    group.add_argument("--n-evaluations", type=int, default=None, help="evaluations per trial (default: one per 100k steps)")
+    group.add_argument("--storage", default=None, help="Optuna storage: URL or journal FILE.log (-optimize default: LOGDIR/tabular_q/ENV_study.log)")
+    group.add_argument("--study-name", default=None, help="study name (-optimize default: tabular_q_ENV)")
+    group.add_argument("--trial-id", type=int, default=None, help="trial to load (default: the best one)")
 
 
 def prepare(args: argparse.Namespace) -> tuple[RunConfig, dict[str, Any]]:
     """Read and check everything the run needs; return the config and the eval env kwargs."""
     env_id = require_env(args.env)
     overrides = parse_key_values(args.hyperparams, "-params")
+    if args.storage is not None:  # a stored Optuna trial, then -params on top
+        if args.study_name is None:
+            raise ConfigError("--storage needs --study-name (the study whose trial to load)")
+        from sb3_incrl.optimize import study_overrides
+
+        section = select_section(load_yaml(args.conf_file), env_id, args.conf_file)
+        overrides = {**study_overrides(args.storage, args.study_name, args.trial_id, section), **overrides}
     config = load_config(args.conf_file, env_id, overrides)
     if args.env_kwargs is not None:
         config.env_kwargs = parse_key_values(args.env_kwargs, "--env-kwargs")
@@ -227,6 +253,10 @@ def run_callbacks(config: RunConfig, args: argparse.Namespace, run_dir: str, eva
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.optimize_hyperparameters:
+        from sb3_incrl.zoo import optimize_from_train_args
+
+        return optimize_from_train_args(args)
     try:
         config, eval_env_kwargs = prepare(args)
     except ConfigError as err:

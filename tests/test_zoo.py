@@ -48,7 +48,6 @@ def test_launcher_rewrites_env_id_and_eval_env_kwargs(tmp_path: pathlib.Path) ->
 
 @pytest.mark.parametrize(("argv", "message"), [
     (["--algo", "ppo", "--env", SIMPLE], "this launcher trains 'tabular_q'"),
-    (["--algo", "tabular_q", "--env", SIMPLE, "-optimize"], "no hyperparameter sampler for 'tabular_q'"),
     (["--algo", "tabular_q", "--env", SIMPLE, "-params", "gama:0.9"], "-params: unknown key 'gama'"),
     (["--algo", "tabular_q", "--env", SIMPLE, "-params", "normalize:True"], "normalize=True cannot apply"),
     (["--algo", "tabular_q", "--env", "CartPole-v1"], "no section for env id 'CartPole-v1'"),
