@@ -7,9 +7,12 @@ the per-step work (action choice, Q update, model record) is the compiled code o
 
 from __future__ import annotations
 
+import io
+import os
 import sys
 import time
-from typing import Any, ClassVar, TypeVar
+from collections.abc import Iterable, Mapping
+from typing import Any, ClassVar, NamedTuple, TypeVar
 
 import numpy as np
 import torch as th
@@ -18,34 +21,82 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.env_util import is_wrapped
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.save_util import save_to_zip_file
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
-from stable_baselines3.common.utils import LinearSchedule, safe_mean
+from stable_baselines3.common.utils import check_for_correct_spaces, safe_mean
 from stable_baselines3.common.vec_env import VecEnv
 from stable_baselines3.common.vec_env.patch_gym import _patch_env
 
 from sb3_incrl.core.qlearning import EXPLORATIONS, act_batch, learn_batch
 from sb3_incrl.core.rng import make_rng
 from sb3_incrl.env_model import EnvModel
+from sb3_incrl.model_file import ModelFileError, file_name, read_model_zip, restore, to_json_data
 from sb3_incrl.policy import TabularPolicy
+from sb3_incrl.validation import (
+    ANY_FINITE,
+    POSITIVE,
+    UNIT,
+    UNIT_OPEN_LOW,
+    Interval,
+    check_choice,
+    check_discrete,
+    check_finite_rewards,
+    check_number,
+    is_number,
+)
 from sb3_incrl.vec_env import TabularVecEnv
 
 SelfTabularQ = TypeVar("SelfTabularQ", bound="TabularQ")
 
 
-def _check_range(name: str, value: float, low: float, high: float, low_open: bool = False) -> None:
-    """Raise ``ValueError`` naming the parameter when ``value`` is outside its range."""
-    ok = (low < value if low_open else low <= value) and value <= high
-    if not ok:
-        bracket = "(" if low_open else "["
-        raise ValueError(f"{name}={value!r} is outside the allowed range {bracket}{low}, {high}]")
+#: the allowed range of each numeric hyperparameter (checked at construction and on load)
+HYPERPARAMETER_RANGES: dict[str, Interval] = {
+    "gamma": UNIT,
+    "exploration_fraction": UNIT,
+    "exploration_initial_eps": UNIT,
+    "exploration_final_eps": UNIT,
+    "exploration_initial_temperature": POSITIVE,
+    "exploration_final_temperature": POSITIVE,
+    "q_init": ANY_FINITE,
+}
 
 
-def _check_discrete(name: str, space: spaces.Space) -> None:
-    if not isinstance(space, spaces.Discrete):
-        raise ValueError(
-            f"TabularQ supports only Discrete observation and action spaces; the {name} space is {space}. "
-            "Discretise the environment (e.g. a wrapper mapping observations to an index) first."
+def checked_hyperparameters(values: Mapping[str, Any]) -> dict[str, Any]:
+    """The hyperparameters as floats (and the exploration name), each checked against its range."""
+    checked: dict[str, Any] = {name: check_number(name, values[name], HYPERPARAMETER_RANGES[name])
+                               for name in HYPERPARAMETER_RANGES}
+    checked["exploration"] = check_choice("exploration", values["exploration"], EXPLORATIONS)
+    return checked
+
+
+def check_learning_rate(learning_rate: Any) -> None:
+    """A learning rate is a number in (0, 1] or a schedule (a callable, checked each time it is evaluated)."""
+    if callable(learning_rate):
+        return
+    if not is_number(learning_rate):
+        raise TypeError(
+            f"learning_rate={learning_rate!r} must be a number in {UNIT_OPEN_LOW} or a schedule "
+            f"(a callable of the progress remaining), not a {type(learning_rate).__name__}"
         )
+    check_number("learning_rate", learning_rate, UNIT_OPEN_LOW)
+
+
+class ExplorationSchedule(NamedTuple):
+    """Epsilon or temperature, linear from ``start`` to ``end`` over the first ``fraction`` of training.
+
+    As SB3's ``LinearSchedule``, but ``fraction = 0`` means the final value at once (SB3's
+    divides by it), and its parameters are all it is: nothing to pickle.
+    """
+
+    start: float
+    end: float
+    fraction: float
+
+    def __call__(self, progress_remaining: float) -> float:
+        elapsed = 1.0 - progress_remaining
+        if elapsed >= self.fraction:
+            return self.end
+        return self.start + elapsed * (self.end - self.start) / self.fraction
 
 
 class TabularQ(BaseAlgorithm):
@@ -99,18 +150,7 @@ class TabularQ(BaseAlgorithm):
         device: th.device | str = "cpu",
         _init_setup_model: bool = True,
     ) -> None:
-        if str(device) not in ("cpu", "auto"):
-            raise ValueError(f"device={device!r} is not supported: TabularQ runs on 'cpu' only")
-        if exploration not in EXPLORATIONS:
-            raise ValueError(f"exploration={exploration!r} is unknown; allowed: {sorted(EXPLORATIONS)}")
-        if isinstance(learning_rate, (int, float)):
-            _check_range("learning_rate", float(learning_rate), 0.0, 1.0, low_open=True)
-        _check_range("gamma", gamma, 0.0, 1.0)
-        _check_range("exploration_fraction", exploration_fraction, 0.0, 1.0)
-        _check_range("exploration_initial_eps", exploration_initial_eps, 0.0, 1.0)
-        _check_range("exploration_final_eps", exploration_final_eps, 0.0, 1.0)
-        _check_range("exploration_initial_temperature", exploration_initial_temperature, 0.0, np.inf, low_open=True)
-        _check_range("exploration_final_temperature", exploration_final_temperature, 0.0, np.inf, low_open=True)
+        hyperparameters = self._checked_arguments(locals())
         super().__init__(
             policy,
             env,
@@ -123,25 +163,34 @@ class TabularQ(BaseAlgorithm):
             support_multi_env=True,
             seed=seed,
         )
-        if self.env is not None:  # SB3's load() builds the object without an env first
-            _check_discrete("observation", self.observation_space)
-            _check_discrete("action", self.action_space)
-        self.gamma = gamma
-        self.exploration = exploration
-        self.exploration_fraction = exploration_fraction
-        self.exploration_initial_eps = exploration_initial_eps
-        self.exploration_final_eps = exploration_final_eps
-        self.exploration_initial_temperature = exploration_initial_temperature
-        self.exploration_final_temperature = exploration_final_temperature
-        self.q_init = q_init
+        self._check_spaces()
+        self.__dict__.update(hyperparameters)
+        self._init_counters()
+        if _init_setup_model:
+            self._setup_model()
+
+    @staticmethod
+    def _checked_arguments(arguments: Mapping[str, Any]) -> dict[str, Any]:
+        """Check every argument before SB3 sees one; return the hyperparameters TabularQ keeps."""
+        if str(arguments["device"]) not in ("cpu", "auto"):
+            raise ValueError(f"device={arguments['device']!r} is not supported: TabularQ runs on 'cpu' only")
+        check_learning_rate(arguments["learning_rate"])
+        return checked_hyperparameters(arguments)
+
+    def _check_spaces(self) -> None:
+        """Discrete spaces only (SB3's ``load`` builds the object without an env first: nothing to check)."""
+        if self.env is not None:
+            check_discrete("observation", self.observation_space)
+            check_discrete("action", self.action_space)
+
+    def _init_counters(self) -> None:
+        """What TabularQ counts besides SB3's timesteps and episodes."""
         #: current epsilon or temperature (SB3's name for DQN's epsilon)
         self.exploration_rate = 0.0
         #: steps the detector-agent of IncrementalAdapt took (real interaction, not in num_timesteps)
         self.detector_timesteps = 0
         #: one JSON-able record per drift adapted to (written by IncrementalAdapt, saved with the model)
         self.adaptation_history: list[dict[str, Any]] = []
-        if _init_setup_model:
-            self._setup_model()
 
     def _setup_model(self) -> None:
         self._setup_lr_schedule()
@@ -154,8 +203,8 @@ class TabularQ(BaseAlgorithm):
             start, end = self.exploration_initial_eps, self.exploration_final_eps
         else:
             start, end = self.exploration_initial_temperature, self.exploration_final_temperature
-        self.exploration_schedule = LinearSchedule(start, end, self.exploration_fraction)
-        self.exploration_rate = self.exploration_schedule(1.0)
+        self.exploration_schedule = ExplorationSchedule(start, end, self.exploration_fraction)
+        self.exploration_rate = self.exploration_schedule(self._current_progress_remaining)
         self._abs_td_sum = 0.0
         self._n_td = 0
 
@@ -196,6 +245,10 @@ class TabularQ(BaseAlgorithm):
         ``callback.on_step()`` runs after each vectorised step, before the update, with the
         loop's locals ``obs``, ``actions``, ``rewards``, ``new_obs``, ``dones`` and ``infos``
         (as in SB3's off-policy loop, so a callback may still change the table the update uses).
+        ``obs``, ``actions`` and ``new_obs`` are table indices (0-based: for a
+        ``Discrete(n, start=k)`` space, the env's value minus k; ``env_actions`` is what the
+        env was sent). Observations that are not integers of the space and non-finite rewards
+        are refused here, before any compiled code sees them.
         Logs are dumped every ``log_interval`` episodes.
         """
         total_timesteps, callback = self._setup_learn(
@@ -205,12 +258,14 @@ class TabularQ(BaseAlgorithm):
         assert self.env is not None and self._last_obs is not None
         env = self.env
         code = self._exploration_code()
-        obs = np.asarray(self._last_obs, dtype=np.int64).reshape(-1)
+        obs = self.policy.state_indices(self._last_obs).reshape(-1)
         while self.num_timesteps < total_timesteps:
             self.exploration_rate = self.exploration_schedule(self._current_progress_remaining)
             actions = act_batch(self.q_table, obs, code, self.exploration_rate, self._rng)
-            new_obs, rewards, dones, infos = env.step(actions)
-            new_obs = np.asarray(new_obs, dtype=np.int64)
+            env_actions = self.policy.env_actions(actions)
+            env_obs, rewards, dones, infos = env.step(env_actions)
+            new_obs = self.policy.state_indices(env_obs)
+            check_finite_rewards(rewards, obs, actions, self.num_timesteps + 1)
             self.num_timesteps += env.num_envs
             callback.update_locals(locals())
             if not callback.on_step():
@@ -225,7 +280,7 @@ class TabularQ(BaseAlgorithm):
                     if log_interval is not None and self._episode_num % log_interval == 0:
                         self.dump_logs()
             obs = new_obs
-            self._last_obs = new_obs
+            self._last_obs = env_obs
         callback.on_training_end()
         return self
 
@@ -248,9 +303,9 @@ class TabularQ(BaseAlgorithm):
             next_obs = new_obs.copy()
             terminals = dones.copy()
             for i in np.flatnonzero(dones):
-                next_obs[i] = int(infos[i]["terminal_observation"])
+                next_obs[i] = self.policy.state_indices(infos[i]["terminal_observation"], "terminal observation")
                 terminals[i] = not infos[i].get("TimeLimit.truncated", False)
-        alpha = self.lr_schedule(self._current_progress_remaining)
+        alpha = self._learning_rate()
         abs_td, stopped = learn_batch(
             self.q_table, self.env_model.arrays, obs, actions, rewards, next_obs, terminals, alpha, self.gamma
         )
@@ -266,6 +321,16 @@ class TabularQ(BaseAlgorithm):
         self._abs_td_sum += abs_td
         self._n_td += obs.shape[0]
 
+    def _learning_rate(self) -> float:
+        """alpha now: the schedule's value, refused unless in (0, 1] (NaN or 5.0 would poison the table)."""
+        alpha = self.lr_schedule(self._current_progress_remaining)
+        if not 0.0 < alpha <= 1.0:
+            raise ValueError(
+                f"the learning_rate schedule returned {alpha!r} at progress_remaining="
+                f"{self._current_progress_remaining:.6g} (timestep {self.num_timesteps}); allowed: {UNIT_OPEN_LOW}"
+            )
+        return alpha
+
     def predict(
         self,
         observation: np.ndarray | int,
@@ -273,15 +338,15 @@ class TabularQ(BaseAlgorithm):
         episode_start: np.ndarray | None = None,
         deterministic: bool = False,
     ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
-        """Greedy actions if ``deterministic``, else the current exploration policy (as DQN)."""
-        obs = np.asarray(observation, dtype=np.int64)
-        n_states = int(self.observation_space.n)
-        if obs.size and (obs.min() < 0 or obs.max() >= n_states):
-            raise ValueError(f"observation {observation!r} is outside the state range [0, {n_states})")
+        """Greedy actions if ``deterministic``, else the current exploration policy (as DQN).
+
+        ``observation`` must hold integers of the observation space (checked, as in ``learn``).
+        """
         if deterministic:
-            return self.policy.predict(obs, state, episode_start, deterministic=True)
-        actions = act_batch(self.q_table, obs.reshape(-1), self._exploration_code(), self.exploration_rate, self._rng)
-        return (actions[0] if obs.ndim == 0 else actions.reshape(obs.shape)), state
+            return self.policy.predict(observation, state, episode_start, deterministic=True)
+        states = self.policy.state_indices(observation)
+        actions = act_batch(self.q_table, states.reshape(-1), self._exploration_code(), self.exploration_rate, self._rng)
+        return self.policy.env_actions(actions, states.shape), state
 
     def dump_logs(self) -> None:
         """Write SB3's rollout/time scalars and the tabular ones (exploration, lr, mean |TD error|)."""
@@ -305,8 +370,80 @@ class TabularQ(BaseAlgorithm):
         self._abs_td_sum, self._n_td = 0.0, 0
 
     def _excluded_save_params(self) -> list[str]:
-        # The generator is re-created from the seed on load; the model is saved as tensors.
-        return [*super()._excluded_save_params(), "_rng", "env_model", "exploration_schedule"]
+        # Rebuilt on load from what is saved (the seed's stream is saved as its state array).
+        return [*super()._excluded_save_params(), "lr_schedule", "exploration_schedule"]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         return ["policy", "env_model"], []
+
+    def save(
+        self,
+        path: str | os.PathLike | io.BufferedIOBase,
+        exclude: Iterable[str] | None = None,
+        include: Iterable[str] | None = None,
+    ) -> None:
+        """Save in SB3's zip format, every attribute as plain JSON (nothing pickled; see :meth:`load`).
+
+        A space or a known schedule (SB3's and rl-zoo3's linear and constant ones) is written
+        as its parameters; an attribute JSON cannot hold is left out with a warning.
+        """
+        excluded = set(exclude or ()) | set(self._excluded_save_params()) | set(self._get_torch_save_params()[0])
+        excluded -= set(include or ())
+        attributes = {name: value for name, value in self.__dict__.items() if name not in excluded}
+        data = to_json_data(attributes, self._current_progress_remaining)
+        save_to_zip_file(path, data=data, params=self.get_parameters(), pytorch_variables=None)
+
+    @classmethod
+    def load(  # type: ignore[override]
+        cls: type[SelfTabularQ],
+        path: str | os.PathLike | io.BufferedIOBase,
+        env: GymEnv | None = None,
+        device: th.device | str = "auto",
+        custom_objects: dict[str, Any] | None = None,
+        print_system_info: bool = False,
+        force_reset: bool = True,
+        trust: bool = False,
+        **kwargs: Any,
+    ) -> SelfTabularQ:
+        """Load a model saved by :meth:`save`, without unpickling anything.
+
+        As SB3's ``load`` (``env``, ``custom_objects``, ``force_reset``, ``kwargs`` replacing
+        attributes), except that a file whose data needs cloudpickle (a model saved by SB3's
+        own ``save``, an older sb3-incrl, or a crafted file: unpickling runs the file's code)
+        is refused unless ``trust=True``. Every malformed file (not a zip, a DQN/PPO zip, no
+        ``policy.pth``, corrupted JSON, tables of the wrong size) raises
+        :class:`~sb3_incrl.model_file.ModelFileError` naming the file. The exploration rate,
+        schedule position and random stream are restored as saved.
+        """
+        where = file_name(path)
+        data, params = read_model_zip(path, trust=trust, custom_objects=custom_objects)
+        restore(where, lambda: cls._check_saved_spaces(data))
+        if env is not None:
+            env = cls._wrap_env(env, data.get("verbose", 0))
+            check_for_correct_spaces(env, data["observation_space"], data["action_space"])
+            if force_reset:
+                data["_last_obs"] = None
+            data["n_envs"] = env.num_envs
+        model = cls(policy=data["policy_class"], env=env, device=device, _init_setup_model=False)
+        model.__dict__.update(data)
+        model.__dict__.update(kwargs)
+        restore(where, lambda: model._setup_loaded(params))
+        return model
+
+    @staticmethod
+    def _check_saved_spaces(data: Mapping[str, Any]) -> None:
+        check_discrete("saved observation", data["observation_space"])
+        check_discrete("saved action", data["action_space"])
+        if not (isinstance(data["policy_class"], type) and issubclass(data["policy_class"], TabularPolicy)):
+            raise ValueError(f"the saved policy class {data['policy_class']!r} is not a TabularPolicy")
+
+    def _setup_loaded(self, params: Mapping[str, Mapping[str, th.Tensor]]) -> None:
+        """Check the loaded hyperparameters, build the table, put the saved tables and state in place."""
+        self.__dict__.update(self._checked_arguments({**self.__dict__, "device": "cpu"}))
+        saved_rate, saved_rng = self.exploration_rate, self.__dict__.get("_rng")
+        self._setup_model()
+        self.policy.load_q_table(params["policy"])
+        self.env_model.load_state_dict(dict(params["env_model"]))
+        self.exploration_rate = check_number("exploration_rate", saved_rate)
+        if isinstance(saved_rng, np.ndarray) and saved_rng.dtype == np.uint64 and saved_rng.shape == (1,):
+            self._rng = saved_rng

@@ -18,6 +18,14 @@ from sb3_incrl.core.model import any_reward_differs, reward_differs
 from sb3_incrl.core.rng import make_rng
 from sb3_incrl.core.scheme import adapt_q_table
 from sb3_incrl.jsonio import write_json_atomic
+from sb3_incrl.validation import (
+    NON_NEGATIVE,
+    POSITIVE,
+    UNIT_OPEN_LOW,
+    check_count,
+    check_detector_spaces,
+    check_number,
+)
 
 #: per-episode cap of the detector when the training env has no time limit to copy
 DEFAULT_DETECTOR_EPISODE_STEPS = 10_000
@@ -85,32 +93,19 @@ class IncrementalAdapt(BaseCallback):
         verbose: int = 0,
     ) -> None:
         super().__init__(verbose)
-        if not 0.0 < rho <= 1.0:
-            raise ValueError(f"rho={rho!r} is outside the allowed range (0, 1]")
-        if isinstance(m, bool) or not isinstance(m, (int, np.integer)) or m < 0:
-            raise ValueError(f"m={m!r} must be an integer >= 0")
-        if not theta > 0.0:
-            raise ValueError(f"theta={theta!r} must be > 0")
-        counts = {"max_sweeps": max_sweeps, "max_detector_steps": max_detector_steps}
-        if max_detector_episode_steps is not None:
-            counts["max_detector_episode_steps"] = max_detector_episode_steps
-        for name, value in counts.items():
-            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-                or_none = " or None" if name == "max_detector_episode_steps" else ""
-                raise ValueError(f"{name}={value!r} must be an integer >= 1{or_none}")
-        if not reward_tolerance >= 0.0:
-            raise ValueError(f"reward_tolerance={reward_tolerance!r} must be >= 0")
+        self.rho = check_number("rho", rho, UNIT_OPEN_LOW)
+        self.m = check_count("m", m, minimum=0)
+        self.theta = check_number("theta", theta, POSITIVE)
+        self.max_sweeps = check_count("max_sweeps", max_sweeps)
+        self.max_detector_steps = check_count("max_detector_steps", max_detector_steps)
+        self.max_detector_episode_steps = check_count(
+            "max_detector_episode_steps", max_detector_episode_steps, allow_none=True
+        )
+        self.reward_tolerance = check_number("reward_tolerance", reward_tolerance, NON_NEGATIVE)
         if detector_env is not None and not (isinstance(detector_env, gym.Env) or callable(detector_env)):
             raise TypeError(
                 f"detector_env={detector_env!r} must be a gymnasium.Env, a callable returning one, or None"
             )
-        self.rho = float(rho)
-        self.m = int(m)
-        self.theta = float(theta)
-        self.max_sweeps = int(max_sweeps)
-        self.max_detector_steps = int(max_detector_steps)
-        self.max_detector_episode_steps = max_detector_episode_steps
-        self.reward_tolerance = float(reward_tolerance)
         self.detector_env = detector_env
         self.history_path = history_path
         self.history: list[dict[str, Any]] = []
@@ -135,6 +130,7 @@ class IncrementalAdapt(BaseCallback):
             env = self.detector_env()
         else:
             env = copy.deepcopy(self.training_env.get_attr("unwrapped", [0])[0])
+        check_detector_spaces(env, self.model.observation_space, self.model.action_space)
         cap = self.max_detector_episode_steps
         if cap is None:
             spec = self.training_env.get_attr("spec", [0])[0]

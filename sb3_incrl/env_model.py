@@ -86,7 +86,11 @@ class EnvModel:
         return {name: th.from_numpy(np.ascontiguousarray(a)) for name, a in self.arrays._asdict().items()}
 
     def load_state_dict(self, state_dict: dict[str, th.Tensor], strict: bool = True) -> None:
-        """Load arrays saved by :meth:`state_dict`; the (S, A) shape must match this model's."""
+        """Load arrays saved by :meth:`state_dict`, checked as a whole (they come from a file).
+
+        The (S, A) shape must match this model's, the dtypes and slot shapes :func:`empty_model`'s,
+        successors must be states (or -1) and rewards finite: the compiled code indexes with them.
+        """
         missing = set(ModelArrays._fields) - set(state_dict)
         if missing:
             raise ValueError(f"environment model state is missing {sorted(missing)}")
@@ -96,7 +100,27 @@ class EnvModel:
                 f"saved environment model has {arrays.count.shape} (states, actions), "
                 f"this environment has {self.arrays.count.shape}"
             )
-        self.arrays = arrays
+        self.arrays = checked_arrays(arrays)
 
     def __repr__(self) -> str:
         return f"EnvModel(states={self.n_states}, actions={self.n_actions}, pairs={self.n_pairs})"
+
+
+def checked_arrays(arrays: ModelArrays) -> ModelArrays:
+    """``arrays`` if they form a model the compiled code can trust (see ``EnvModel.load_state_dict``)."""
+    n_states, n_actions = arrays.count.shape
+    slots = arrays.successor.shape[2] if arrays.successor.ndim == 3 else 0
+    reference = empty_model(n_states, n_actions, max(slots, 1))
+    for name, array, expected in zip(ModelArrays._fields, arrays, reference):
+        if array.dtype != expected.dtype or array.shape != expected.shape:
+            raise ValueError(
+                f"environment model array {name!r} is {array.dtype}{list(array.shape)}, "
+                f"expected {expected.dtype}{list(expected.shape)}"
+            )
+    if arrays.successor.size and (arrays.successor.min() < -1 or arrays.successor.max() >= n_states):
+        raise ValueError(f"environment model successors must be states in [0, {n_states}) or -1 (empty slot)")
+    if not (np.isfinite(arrays.reward_sum).all() and np.isfinite(arrays.reward_last).all()):
+        raise ValueError("environment model rewards are not all finite")
+    if (arrays.count < 0).any() or (arrays.successor_count < 0).any():
+        raise ValueError("environment model counts must be >= 0")
+    return arrays

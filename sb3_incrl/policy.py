@@ -9,6 +9,8 @@ import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.policies import BasePolicy
 
+from sb3_incrl.validation import state_indices
+
 
 class TabularPolicy(BasePolicy):
     """Greedy policy over a ``(n_states, n_actions)`` Q-table.
@@ -39,6 +41,21 @@ class TabularPolicy(BasePolicy):
         """Numpy view sharing memory with :attr:`q_table` (``load_state_dict`` copies in place)."""
         return self._q_view
 
+    def load_q_table(self, state_dict: dict[str, th.Tensor]) -> None:
+        """Copy a saved table into :attr:`q_table` in place (the numpy view stays valid), checked first."""
+        if set(state_dict) != {"q_table"}:
+            raise ValueError(f"the policy's saved state has {sorted(state_dict)}, expected ['q_table']")
+        table = state_dict["q_table"]
+        if table.shape != self.q_table.shape or table.dtype != th.float64:
+            raise ValueError(
+                f"the saved Q-table is {table.dtype}{list(table.shape)}, expected torch.float64"
+                f"{list(self.q_table.shape)} (states, actions of the saved spaces)"
+            )
+        if not th.isfinite(table).all():
+            raise ValueError("the saved Q-table holds non-finite values")
+        with th.no_grad():
+            self.q_table.copy_(table)
+
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
         data.update(q_init=self.q_init)
@@ -59,8 +76,19 @@ class TabularPolicy(BasePolicy):
         deterministic: bool = False,
     ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
         """Greedy actions straight from the numpy view (no tensor round trip)."""
-        obs = np.asarray(observation, dtype=np.int64)
-        actions = self.q_numpy[obs.reshape(-1)].argmax(axis=1)
-        if obs.ndim == 0:
-            return actions[0], state
-        return actions.reshape(obs.shape), state
+        states = self.state_indices(observation)
+        actions = self.q_numpy[states.reshape(-1)].argmax(axis=1)
+        return self.env_actions(actions, states.shape), state
+
+    def state_indices(self, observation: Any, what: str = "observation") -> np.ndarray:
+        """Table rows of observations of the env: checked integers, minus the space's ``start``."""
+        return state_indices(observation, self.observation_space, what)
+
+    def env_actions(self, indices: np.ndarray, shape: tuple[int, ...] | None = None) -> np.ndarray:
+        """Actions for the env from table columns: plus the action space's ``start``, reshaped to
+        ``shape`` if given (``()``: one action, a numpy scalar)."""
+        start = self.action_space.start
+        actions = indices + start if start else indices
+        if shape is None:
+            return actions
+        return actions[0] if shape == () else actions.reshape(shape)

@@ -7,7 +7,8 @@ measured on Maze-v0, two thirds of ``TabularQ.learn``'s time went to ``copy.deep
 Here the observation buffer is copied as an array and each info dict shallowly (so a key
 added later by a wrapper does not leak into an earlier step's dict); nested values are shared,
 which is safe for envs that build a new info dict per step, as gymnasium's envs and ours do.
-Everything else (auto-reset, ``terminal_observation``, ``TimeLimit.truncated``, seeding,
+An observation that is not an integer (a float 1.7 would become state 1 in the int64
+buffer) is refused. Everything else (auto-reset, ``terminal_observation``, ``TimeLimit.truncated``, seeding,
 ``env_method``/``get_attr``) is ``DummyVecEnv``'s own code.
 """
 
@@ -20,6 +21,8 @@ import gymnasium as gym
 from gymnasium import spaces
 from stable_baselines3.common.vec_env import DummyVecEnv
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs
+
+from sb3_incrl.validation import check_integer_observation
 
 
 class _ShallowCopiedInfos(list):
@@ -44,6 +47,12 @@ class TabularVecEnv(DummyVecEnv):
                 "use SB3's DummyVecEnv for other spaces"
             )
         self.buf_infos = _ShallowCopiedInfos(self.buf_infos)
+
+    def _save_obs(self, env_idx: int, obs: VecEnvObs) -> None:
+        # The int64 buffer would silently turn an observation 1.7 into state 1: refuse it here.
+        if type(obs) is not int:
+            check_integer_observation(obs)
+        self.buf_obs[None][env_idx] = obs
 
     def _obs_from_buf(self) -> VecEnvObs:
         return self.buf_obs[None].copy()

@@ -297,20 +297,20 @@ def test_detector_env_can_be_given_as_env_or_factory() -> None:
 
 # ---------------------------------------------------------------- invalid parameters
 @pytest.mark.parametrize("kwargs, match", [
-    ({"rho": 0.0}, r"rho=0.0 is outside the allowed range \(0, 1\]"),
+    ({"rho": 0.0}, r"rho=0.0 is outside the allowed range \(0.0, 1.0\]"),
     ({"rho": 1.5}, r"rho=1.5 is outside"),
     ({"rho": float("nan")}, r"rho=nan"),
     ({"m": -1}, r"m=-1 must be an integer >= 0"),
     ({"m": 2.5}, r"m=2.5 must be an integer"),
     ({"m": True}, r"m=True must be an integer"),
-    ({"theta": 0.0}, r"theta=0.0 must be > 0"),
+    ({"theta": 0.0}, r"theta=0.0 is outside the allowed range \(0.0, inf\)"),
     ({"theta": -1.0}, r"theta=-1.0"),
     ({"max_sweeps": 0}, r"max_sweeps=0 must be an integer >= 1"),
     ({"max_detector_steps": 0}, r"max_detector_steps=0 must be an integer >= 1"),
     ({"max_detector_steps": 1.5}, r"max_detector_steps=1.5"),
     ({"max_detector_episode_steps": 0}, r"max_detector_episode_steps=0 must be an integer >= 1"),
     ({"max_detector_episode_steps": 2.5}, r"max_detector_episode_steps=2.5 must be an integer >= 1"),
-    ({"reward_tolerance": -0.1}, r"reward_tolerance=-0.1 must be >= 0"),
+    ({"reward_tolerance": -0.1}, r"reward_tolerance=-0.1 is outside the allowed range \[0.0, inf\)"),
 ])
 def test_invalid_parameters_are_rejected_at_construction(kwargs: dict, match: str) -> None:
     with pytest.raises(ValueError, match=match):
