@@ -439,7 +439,9 @@ class TabularQ(BaseAlgorithm):
 
     def _setup_loaded(self, params: Mapping[str, Mapping[str, th.Tensor]]) -> None:
         """Check the loaded hyperparameters, build the table, put the saved tables and state in place."""
-        self.__dict__.update(self._checked_arguments({**self.__dict__, "device": "cpu"}))
+        self.__dict__.update(checked_hyperparameters(self.__dict__))
+        if not (callable(self.learning_rate) or is_number(self.learning_rate)):  # its value is checked when used
+            raise ValueError(f"learning_rate={self.learning_rate!r} is neither a number nor a schedule")
         saved_rate, saved_rng = self.exploration_rate, self.__dict__.get("_rng")
         self._setup_model()
         self.policy.load_q_table(params["policy"])

@@ -30,6 +30,7 @@ from stable_baselines3.common.utils import LinearSchedule
 from stable_baselines3.common.vec_env import VecEnvWrapper
 
 from sb3_incrl.algorithm import TabularQ
+from sb3_incrl.validation import UNIT_OPEN_LOW, is_integer, is_number
 
 #: the name of the algorithm in rl-zoo3's table and in run folders
 ALGO_NAME = "tabular_q"
@@ -230,13 +231,9 @@ def linear_schedule(value: str, where: str) -> LinearSchedule:
         initial = float(value[len(LINEAR_PREFIX):])
     except ValueError:
         raise ConfigError(f"{where}: {value!r} is not lin_X with X a number (e.g. lin_0.1)") from None
-    if not 0.0 < initial <= 1.0:
+    if not UNIT_OPEN_LOW.contains(initial):
         raise ConfigError(f"{where}: {value!r}: the initial learning rate X must be in (0, 1]")
     return LinearSchedule(initial, 0.0, 1.0)
-
-
-def _is_number(value: Any) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool)
 
 
 def _check_type(key: str, value: Any, where: str) -> None:
@@ -245,11 +242,11 @@ def _check_type(key: str, value: Any, where: str) -> None:
     if default is None or default is inspect.Parameter.empty:
         return
     if isinstance(default, float):
-        ok, allowed = _is_number(value), "a number"
+        ok, allowed = is_number(value), "a number"
     elif isinstance(default, bool):
         ok, allowed = isinstance(value, bool), "true or false"
     elif isinstance(default, int):
-        ok, allowed = isinstance(value, int) and not isinstance(value, bool), "an integer"
+        ok, allowed = is_integer(value), "an integer"
     else:
         ok, allowed = isinstance(value, type(default)), f"a {type(default).__name__}"
     if not ok:
@@ -257,7 +254,7 @@ def _check_type(key: str, value: Any, where: str) -> None:
 
 
 def _positive_int(key: str, value: Any, where: str, minimum: int) -> int:
-    if _is_number(value) and float(value).is_integer() and value >= minimum:
+    if is_number(value) and float(value).is_integer() and value >= minimum:
         return int(value)
     raise ConfigError(f"{where}: {key}={value!r} has the wrong type or value; allowed: {RUN_KEYS[key]}")
 

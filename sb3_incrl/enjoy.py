@@ -1,7 +1,8 @@
 """``sb3-incrl enjoy``: load a trained TabularQ model and show or save its greedy path.
 
 The model is found as rl-zoo3's ``enjoy.py`` finds it (``-f LOGDIR --env ENV --exp-id k``,
-``--load-best``, ``--load-checkpoint N``, ``--load-last-checkpoint``) or given by ``--model``.
+``--load-best``, ``--load-checkpoint N``, ``--load-last-checkpoint``) or given by ``--model``,
+and loaded without unpickling anything (``--trust`` allows an older, pickled file).
 The env is rebuilt from the run's ``config.yml`` (``env_kwargs`` and wrappers) in the layout
 the model was trained in last: every scheduled drift applied (``--no-drifts``: the original).
 
@@ -36,6 +37,7 @@ from sb3_incrl.config import (
     validate_section,
 )
 from sb3_incrl.envs.drift import TRIGGERS, DriftSchedule
+from sb3_incrl.model_file import TRUST_HINT, ModelFileError
 from sb3_incrl.train import latest_run_id
 
 OUTPUT_FORMATS = (".png", ".gif")
@@ -56,6 +58,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--env-kwargs", nargs="+", metavar="KEY:VALUE", help="replace the run's env_kwargs (YAML values)")
     parser.add_argument("--no-drifts", action="store_true", help="show the original layout, before any drift")
     parser.add_argument("--output", default=None, help="save the path as FILE.png or FILE.gif instead of printing it")
+    parser.add_argument("--trust", action="store_true",
+                        help="allow a model file whose data needs unpickling (runs code from the file: trusted files only)")
 
 
 @dataclass
@@ -200,12 +204,16 @@ def run(args: argparse.Namespace) -> int:
             env = make_env(env_id, section, render_mode, source, not args.no_drifts)
         if args.output and args.output.lower().endswith(".png") and not hasattr(env.unwrapped, "render_image"):
             raise ConfigError(f"--output {args.output!r}: {env_id} has no render_image(path) to draw a PNG; use a .gif")
-        model = TabularQ.load(path)
+        model = TabularQ.load(path, trust=args.trust)
         if model.observation_space != env.observation_space or model.action_space != env.action_space:
             raise ConfigError(
                 f"{path} was trained on {model.observation_space} x {model.action_space}, but {env_id} has "
                 f"{env.observation_space} x {env.action_space}; check --env"
             )
+    except ModelFileError as err:
+        hint = " (on this command line: --trust)" if TRUST_HINT in str(err) else ""
+        print(f"sb3-incrl enjoy: error: {err}{hint}", file=sys.stderr)
+        return 2
     except ConfigError as err:
         print(f"sb3-incrl enjoy: error: {err}", file=sys.stderr)
         return 2

@@ -52,17 +52,27 @@ def file_name(path: PathLike) -> str:
 # -- writing: attributes -> JSON ------------------------------------------------------------------
 
 
-def schedule_parameters(schedule: Any) -> dict[str, float] | None:
-    """The parameters of a known schedule as SB3's ``LinearSchedule`` (a constant: start = end), or None."""
+def schedule_parameters(schedule: Any) -> dict[str, Any] | None:
+    """A known schedule (SB3's constant and linear ones, rl-zoo3's ``lin_X``) as its parameters, or None."""
     if isinstance(schedule, FloatSchedule):
         return schedule_parameters(schedule.value_schedule)
     if isinstance(schedule, ConstantSchedule):
-        return {"start": float(schedule.val), "end": float(schedule.val), "end_fraction": 1.0}
+        return {"kind": "constant", "value": float(schedule.val)}
     if isinstance(schedule, LinearSchedule):
-        return {"start": float(schedule.start), "end": float(schedule.end), "end_fraction": float(schedule.end_fraction)}
+        return {"kind": "linear", "start": float(schedule.start), "end": float(schedule.end),
+                "end_fraction": float(schedule.end_fraction)}
     if type(schedule).__name__ == "SimpleLinearSchedule" and hasattr(schedule, "initial_value"):  # rl-zoo3's lin_X
-        return {"start": float(schedule.initial_value), "end": 0.0, "end_fraction": 1.0}
+        return {"kind": "linear", "start": float(schedule.initial_value), "end": 0.0, "end_fraction": 1.0}
     return None
+
+
+def schedule_of(parameters: Mapping[str, Any]) -> ConstantSchedule | LinearSchedule:
+    """The schedule :func:`schedule_parameters` describes."""
+    if parameters["kind"] == "constant":
+        return ConstantSchedule(float(parameters["value"]))
+    if parameters["kind"] == "linear":
+        return LinearSchedule(float(parameters["start"]), float(parameters["end"]), float(parameters["end_fraction"]))
+    raise ValueError(f"unknown schedule kind {parameters['kind']!r}")
 
 
 def _encode(name: str, value: Any, progress_remaining: float) -> Any:
@@ -77,17 +87,16 @@ def _encode(name: str, value: Any, progress_remaining: float) -> Any:
         if value is not TabularPolicy:
             raise TypeError(f"policy class {value.__qualname__} (only TabularPolicy is saved by name)")
         return {_TAG: "policy", "name": "TabularPolicy"}
-    if callable(value):
-        parameters = schedule_parameters(value)
-        if parameters is None:
-            current = float(value(progress_remaining))
-            warnings.warn(
-                f"TabularQ.save: {name}={value!r} is not a schedule it can write as JSON; saved as its current "
-                f"value {current!r} (load with custom_objects={{{name!r}: ...}} to continue with the schedule)",
-                stacklevel=4,
-            )
-            return current
-        return {_TAG: "schedule", **parameters}
+    if callable(value) and schedule_parameters(value) is not None:
+        return {_TAG: "schedule", **schedule_parameters(value)}
+    if callable(value) and name == "learning_rate":
+        current = float(value(progress_remaining))
+        warnings.warn(
+            f"TabularQ.save: {name}={value!r} is not a schedule it can write as JSON; saved as its current "
+            f"value {current!r} (load with custom_objects={{{name!r}: ...}} to continue with the schedule)",
+            stacklevel=4,
+        )
+        return current
     return _plain(name, value)
 
 
@@ -131,7 +140,7 @@ def _decode(value: Any) -> Any:
     if kind == "policy" and value.get("name") == "TabularPolicy":
         return TabularPolicy
     if kind == "schedule":
-        return LinearSchedule(float(value["start"]), float(value["end"]), float(value["end_fraction"]))
+        return schedule_of(value)
     raise ValueError(f"unknown tagged value {value!r}")
 
 

@@ -123,7 +123,7 @@ def test_default_protocol_on_maze_reproduces_the_measured_facts() -> None:
 
 
 def test_bad_protocol_values_are_refused() -> None:
-    with pytest.raises(ValueError, match="episodes=0 must be >= 1"):
+    with pytest.raises(ValueError, match="episodes=0 must be an integer >= 1"):
         Protocol(episodes=0)
     with pytest.raises(ValueError, match="pretrain_episodes=30000 must be in"):
         Protocol(pretrain_episodes=30_000)

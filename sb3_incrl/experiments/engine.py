@@ -28,6 +28,7 @@ from sb3_incrl.core.rng import make_rng
 from sb3_incrl.core.scheme import adapt_q_table
 from sb3_incrl.envs import greedy_path
 from sb3_incrl.experiments.problems import GAMMA, Problem, Tables
+from sb3_incrl.validation import NON_NEGATIVE, POSITIVE, UNIT, UNIT_OPEN_LOW, check_count, check_number
 
 #: random streams of a run: one per stage, so that a method's numbers do not depend on another's
 #: (the paper's methods keep these codes; any other stage name, e.g. a newer method's, is hashed)
@@ -78,10 +79,14 @@ class Protocol:
     reward_tolerance: float = _ADAPT_DEFAULTS["reward_tolerance"]
 
     def __post_init__(self) -> None:
-        for name in ("episodes", "pretrain_max_episodes", "max_episode_steps"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name}={getattr(self, name)!r} must be >= 1")
-        if not 0 <= self.pretrain_episodes <= self.pretrain_max_episodes:
+        for name in ("episodes", "pretrain_max_episodes", "max_episode_steps", "max_sweeps", "max_detector_steps"):
+            check_count(name, getattr(self, name))
+        check_count("pretrain_episodes", self.pretrain_episodes, minimum=0)
+        check_count("m", self.m, minimum=0)
+        for name, allowed in (("alpha", UNIT_OPEN_LOW), ("gamma", UNIT), ("rho", UNIT_OPEN_LOW), ("theta", POSITIVE),
+                              ("reward_tolerance", NON_NEGATIVE)):
+            check_number(name, getattr(self, name), allowed)
+        if not self.pretrain_episodes <= self.pretrain_max_episodes:
             raise ValueError(
                 f"pretrain_episodes={self.pretrain_episodes!r} must be in [0, pretrain_max_episodes="
                 f"{self.pretrain_max_episodes}]"
