@@ -27,14 +27,18 @@ def jsonable(value: Any) -> Any:
 def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     """A temporary path to write to; on success it replaces ``path`` in one step.
 
-    ``path`` then holds either its old content or the whole new file, never a part (a crash
-    or Ctrl-C mid-write leaves the temporary file, never a truncated result). The temporary
+    ``path`` then holds either its old content or the whole new file, never a part; if the
+    writing fails or is interrupted (Ctrl-C), the temporary file is removed. The temporary
     name keeps the suffix (writers such as matplotlib choose the format by it).
     """
     path = Path(path)
     tmp = path.with_name(f".{path.stem}.tmp{os.getpid()}{path.suffix}")
-    yield tmp
-    os.replace(tmp, path)
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    except BaseException:  # KeyboardInterrupt included: no stray temporary file
+        tmp.unlink(missing_ok=True)
+        raise
 
 
 def write_json_atomic(path: str | os.PathLike, data: Any, indent: int | None = 1) -> None:

@@ -78,6 +78,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--backend", choices=BACKENDS, default="loky",
                         help="loky: local processes; ray: a Ray cluster (pip install 'sb3-incrl[ray]')")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--resume", action="store_true",
+                        help="check every run file already in --out and recompute the damaged ones (finished runs "
+                             "are always kept and resumed)")
 
 
 def _runner(engine: str):
@@ -97,14 +100,18 @@ def _check_resumable(out: Path, config: dict[str, Any]) -> str | None:
     """Why ``out`` cannot hold this experiment, or None (new folder, or the same experiment)."""
     path = out / "config.json"
     if not path.is_file():
-        if out.is_dir() and (out / "runs").exists():
-            return f"{out} holds runs but no config.json; use another --out"
+        present = sorted(out.iterdir()) if out.is_dir() else []
+        if present:
+            return (f"{out} is not empty (it holds {present[0].name}) and has no config.json of sb3-incrl reproduce: "
+                    "its files were not written by this project and would be overwritten; use another --out")
         return None
     try:
         with open(path) as handle:
             saved = json.load(handle)
-    except (OSError, json.JSONDecodeError) as err:
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
         return f"{path} is unreadable ({err}); use another --out"
+    if not isinstance(saved, dict) or "format" not in saved:
+        return f"{path} was not written by sb3-incrl reproduce (no 'format' key); use another --out"
     if saved != config:
         changed = sorted(k for k in config if saved.get(k) != config[k])
         return (f"{out} holds a different experiment (differs in: {', '.join(changed)}); "
@@ -133,7 +140,7 @@ def run(args: argparse.Namespace) -> int:
     nested = not experiment.single
     folder = {p.name: (p.name if nested else None) for p in experiment.problems}
     everything = [(p, e, i) for p in experiment.problems for e in explorations for i in range(args.runs)]
-    todo = [(p, e, i) for p, e, i in everything if not results.run_path(out, e, i, folder[p.name]).is_file()]
+    todo = [(p, e, i) for p, e, i in everything if not _finished(out, e, i, folder[p.name], args.resume)]
     done = len(everything) - len(todo)
     started = time.perf_counter()
     tasks = [(p, protocol, e, args.seed, i) for p, e, i in todo]
@@ -145,8 +152,12 @@ def run(args: argparse.Namespace) -> int:
             bar.update()
     elapsed = time.perf_counter() - started
 
-    records: Records = {p.name: {e: [results.load_run(out, e, i, folder[p.name]) for i in range(args.runs)]
-                                 for e in explorations} for p in experiment.problems}
+    try:
+        records: Records = {p.name: {e: [results.load_run(out, e, i, folder[p.name]) for i in range(args.runs)]
+                                     for e in explorations} for p in experiment.problems}
+    except results.DamagedRunFile as err:
+        print(f"sb3-incrl reproduce: error: {err}; run again with --resume to recompute it", file=sys.stderr)
+        return 2
     pooled = {part: _pool(records, problems) for part, problems in experiment.parts.items()}
     results.write_steps_csv(out / "steps.csv", _pool(records, experiment.problems), with_problem=nested)
     report: dict[str, Any] = {"config": config, "runs": args.runs, "computed_runs": len(todo), "resumed_runs": done,
@@ -164,6 +175,13 @@ def run(args: argparse.Namespace) -> int:
     print(table)
     print(f"\n{len(todo)} runs computed in {elapsed:.1f} s ({done} resumed); results in {out}/")
     return 0
+
+
+def _finished(out: Path, exploration: str, run_index: int, problem: str | None, check: bool) -> bool:
+    """Whether a run is done: its file exists (and, with ``check`` (``--resume``), reads back)."""
+    if check:
+        return results.run_is_readable(out, exploration, run_index, problem)
+    return results.run_path(out, exploration, run_index, problem).is_file()
 
 
 def _pool(records: Records, problems: tuple[Problem, ...]) -> dict[str, list[dict[str, Any]]]:

@@ -47,13 +47,36 @@ def save_run(out: Path, record: Mapping[str, Any], nested: bool = False) -> None
     write_json_atomic(path, jsonable(record), indent=None)  # ~6 bytes a number: runs hold every episode
 
 
+class DamagedRunFile(ValueError):
+    """A run file that cannot be read back (edited, truncated by a full disk ...); the message names it."""
+
+
+#: what every run record holds (a file without them is damaged)
+RUN_KEYS = ("exploration", "run", "problem", "methods", "pretrain", "optimal_steps")
+
+
 def load_run(out: Path, exploration: str, run_index: int, problem: str | None = None) -> dict[str, Any] | None:
-    """A finished run's record, or None if it has not been written yet."""
+    """A finished run's record, or None if it has not been written yet; :class:`DamagedRunFile` if unreadable."""
     path = run_path(out, exploration, run_index, problem)
     if not path.is_file():
         return None
-    with open(path) as handle:
-        return json.load(handle)
+    try:
+        with open(path) as handle:
+            record = json.load(handle)
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise DamagedRunFile(f"run file {path} is damaged ({type(err).__name__}: {err})") from None
+    missing = [key for key in RUN_KEYS if not isinstance(record, dict) or key not in record]
+    if missing:
+        raise DamagedRunFile(f"run file {path} is damaged (it lacks {missing})")
+    return record
+
+
+def run_is_readable(out: Path, exploration: str, run_index: int, problem: str | None = None) -> bool:
+    """Whether a finished run's file exists and reads back as a record."""
+    try:
+        return load_run(out, exploration, run_index, problem) is not None
+    except DamagedRunFile:
+        return False
 
 
 def steps_matrix(records: Sequence[Mapping[str, Any]], method: str) -> np.ndarray:
