@@ -18,10 +18,14 @@ import numpy as np
 from gymnasium import spaces
 from gymnasium.error import ResetNeeded
 
+from sb3_incrl.core.stochastic import StochasticTable, stochastic_table
+
 UP, DOWN, LEFT, RIGHT = 0, 1, 2, 3
 ACTION_NAMES = ("up", "down", "left", "right")
 # (row, col) displacement of each action, indexed by action.
 _MOVES = np.array([(-1, 0), (1, 0), (0, -1), (0, 1)], dtype=np.int64)
+# the two actions perpendicular to each action (where a slip takes the agent)
+_PERPENDICULAR = np.array([(LEFT, RIGHT), (LEFT, RIGHT), (UP, DOWN), (UP, DOWN)], dtype=np.int64)
 
 Cell = tuple[int, int]
 
@@ -153,6 +157,21 @@ def grid_table(
     return next_state.astype(np.int64), reward.astype(np.float64), terminal
 
 
+def with_holes_and_doors(
+    next_state: np.ndarray, reward: np.ndarray, terminal: np.ndarray, holes: set[int], doors: dict[int, int]
+) -> None:
+    """Add holes (entering one ends the episode with reward 0) and teleporting doors (entering
+    ``door`` puts the agent on ``doors[door]``, with the step's own reward) to a grid table, in place."""
+    here = np.arange(next_state.shape[0])[:, None]
+    for door, target in doors.items():
+        next_state[next_state == door] = target
+    for hole in holes:
+        into = (next_state == hole) & (here != hole)
+        reward[into] = 0.0
+        terminal[into] = True
+        next_state[hole], reward[hole], terminal[hole] = hole, 0.0, True
+
+
 def check_cell(cell: Any, rows: int, cols: int, what: str) -> Cell:
     """Validate a (row, col) given as tuple, list or array of two ints inside a rows x cols grid."""
     try:
@@ -185,7 +204,7 @@ class GridMaze(gymnasium.Env):
     """
 
     metadata = {"render_modes": ["ansi", "rgb_array"], "render_fps": 8}
-    drift_kinds = ("add_obstacle", "remove_obstacle", "move_goal", "set_layout")
+    drift_kinds = ("add_obstacle", "remove_obstacle", "move_goal", "set_layout", "set_slip", "add_hole", "add_door")
 
     def __init__(
         self,
@@ -210,6 +229,9 @@ class GridMaze(gymnasium.Env):
         self.observation_space = spaces.Discrete(self.rows * self.cols)
         self.action_space = spaces.Discrete(len(ACTION_NAMES))
         self._agent: int | None = None
+        self._slip = 0.0
+        self._holes: set[int] = set()
+        self._doors: dict[int, int] = {}
         self._set(walls, start, goal)
 
     # ------------------------------------------------------------------ layout state
@@ -232,6 +254,7 @@ class GridMaze(gymnasium.Env):
         next_state, reward, terminal = grid_table(
             walls, goal, self.goal_reward, self.wall_reward, self.step_reward
         )
+        with_holes_and_doors(next_state, reward, terminal, self._holes, self._doors)
         self._next_state, self._reward, self._terminal = next_state, reward, terminal
         # Nested Python lists of (s', r, terminal): the fastest lookup from step().
         self._table = [
@@ -267,9 +290,20 @@ class GridMaze(gymnasium.Env):
         """True when a drift walled in the agent's cell (DriftSchedule defers such drifts)."""
         return self._agent is not None and bool(self._walls.flat[self._agent])
 
-    def transition_table(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Copies of (next_state int64[S, A], reward float64[S, A], terminal bool[S, A])."""
+    def transition_table(self) -> tuple[np.ndarray, np.ndarray, np.ndarray] | StochasticTable:
+        """Copies of (next_state int64[S, A], reward float64[S, A], terminal bool[S, A]); with a
+        slip (``set_slip``), the stochastic (S, A, 3) :class:`StochasticTable` instead."""
+        if self._slip > 0.0:
+            return self.stochastic_table()
         return self._next_state.copy(), self._reward.copy(), self._terminal.copy()
+
+    def stochastic_table(self) -> StochasticTable:
+        """The dynamics as (S, A, 3) outcomes: the intended move with 1 - slip, each perpendicular one
+        with slip / 2 (the batch engine's ``learn_steps`` and ``policy_values`` take it)."""
+        moves = np.stack([np.arange(4), _PERPENDICULAR[:, 0], _PERPENDICULAR[:, 1]], axis=1)  # (A, 3) actions
+        probability = np.broadcast_to([1.0 - self._slip, self._slip / 2, self._slip / 2], (self.rows * self.cols, 4, 3))
+        return stochastic_table(self._next_state[:, moves], probability, self._terminal[:, moves],
+                                self._reward[:, moves], self.cell_to_state(self._start))
 
     # ------------------------------------------------------------------ cells and states
     def _cell(self, cell: Any, what: str) -> Cell:
@@ -343,6 +377,38 @@ class GridMaze(gymnasium.Env):
             )
         self._set(walls, start, goal)
 
+    def set_slip(self, p: float) -> None:
+        """Make moves slippery: the intended move with probability 1 - p, each perpendicular one with p / 2."""
+        if isinstance(p, bool) or not isinstance(p, (int, float, np.floating, np.integer)) or not 0.0 <= p <= 1.0:
+            raise ValueError(f"set_slip: p={p!r} must be a probability in [0, 1]")
+        self._slip = float(p)
+
+    @property
+    def slip(self) -> float:
+        return self._slip
+
+    def add_hole(self, cell: Sequence[int]) -> None:
+        """A free cell (not the start nor the goal) becomes a hole: entering it ends the episode with
+        reward 0, so a drift that changes no reward on the way in (with step_reward 0) is a transition drift."""
+        cell = self._free_cell(cell, "add_hole")
+        self._holes.add(self.cell_to_state(cell))
+        self._set(self._walls, self._start, self._goal)
+
+    def add_door(self, cell: Sequence[int], to: Sequence[int]) -> None:
+        """A free cell becomes a teleporting door: entering it puts the agent on the free cell ``to``."""
+        cell, target = self._free_cell(cell, "add_door"), self._free_cell(to, "add_door (to)")
+        if cell == target:
+            raise ValueError(f"add_door: the door {cell} cannot lead to itself")
+        self._doors[self.cell_to_state(cell)] = self.cell_to_state(target)
+        self._set(self._walls, self._start, self._goal)
+
+    def _free_cell(self, cell: Any, what: str) -> Cell:
+        cell = self._cell(cell, what)
+        state = cell[0] * self.cols + cell[1]
+        if self._walls[cell] or cell in (self._start, self._goal) or state in self._holes or state in self._doors:
+            raise ValueError(f"{what}: cell {cell} is a wall, the start, the goal, a hole or a door; pick a free cell")
+        return cell
+
     # ------------------------------------------------------------------ gymnasium API
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
@@ -358,6 +424,8 @@ class GridMaze(gymnasium.Env):
             raise ResetNeeded("call reset() before step()") from None
         if not 0 <= action < 4:
             raise ValueError(f"action {action!r} is not in 0..3 ({', '.join(ACTION_NAMES)})")
+        if self._slip > 0.0 and self.np_random.random() < self._slip:
+            action = int(_PERPENDICULAR[action, int(self.np_random.random() < 0.5)])
         state, reward, terminated = row[action]
         self._agent = state
         return state, reward, terminated, False, {}

@@ -168,7 +168,7 @@ def test_construction_does_not_touch_env() -> None:
     [
         ([{"at_episode": 1, "kind": "teleport", "cell": [1, 2]}],
          r"drift 0 .*unknown kind 'teleport'; this env allows \['add_obstacle', "
-         r"'remove_obstacle', 'move_goal', 'set_layout'\]"),
+         r"'remove_obstacle', 'move_goal', 'set_layout', 'set_slip', 'add_hole', 'add_door'\]"),
         ([{"at_episode": 1, "cell": [1, 2]}], r"drift 0 .*unknown kind None"),
         ([{"at_episode": 1, "at_timestep": 3, "kind": "add_obstacle", "cell": [1, 2]}],
          r"drift 0 .*exactly one of at_episode or at_timestep, got \['at_episode', "

@@ -1,0 +1,72 @@
+"""GridMaze's slip, hole and door drift kinds, and the stochastic table a slip gives."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import sb3_incrl.envs  # noqa: F401
+from sb3_incrl.core.stochastic import StochasticTable, optimal_values
+from sb3_incrl.envs import DriftSchedule, value_iteration
+from sb3_incrl.envs.grid_maze import DOWN, RIGHT, UP
+
+
+def _maze():
+    return gym.make("sb3_incrl/SimpleMaze-v0").unwrapped
+
+
+def test_slip_gives_the_perpendicular_moves_in_the_table_and_in_step():
+    maze = _maze()
+    maze.set_slip(0.2)
+    table = maze.transition_table()
+    assert isinstance(table, StochasticTable) and table.next_state.shape == (144, 4, 3)
+    s = maze.cell_to_state([5, 5])
+    outcomes = dict(zip(table.next_state[s, UP].tolist(), table.probability[s, UP].tolist()))
+    assert outcomes == pytest.approx({maze.cell_to_state([4, 5]): 0.8, maze.cell_to_state([5, 4]): 0.1,
+                                      maze.cell_to_state([5, 6]): 0.1})
+    counts: dict[int, int] = {}
+    for i in range(3000):
+        maze.reset(seed=i)
+        maze._agent = s
+        nxt = maze.step(UP)[0]
+        counts[nxt] = counts.get(nxt, 0) + 1
+    assert counts[maze.cell_to_state([4, 5])] / 3000 == pytest.approx(0.8, abs=0.03)
+    assert counts[maze.cell_to_state([5, 4])] / 3000 == pytest.approx(0.1, abs=0.02)
+
+
+def test_no_slip_keeps_the_deterministic_table_and_the_stochastic_one_agrees():
+    maze = _maze()
+    next_state, reward, terminal = maze.transition_table()
+    q_det, _ = value_iteration(next_state, reward, terminal, 0.95)
+    q_sto, _ = optimal_values(maze.stochastic_table(), 0.95)
+    np.testing.assert_allclose(q_sto, q_det, atol=1e-6)
+
+
+def test_a_hole_ends_the_episode_with_reward_zero_and_a_door_teleports():
+    maze = _maze()
+    hole, door, target = [8, 5], [8, 8], [2, 2]
+    maze.add_hole(hole)
+    maze.add_door(door, target)
+    next_state, reward, terminal = maze.transition_table()
+    above_hole, left_of_door = maze.cell_to_state([7, 5]), maze.cell_to_state([8, 7])
+    assert (next_state[above_hole, DOWN], reward[above_hole, DOWN], terminal[above_hole, DOWN]) == (
+        maze.cell_to_state(hole), 0.0, True)
+    assert (next_state[left_of_door, RIGHT], terminal[left_of_door, RIGHT]) == (maze.cell_to_state(target), False)
+    maze.reset(seed=0)
+    maze._agent = above_hole
+    assert maze.step(DOWN)[1:3] == (0.0, True)
+
+
+def test_drift_kinds_apply_through_drift_schedule_and_bad_values_are_refused():
+    env = DriftSchedule(gym.make("sb3_incrl/SimpleMaze-v0"), drifts=[{"at_episode": 1, "kind": "set_slip", "p": 0.3}])
+    env.reset(seed=0)
+    env.reset()
+    assert env.unwrapped.slip == 0.3
+    maze = _maze()
+    with pytest.raises(ValueError, match=r"p=1.5 must be a probability"):
+        maze.set_slip(1.5)
+    with pytest.raises(ValueError, match="pick a free cell"):
+        maze.add_hole(list(maze.start))
+    with pytest.raises(ValueError, match="cannot lead to itself"):
+        maze.add_door([5, 5], [5, 5])
