@@ -63,7 +63,8 @@ def run(table, q, model, stats, h, steps, rng, target, check, adapt):
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--seeds", type=int, default=3)
+    parser.add_argument("--seeds", type=int, default=10)
+    parser.add_argument("--m", type=int, default=M)
     parser.add_argument("--pretrain", type=int, default=1_000_000)
     parser.add_argument("--budget", type=int, default=3_000_000)
     parser.add_argument("--check", type=int, default=1000)
@@ -71,6 +72,7 @@ def main() -> None:
     parser.add_argument("--old", type=float, nargs=3, default=[0.8, 0.1, 0.1])
     parser.add_argument("--new", type=float, nargs=3, default=[1 / 3, 1 / 3, 1 / 3])
     args = parser.parse_args()
+    globals()["M"] = args.m
     before, after = tables(args.old, args.new)
     _, v_new = optimal_values(after, GAMMA)
     _, v_old = optimal_values(before, GAMMA)
@@ -78,12 +80,14 @@ def main() -> None:
     print(f"V*(start): old {v_old[before.start]:.4f}, new {v_new[after.start]:.4f}; target {target:.4f}")
     h = threshold(args.rate)
     S, A, K = after.next_state.shape
+    steps: dict[str, list[int]] = {"scratch": [], "continue": [], "adapted": []}
     for seed in range(args.seeds):
         rng = make_rng(seed)
         q0 = np.zeros((S, A)); m0 = empty_model(S, A, K + 2); s0 = empty_stats(S, A, K + 2)
         _, pre_alarms, m0 = run(before, q0, m0, s0, h, args.pretrain, rng, None, args.check, True)
         v_old_greedy = policy_values(after, greedy_policy(q0), GAMMA)[after.start]
-        row = [seed, pre_alarms, round(v_old_greedy / v_new[after.start], 3)]
+        print(f"seed {seed}: {pre_alarms} false drifts in pre-training; old greedy policy at "
+              f"{v_old_greedy / v_new[after.start]:.2f} of the new optimum")
         for name, adapt in (("scratch", False), ("continue", False), ("adapted", True)):
             t0 = time.perf_counter()
             if name == "scratch":
@@ -92,8 +96,17 @@ def main() -> None:
                 q, m, st = q0.copy(), ModelArrays(*(x.copy() for x in m0)), type(s0)(*(x.copy() for x in s0))
             reached, alarms, _ = run(after, q, m, st, h if adapt else np.inf, args.budget, make_rng([seed, 1]), target,
                                      args.check, adapt)
-            row += [name, reached, alarms, round(time.perf_counter() - t0, 1)]
-        print(row)
+            steps[name].append(reached if reached >= 0 else args.budget)
+            print(f"  {name}: {reached:,} steps ({alarms} changes found, {time.perf_counter() - t0:.1f} s)")
+    print(f"\n| slip {fmt(args.old)} -> {fmt(args.new)}, m = {M} | mean steps to 95 % | median | seeds faster than adapted |")
+    print("|---|---:|---:|---:|")
+    for name, values in steps.items():
+        wins = sum(v < a for v, a in zip(values, steps["adapted"]))
+        print(f"| {name} | {np.mean(values):,.0f} | {np.median(values):,.0f} | {wins}/{args.seeds} |")
+
+
+def fmt(slip: list[float]) -> str:
+    return "/".join(f"{p:.2g}" for p in slip)
 
 
 if __name__ == "__main__":
