@@ -22,7 +22,7 @@ import gymnasium as gym
 import numpy as np
 
 import sb3_incrl.envs  # noqa: F401  (registers Maze-v0)
-from sb3_incrl.core.change_test import empty_stats, threshold
+from sb3_incrl.core.change_test import DEFAULT_FALSE_ALARM_RATE, empty_stats, threshold
 from sb3_incrl.core.model import empty_model
 from sb3_incrl.core.qlearning import EPSILON_GREEDY
 from sb3_incrl.core.rng import make_rng
@@ -67,7 +67,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, default=10)
     parser.add_argument("--steps", type=int, default=1_000_000)
-    parser.add_argument("--rates", type=float, nargs="+", default=[1e-6, 1e-7, 1e-8])
+    parser.add_argument("--rates", type=float, nargs="+", default=[1e-6, DEFAULT_FALSE_ALARM_RATE])
     args = parser.parse_args()
     print("| world | false_alarm_rate | seeds | steps per seed | false drifts per seed | drift found | steps to find (mean) | s |")
     print("|---|---:|---:|---:|---|---|---:|---:|")

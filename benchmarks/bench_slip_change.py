@@ -17,7 +17,7 @@ import time
 
 import numpy as np
 
-from sb3_incrl.core.change_test import empty_stats, threshold
+from sb3_incrl.core.change_test import DEFAULT_FALSE_ALARM_RATE, empty_stats, threshold
 from sb3_incrl.core.model import ModelArrays, empty_model
 from sb3_incrl.core.qlearning import EPSILON_GREEDY
 from sb3_incrl.core.rng import make_rng
@@ -68,7 +68,7 @@ def main() -> None:
     parser.add_argument("--pretrain", type=int, default=1_000_000)
     parser.add_argument("--budget", type=int, default=3_000_000)
     parser.add_argument("--check", type=int, default=1000)
-    parser.add_argument("--rate", type=float, default=1e-8)
+    parser.add_argument("--rate", type=float, default=DEFAULT_FALSE_ALARM_RATE)
     parser.add_argument("--old", type=float, nargs=3, default=[0.8, 0.1, 0.1])
     parser.add_argument("--new", type=float, nargs=3, default=[1 / 3, 1 / 3, 1 / 3])
     args = parser.parse_args()

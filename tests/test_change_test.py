@@ -86,3 +86,31 @@ def test_deterministic_reward_change_is_a_change_at_once_and_equal_rewards_never
     step, verdict = _stream(model, stats, np.array([1.0]), np.array([-0.2]), 0.0, 10, H, make_rng(0))
     assert (step, verdict) == (0, REWARD_CHANGE)
     assert model.count[0, 0] == 1 and model.reward_sum[0, 0] == pytest.approx(-0.2)
+
+
+def test_change_monitor_replaces_the_record_once_the_model_holds_the_step_and_grows_slots():
+    from sb3_incrl.core.change_test import ChangeMonitor
+    from sb3_incrl.core.model import with_more_slots
+
+    monitor = ChangeMonitor(1e-8)
+    model = empty_model(2, 1, 1)
+    grown = []
+
+    def grow(m):
+        grown.append(m.successor.shape[2])
+        return with_more_slots(m, 2 * m.successor.shape[2])
+
+    def step(s_next):
+        nonlocal model
+        args = (np.array([0]), np.array([0]), np.array([0.0]), np.array([s_next]), np.array([False]))
+        drift = monitor.flush(model)
+        model = monitor.observe(model, *args, grow)
+        assert record_transition(model, 0, 0, 0.0, s_next, False) >= 0  # what TabularQ does after the callback
+        return drift
+
+    assert all(step(0) is None for _ in range(500))
+    found = [i for i in range(20) if step(1) is not None]
+    assert grown == [1] and len(found) == 1 and found[0] <= 5
+    assert model.successor_count[0, 0, 1] == 20  # every new outcome, and of the 500 old ones only the cycle's
+    assert model.successor_count[0, 0, 0] <= 3
+    assert model.count[0, 0] == model.successor_count[0, 0].sum()

@@ -288,3 +288,73 @@ def replace_record(model: ModelArrays, stats: ChangeStats, s: int, a: int, verdi
     stats.successor_cusum[s, a] = 0.0
     stats.cycle_count[s, a, :] = 0
     stats.cycle_total[s, a] = 0
+
+
+#: the default of ``false_alarm_rate``: no false drift in 3 x 10 x 10^6 stationary steps measured
+#: (slippery FrozenLake 8x8, noisy Maze-v0; docs/drift_tests.md)
+DEFAULT_FALSE_ALARM_RATE = 1e-8
+
+
+@nb.njit(cache=True)
+def change_test_batch(model: ModelArrays, stats: ChangeStats, obs: np.ndarray, actions: np.ndarray,
+                      rewards: np.ndarray, next_obs: np.ndarray, terminals: np.ndarray, h: float,
+                      verdicts: np.ndarray) -> int:
+    """``change_test`` for each environment of a vectorised step (before the model records it).
+
+    Writes the verdicts; returns -1, or the index of the first environment whose new successor
+    finds no free slot (from there on nothing is tested: grow the model and the statistics, go on).
+    """
+    for i in range(obs.shape[0]):
+        if successor_slot(model, obs[i], actions[i], next_obs[i], terminals[i]) < 0:
+            return i
+        verdicts[i] = change_test(model, stats, obs[i], actions[i], rewards[i], next_obs[i], terminals[i], h)
+    return -1
+
+
+class ChangeMonitor:
+    """The statistical change test over a learner's steps, for a callback that sees each step
+    *before* the model records it (SB3's ``on_step``): a changed pair's record is replaced at
+    the next call, once the model holds the step that alarmed."""
+
+    def __init__(self, false_alarm_rate: float = DEFAULT_FALSE_ALARM_RATE) -> None:
+        self.h = threshold(false_alarm_rate)
+        self.stats: ChangeStats | None = None
+        self._pending: list[tuple[int, int, int, int, bool]] = []
+
+    def flush(self, model: ModelArrays) -> np.ndarray | None:
+        """Replace the records of the pairs found changed at the last step; their (S, A) mask, or None."""
+        if not self._pending:
+            return None
+        drift = np.zeros(model.count.shape, np.bool_)
+        for s, a, verdict, s_next, terminal in self._pending:
+            replace_record(model, self._fit(model), s, a, verdict, s_next, terminal)
+            drift[s, a] = True
+        self._pending.clear()
+        return drift
+
+    def observe(self, model: ModelArrays, obs: np.ndarray, actions: np.ndarray, rewards: np.ndarray,
+                next_obs: np.ndarray, terminals: np.ndarray, grow) -> ModelArrays:
+        """Test one vectorised step; ``grow(model) -> model`` makes room for new successors. Returns the model."""
+        obs, actions = np.asarray(obs, np.int64), np.asarray(actions, np.int64)
+        rewards, next_obs = np.asarray(rewards, np.float64), np.asarray(next_obs, np.int64)
+        terminals = np.asarray(terminals, np.bool_)
+        verdicts = np.zeros(obs.shape[0], np.int64)
+        start = 0
+        while True:
+            full = change_test_batch(model, self._fit(model), obs[start:], actions[start:], rewards[start:],
+                                     next_obs[start:], terminals[start:], self.h, verdicts[start:])
+            if full < 0:
+                break
+            start += full
+            model = grow(model)
+        for i in np.flatnonzero(verdicts):
+            self._pending.append((int(obs[i]), int(actions[i]), int(verdicts[i]), int(next_obs[i]), bool(terminals[i])))
+        return model
+
+    def _fit(self, model: ModelArrays) -> ChangeStats:
+        """The statistics, made or grown to the model's shape."""
+        if self.stats is None or self.stats.cycle_count.shape[:2] != model.count.shape:
+            self.stats = stats_for(model)
+        elif self.stats.cycle_count.shape[2] < model.successor.shape[2]:
+            self.stats = with_more_stat_slots(self.stats, model.successor.shape[2])
+        return self.stats
