@@ -24,20 +24,10 @@ from sb3_incrl.core.rng import make_rng
 from sb3_incrl.core.stochastic import (
     adapt_after_change, greedy_policy, learn_steps, new_cursor, optimal_values, policy_values,
 )
-from sb3_incrl.envs.nsgym import ns_frozen_lake
+from sb3_incrl.envs.nsgym import slip_change_tables
 
 GAMMA, ALPHA, EPSILON, EPISODE_STEPS, THETA = 0.99, 0.1, 0.1, 200, 1e-4
 M = 12
-
-
-def tables(old: list[float], new: list[float]):
-    """The NS-Gym FrozenLake's table before and after its scheduled slip change (at its first step)."""
-    env = ns_frozen_lake(slip=old, changes={1: new})
-    env.reset(seed=0)
-    before = env.transition_table()
-    env.step(0)
-    env.step(0)  # NS-Gym's event at t applies to the step after t steps
-    return before, env.transition_table()
 
 
 def run(table, q, model, stats, h, steps, rng, target, check, adapt):
@@ -73,7 +63,7 @@ def main() -> None:
     parser.add_argument("--new", type=float, nargs=3, default=[1 / 3, 1 / 3, 1 / 3])
     args = parser.parse_args()
     globals()["M"] = args.m
-    before, after = tables(args.old, args.new)
+    before, after = slip_change_tables("frozen_lake", args.old, args.new)
     _, v_new = optimal_values(after, GAMMA)
     _, v_old = optimal_values(before, GAMMA)
     target = 0.95 * v_new[after.start]

@@ -121,3 +121,21 @@ def ns_cliff_walking(slip: Sequence[float] = (1.0, 0.0, 0.0, 0.0), changes: Mapp
         delta_change_notification=notify_drift, initial_prob_dist=list(slip), persistent_params=True,
     )
     return NSGymDiscrete(env, notify_drift=notify_drift, global_time=True)
+
+
+#: NS-Gym's builders by world name, for :func:`slip_change_tables`
+WORLDS = {"frozen_lake": ns_frozen_lake, "cliff_walking": ns_cliff_walking}
+
+
+def slip_change_tables(world: str, old: Sequence[float], new: Sequence[float], **kwargs: Any
+                       ) -> tuple[StochasticTable, StochasticTable]:
+    """The tables of an NS-Gym world before and after its slip distribution changes from ``old`` to
+    ``new``, the change made by NS-Gym itself (its step-wise update, at its first step)."""
+    if world not in WORLDS:
+        raise ValueError(f"world {world!r} is unknown; allowed: {sorted(WORLDS)}")
+    env = WORLDS[world](slip=old, changes={1: new}, **kwargs)
+    env.reset(seed=0)
+    before = env.transition_table()
+    env.step(0)
+    env.step(0)  # the event at t applies to the steps after t steps
+    return before, env.transition_table()

@@ -14,7 +14,7 @@ from sb3_incrl.core.stochastic import (
     STEPS, adapt_after_change, greedy_policy, learn_steps, new_cursor, optimal_values, policy_values,
     stochastic_table, table_from_env,
 )
-from sb3_incrl.envs.nsgym import NSGymDiscrete, ns_cliff_walking, ns_frozen_lake
+from sb3_incrl.envs.nsgym import NSGymDiscrete, ns_cliff_walking, ns_frozen_lake, slip_change_tables
 
 GAMMA = 0.99
 
@@ -83,17 +83,8 @@ def test_policy_values_match_value_iteration_for_the_optimal_policy():
     np.testing.assert_allclose(policy_values(table, greedy_policy(q_star), GAMMA), v_star, atol=1e-6)
 
 
-def _slip_tables(old, new):
-    env = ns_frozen_lake(slip=old, changes={1: new})
-    env.reset(seed=0)
-    before = env.transition_table()
-    env.step(0)
-    env.step(0)
-    return before, env.transition_table()
-
-
 def test_slip_change_through_ns_gym_adapted_beats_continuing_and_scratch():
-    before, after = _slip_tables([0.8, 0.1, 0.1], [1 / 3, 1 / 3, 1 / 3])
+    before, after = slip_change_tables("frozen_lake", [0.8, 0.1, 0.1], [1 / 3, 1 / 3, 1 / 3])
     np.testing.assert_allclose(sorted(after.probability[9, 1]), [1 / 3, 1 / 3, 1 / 3])
     target = 0.95 * optimal_values(after, GAMMA)[1][after.start]
     h = threshold(1e-8)
