@@ -19,13 +19,13 @@ from sb3_incrl.envs.grid_maze import check_cell
 
 
 class ToyTextDrifts(gymnasium.Wrapper):
-    """Give FrozenLake a ``add_hole`` and CliffWalking a ``add_cliff`` drift kind."""
+    """Give FrozenLake the ``add_hole`` and ``set_slip`` drift kinds and CliffWalking ``add_cliff``."""
 
     def __init__(self, env: gymnasium.Env) -> None:
         super().__init__(env)
         inner = env.unwrapped
         if hasattr(inner, "desc") and hasattr(inner, "P"):
-            self.drift_kinds: tuple[str, ...] = ("add_hole",)
+            self.drift_kinds: tuple[str, ...] = ("add_hole", "set_slip")
         elif hasattr(inner, "_cliff") and hasattr(inner, "_calculate_transition_prob"):
             self.drift_kinds = ("add_cliff",)
         else:
@@ -63,6 +63,22 @@ class ToyTextDrifts(gymnasium.Wrapper):
                     actions[a] = [(1.0, hole, 0, True)]
                 else:
                     actions[a] = [(p, s2, reward, True) if s2 == hole else (p, s2, r, t) for p, s2, r, t in outcomes]
+
+    def set_slip(self, p: float) -> None:
+        """FrozenLake: move as intended with probability 1 - p, to each side of it with p / 2
+        (gymnasium's ``is_slippery`` is p = 2/3); p = 0 makes the lake deterministic."""
+        if isinstance(p, bool) or not isinstance(p, (int, float, np.integer, np.floating)) or not 0.0 <= p <= 1.0:
+            raise ValueError(f"set_slip: p={p!r} must be a probability in [0, 1]")
+        lake = self.env.unwrapped
+        n_actions = lake.action_space.n
+        for s, actions in lake.P.items():
+            # the outcome of moving in each direction: the only entry, or the middle one of a slippery row
+            intended = {b: outcomes[len(outcomes) // 2][1:] for b, outcomes in actions.items()}
+            if all(len(outcomes) == 1 and outcomes[0][1] == s and outcomes[0][3] for outcomes in actions.values()):
+                continue  # a hole or the goal: absorbing
+            for a in actions:
+                sides = [((a - 1) % n_actions, p / 2), (a, 1.0 - p), ((a + 1) % n_actions, p / 2)]
+                actions[a] = [(prob, *intended[b]) for b, prob in sides if prob > 0.0]
 
     def add_cliff(self, cell: Any) -> None:
         """CliffWalking: a cell becomes cliff (-100 and back to the start, as the others)."""

@@ -70,3 +70,19 @@ def test_drift_kinds_apply_through_drift_schedule_and_bad_values_are_refused():
         maze.add_hole(list(maze.start))
     with pytest.raises(ValueError, match="cannot lead to itself"):
         maze.add_door([5, 5], [5, 5])
+
+
+def test_frozen_lake_set_slip_matches_gymnasiums_slippery_lake_and_can_be_undone():
+    from sb3_incrl.core.stochastic import table_from_env
+    from sb3_incrl.envs.toy_text import ToyTextDrifts
+
+    lake = ToyTextDrifts(gym.make("FrozenLake-v1", map_name="8x8", is_slippery=False))
+    deterministic = table_from_env(lake)
+    lake.set_slip(2 / 3)
+    slippery, reference = table_from_env(lake), table_from_env(gym.make("FrozenLake-v1", map_name="8x8"))
+    np.testing.assert_allclose(slippery.probability, reference.probability)
+    np.testing.assert_array_equal(slippery.next_state, reference.next_state)
+    lake.set_slip(0.0)
+    np.testing.assert_array_equal(table_from_env(lake).next_state, deterministic.next_state)
+    with pytest.raises(ValueError, match="must be a probability"):
+        lake.set_slip(-0.1)

@@ -111,6 +111,8 @@ def table_from_env(env: Any, reward_sd: float = 0.0) -> StochasticTable:
     """From a toy-text env's current ``P`` (gymnasium's FrozenLake / CliffWalking, or NS-Gym's
     wrappers and their ``get_planning_env()``); the start is the env's start state."""
     inner = env.unwrapped
+    while not hasattr(inner, "P") and hasattr(inner, "env"):  # a wrapper that is its own unwrapped (ToyTextDrifts)
+        inner = inner.env.unwrapped
     if not hasattr(inner, "P"):
         raise ValueError(f"{type(inner).__name__} has no toy-text transition dict P; give a FrozenLake or CliffWalking env")
     if hasattr(inner, "start_state_index"):

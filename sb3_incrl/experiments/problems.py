@@ -154,6 +154,13 @@ register_problem(Problem(
     drifts=({"kind": "add_obstacle", "cell": [7, 4]}, {"kind": "add_obstacle", "cell": [8, 4]}),
     description="12x12 maze of the journal version; cells (7, 4) and (8, 4) become obstacles",
 ))
+register_problem(Problem(
+    name="maze-hole",
+    env_id="sb3_incrl/Maze-v0",
+    drifts=({"kind": "add_hole", "cell": [13, 10]},),
+    description="22x22 maze of the paper; cell (13, 10) becomes a hole: entering it ends the episode with reward 0, "
+                "the reward of a free cell, so only the transition changes (issue 11)",
+))
 #: Sutton & Barto's mazes with the paper's reward scale (what the protocol's temperatures are
 #: set for, and a bump that costs something), and with the book's rewards (+1 goal, 0 else: the
 #: drift changes only where a move leads)
