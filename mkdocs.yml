@@ -16,6 +16,8 @@ nav:
       - The warehouse: warehouse.md
       - Configs, train, enjoy, rl-zoo3: configs.md
       - TensorBoard: tensorboard.md
+      - "Statistical change test (stochastic worlds, noisy rewards)": drift_tests.md
+      - NS-Gym worlds: nsgym.md
   - API reference:
       - sb3_incrl: api/sb3_incrl.md
       - sb3_incrl.core: api/core.md
