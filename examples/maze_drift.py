@@ -18,4 +18,4 @@ next_state, _, terminal = maze.transition_table()
 path = greedy_path(next_state, terminal, model.q_table, maze.cell_to_state(maze.start), 1000)
 print("greedy path after the drift:", len(path) - 1, "steps")       # 43, the new optimum
 record = adapt.history[0]
-print("drift pairs (state, action):", record["drift_pairs"], "| detector steps:", record["detector_steps"])
+print("drift pairs (state, action):", record["drift_pair_list"], "| detector steps:", record["detector_steps"])

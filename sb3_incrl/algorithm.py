@@ -295,16 +295,7 @@ class TabularQ(BaseAlgorithm):
         any_done: bool,
     ) -> None:
         """Record the transitions and apply the Q-learning update, for every environment."""
-        next_obs = new_obs
-        terminals = dones
-        if any_done:
-            # A finished episode's new_obs is the next episode's first state: bootstrap from the
-            # true last state, and only past a time limit (SB3's ``TimeLimit.truncated``).
-            next_obs = new_obs.copy()
-            terminals = dones.copy()
-            for i in np.flatnonzero(dones):
-                next_obs[i] = self.policy.state_indices(infos[i]["terminal_observation"], "terminal observation")
-                terminals[i] = not infos[i].get("TimeLimit.truncated", False)
+        next_obs, terminals = self.true_successors(new_obs, dones, infos)
         alpha = self._learning_rate()
         abs_td, stopped = learn_batch(
             self.q_table, self.env_model.arrays, obs, actions, rewards, next_obs, terminals, alpha, self.gamma
@@ -320,6 +311,25 @@ class TabularQ(BaseAlgorithm):
             abs_td += more
         self._abs_td_sum += abs_td
         self._n_td += obs.shape[0]
+
+    def true_successors(
+        self, new_obs: np.ndarray, dones: np.ndarray, infos: list[dict[str, Any]]
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """(next state, terminal) of each environment's step, as the model records it.
+
+        A finished episode's ``new_obs`` is the next episode's first state: the true last state
+        is ``terminal_observation``, and the step ends the episode unless a time limit cut it
+        (SB3's ``TimeLimit.truncated``): only then does Q-learning bootstrap. ``IncrementalAdapt``
+        puts the same (s', terminal) to the drift test.
+        """
+        if not dones.any():
+            return new_obs, dones
+        next_obs = new_obs.copy()
+        terminals = dones.copy()
+        for i in np.flatnonzero(dones):
+            next_obs[i] = self.policy.state_indices(infos[i]["terminal_observation"], "terminal observation")
+            terminals[i] = not infos[i].get("TimeLimit.truncated", False)
+        return next_obs, terminals
 
     def _learning_rate(self) -> float:
         """alpha now: the schedule's value, refused unless in (0, 1] (NaN or 5.0 would poison the table)."""

@@ -5,6 +5,7 @@ from __future__ import annotations
 import copy
 import os
 import time
+import warnings
 from collections.abc import Callable
 from typing import Any
 
@@ -13,15 +14,17 @@ import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_incrl.algorithm import TabularQ
-from sb3_incrl.core.detection import detect_drift
-from sb3_incrl.core.model import any_reward_differs, reward_differs
+from sb3_incrl.core.detection import DetectionResult, detect_drift, merge_detections
+from sb3_incrl.core.local_detection import detect_online
+from sb3_incrl.core.model import DEPARTS, VARIES, drift_test, worst_verdict
 from sb3_incrl.core.rng import make_rng
-from sb3_incrl.core.scheme import adapt_q_table
+from sb3_incrl.core.scheme import CHANGE_TESTS, SCHEME_DEFAULTS, Adaptation, adapt_q_table
 from sb3_incrl.jsonio import write_json_atomic
 from sb3_incrl.validation import (
     NON_NEGATIVE,
     POSITIVE,
     UNIT_OPEN_LOW,
+    check_choice,
     check_count,
     check_detector_spaces,
     check_number,
@@ -31,13 +34,18 @@ from sb3_incrl.validation import (
 DEFAULT_DETECTOR_EPISODE_STEPS = 10_000
 
 DetectorEnv = gym.Env | Callable[[], gym.Env]
+#: one vectorised step as the model records it: states, actions, rewards, next states, terminals
+Step = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
 
 
 class IncrementalAdapt(BaseCallback):
     """Adapt a ``TabularQ`` model to a drift of its environment, then let learning go on.
 
-    At every step it compares the rewards just observed with the model's record. When one
-    differs (a drift), it runs the scheme of the paper: the detector-agent explores a
+    At every step it puts each step just observed to the drift test against the model's
+    record (:func:`~sb3_incrl.core.model.drift_test`: for a deterministic pair, a reward, a
+    successor or a termination that departs from it). On a departure (a drift) it runs the
+    scheme of the paper: the learner's surprising steps are drift pairs (their observation is
+    the newest model of them), and the detector-agent explores a
     separate copy of the environment with random actions (drift detection, Algorithm 1), the
     m-degree neighbourhood of the drift pairs is found (Eq. 6), swept (Algorithm 2) and fused
     into the Q-table (Algorithm 3); the model's record takes the detector's observations.
@@ -63,8 +71,13 @@ class IncrementalAdapt(BaseCallback):
     :param max_detector_steps: budget of detector steps for one drift.
     :param max_detector_episode_steps: step cap of one detector episode; default: the
         training env's time limit, else 10 000.
-    :param reward_tolerance: rewards within this distance of the record are not a drift
-        (0 for the paper's deterministic rewards; raise it for noisy ones).
+    :param reward_tolerance: rewards within this distance of the record are not a drift (0 for
+        the paper's deterministic rewards: they are compared with the last recorded one, up to
+        float32 rounding). A pair whose record varies (several successors, or several rewards
+        with a tolerance of 0) is not judged by the exact test; a warning says so, once.
+    :param change_test: ``"exact"``, the test for deterministic pairs above; a statistical test
+        for stochastic pairs and noisy rewards plugs in as another name (``CHANGE_TESTS``).
+    :param false_alarm_rate: the statistical test's one knob (None with ``"exact"``).
     :param detector_env: the environment the detector explores: an env or a factory called
         at each drift. Default: a deep copy of the first training env's unwrapped env in its
         current (drifted) layout, taken through ``VecEnv.get_attr("unwrapped")`` (with a
@@ -81,13 +94,15 @@ class IncrementalAdapt(BaseCallback):
 
     def __init__(
         self,
-        rho: float = 0.95,
-        m: int = 12,
-        theta: float = 0.01,
-        max_sweeps: int = 10_000,
-        max_detector_steps: int = 200_000,
+        rho: float = SCHEME_DEFAULTS.rho,
+        m: int = SCHEME_DEFAULTS.m,
+        theta: float = SCHEME_DEFAULTS.theta,
+        max_sweeps: int = SCHEME_DEFAULTS.max_sweeps,
+        max_detector_steps: int = SCHEME_DEFAULTS.max_detector_steps,
         max_detector_episode_steps: int | None = None,
-        reward_tolerance: float = 0.0,
+        reward_tolerance: float = SCHEME_DEFAULTS.reward_tolerance,
+        change_test: str = SCHEME_DEFAULTS.change_test,
+        false_alarm_rate: float | None = None,
         detector_env: DetectorEnv | None = None,
         history_path: str | os.PathLike | None = None,
         verbose: int = 0,
@@ -102,6 +117,11 @@ class IncrementalAdapt(BaseCallback):
             "max_detector_episode_steps", max_detector_episode_steps, allow_none=True
         )
         self.reward_tolerance = check_number("reward_tolerance", reward_tolerance, NON_NEGATIVE)
+        self.change_test = check_choice("change_test", change_test, CHANGE_TESTS)
+        if false_alarm_rate is not None and change_test == "exact":
+            raise ValueError(
+                f"false_alarm_rate={false_alarm_rate!r} applies to a statistical change_test, not to 'exact'")
+        self.false_alarm_rate = false_alarm_rate
         if detector_env is not None and not (isinstance(detector_env, gym.Env) or callable(detector_env)):
             raise TypeError(
                 f"detector_env={detector_env!r} must be a gymnasium.Env, a callable returning one, or None"
@@ -109,6 +129,7 @@ class IncrementalAdapt(BaseCallback):
         self.detector_env = detector_env
         self.history_path = history_path
         self.history: list[dict[str, Any]] = []
+        self._warned_varies = False
 
     def _init_callback(self) -> None:
         if not isinstance(self.model, TabularQ):
@@ -116,91 +137,152 @@ class IncrementalAdapt(BaseCallback):
         seed = self.model.seed
         self._rng = make_rng(None if seed is None else np.random.SeedSequence([seed, 0x1D5]))
 
+    def _observed_step(self) -> Step:
+        """This vectorised step as the model will record it: (s, a, r, s', terminal) per environment."""
+        dones = self.locals["dones"]
+        next_obs, terminals = self.model.true_successors(self.locals["new_obs"], dones, self.locals["infos"])
+        return self.locals["obs"], self.locals["actions"], self.locals["rewards"], next_obs, terminals
+
     def _on_step(self) -> bool:
-        obs, actions, rewards = self.locals["obs"], self.locals["actions"], self.locals["rewards"]
-        if any_reward_differs(self.model.env_model.arrays, obs, actions, rewards, self.reward_tolerance):
-            self.adapt(obs, actions, np.asarray(rewards, dtype=np.float64))
+        step = self._observed_step()
+        verdict = worst_verdict(self.model.env_model.arrays, *step, self.reward_tolerance)
+        if verdict == DEPARTS:
+            self.adapt(*step)
+        elif verdict == VARIES:
+            self._warn_varies(step)
         return True
 
-    def _make_detector_env(self) -> tuple[gym.Env, int]:
-        """The env the detector explores and its per-episode step cap."""
+    def _warn_varies(self, step: Step) -> None:
+        """Once: the exact drift test met a pair whose record varies, so it cannot see a drift there."""
+        if self._warned_varies:
+            return
+        self._warned_varies = True
+        where = next((f" (state {int(s)}, action {int(a)})" for s, a, r, s2, t in zip(*step)
+                      if drift_test(self.model.env_model.arrays, s, a, r, s2, t, self.reward_tolerance) == VARIES), "")
+        warnings.warn(
+            f"IncrementalAdapt: a pair{where} shows several successors or rewards, so the environment is "
+            "stochastic or its rewards are noisy there; the exact drift test does not judge such pairs and "
+            "may miss a drift on them. Use the statistical test (change_test='statistical', with a "
+            "false_alarm_rate) for stochastic environments.",
+            stacklevel=2,
+        )
+
+    def _make_detector_env(self) -> tuple[gym.Env, int, bool]:
+        """The env the detector explores, its per-episode step cap, and whether this callback made it."""
         if isinstance(self.detector_env, gym.Env):
-            env = self.detector_env
+            env, made = self.detector_env, False
         elif self.detector_env is not None:
-            env = self.detector_env()
+            env, made = self.detector_env(), True
         else:
-            env = copy.deepcopy(self.training_env.get_attr("unwrapped", [0])[0])
+            env, made = copy.deepcopy(self.training_env.get_attr("unwrapped", [0])[0]), True
         check_detector_spaces(env, self.model.observation_space, self.model.action_space)
         cap = self.max_detector_episode_steps
         if cap is None:
             spec = self.training_env.get_attr("spec", [0])[0]
             cap = getattr(spec, "max_episode_steps", None) or DEFAULT_DETECTOR_EPISODE_STEPS
-        return env, int(cap)
+        return env, int(cap), made
 
-    def adapt(self, obs: np.ndarray, actions: np.ndarray, rewards: np.ndarray) -> dict[str, Any]:
-        """Run detection, neighbourhood, sweeping and fusion now; return the history record."""
-        model = self.model
+    def adapt(self, obs: np.ndarray, actions: np.ndarray, rewards: np.ndarray, next_obs: np.ndarray,
+              terminals: np.ndarray) -> dict[str, Any]:
+        """Run detection, neighbourhood, sweeping and fusion now for this step; return the history record."""
         started = time.perf_counter()
-        record_model = model.env_model.arrays
-        trigger = [
-            {"state": int(s), "action": int(a), "reward": float(r),
-             "recorded": float(record_model.reward_sum[s, a] / record_model.count[s, a])}
-            for s, a, r in zip(obs, actions, rewards)
-            if reward_differs(record_model, s, a, r, self.reward_tolerance)
+        step = (obs, actions, np.asarray(rewards, dtype=np.float64), next_obs, terminals)
+        trigger = self._trigger(step)
+        detection = merge_detections(self._surprises(step), self._run_detector())
+        adaptation = adapt_q_table(self.model.q_table, self.model.env_model.arrays, detection, self.m,
+                                   self.model.gamma, self.theta, self.max_sweeps)
+        self._install(adaptation, detection)
+        record = self._history_record(trigger, detection, adaptation, time.perf_counter() - started)
+        self._publish(record)
+        return record
+
+    def _trigger(self, step: Step) -> list[dict[str, Any]]:
+        """What the learner saw on each departing pair, beside what the model had recorded."""
+        arrays = self.model.env_model.arrays
+        return [
+            {"state": int(s), "action": int(a), "reward": float(r), "recorded": float(arrays.reward_last[s, a]),
+             "next_state": int(s2), "recorded_next_state": int(arrays.successor[s, a, 0]),
+             "terminal": bool(t), "recorded_terminal": bool(arrays.successor_terminal[s, a, 0])}
+            for s, a, r, s2, t in zip(*step)
+            if drift_test(arrays, s, a, r, s2, t, self.reward_tolerance) == DEPARTS
         ]
-        env, episode_cap = self._make_detector_env()
-        seed = None if model.seed is None else model.seed + len(self.history)
-        detection = detect_drift(
-            env, record_model, self.rho, self.max_detector_steps, episode_cap, self.reward_tolerance, self._rng, seed
-        )
-        adaptation = adapt_q_table(
-            model.q_table, record_model, detection, self.m, model.gamma, self.theta, self.max_sweeps
-        )
-        model.q_table[:] = adaptation.q
-        model.env_model.arrays = adaptation.model
-        for item in trigger:  # a trigger pair the detector missed starts afresh with this step
-            if reward_differs(adaptation.model, item["state"], item["action"], item["reward"], self.reward_tolerance):
-                model.env_model.forget_pair(item["state"], item["action"])
-        model.detector_timesteps += detection.steps
+
+    def _surprises(self, step: Step) -> DetectionResult | None:
+        """The learner's own departing steps as drift pairs, found with no extra interaction (None: none)."""
+        arrays, found = self.model.env_model.arrays, None
+        for s, a, r, s2, t in zip(*step):
+            if drift_test(arrays, s, a, r, s2, t, self.reward_tolerance) == DEPARTS:
+                found = merge_detections(found, detect_online(arrays, s, a, r, s2, t, self.reward_tolerance))
+        return found
+
+    def _run_detector(self) -> DetectionResult:
+        """Algorithm 1 in a copy of the new environment (closed afterwards if this callback made it)."""
+        env, episode_cap, made = self._make_detector_env()
+        seed = None if self.model.seed is None else self.model.seed + len(self.history)
+        try:
+            return detect_drift(env, self.model.env_model.arrays, self.rho, self.max_detector_steps, episode_cap,
+                                self.reward_tolerance, self._rng, seed)
+        finally:
+            if made:
+                env.close()
+
+    def _install(self, adaptation: Adaptation, detection: DetectionResult) -> None:
+        """Q_n into the policy, the newest model into the record, the detector's steps into the counter."""
+        self.model.q_table[:] = adaptation.q
+        self.model.env_model.arrays = adaptation.model
+        self.model.detector_timesteps += detection.steps
+        if detection.varying and not self._warned_varies:
+            self._warned_varies = True
+            warnings.warn(
+                f"IncrementalAdapt: the detector met {detection.varying} pairs whose record shows several "
+                "successors or rewards (a stochastic environment or noisy rewards); the exact drift test does "
+                "not judge them. Use the statistical test (change_test='statistical', with a false_alarm_rate).",
+                stacklevel=3,
+            )
+
+    def _history_record(self, trigger: list[dict[str, Any]], detection: DetectionResult, adaptation: Adaptation,
+                        seconds: float) -> dict[str, Any]:
         drift_states, drift_actions = np.nonzero(detection.drift)
-        record = {
+        return {
             "drift": len(self.history) + 1,
-            "timestep": int(model.num_timesteps),
-            "episode": int(model._episode_num),
+            "timestep": int(self.model.num_timesteps),
+            "episode": int(self.model._episode_num),
             "trigger": trigger,
-            "drift_pairs": [[int(s), int(a)] for s, a in zip(drift_states, drift_actions)],
-            "n_drift_pairs": int(drift_states.size),
+            "drift_pairs": int(drift_states.size),
+            "drift_pair_list": [[int(s), int(a)] for s, a in zip(drift_states, drift_actions)],
             "neighbourhood_pairs": adaptation.neighbourhood_pairs,
             "detector_steps": detection.steps,
             "detector_episodes": detection.episodes,
             "detector_coverage": detection.coverage,
             "coverage_reached": detection.reached,
+            "varying_pairs": detection.varying,
             "sweeps": adaptation.sweep.sweeps,
             "sweep_backups": adaptation.sweep.backups,
             "sweep_delta_max": adaptation.sweep.delta_max,
             "sweep_converged": adaptation.sweep.converged,
-            "adapt_seconds": time.perf_counter() - started,
+            "adapt_seconds": seconds,
         }
+
+    def _publish(self, record: dict[str, Any]) -> None:
+        """The record into the history (the callback's and the model's), the log and the history file."""
         self.history.append(record)
-        model.adaptation_history.append(record)
+        self.model.adaptation_history.append(record)
         self._log(record)
         if self.history_path is not None:
             self.save_history(self.history_path)
-        return record
 
     def _log(self, record: dict[str, Any]) -> None:
         """Write the drift's numbers at this timestep, so TensorBoard shows them where it happened."""
-        for key in ("n_drift_pairs", "neighbourhood_pairs", "detector_steps", "detector_coverage",
+        for key in ("drift_pairs", "neighbourhood_pairs", "detector_steps", "detector_coverage",
                     "sweeps", "sweep_backups", "sweep_delta_max", "adapt_seconds"):
-            name = "drift_pairs" if key == "n_drift_pairs" else key
-            self.logger.record(f"incremental/{name}", record[key])
+            self.logger.record(f"incremental/{key}", record[key])
         self.logger.record("incremental/drifts", record["drift"])
         self.logger.record("incremental/detector_steps_total", self.model.detector_timesteps)
         self.logger.dump(step=self.model.num_timesteps)
         if self.verbose >= 1:
             print(
                 f"IncrementalAdapt: drift {record['drift']} at step {record['timestep']}: "
-                f"{record['n_drift_pairs']} drift pairs, {record['neighbourhood_pairs']} in the neighbourhood, "
+                f"{record['drift_pairs']} drift pairs, {record['neighbourhood_pairs']} in the neighbourhood, "
                 f"{record['detector_steps']} detector steps (coverage {record['detector_coverage']:.3f}), "
                 f"{record['sweeps']} sweeps, {record['adapt_seconds']:.3f} s"
             )

@@ -131,7 +131,7 @@ def test_paper_drift_is_met_inside_one_learn_and_adapted_at_once(exploration: st
     model.learn(5_000, callback=[adapt, stop])
     (record,) = adapt.history
     assert stop.reached_at == record["timestep"] > 10
-    assert {tuple(p) for p in record["drift_pairs"]} <= {(state((13, 11)), LEFT), (state((14, 10)), UP)}
+    assert {tuple(p) for p in record["drift_pair_list"]} <= {(state((13, 11)), LEFT), (state((14, 10)), UP)}
     assert record["trigger"][0]["reward"] == -100.0 and record["trigger"][0]["recorded"] == 0.0
     assert record["neighbourhood_pairs"] in (360, 388)  # one or both drift pairs found (rho = 0.95)
     assert record["detector_coverage"] >= 0.95 and record["coverage_reached"] and record["sweep_converged"]
@@ -150,16 +150,18 @@ def test_same_seed_same_adaptation() -> None:
     assert np.array_equal(q1, q2) and h1 == h2 and len(h1) == 1
 
 
-def test_trigger_pair_the_detector_missed_is_recorded_afresh() -> None:
-    """A 50-step detector budget never gets near the obstacle: no drift pair, nothing swept, and the
-    trigger pair restarts from this step's observation, so it does not trigger again and again."""
+def test_trigger_pair_the_detector_missed_is_a_drift_pair_of_its_own() -> None:
+    """A 50-step detector budget never gets near the obstacle: the learner's own surprising step is
+    still a drift pair (its observation the newest model of it), so it is swept and never triggers again."""
     model = pretrained_model(drifting(MAZE, PAPER_DRIFT), MAZE)
     adapt = IncrementalAdapt(max_detector_steps=50)
     model.learn(300, callback=adapt)
     first = adapt.history[0]
-    assert (first["n_drift_pairs"], first["neighbourhood_pairs"], first["detector_steps"]) == (0, 0, 50)
-    assert not first["coverage_reached"] and first["detector_coverage"] < 0.1
     (trigger,) = first["trigger"]
+    assert (first["drift_pairs"], first["detector_steps"]) == (1, 50)
+    assert first["drift_pair_list"] == [[trigger["state"], trigger["action"]]]
+    assert first["neighbourhood_pairs"] > 100 and first["sweep_converged"]
+    assert not first["coverage_reached"] and first["detector_coverage"] < 0.1
     assert model.env_model.reward(trigger["state"], trigger["action"]) == -100.0
     assert len(adapt.history) <= 2  # at most the other drift pair, once
     assert {(t["state"], t["action"]) for r in adapt.history for t in r["trigger"]} <= {
@@ -201,7 +203,7 @@ def test_simple_maze_drifts_are_detected_and_adapted(name: str, seed: int) -> No
     model.learn(50_000, callback=[adapt, stop])
     (record,) = adapt.history
     assert stop.reached_at == record["timestep"]  # optimal right after adaptation
-    found = {tuple(p) for p in record["drift_pairs"]}
+    found = {tuple(p) for p in record["drift_pair_list"]}
     assert must <= found <= may and found
     assert greedy_steps(model.q_table, table) == optimal
 
@@ -235,8 +237,8 @@ def test_several_drifts_in_one_learn_keep_sb3_bookkeeping(tmp_path) -> None:
     first, second = adapt.history
     # The default detector copy has no DriftSchedule (a copied one would apply the second drift after
     # ~180 of its own steps): the first detection saw the first drift only.
-    assert {tuple(p) for p in first["drift_pairs"]} <= {(state((13, 11)), LEFT), (state((14, 10)), UP)}
-    assert (state((15, 12)), RIGHT) in {tuple(p) for p in second["drift_pairs"]}
+    assert {tuple(p) for p in first["drift_pair_list"]} <= {(state((13, 11)), LEFT), (state((14, 10)), UP)}
+    assert (state((15, 12)), RIGHT) in {tuple(p) for p in second["drift_pair_list"]}
     assert first["episode"] == 0 and 10 < first["timestep"] < 200 < second["timestep"]
     assert [d["timestep"] for d in env.applied] == [10, 200]
     assert model.detector_timesteps == first["detector_steps"] + second["detector_steps"]
@@ -256,7 +258,7 @@ def test_several_drifts_in_one_learn_keep_sb3_bookkeeping(tmp_path) -> None:
     events.Reload()
     names = ["drifts", "drift_pairs", "neighbourhood_pairs", "detector_steps", "detector_coverage", "sweeps",
              "sweep_backups", "sweep_delta_max", "adapt_seconds"]
-    keys = {"drift_pairs": "n_drift_pairs", "drifts": "drift"}
+    keys = {"drifts": "drift"}
     for name in names:
         scalars = events.Scalars(f"incremental/{name}")
         assert [e.step for e in scalars] == [r["timestep"] for r in adapt.history]

@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import gymnasium as gym
 import numpy as np
 import pytest
 
 from sb3_incrl.core.detection import detect_drift, detect_drift_on_table
+from sb3_incrl.core.table import TransitionTable
 from sb3_incrl.core.model import ModelArrays, newest_model
 from sb3_incrl.core.neighbourhood import OUTSIDE, m_degree_neighbourhood, sweep_order
 from sb3_incrl.core.rng import make_rng
@@ -49,7 +51,7 @@ def full_detection(driver: str, seed: int = 0):
     budget = 300_000
     if driver == "table":
         return detect_drift_on_table(
-            table.next_state, table.reward, table.terminal, table.start, model, 1.0, budget, 10_000, 0.0,
+            TransitionTable(*table), model, 1.0, budget, 10_000, 0.0,
             make_rng(seed),
         )
     return detect_drift(env, model, 1.0, budget, 10_000, 0.0, make_rng(seed), seed)
@@ -108,7 +110,7 @@ def test_default_rho_stops_early_and_never_marks_a_wrong_pair(seed: int) -> None
     _, model = pretrained(MAZE, seed)
     table = table_of(drifted_env(MAZE))
     found = detect_drift_on_table(
-        table.next_state, table.reward, table.terminal, table.start, model, 0.95, 200_000, 10_000, 0.0,
+        TransitionTable(*table), model, 0.95, 200_000, 10_000, 0.0,
         make_rng(100 + seed),
     )
     assert found.reached and found.coverage >= 0.95 and found.steps < 200_000
@@ -121,15 +123,26 @@ def test_episode_cap_and_reward_tolerance() -> None:
 
     def detect(tolerance: float, episode_cap: int = 10_000, budget: int = 300_000):
         return detect_drift_on_table(
-            table.next_state, table.reward, table.terminal, table.start, model, 1.0, budget, episode_cap,
+            TransitionTable(*table), model, 1.0, budget, episode_cap,
             tolerance, make_rng(0),
         )
 
     short = detect(0.0, episode_cap=100, budget=5_000)
     assert short.steps == 5_000 and short.episodes >= 50
-    # |-100 - 0| = 100 is not above a tolerance of 100, but it is above 99.9.
-    assert not detect(100.0).drift.any()
-    assert pairs(detect(99.9).drift) == MAZE_DRIFT_PAIRS
+    # The moves into the obstacle now bounce back: a successor drift, whatever the reward tolerance.
+    assert pairs(detect(100.0).drift) == MAZE_DRIFT_PAIRS
+    # A reward-only drift of -100 on one pair of the route: |-100 - 0| = 100 is not above a
+    # tolerance of 100, but it is above 99.9.
+    original = table_of(gym.make(MAZE))
+    reward = original.reward.copy()
+    reward[state((13, 11)), LEFT] -= 100.0
+    reward_only = TransitionTable(original.next_state, reward, original.terminal, original.start)
+
+    def detect_reward_only(tolerance: float):
+        return detect_drift_on_table(reward_only, model, 1.0, 300_000, 10_000, tolerance, make_rng(0))
+
+    assert not detect_reward_only(100.0).drift.any()
+    assert pairs(detect_reward_only(99.9).drift) == {(state((13, 11)), LEFT)}
 
 
 # ---------------------------------------------------------------- m-degree neighbourhood (Eq. 6)
@@ -274,7 +287,7 @@ def test_degree_needed_for_an_optimal_policy_right_after_adaptation(env_id: str,
     for seed in SEEDS:
         q_old, model = pretrained(env_id, seed)
         found = detect_drift_on_table(
-            table.next_state, table.reward, table.terminal, table.start, model, 0.95, 200_000, 10_000, 0.0,
+            TransitionTable(*table), model, 0.95, 200_000, 10_000, 0.0,
             make_rng(100 + seed),
         )
 

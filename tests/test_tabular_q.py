@@ -139,7 +139,7 @@ def test_same_seed_same_table_bit_for_bit() -> None:
 def test_save_load_round_trip(tmp_path) -> None:
     env = gym.make("sb3_incrl/SimpleMaze-v0")
     model = TabularQ("TabularPolicy", env, learning_rate=0.1, exploration="softmax", seed=0).learn(5_000)
-    model.adaptation_history.append({"drift": 1, "drift_pairs": [[1, 2]]})
+    model.adaptation_history.append({"drift": 1, "drift_pair_list": [[1, 2]]})
     model.save(tmp_path / "model.zip")
     loaded = TabularQ.load(tmp_path / "model.zip", env=env)
     assert np.array_equal(loaded.q_table, model.q_table)

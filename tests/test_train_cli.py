@@ -67,8 +67,8 @@ def test_saved_model_walks_the_new_optimal_path(logs: pathlib.Path) -> None:
     assert greedy_steps(model.q_table, drifted) == drifted.optimal_steps
     assert model.num_timesteps == 200_000 and model.exploration_fraction == 0.3
     history = json.loads((run_dir(logs, MAZE) / "adaptation_history.json").read_text())
-    assert len(history) == 1 and history[0]["timestep"] >= 150_000 and history[0]["n_drift_pairs"] >= 1
-    assert model.adaptation_history[0]["drift_pairs"] == history[0]["drift_pairs"]
+    assert len(history) == 1 and history[0]["timestep"] >= 150_000 and history[0]["drift_pairs"] >= 1
+    assert model.adaptation_history[0]["drift_pair_list"] == history[0]["drift_pair_list"]
 
 
 def test_eval_env_follows_the_training_drifts(logs: pathlib.Path) -> None:
@@ -110,7 +110,7 @@ def test_tensorboard_has_exactly_the_documented_scalars(logs: pathlib.Path) -> N
     # the drift is logged once, at the step it was adapted to, with the numbers of the history
     history = json.loads((run_dir(logs, MAZE) / "adaptation_history.json").read_text())[0]
     assert maze["incremental/drifts"] == [(history["timestep"], 1.0)]
-    assert maze["incremental/drift_pairs"] == [(history["timestep"], float(history["n_drift_pairs"]))]
+    assert maze["incremental/drift_pairs"] == [(history["timestep"], float(history["drift_pairs"]))]
     assert maze["incremental/detector_steps"][0][1] == history["detector_steps"]
     eps = dict(maze["rollout/exploration_rate"])
     assert max(eps.values()) <= 1.0 and eps[max(eps)] == pytest.approx(0.05)
@@ -160,7 +160,7 @@ def test_other_shipped_sections_drift_and_adapt(tmp_path, capsys, env_id, steps,
     assert main(["train", "--env", env_id, "-f", str(tmp_path), "--seed", "0", "--eval-freq", "-1", "--verbose", "0"]) == 0
     run = tmp_path / "tabular_q" / f"{env_id.replace('/', '-')}_1"
     history = json.loads((run / "adaptation_history.json").read_text())
-    assert len(history) == 1 and history[0]["n_drift_pairs"] >= 1 and history[0]["coverage_reached"]
+    assert len(history) == 1 and history[0]["drift_pairs"] >= 1 and history[0]["coverage_reached"]
     assert main(["enjoy", "--env", env_id, "-f", str(tmp_path)]) == 0
     out = capsys.readouterr().out
     assert f"greedy path of {steps} steps, return {ret:g}, reached a terminal state" in out

@@ -15,6 +15,7 @@ from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
 from sb3_incrl import IncrementalAdapt, TabularQ, TabularVecEnv
 from sb3_incrl.core.detection import detect_drift_on_table
+from sb3_incrl.core.table import TransitionTable
 from sb3_incrl.core.model import ModelArrays, empty_model
 from sb3_incrl.core.qlearning import EPSILON_GREEDY, run_episodes
 from sb3_incrl.core.rng import make_rng
@@ -414,7 +415,7 @@ def test_pretrained_greedy_route_is_optimal(robot: int) -> None:
 
 def detect(robot: int, drift: str, seed: int, rho: float, model: ModelArrays):
     table = table_and_start(drifted(robot, drift))
-    return detect_drift_on_table(*table, model, rho, 200_000, 10_000, 0.0,
+    return detect_drift_on_table(TransitionTable(*table), model, rho, 200_000, 10_000, 0.0,
                                  make_rng(np.random.SeedSequence([seed, robot, 7])))
 
 
@@ -518,7 +519,7 @@ def test_tabular_q_with_incremental_adapt_on_a_shared_table() -> None:
     model.learn(2_000, callback=callback)
     assert len(callback.history) == 1
     record = callback.history[0]
-    blocks = {s // n for s, _ in record["drift_pairs"]}
+    blocks = {s // n for s, _ in record["drift_pair_list"]}
     # the pod blocks every robot's entries into (7, 6), robot 3's too (its optimal route avoids it)
     assert blocks == set(range(4))
     drifted_shared = vec.get_attr("unwrapped", [0])[0]

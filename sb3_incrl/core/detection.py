@@ -2,14 +2,17 @@
 
 A detector-agent explores the new environment with uniformly random actions, episode after
 episode. Each pair of the original model E that it takes for the first time counts once
-(N_e); if the reward it observes there differs from the recorded one, the pair is a drift
-pair. It stops once N_e / N_sum >= rho, tested at the end of an episode as in the paper.
+(N_e) and is judged by the drift test (:func:`sb3_incrl.core.model.drift_test`: a reward, a
+successor or a termination that departs from the record); a departing pair is a drift pair.
+It stops once N_e / N_sum >= rho, tested at the end of an episode as in the paper.
 
-Two drivers share the per-step rule (:func:`observe_detector_step`) and the stopping rule
-(:func:`coverage_reached`): :func:`detect_drift` steps a gymnasium environment (what the SB3
-callback uses), :func:`detect_drift_on_table` steps a transition table in compiled code
-(what the batch engine uses). Both also stop at ``max_steps`` so that an unreachable rho
-(cells sealed off by the drift) can never loop forever.
+Two drivers share the per-step rule (:func:`observe_detector_step`) and the episode rule
+(:func:`detection_goes_on`, :func:`episode_ends`): :func:`detect_drift` steps a gymnasium
+environment (what the SB3 callback uses), :func:`detect_drift_on_table` steps a transition
+table in compiled code (what the batch engine uses). Both stop at ``max_steps`` so that an
+unreachable rho (cells sealed off by the drift) can never loop forever. A pair that shows
+more successors than the detector's model has slots grows the model in the gym driver; a
+table cannot: it gives each pair one successor, and the table driver's model has a slot for it.
 """
 
 from __future__ import annotations
@@ -20,8 +23,12 @@ import gymnasium as gym
 import numba as nb
 import numpy as np
 
-from sb3_incrl.core.model import SLOTS_FULL, ModelArrays, empty_model, reward_differs, record_transition, with_more_slots
+from sb3_incrl.core.model import (
+    DEPARTS, REWARD_RTOL, SLOTS_FULL, ModelArrays, drift_test, empty_model, newest_model, record_transition,
+    with_more_slots,
+)
 from sb3_incrl.core.qlearning import uniform_action
+from sb3_incrl.core.table import TransitionTable
 
 #: ``observe_detector_step`` codes
 NEW_PAIR = 1
@@ -38,7 +45,9 @@ class DetectionResult(NamedTuple):
     neighbourhood was covered). ``taken`` (flat pair indices s * A + a of the pairs the detector
     took) and ``region`` (the states it set out to cover) are given by the detectors of
     :mod:`sb3_incrl.core.local_detection`, so that the newest model can be written in
-    O(pairs taken) instead of over every array; None from the paper's detector.
+    O(pairs taken) instead of over every array; None from the paper's detector. ``varying``
+    how many of the pairs it judged have a record that varies (several successors or
+    rewards), which the exact drift test cannot judge.
     """
 
     drift: np.ndarray
@@ -51,6 +60,7 @@ class DetectionResult(NamedTuple):
     reached: bool
     taken: np.ndarray | None = None
     region: np.ndarray | None = None
+    varying: int = 0
 
 
 @nb.njit(cache=True)
@@ -65,20 +75,30 @@ def observe_detector_step(
     terminal: bool,
     reward_tolerance: float,
 ) -> int:
-    """Algorithm 1, lines 8-16, for one step: record it, count and compare a first visit.
+    """Algorithm 1, lines 8-16, for one step: record it, count and judge a first visit.
 
-    Returns ``NEW_PAIR`` when (s, a) is in E and taken for the first time (N_e += 1),
-    ``KNOWN_PAIR`` otherwise, or ``SLOTS_FULL`` (nothing recorded) when ``observed`` needs
-    more successor slots.
+    A pair of E taken for the first time is a drift pair (``drift[s, a]``) when the drift test
+    finds it departing from the record. Returns ``NEW_PAIR`` then (N_e += 1), ``KNOWN_PAIR``
+    otherwise, or ``SLOTS_FULL`` (nothing recorded) when ``observed`` needs more successor slots.
     """
     first_visit = observed.count[s, a] == 0
     if record_transition(observed, s, a, r, s_next, terminal) == SLOTS_FULL:
         return SLOTS_FULL
     if first_visit and original.count[s, a] > 0:
-        if reward_differs(original, s, a, r, reward_tolerance):
+        if drift_test(original, s, a, r, s_next, terminal, reward_tolerance) == DEPARTS:
             drift[s, a] = True
         return NEW_PAIR
     return KNOWN_PAIR
+
+
+def varying_pairs(original: ModelArrays, observed: ModelArrays) -> int:
+    """Pairs the detector took whose record varies (several successors or rewards): the exact test cannot judge them."""
+    several = original.successor[:, :, 1] >= 0 if original.successor.shape[2] > 1 else np.zeros(original.count.shape, bool)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean = original.reward_sum / original.count
+    last = original.reward_last
+    rewards_vary = np.abs(mean - last) > REWARD_RTOL * np.maximum(np.abs(mean), np.abs(last))
+    return int(np.count_nonzero((observed.count > 0) & (original.count > 0) & (several | rewards_vary)))
 
 
 @nb.njit(cache=True)
@@ -87,7 +107,26 @@ def coverage_reached(covered: int, n_sum: int, rho: float) -> bool:
     return covered >= rho * n_sum
 
 
-def _result(drift, observed, steps, episodes, covered, n_sum, rho) -> DetectionResult:
+@nb.njit(cache=True)
+def detection_goes_on(covered: int, n_sum: int, rho: float, steps: int, max_steps: int) -> bool:
+    """Whether the detector starts another episode: coverage not reached and budget left."""
+    return not coverage_reached(covered, n_sum, rho) and steps < max_steps
+
+
+@nb.njit(cache=True)
+def episode_ends(done: bool, episode_steps: int, max_episode_steps: int, steps: int, max_steps: int) -> bool:
+    """Whether the detector's episode ends after this step (the env ended it, or a step cap)."""
+    return done or episode_steps >= max_episode_steps or steps >= max_steps
+
+
+def _start(original: ModelArrays, slots: int) -> tuple[ModelArrays, np.ndarray, int]:
+    """The detector's empty model, its drift marks (none yet) and N_sum."""
+    n_states, n_actions = original.count.shape
+    return empty_model(n_states, n_actions, slots), np.zeros((n_states, n_actions), np.bool_), int(
+        np.count_nonzero(original.count))
+
+
+def _result(original, drift, observed, steps, episodes, covered, n_sum, rho) -> DetectionResult:
     return DetectionResult(
         drift=drift,
         observed=observed,
@@ -97,6 +136,7 @@ def _result(drift, observed, steps, episodes, covered, n_sum, rho) -> DetectionR
         n_sum=int(n_sum),
         coverage=float(covered / n_sum) if n_sum else 1.0,
         reached=bool(coverage_reached(covered, n_sum, rho)),
+        varying=varying_pairs(original, observed),
     )
 
 
@@ -114,63 +154,60 @@ def detect_drift(
 
     ``seed`` seeds the environment's first reset; the actions come from ``rng``.
     """
-    n_states, n_actions = original.count.shape
-    observed = empty_model(n_states, n_actions, original.successor.shape[2])
-    drift = np.zeros((n_states, n_actions), np.bool_)
-    n_sum = int(np.count_nonzero(original.count))
+    observed, drift, n_sum = _start(original, original.successor.shape[2])
+    n_actions = original.count.shape[1]
     covered = steps = episodes = 0
-    while not coverage_reached(covered, n_sum, rho) and steps < max_steps:
+    while detection_goes_on(covered, n_sum, rho, steps, max_steps):
         s, _ = env.reset(seed=seed if episodes == 0 else None)
         s = int(s)
         episodes += 1
-        for _ in range(max_episode_steps):
+        episode_steps = 0
+        while True:
             a = uniform_action(n_actions, rng)
             s_next, r, terminated, truncated, _ = env.step(a)
-            s_next = int(s_next)
-            code = observe_detector_step(original, observed, drift, s, a, float(r), s_next, terminated, reward_tolerance)
+            s_next, r = int(s_next), float(r)
+            code = observe_detector_step(original, observed, drift, s, a, r, s_next, terminated, reward_tolerance)
             while code == SLOTS_FULL:
                 observed = with_more_slots(observed, 2 * observed.successor.shape[2])
-                code = observe_detector_step(original, observed, drift, s, a, float(r), s_next, terminated, reward_tolerance)
+                code = observe_detector_step(original, observed, drift, s, a, r, s_next, terminated, reward_tolerance)
             covered += code
             steps += 1
+            episode_steps += 1
             s = s_next
-            if terminated or truncated or steps >= max_steps:
+            if episode_ends(terminated or truncated, episode_steps, max_episode_steps, steps, max_steps):
                 break
-    return _result(drift, observed, steps, episodes, covered, n_sum, rho)
+    return _result(original, drift, observed, steps, episodes, covered, n_sum, rho)
 
 
 @nb.njit(cache=True)
 def _detect_on_table(
-    next_state, reward, terminal, start, original, observed, drift, n_sum, rho, max_steps, max_episode_steps,
-    reward_tolerance, rng,
-):
-    n_actions = next_state.shape[1]
+    table: TransitionTable, original: ModelArrays, observed: ModelArrays, drift: np.ndarray, n_sum: int,
+    rho: float, max_steps: int, max_episode_steps: int, reward_tolerance: float, rng: np.ndarray,
+) -> tuple[int, int, int]:
+    n_actions = table.next_state.shape[1]
     covered = 0
     steps = 0
     episodes = 0
-    while not coverage_reached(covered, n_sum, rho) and steps < max_steps:
-        s = start
+    while detection_goes_on(covered, n_sum, rho, steps, max_steps):
+        s = table.start
         episodes += 1
-        for _ in range(max_episode_steps):
+        episode_steps = 0
+        while True:
             a = uniform_action(n_actions, rng)
-            s_next = next_state[s, a]
-            done = terminal[s, a]
-            code = observe_detector_step(original, observed, drift, s, a, reward[s, a], s_next, done, reward_tolerance)
-            if code == SLOTS_FULL:
-                raise ValueError("the detector's model has too few successor slots for this table")
-            covered += code
+            s_next = table.next_state[s, a]
+            done = table.terminal[s, a]
+            covered += observe_detector_step(
+                original, observed, drift, s, a, table.reward[s, a], s_next, done, reward_tolerance)
             steps += 1
+            episode_steps += 1
             s = s_next
-            if done or steps >= max_steps:
+            if episode_ends(done, episode_steps, max_episode_steps, steps, max_steps):
                 break
     return steps, episodes, covered
 
 
 def detect_drift_on_table(
-    next_state: np.ndarray,
-    reward: np.ndarray,
-    terminal: np.ndarray,
-    start: int,
+    table: TransitionTable,
     original: ModelArrays,
     rho: float,
     max_steps: int,
@@ -179,12 +216,30 @@ def detect_drift_on_table(
     rng: np.ndarray,
 ) -> DetectionResult:
     """The detector-agent on a deterministic transition table (``transition_table()`` of an env)."""
-    n_states, n_actions = original.count.shape
-    observed = empty_model(n_states, n_actions, original.successor.shape[2])
-    drift = np.zeros((n_states, n_actions), np.bool_)
-    n_sum = int(np.count_nonzero(original.count))
+    if not isinstance(table, TransitionTable):
+        raise TypeError(f"table must be a sb3_incrl.core.table.TransitionTable, got {type(table).__name__}")
+    if table.next_state.shape != original.count.shape:
+        raise ValueError(
+            f"the table has {table.next_state.shape} (states, actions), the model {original.count.shape}")
+    observed, drift, n_sum = _start(original, max(1, original.successor.shape[2]))
     steps, episodes, covered = _detect_on_table(
-        next_state, reward, terminal, start, original, observed, drift, n_sum, rho, max_steps, max_episode_steps,
-        reward_tolerance, rng,
+        table, original, observed, drift, n_sum, rho, max_steps, max_episode_steps, reward_tolerance, rng)
+    return _result(original, drift, observed, steps, episodes, covered, n_sum, rho)
+
+
+def merge_detections(first: DetectionResult | None, then: DetectionResult) -> DetectionResult:
+    """Two detections of the same drift: the union of their drift pairs and of their observations
+    (both saw the new environment), ``then``'s coverage, both interactions. ``first`` None: ``then``."""
+    if first is None:
+        return then
+    taken = None if first.taken is None or then.taken is None else np.union1d(first.taken, then.taken)
+    region = None if first.region is None or then.region is None else np.union1d(first.region, then.region)
+    return then._replace(
+        drift=first.drift | then.drift,
+        observed=newest_model(first.observed, then.observed, np.zeros_like(then.drift)),
+        steps=first.steps + then.steps,
+        episodes=first.episodes + then.episodes,
+        taken=taken,
+        region=region,
+        varying=max(first.varying, then.varying),
     )
-    return _result(drift, observed, steps, episodes, covered, n_sum, rho)

@@ -87,34 +87,136 @@ def record_transition(
     return k
 
 
+#: ``drift_test`` verdicts, ordered so that the worst of several steps is their maximum
+SAME = 0  #: the step agrees with the record (or the pair was never recorded: nothing to compare)
+VARIES = 1  #: the record itself varies (several successors, or several rewards): the exact test cannot judge
+DEPARTS = 2  #: a deterministic record departs from the step: a drift pair
+
+#: relative precision of reward comparisons. SB3's VecEnv hands rewards over as float32 while the
+#: detector and the engine record float64, and a running mean of equal rewards is off in its last
+#: bits (three -0.1 average to -0.10000000000000002): float32 keeps ~6e-8 relative, 1e-6 leaves margin
+#: and still tells the authors' step reward -0.001 from 0 or from -0.002.
+REWARD_RTOL = 1e-6
+
+
+@nb.njit(cache=True)
+def rewards_agree(x: float, y: float, tolerance: float) -> bool:
+    """Whether two rewards are the same up to ``tolerance`` plus float32 rounding (``REWARD_RTOL``)."""
+    return abs(x - y) <= tolerance + REWARD_RTOL * max(abs(x), abs(y))
+
+
 @nb.njit(cache=True)
 def mean_reward(model: ModelArrays, s: int, a: int) -> float:
-    """The recorded reward r(s, a) (mean of the observations; exact for deterministic rewards)."""
+    """The recorded reward r(s, a): the mean of the observations."""
     return model.reward_sum[s, a] / model.count[s, a]
 
 
 @nb.njit(cache=True)
-def reward_differs(model: ModelArrays, s: int, a: int, r: float, tolerance: float) -> bool:
-    """Whether reward ``r`` observed for a recorded pair departs from the model (a drift sign)."""
-    return model.count[s, a] > 0 and abs(r - mean_reward(model, s, a)) > tolerance
+def drift_test(
+    model: ModelArrays, s: int, a: int, r: float, s_next: int, terminal: bool, tolerance: float
+) -> int:
+    """The drift test of one observed step against the model's record of (s, a): SAME, VARIES or DEPARTS.
+
+    The one test the callback's online check and every detector call. For a deterministic
+    record (one successor, equal rewards) the step departs when its successor or termination
+    differs (a transition drift: a new hole ends the episode with the same reward) or its
+    reward differs from the last recorded one beyond ``tolerance`` and float32 rounding. A
+    record that varies is left to the statistical test (``change_test="statistical"``) unless
+    a ``tolerance`` > 0 was given for noisy rewards: then the reward is compared with the mean.
+    """
+    if model.count[s, a] == 0:
+        return SAME
+    if model.successor.shape[2] > 1 and model.successor[s, a, 1] >= 0:
+        return VARIES
+    if model.successor[s, a, 0] != s_next or model.successor_terminal[s, a, 0] != terminal:
+        return DEPARTS
+    last = model.reward_last[s, a]
+    mean = mean_reward(model, s, a)
+    if not rewards_agree(mean, last, 0.0):
+        if tolerance > 0.0 and not rewards_agree(r, mean, tolerance):
+            return DEPARTS
+        return VARIES
+    return SAME if rewards_agree(r, last, tolerance) else DEPARTS
 
 
 @nb.njit(cache=True)
-def any_reward_differs(
-    model: ModelArrays, obs: np.ndarray, actions: np.ndarray, rewards: np.ndarray, tolerance: float
-) -> bool:
-    """``reward_differs`` over one vectorised step (one entry per environment)."""
+def worst_verdict(
+    model: ModelArrays, obs: np.ndarray, actions: np.ndarray, rewards: np.ndarray, next_obs: np.ndarray,
+    terminals: np.ndarray, tolerance: float,
+) -> int:
+    """The largest ``drift_test`` verdict over one vectorised step (one entry per environment)."""
+    worst = SAME
     for i in range(obs.shape[0]):
-        if reward_differs(model, obs[i], actions[i], rewards[i], tolerance):
-            return True
-    return False
+        worst = max(worst, drift_test(model, obs[i], actions[i], rewards[i], next_obs[i], terminals[i], tolerance))
+    return worst
 
 
-def newest_model(original: ModelArrays, detector: ModelArrays) -> ModelArrays:
-    """The detector's observations where it has them, the original model elsewhere (SPEC step 4)."""
-    slots = max(original.successor.shape[2], detector.successor.shape[2])
-    original = with_more_slots(original, slots)
-    detector = with_more_slots(detector, slots)
-    seen = detector.count > 0
-    return ModelArrays(*(np.where(seen.reshape(seen.shape + (1,) * (o.ndim - 2)), d, o)
-                         for o, d in zip(original, detector)))
+@nb.njit(cache=True)
+def _union_size(model: ModelArrays, other: ModelArrays, s: int, a: int) -> int:
+    """Distinct (successor, terminal) outcomes of (s, a) in the two records together."""
+    size = 0
+    for k in range(model.successor.shape[2]):
+        size += model.successor[s, a, k] >= 0
+    for j in range(other.successor.shape[2]):
+        x = other.successor[s, a, j]
+        if x < 0:
+            continue
+        known = False
+        for k in range(model.successor.shape[2]):
+            if model.successor[s, a, k] == x and model.successor_terminal[s, a, k] == other.successor_terminal[s, a, j]:
+                known = True
+        size += not known
+    return size
+
+
+@nb.njit(cache=True)
+def _slots_needed(original: ModelArrays, detector: ModelArrays, replaced: np.ndarray) -> int:
+    needed = max(original.successor.shape[2], detector.successor.shape[2])
+    for s in range(original.count.shape[0]):
+        for a in range(original.count.shape[1]):
+            if detector.count[s, a] > 0 and not replaced[s, a]:
+                needed = max(needed, _union_size(original, detector, s, a))
+    return needed
+
+
+@nb.njit(cache=True)
+def _add_records(into: ModelArrays, detector: ModelArrays, replaced: np.ndarray) -> None:
+    """Write the detector's record of each pair it took: instead of ``into``'s where ``replaced``, else added to it."""
+    for s in range(into.count.shape[0]):
+        for a in range(into.count.shape[1]):
+            if detector.count[s, a] == 0:
+                continue
+            if replaced[s, a]:
+                into.count[s, a] = 0
+                into.reward_sum[s, a] = 0.0
+                into.successor[s, a, :] = -1
+                into.successor_count[s, a, :] = 0
+                into.successor_terminal[s, a, :] = False
+            into.count[s, a] += detector.count[s, a]
+            into.reward_sum[s, a] += detector.reward_sum[s, a]
+            into.reward_last[s, a] = detector.reward_last[s, a]
+            for j in range(detector.successor.shape[2]):
+                x = detector.successor[s, a, j]
+                if x < 0:
+                    continue
+                for k in range(into.successor.shape[2]):
+                    if into.successor[s, a, k] == -1:
+                        into.successor[s, a, k] = x
+                        into.successor_terminal[s, a, k] = detector.successor_terminal[s, a, j]
+                    if into.successor[s, a, k] == x and into.successor_terminal[s, a, k] == detector.successor_terminal[s, a, j]:
+                        into.successor_count[s, a, k] += detector.successor_count[s, a, j]
+                        break
+
+
+def newest_model(original: ModelArrays, detector: ModelArrays, changed: np.ndarray | None = None) -> ModelArrays:
+    """The newest model of every pair (SPEC step 4), a new model; ``original`` is left as it is.
+
+    A changed pair (``changed``, the drift pairs; default: every pair the detector took) gets the
+    detector's record instead of the old one, never a mix of old and new dynamics; a pair the
+    detector took and found unchanged adds the detector's observations to its record, so that
+    the evidence of a stochastic pair (several successors) is kept; the others keep the original.
+    """
+    replaced = detector.count > 0 if changed is None else np.asarray(changed, np.bool_)
+    grown = with_more_slots(original, int(_slots_needed(original, detector, replaced)))
+    _add_records(grown, detector, replaced)
+    return grown

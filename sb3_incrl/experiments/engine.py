@@ -12,7 +12,6 @@ module only sequences them, seeds them and records what happened. Runs are indep
 
 from __future__ import annotations
 
-import inspect
 import zlib
 from dataclasses import asdict, dataclass
 from typing import Any
@@ -20,12 +19,12 @@ from typing import Any
 import numba as nb
 import numpy as np
 
-from sb3_incrl.callbacks import IncrementalAdapt
 from sb3_incrl.core.detection import detect_drift_on_table
 from sb3_incrl.core.model import ModelArrays, empty_model
 from sb3_incrl.core.qlearning import EXPLORATIONS, run_episodes
 from sb3_incrl.core.rng import make_rng
-from sb3_incrl.core.scheme import adapt_q_table
+from sb3_incrl.core.scheme import SCHEME_DEFAULTS, adapt_q_table
+from sb3_incrl.core.table import TransitionTable
 from sb3_incrl.envs import greedy_path
 from sb3_incrl.experiments.problems import GAMMA, Problem, Tables
 from sb3_incrl.validation import NON_NEGATIVE, POSITIVE, UNIT, UNIT_OPEN_LOW, check_count, check_number
@@ -33,9 +32,6 @@ from sb3_incrl.validation import NON_NEGATIVE, POSITIVE, UNIT, UNIT_OPEN_LOW, ch
 #: random streams of a run: one per stage, so that a method's numbers do not depend on another's
 #: (the paper's methods keep these codes; any other stage name, e.g. a newer method's, is hashed)
 STAGES = ("pretrain", "without", "with", "incremental", "detector")
-
-_ADAPT_DEFAULTS = {name: p.default for name, p in inspect.signature(IncrementalAdapt.__init__).parameters.items()}
-
 
 @dataclass(frozen=True)
 class Schedule:
@@ -58,7 +54,7 @@ class Protocol:
     after the paper's "the optimal path is learned"), then goes on at the schedule's final
     value until the greedy route (first-index argmax, as ``TabularPolicy`` acts) is optimal
     (its discounted return is V*(start)), or ``pretrain_max_episodes`` in all. The post-drift
-    schedule is the same for the three methods. The scheme's parameters default to ``IncrementalAdapt``'s.
+    schedule is the same for the three methods. The scheme's parameters default to ``SCHEME_DEFAULTS`` (``IncrementalAdapt``'s too).
     """
 
     episodes: int = 1000
@@ -71,12 +67,12 @@ class Protocol:
     alpha: float = 0.01
     gamma: float = GAMMA
     max_episode_steps: int = 10_000
-    rho: float = _ADAPT_DEFAULTS["rho"]
-    m: int = _ADAPT_DEFAULTS["m"]
-    theta: float = _ADAPT_DEFAULTS["theta"]
-    max_sweeps: int = _ADAPT_DEFAULTS["max_sweeps"]
-    max_detector_steps: int = _ADAPT_DEFAULTS["max_detector_steps"]
-    reward_tolerance: float = _ADAPT_DEFAULTS["reward_tolerance"]
+    rho: float = SCHEME_DEFAULTS.rho
+    m: int = SCHEME_DEFAULTS.m
+    theta: float = SCHEME_DEFAULTS.theta
+    max_sweeps: int = SCHEME_DEFAULTS.max_sweeps
+    max_detector_steps: int = SCHEME_DEFAULTS.max_detector_steps
+    reward_tolerance: float = SCHEME_DEFAULTS.reward_tolerance
 
     def __post_init__(self) -> None:
         for name in ("episodes", "pretrain_max_episodes", "max_episode_steps", "max_sweeps", "max_detector_steps"):
@@ -254,9 +250,10 @@ def pretrain(tables: Tables, protocol: Protocol, exploration: str, rng: np.ndarr
 def adapt(q_old: np.ndarray, model: ModelArrays, tables: Tables, protocol: Protocol, rng: np.ndarray
           ) -> tuple[np.ndarray, ModelArrays, dict[str, Any]]:
     """The scheme on the new layout: detector-agent, neighbourhood, sweeping, fusion -> (Q_n, newest model, record)."""
+    table = TransitionTable(tables.next_state, tables.reward, tables.terminal, tables.start)
     detection = detect_drift_on_table(
-        tables.next_state, tables.reward, tables.terminal, tables.start, model, protocol.rho,
-        protocol.max_detector_steps, protocol.max_episode_steps, protocol.reward_tolerance, rng,
+        table, model, protocol.rho, protocol.max_detector_steps, protocol.max_episode_steps,
+        protocol.reward_tolerance, rng,
     )
     adaptation = adapt_q_table(q_old, model, detection, protocol.m, protocol.gamma, protocol.theta, protocol.max_sweeps)
     record = {

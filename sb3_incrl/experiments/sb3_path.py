@@ -149,7 +149,7 @@ def after_drift_sb3(method: str, q_old: np.ndarray, model_old: ModelArrays, prob
             "detector_episodes": int(sum(h["detector_episodes"] for h in history)),
             "detector_coverage": float(first.get("detector_coverage", 0.0)),
             "coverage_reached": bool(first.get("coverage_reached", False)),
-            "drift_pairs": int(first.get("n_drift_pairs", 0)),
+            "drift_pairs": int(first.get("drift_pairs", 0)),
             "neighbourhood_pairs": int(first.get("neighbourhood_pairs", 0)),
             "sweeps": int(sum(h["sweeps"] for h in history)),
             "sweep_backups": int(sum(h["sweep_backups"] for h in history)),
