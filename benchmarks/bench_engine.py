@@ -63,7 +63,7 @@ def engine_run(episodes: int, exploration: int, param: float, seed: int) -> tupl
     q = np.zeros(t.next_state.shape)
     model = empty_model(*q.shape)
     started = time.perf_counter()
-    per_episode = run_episodes(q, model, t.next_state, t.reward, t.terminal, t.start, exploration,
+    per_episode = run_episodes(q, model, t.table, exploration,
                                np.full(episodes, param), 0.01, 0.95, 10_000, make_rng(seed))
     seconds = time.perf_counter() - started
     return int(per_episode.sum()), per_episode.sum() / seconds

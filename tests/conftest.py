@@ -13,6 +13,7 @@ import sb3_incrl  # noqa: F401  (registers the environments)
 from sb3_incrl.core.model import ModelArrays, empty_model
 from sb3_incrl.core.qlearning import EPSILON_GREEDY, run_episodes
 from sb3_incrl.core.rng import make_rng
+from sb3_incrl.core.table import TransitionTable
 from sb3_incrl.envs import greedy_path, shortest_path_lengths
 
 #: the paper's drift of each maze: cells that become obstacles
@@ -58,7 +59,7 @@ def _pretrained(env_id: str, seed: int, alpha: float) -> tuple[np.ndarray, Model
     table = table_of(gym.make(env_id))
     q = np.zeros(table.next_state.shape)
     model = empty_model(*q.shape)
-    run_episodes(q, model, table.next_state, table.reward, table.terminal, table.start, EPSILON_GREEDY,
+    run_episodes(q, model, TransitionTable(*table), EPSILON_GREEDY,
                  PRETRAIN_EPSILONS, alpha, 0.95, 10_000, make_rng(seed))
     assert greedy_steps(q, table) == table.optimal_steps, "pre-training did not reach the optimal path"
     return q, model

@@ -24,7 +24,7 @@ def test_engine_q_learning_is_tabular_q_step_for_step(exploration: str, param: f
     tables = problem.tables(drifted=False)
     q = np.zeros(tables.next_state.shape)
     model = empty_model(*q.shape)
-    steps = run_episodes(q, model, tables.next_state, tables.reward, tables.terminal, tables.start,
+    steps = run_episodes(q, model, tables.table,
                          EXPLORATIONS[exploration], np.full(4, param), 0.01, 0.95, 10_000, make_rng(7))
     kwargs = ({"exploration_initial_eps": param, "exploration_final_eps": param} if exploration == "epsilon_greedy"
               else {"exploration_initial_temperature": param, "exploration_final_temperature": param})

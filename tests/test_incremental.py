@@ -14,6 +14,7 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 from sb3_incrl import IncrementalAdapt, TabularQ
 from sb3_incrl.core.model import empty_model
 from sb3_incrl.core.qlearning import EPSILON_GREEDY, run_episodes
+from sb3_incrl.core.table import TransitionTable
 from sb3_incrl.core.rng import make_rng
 from sb3_incrl.envs import DriftSchedule
 
@@ -71,7 +72,7 @@ def q_learning_steps_to_optimal_path(q: np.ndarray, table: Table, seed: int, eve
     optimal = table.optimal_steps
     total = checked = 0
     while total < DIRECT_CAP:
-        total += int(run_episodes(q, model, table.next_state, table.reward, table.terminal, table.start,
+        total += int(run_episodes(q, model, TransitionTable(*table),
                                   EPSILON_GREEDY, one_episode, ALPHA, 0.95, 10_000, rng)[0])
         if total - checked >= every:
             checked = total

@@ -18,6 +18,7 @@ from sb3_incrl.core.detection import detect_drift_on_table
 from sb3_incrl.core.table import TransitionTable
 from sb3_incrl.core.model import ModelArrays, empty_model
 from sb3_incrl.core.qlearning import EPSILON_GREEDY, run_episodes
+from sb3_incrl.core.table import TransitionTable
 from sb3_incrl.core.rng import make_rng
 from sb3_incrl.core.scheme import adapt_q_table
 from sb3_incrl.envs import DriftSchedule, Warehouse, greedy_path, robot_env_fns, shortest_path_lengths, value_iteration
@@ -88,7 +89,7 @@ def _pretrained(robot: int, seed: int) -> tuple[np.ndarray, ModelArrays]:
     table = table_and_start(Warehouse(layout_file="warehouse", robot=robot))
     q = np.zeros(table[0].shape)
     model = empty_model(*q.shape)
-    run_episodes(q, model, *table, EPSILON_GREEDY, PRETRAIN_EPSILONS, ALPHA, GAMMA, 10_000, make_rng(seed))
+    run_episodes(q, model, TransitionTable(*table), EPSILON_GREEDY, PRETRAIN_EPSILONS, ALPHA, GAMMA, 10_000, make_rng(seed))
     return q, model
 
 
@@ -449,7 +450,7 @@ def episodes_and_steps_to_optimal(q: np.ndarray, model: ModelArrays, table: tupl
     for episode in range(POST_EPSILONS.size):
         if route_is_optimal(q, table, v_star):
             return episode, steps, True
-        steps += int(run_episodes(q, model, *table, EPSILON_GREEDY, POST_EPSILONS[episode:episode + 1], ALPHA,
+        steps += int(run_episodes(q, model, TransitionTable(*table), EPSILON_GREEDY, POST_EPSILONS[episode:episode + 1], ALPHA,
                                   GAMMA, 10_000, rng)[0])
     return len(POST_EPSILONS), steps, route_is_optimal(q, table, v_star)
 

@@ -24,6 +24,7 @@ import numpy as np
 
 from sb3_incrl.core.model import SLOTS_FULL, ModelArrays, record_transition
 from sb3_incrl.core.rng import random_uniform
+from sb3_incrl.core.table import TransitionTable
 
 EPSILON_GREEDY = 0
 SOFTMAX = 1
@@ -167,10 +168,7 @@ def episodes_into(
     steps: np.ndarray,
     q: np.ndarray,
     model: ModelArrays,
-    next_state: np.ndarray,
-    reward: np.ndarray,
-    terminal: np.ndarray,
-    start: int,
+    table: TransitionTable,
     exploration: int,
     params: np.ndarray,
     alpha: float,
@@ -189,6 +187,7 @@ def episodes_into(
     apart with ``select_action`` inlined, 0.80x with unsigned indices, ~0.87x with the shape
     check and the other leaves inlined.
     """
+    next_state, reward, terminal, start = table
     if not 0 <= start < q.shape[0]:
         raise ValueError("start must be a state of the Q-table (0 <= start < number of states)")
     pairs = q.shape
@@ -220,10 +219,7 @@ def episodes_into(
 def run_episodes(
     q: np.ndarray,
     model: ModelArrays,
-    next_state: np.ndarray,
-    reward: np.ndarray,
-    terminal: np.ndarray,
-    start: int,
+    table: TransitionTable,
     exploration: int,
     params: np.ndarray,
     alpha: float,
@@ -233,13 +229,31 @@ def run_episodes(
 ) -> np.ndarray:
     """Q-learning over a deterministic transition table, one episode per entry of ``params``.
 
-    ``params[e]`` is the exploration parameter of episode ``e`` (a per-episode schedule).
+    ``table`` is a :class:`~sb3_incrl.core.table.TransitionTable`; ``params[e]`` is the exploration
+    parameter of episode ``e`` (a per-episode schedule).
     Episodes start at ``start``, end at a terminal transition or after ``max_episode_steps``
     (then truncated: the last step still bootstraps). Returns the steps of each episode.
     A deterministic table needs one successor slot per pair and layout the model has seen;
     ``next_state`` must hold states of ``q`` (0 <= state < S), as the tables built here do.
     """
     steps = np.zeros(params.shape[0], np.int64)
-    episodes_into(steps, q, model, next_state, reward, terminal, start, exploration, params, alpha, gamma,
-                  max_episode_steps, rng)
+    episodes_into(steps, q, model, table, exploration, params, alpha, gamma, max_episode_steps, rng)
     return steps
+
+
+@nb.njit(cache=True)
+def q_learning_episode(
+    q: np.ndarray,
+    model: ModelArrays,
+    table: TransitionTable,
+    exploration: int,
+    param: float,
+    alpha: float,
+    gamma: float,
+    max_episode_steps: int,
+    rng: np.ndarray,
+    learner,
+) -> int:
+    """One episode of ``run_episodes`` in the signature every method's episode shares (``learner``, what
+    a method carries between steps, is unused: plain Q-learning carries nothing)."""
+    return run_episodes(q, model, table, exploration, np.full(1, param), alpha, gamma, max_episode_steps, rng)[0]

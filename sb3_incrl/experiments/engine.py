@@ -21,7 +21,8 @@ import numpy as np
 
 from sb3_incrl.core.detection import detect_drift_on_table
 from sb3_incrl.core.model import ModelArrays, empty_model
-from sb3_incrl.core.qlearning import EXPLORATIONS, run_episodes
+from sb3_incrl.core.qlearning import EXPLORATIONS, q_learning_episode
+from sb3_incrl.core.table import TransitionTable
 from sb3_incrl.core.rng import make_rng
 from sb3_incrl.core.scheme import SCHEME_DEFAULTS, adapt_q_table
 from sb3_incrl.core.table import TransitionTable
@@ -158,10 +159,7 @@ def greedy_route(q: np.ndarray, tables: Tables) -> list[int]:
 def learn_tracked(
     q: np.ndarray,
     model: ModelArrays,
-    next_state: np.ndarray,
-    reward: np.ndarray,
-    terminal: np.ndarray,
-    start: int,
+    table: TransitionTable,
     exploration: int,
     params: np.ndarray,
     alpha: float,
@@ -170,25 +168,28 @@ def learn_tracked(
     rng: np.ndarray,
     optimal_return: float,
     stop_when_optimal: bool,
+    episode=q_learning_episode,
+    learner=None,
 ) -> tuple[np.ndarray, int, int]:
-    """``run_episodes`` one episode at a time, checking after each whether the greedy route is optimal.
+    """``episode`` after ``episode``, checking after each whether the greedy route is optimal.
 
+    ``episode(q, model, table, exploration, params[e], alpha, gamma, max_episode_steps, rng, learner)``
+    runs one episode of a method and returns its steps (``q_learning_episode``, ``planned_episode``,
+    ``prql_episode``); ``learner`` is what that method carries between steps.
     Returns (steps of each episode run, first k such that the greedy route is optimal after k
     episodes, last k such that it is not; -1 when there is none), k = 0 being before learning.
     With ``stop_when_optimal`` it stops at the first optimal greedy path (pre-training).
     """
     n = params.shape[0]
     steps = np.zeros(n, np.int64)
+    next_state, reward, terminal, start = table
     optimal = greedy_route_is_optimal(q, next_state, reward, terminal, start, gamma, optimal_return)
     first = 0 if optimal else -1
     last_bad = -1 if optimal else 0
     if optimal and stop_when_optimal:
         return steps[:0], first, last_bad
     for e in range(n):
-        steps[e] = run_episodes(
-            q, model, next_state, reward, terminal, start, exploration, params[e:e + 1], alpha, gamma,
-            max_episode_steps, rng,
-        )[0]
+        steps[e] = episode(q, model, table, exploration, params[e], alpha, gamma, max_episode_steps, rng, learner)
         if greedy_route_is_optimal(q, next_state, reward, terminal, start, gamma, optimal_return):
             if first < 0:
                 first = e + 1
@@ -200,12 +201,12 @@ def learn_tracked(
 
 
 def learn_stage(q: np.ndarray, model: ModelArrays, tables: Tables, protocol: Protocol, exploration: str,
-           params: np.ndarray, rng: np.ndarray, stop_when_optimal: bool) -> dict[str, Any]:
-    """One stage of learning (in place on ``q`` and ``model``) and what it records."""
+                params: np.ndarray, rng: np.ndarray, stop_when_optimal: bool, episode=q_learning_episode,
+                learner=None) -> dict[str, Any]:
+    """One stage of learning (in place on ``q`` and ``model``) with a method's ``episode``, and what it records."""
     steps, first, last_bad = learn_tracked(
-        q, model, tables.next_state, tables.reward, tables.terminal, tables.start, EXPLORATIONS[exploration],
-        params, protocol.alpha, protocol.gamma, protocol.max_episode_steps, rng, tables.optimal_return,
-        stop_when_optimal,
+        q, model, tables.table, EXPLORATIONS[exploration], params, protocol.alpha, protocol.gamma,
+        protocol.max_episode_steps, rng, tables.optimal_return, stop_when_optimal, episode, learner,
     )
     return stage_record(steps, first, last_bad)
 

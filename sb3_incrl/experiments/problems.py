@@ -21,6 +21,7 @@ import gymnasium as gym
 import numpy as np
 
 import sb3_incrl.envs  # noqa: F401  (registers the mazes and the warehouse)
+from sb3_incrl.core.table import TransitionTable
 from sb3_incrl.envs import greedy_path, sutton_barto, value_iteration
 from sb3_incrl.envs.drift import apply_drift
 
@@ -43,6 +44,11 @@ class Tables(NamedTuple):
     start: int
     optimal_steps: int
     optimal_return: float
+
+    @property
+    def table(self) -> TransitionTable:
+        """The transition table alone, the argument of the compiled drivers."""
+        return TransitionTable(self.next_state, self.reward, self.terminal, self.start)
 
 
 def optimal_route(next_state: np.ndarray, reward: np.ndarray, terminal: np.ndarray, start: int, gamma: float
