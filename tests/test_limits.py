@@ -74,7 +74,7 @@ def test_the_learners_own_code_acting_with_q_star_samples_the_exact_expectation(
     tables = PROBLEMS["simple-maze"].tables(True)
     q = _q_star(tables)
     frozen = q.copy()
-    steps = run_episodes(q, empty_model(*q.shape), tables.next_state, tables.reward, tables.terminal, tables.start,
+    steps = run_episodes(q, empty_model(*q.shape), tables.table,
                          EXPLORATIONS[exploration], np.full(4000, param), 0.0, GAMMA, 10_000, make_rng(3))
     np.testing.assert_array_equal(q, frozen)
     exact = expected_episode_length(tables, behaviour_policy(q, exploration, param), 10_000).steps
