@@ -155,7 +155,6 @@ def greedy_route(q: np.ndarray, tables: Tables) -> list[int]:
     return greedy_path(tables.next_state, tables.terminal, q, tables.start, tables.next_state.shape[0])
 
 
-@nb.njit(cache=True)
 def learn_tracked(
     q: np.ndarray,
     model: ModelArrays,
@@ -179,6 +178,11 @@ def learn_tracked(
     Returns (steps of each episode run, first k such that the greedy route is optimal after k
     episodes, last k such that it is not; -1 when there is none), k = 0 being before learning.
     With ``stop_when_optimal`` it stops at the first optimal greedy path (pre-training).
+
+    A Python loop over compiled episodes: numba's cache cannot key a function on a function argument
+    across processes, and compiling the loop per process and method takes seconds, while the loop
+    costs ~5-15 us an episode (measured: 0.08-0.13 s instead of 0.05 s for the 5000 pre-training episodes
+    on Maze-v0).
     """
     n = params.shape[0]
     steps = np.zeros(n, np.int64)
@@ -189,7 +193,8 @@ def learn_tracked(
     if optimal and stop_when_optimal:
         return steps[:0], first, last_bad
     for e in range(n):
-        steps[e] = episode(q, model, table, exploration, params[e], alpha, gamma, max_episode_steps, rng, learner)
+        steps[e] = episode(q, model, table, exploration, float(params[e]), alpha, gamma, max_episode_steps, rng,
+                           learner)
         if greedy_route_is_optimal(q, next_state, reward, terminal, start, gamma, optimal_return):
             if first < 0:
                 first = e + 1
