@@ -7,8 +7,12 @@ from sb3_incrl import envs  # noqa: F401  (registers the environments)
 from sb3_incrl.algorithm import TabularQ
 from sb3_incrl.callbacks import IncrementalAdapt
 from sb3_incrl.env_model import EnvModel
+from sb3_incrl.planners import PRQL, DynaQ, DynaQPlus, PrioritizedSweepingQ
 from sb3_incrl.policy import TabularPolicy
 from sb3_incrl.vec_env import TabularVecEnv
 
-__all__ = ["EnvModel", "IncrementalAdapt", "TabularPolicy", "TabularQ", "TabularVecEnv"]
+__all__ = [
+    "PRQL", "DynaQ", "DynaQPlus", "EnvModel", "IncrementalAdapt", "PrioritizedSweepingQ", "TabularPolicy", "TabularQ",
+    "TabularVecEnv",
+]
 __version__ = "0.1.0"

@@ -261,7 +261,7 @@ class TabularQ(BaseAlgorithm):
         obs = self.policy.state_indices(self._last_obs).reshape(-1)
         while self.num_timesteps < total_timesteps:
             self.exploration_rate = self.exploration_schedule(self._current_progress_remaining)
-            actions = act_batch(self.q_table, obs, code, self.exploration_rate, self._rng)
+            actions = self._select_actions(obs, code)
             env_actions = self.policy.env_actions(actions)
             env_obs, rewards, dones, infos = env.step(env_actions)
             new_obs = self.policy.state_indices(env_obs)
@@ -311,6 +311,15 @@ class TabularQ(BaseAlgorithm):
             abs_td += more
         self._abs_td_sum += abs_td
         self._n_td += obs.shape[0]
+        self._after_update(obs, actions, rewards, next_obs, terminals, dones)
+
+    def _select_actions(self, obs: np.ndarray, code: int) -> np.ndarray:
+        """The behaviour policy's actions for one VecEnv step (a hook: policy reuse chooses otherwise)."""
+        return act_batch(self.q_table, obs, code, self.exploration_rate, self._rng)
+
+    def _after_update(self, obs: np.ndarray, actions: np.ndarray, rewards: np.ndarray, next_obs: np.ndarray,
+                      terminals: np.ndarray, dones: np.ndarray) -> None:
+        """Called after each step's record and update with the true transitions (a hook for planning methods)."""
 
     def true_successors(
         self, new_obs: np.ndarray, dones: np.ndarray, infos: list[dict[str, Any]]

@@ -163,6 +163,20 @@ def learn_batch(
     return abs_td, -1
 
 
+@nb.njit(cache=True)
+def table_step(
+    q: np.ndarray, model: ModelArrays, table: TransitionTable, s: int, a: int, alpha: float, gamma: float
+) -> tuple[int, float, bool]:
+    """One real step over a table, recorded and learned as ``learn_batch`` does: (s', r, terminal)."""
+    s_next = table.next_state[s, a]
+    r = table.reward[s, a]
+    done = table.terminal[s, a]
+    if record_transition(model, s, a, r, s_next, done) == SLOTS_FULL:
+        raise ValueError("the model has too few successor slots for this table")
+    q_update(q, s, a, r, s_next, done, alpha, gamma)
+    return s_next, r, done
+
+
 @nb.njit(cache=True, _nrt=False)
 def episodes_into(
     steps: np.ndarray,

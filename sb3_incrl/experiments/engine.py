@@ -253,15 +253,19 @@ def pretrain(tables: Tables, protocol: Protocol, exploration: str, rng: np.ndarr
     return q, model, record
 
 
-def adapt(q_old: np.ndarray, model: ModelArrays, tables: Tables, protocol: Protocol, rng: np.ndarray
-          ) -> tuple[np.ndarray, ModelArrays, dict[str, Any]]:
-    """The scheme on the new layout: detector-agent, neighbourhood, sweeping, fusion -> (Q_n, newest model, record)."""
-    table = TransitionTable(tables.next_state, tables.reward, tables.terminal, tables.start)
+def adapt(q_old: np.ndarray, model: ModelArrays, tables: Tables, protocol: Protocol, rng: np.ndarray,
+          m: int | None = None) -> tuple[np.ndarray, ModelArrays, dict[str, Any]]:
+    """The scheme on the new layout: detector-agent, neighbourhood, sweeping, fusion -> (Q_n, newest model, record).
+
+    ``m`` overrides ``protocol.m`` (the number of states: every pair that can reach a drift, i.e. replanning).
+    """
+    table = tables.table
     detection = detect_drift_on_table(
         table, model, protocol.rho, protocol.max_detector_steps, protocol.max_episode_steps,
         protocol.reward_tolerance, rng,
     )
-    adaptation = adapt_q_table(q_old, model, detection, protocol.m, protocol.gamma, protocol.theta, protocol.max_sweeps)
+    adaptation = adapt_q_table(q_old, model, detection, protocol.m if m is None else m, protocol.gamma, protocol.theta,
+                               protocol.max_sweeps)
     record = {
         "detector_steps": detection.steps,
         "detector_episodes": detection.episodes,

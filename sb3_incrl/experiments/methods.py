@@ -110,6 +110,10 @@ register_method(Method("with", "RL with pi*_old", start_from_old,
 register_method(Method("incremental", "incremental learning", start_adapted,
                        description="the paper's scheme (uniform detector at the drift), then Q-learning"))
 
+# The baselines register themselves (Dyna-Q, Dyna-Q+, prioritized sweeping, PRQL, replan), here: they
+# build on the entries above, and the labels below include them.
+from sb3_incrl.experiments import baselines  # noqa: E402, F401
+
 #: the paper's three methods, what ``sb3-incrl reproduce`` runs
 PAPER_METHODS = ("without", "with", "incremental")
 #: what each method's line is called in tables and figures

@@ -1,0 +1,221 @@
+"""The baselines as Stable-Baselines3 algorithms: ``DynaQ``, ``DynaQPlus``, ``PrioritizedSweepingQ``, ``PRQL``.
+
+Small subclasses of :class:`~sb3_incrl.algorithm.TabularQ`, used as it is
+(``DynaQ("TabularPolicy", env, planning_steps=50).learn(...)``). Each overrides one hook:
+the planning methods ``_after_update`` (after TabularQ's own record and Q-learning update, the
+compiled ``sb3_incrl.core.planning.plan_batch`` with the method's step), PRQL
+``_select_actions`` and ``_after_update`` (``sb3_incrl.core.prql``). The batch engine runs the
+same compiled functions (``sb3_incrl.experiments.baselines``), so the same seed gives the same Q.
+
+What a method carries between steps (the planner's queue and counters, PRQL's old Q and gains)
+is kept as plain numpy attributes, so ``save`` writes it as JSON and ``load`` reads it back.
+"""
+
+from __future__ import annotations
+
+from typing import Any, ClassVar
+
+import numpy as np
+
+from sb3_incrl.algorithm import TabularQ
+from sb3_incrl.core.planning import (
+    BACKUPS, EVALUATIONS, PLAN_METHODS, Planner, index_predecessors, new_planner, plan_batch,
+)
+from sb3_incrl.core.prql import Reuse, new_reuse, reuse_actions, reuse_after_step
+
+_PLANNER_ARRAYS = tuple(name for name in Planner._fields
+                        if name not in ("method", "steps", "kappa", "theta", "tolerance"))
+_REUSE_ARRAYS = tuple(name for name in Reuse._fields if name not in ("nu", "upsilon", "delta_tau"))
+
+
+def _count(name: str, value: Any, low: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
+        raise ValueError(f"{name}={value!r} must be an integer >= {low}")
+    return int(value)
+
+
+def _real(name: str, value: Any, low: float, high: float = np.inf, low_open: bool = False) -> float:
+    ok = isinstance(value, (int, float, np.floating, np.integer)) and not isinstance(value, bool)
+    ok = ok and (low < value if low_open else low <= value) and value <= high
+    if not ok:
+        bracket = "(" if low_open else "["
+        raise ValueError(f"{name}={value!r} must be a number in {bracket}{low}, {high}]")
+    return float(value)
+
+
+class _Planning(TabularQ):
+    """TabularQ with a planning step after each real one; subclasses name the method (``PLAN_METHODS``).
+
+    :param planning_steps: backups per real step (Dyna) or at most that many queue pops (sweeping).
+    :param reward_tolerance: a reward within this distance of the record does not contradict it
+        (the model keeps only a pair's newest observation when one does).
+    """
+
+    plan_method: ClassVar[str]
+
+    def __init__(self, policy: Any, env: Any, planning_steps: int = 50, reward_tolerance: float = 0.0,
+                 kappa: float = 0.0, theta: float = 0.0, **kwargs: Any) -> None:
+        self.planning_steps = _count("planning_steps", planning_steps, 0)
+        self.reward_tolerance = _real("reward_tolerance", reward_tolerance, 0.0)
+        self.kappa = _real("kappa", kappa, 0.0)
+        self.theta = _real("theta", theta, 0.0)
+        super().__init__(policy, env, **kwargs)
+
+    def _setup_model(self) -> None:
+        super()._setup_model()
+        for name in _PLANNER_ARRAYS:  # kept when load() restored them
+            if not isinstance(getattr(self, f"planner_{name}", None), np.ndarray):
+                setattr(self, f"planner_{name}", None)
+
+    def reset_planner(self) -> None:
+        """Plan from the current model (every recorded pair known, the queue empty); ``learn`` calls it
+        when there is no planner yet, e.g. after ``env_model.arrays`` was set to a pre-trained model."""
+        planner = new_planner(self.env_model.arrays, self.plan_method, self.planning_steps, self.kappa, self.theta,
+                              self.reward_tolerance)
+        for name in _PLANNER_ARRAYS:
+            setattr(self, f"planner_{name}", getattr(planner, name))
+
+    def _setup_learn(self, *args: Any, **kwargs: Any) -> Any:
+        if self.planner_known is None:  # plan from the model learning starts with (e.g. a pre-trained one)
+            self.reset_planner()
+        return super()._setup_learn(*args, **kwargs)
+
+    @property
+    def planner(self) -> Planner:
+        """The planner's state as the compiled code takes it (views of the saved attributes)."""
+        if self.planner_known is None:
+            self.reset_planner()
+        arrays = self.env_model.arrays
+        if self.planner_predecessors.shape[0] < arrays.successor.size:  # the model grew more slots
+            self.planner_predecessors = np.zeros(arrays.successor.size, np.int64)
+            grown = True
+        else:
+            grown = False
+        planner = Planner(PLAN_METHODS[self.plan_method], self.planning_steps, self.kappa, self.theta,
+                          self.reward_tolerance,
+                          *(getattr(self, f"planner_{name}") for name in _PLANNER_ARRAYS))
+        if grown:
+            index_predecessors(planner, arrays)
+        return planner
+
+    @property
+    def planning_backups(self) -> int:
+        """Q-values rewritten from the model so far (the planning compute)."""
+        return 0 if self.planner_counters is None else int(self.planner_counters[BACKUPS])
+
+    @property
+    def priority_evaluations(self) -> int:
+        """Backups computed only to rank pairs in the queue (prioritized sweeping)."""
+        return 0 if self.planner_counters is None else int(self.planner_counters[EVALUATIONS])
+
+    def _after_update(self, obs: np.ndarray, actions: np.ndarray, rewards: np.ndarray, next_obs: np.ndarray,
+                      terminals: np.ndarray, dones: np.ndarray) -> None:
+        plan_batch(self.q_table, self.env_model.arrays, self.planner, obs, actions,
+                   np.asarray(rewards, np.float64), next_obs, np.asarray(terminals, np.bool_), self.gamma, self._rng)
+
+
+class DynaQ(_Planning):
+    """Tabular Dyna-Q (Sutton & Barto 2018, section 8.2) with full backups over the recorded model.
+
+    After each real step (TabularQ's Q-learning update and model record), ``planning_steps``
+    pairs drawn uniformly among those tried are backed up in full from the model. The model keeps
+    a pair's newest observation when it contradicts the record (the book's deterministic model),
+    so a drift is planned on from its first sight. Other parameters: :class:`~sb3_incrl.TabularQ`'s.
+    """
+
+    plan_method = "dyna_q"
+
+    def __init__(self, policy: Any, env: Any, planning_steps: int = 50, reward_tolerance: float = 0.0,
+                 **kwargs: Any) -> None:
+        super().__init__(policy, env, planning_steps, reward_tolerance, **kwargs)
+
+
+class DynaQPlus(_Planning):
+    """Dyna-Q+ (Sutton & Barto 2018, section 8.3): Dyna-Q with an exploration bonus in planning.
+
+    The modelled reward of a pair not tried for tau real steps gets ``kappa * sqrt(tau)``; every
+    action of a visited state is planned on, an untried one leading back to the same state with
+    reward 0 (the book's footnote), so the bonus draws the agent to routes a drift may have opened.
+    """
+
+    plan_method = "dyna_q_plus"
+
+    def __init__(self, policy: Any, env: Any, planning_steps: int = 50, kappa: float = 0.01,
+                 reward_tolerance: float = 0.0, **kwargs: Any) -> None:
+        super().__init__(policy, env, planning_steps, reward_tolerance, kappa=kappa, **kwargs)
+
+
+class PrioritizedSweepingQ(_Planning):
+    """Prioritized sweeping (Moore & Atkeson 1993; Sutton & Barto 2018, Figure 8.4), full backups.
+
+    The real pair is queued with priority |backup - Q| when above ``theta``; then up to
+    ``planning_steps`` times the top pair is backed up and its predecessors in the model queued.
+    """
+
+    plan_method = "prioritized_sweeping"
+
+    def __init__(self, policy: Any, env: Any, planning_steps: int = 50, theta: float = 1e-3,
+                 reward_tolerance: float = 0.0, **kwargs: Any) -> None:
+        super().__init__(policy, env, planning_steps, reward_tolerance, theta=theta, **kwargs)
+
+
+class PRQL(TabularQ):
+    """PRQ-learning (Fernandez, Garcia & Veloso 2010): learn a new Q, reusing an old policy.
+
+    Each episode picks, by a softmax over the two policies' average gains with temperature tau
+    (0, rising by ``delta_tau`` per episode), either the new policy (TabularQ's exploration on the
+    new Q) or pi-reuse of the old one: each step the old greedy action with probability psi
+    (decayed by ``upsilon`` per step), else the new policy's. psi starts an episode at ``psi``,
+    decayed by ``nu`` per episode (Wang et al. 2019's code). See :mod:`sb3_incrl.core.prql`.
+
+    :param old_q_table: the old task's ``(n_states, n_actions)`` Q-table (e.g. a pre-trained
+        ``TabularQ``'s ``q_table``); the new Q starts at ``q_init`` as usual.
+    """
+
+    def __init__(self, policy: Any, env: Any, old_q_table: np.ndarray | None = None, psi: float = 1.0,
+                 nu: float = 0.99, upsilon: float = 0.95, delta_tau: float = 0.05, **kwargs: Any) -> None:
+        self.psi = _real("psi", psi, 0.0, 1.0)
+        self.nu = _real("nu", nu, 0.0, 1.0)
+        self.upsilon = _real("upsilon", upsilon, 0.0, 1.0)
+        self.delta_tau = _real("delta_tau", delta_tau, 0.0)
+        self._old_q_table = old_q_table
+        super().__init__(policy, env, **kwargs)
+
+    def _setup_model(self) -> None:
+        super()._setup_model()
+        if isinstance(getattr(self, "reuse_q_old", None), np.ndarray):  # restored by load()
+            self._fit_episode_slots()
+            return
+        shape = (int(self.observation_space.n), int(self.action_space.n))
+        old = self.__dict__.pop("_old_q_table", None)
+        if old is None:
+            raise ValueError(f"PRQL needs old_q_table, the old task's Q-table of shape {shape}")
+        old = np.asarray(old, dtype=np.float64)
+        if old.shape != shape or not np.all(np.isfinite(old)):
+            raise ValueError(f"old_q_table must be a finite array of shape {shape}; got shape {old.shape}")
+        reuse = new_reuse(old, self.n_envs, self.psi, self.nu, self.upsilon, 0.0, self.delta_tau)
+        for name in _REUSE_ARRAYS:
+            setattr(self, f"reuse_{name}", getattr(reuse, name))
+
+    def _fit_episode_slots(self) -> None:
+        """A loaded model stepping another number of environments starts fresh episodes in each."""
+        if self.reuse_starting.shape[0] != self.n_envs:
+            fresh = new_reuse(self.reuse_q_old, self.n_envs)
+            for name in ("reusing", "psi", "gain", "discount", "starting"):
+                setattr(self, f"reuse_{name}", getattr(fresh, name))
+
+    @property
+    def reuse(self) -> Reuse:
+        """The reuse state as the compiled code takes it (views of the saved attributes)."""
+        arrays = {name: getattr(self, f"reuse_{name}") for name in _REUSE_ARRAYS}
+        return Reuse(nu=self.nu, upsilon=self.upsilon, delta_tau=self.delta_tau, **arrays)
+
+    def _excluded_save_params(self) -> list[str]:
+        return [*super()._excluded_save_params(), "_old_q_table"]
+
+    def _select_actions(self, obs: np.ndarray, code: int) -> np.ndarray:
+        return reuse_actions(self.q_table, self.reuse, obs, code, self.exploration_rate, self._rng)
+
+    def _after_update(self, obs: np.ndarray, actions: np.ndarray, rewards: np.ndarray, next_obs: np.ndarray,
+                      terminals: np.ndarray, dones: np.ndarray) -> None:
+        reuse_after_step(self.reuse, np.asarray(rewards, np.float64), np.asarray(dones, np.bool_), self.gamma)
