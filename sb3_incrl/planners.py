@@ -140,7 +140,7 @@ class DynaQPlus(_Planning):
 
     plan_method = "dyna_q_plus"
 
-    def __init__(self, policy: Any, env: Any, planning_steps: int = 50, kappa: float = 0.01,
+    def __init__(self, policy: Any, env: Any, planning_steps: int = 50, kappa: float = 1e-3,
                  reward_tolerance: float = 0.0, **kwargs: Any) -> None:
         super().__init__(policy, env, planning_steps, reward_tolerance, kappa=kappa, **kwargs)
 

@@ -238,3 +238,17 @@ def test_baselines_after_the_drift_on_simple_maze() -> None:
         assert records[method]["planning_backups"] > 0 and records[method]["detector_steps"] == 0
     assert records["dyna-q"]["planning_backups"] == 50 * records["dyna-q"]["learning_steps"]
     assert records["prql"]["reuse_episodes"] > 0 and records["prql"]["planning_backups"] == 0
+
+
+def test_dyna_q_plus_finds_the_shortcut_that_dyna_q_never_takes() -> None:
+    """Sutton & Barto's shortcut maze (the book's rewards): the new short route gives no surprise on the old
+    one; only Dyna-Q+'s bonus on the long-untried moves into the old wall finds it."""
+    problem = PROBLEMS["shortcut-maze-book"]
+    protocol = Protocol(episodes=150)
+    original, drifted = problem.tables(False), problem.tables(True)
+    assert (original.optimal_steps, drifted.optimal_steps) == (16, 10)
+    q_old, model_old, _ = pretrain(original, protocol, "epsilon_greedy", stage_rng(0, 0, "epsilon_greedy", "pretrain"))
+    found = {m: after_drift(m, q_old, model_old, drifted, protocol, "epsilon_greedy", 0, 0)["episodes_to_optimal"]
+             for m in ("dyna-q", "dyna-q+")}
+    assert found["dyna-q"] == -1
+    assert 1 <= found["dyna-q+"] <= 150

@@ -32,7 +32,7 @@ class Baselines:
     """
 
     planning_steps: int = 50
-    kappa: float = 0.01
+    kappa: float = 1e-3
     theta: float = 1e-3
     psi: float = 1.0
     nu: float = 0.99
@@ -96,7 +96,7 @@ def start_replanned(ctx: AfterDrift) -> Start:
 register_method(Method("dyna-q", "Dyna-Q", start_from_old, planning_learner("dyna_q"),
                        "Dyna-Q from the old Q and model: 50 full backups of uniformly drawn tried pairs per step"))
 register_method(Method("dyna-q+", "Dyna-Q+", start_from_old, planning_learner("dyna_q_plus"),
-                       "Dyna-Q with the bonus kappa sqrt(tau) on pairs untried for tau steps (kappa = 0.01)"))
+                       "Dyna-Q with the bonus kappa sqrt(tau) on pairs untried for tau steps (kappa = 1e-3)"))
 register_method(Method("prioritized-sweeping", "prioritized sweeping", start_from_old,
                        planning_learner("prioritized_sweeping"),
                        "prioritized sweeping from the old Q and model: at most 50 queue pops per step, theta 1e-3"))
