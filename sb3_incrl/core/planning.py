@@ -19,6 +19,8 @@ The model follows the newest observation: a pair whose record the real step cont
 successor or reward) keeps only that step (:func:`keep_newest`), which is the book's deterministic
 model ``Model(S, A) <- R, S'``. Without it the counts of the pre-drift world outweigh the first
 sight of the new one for thousands of visits, and every backup would restore the old values.
+In a stochastic world this makes the backup a sample backup over the last outcome (a statistical
+test of the record, ``core.change_test``, would keep the distribution: not wired in yet).
 
 Each method's step is one small function with the same signature (``dyna_q_step``,
 ``dyna_q_plus_step``, ``sweeping_step``), picked by the planner's ``method`` code in the episode
@@ -52,8 +54,9 @@ DYNA_Q, DYNA_Q_PLUS, PRIORITIZED_SWEEPING = 0, 1, 2
 class Planner(NamedTuple):
     """What a planning method carries from step to step, as arrays (numba passes it like ``ModelArrays``).
 
-    ``method`` is the step after each real one (``PLAN_METHODS``); ``steps`` backups per real step, ``kappa`` the Dyna-Q+ bonus, ``theta`` the prioritized-sweeping
-    threshold, ``tolerance`` how far a reward may move before it contradicts the record.
+    ``method`` is the step after each real one (``PLAN_METHODS``); ``steps`` backups per real step,
+    ``kappa`` the Dyna-Q+ bonus, ``theta`` the prioritized-sweeping threshold, ``tolerance`` how far a
+    reward may move before it contradicts the record.
     ``known`` lists the pairs (flat ``s * A + a``) the Dyna methods draw from, ``position`` where
     each pair is in it (-1: not yet); ``counters`` holds [pairs known, real steps, backups, priority
     evaluations, queue size]; ``last_tried[s, a]`` the real step of the pair's last try (Dyna-Q+).
@@ -84,7 +87,8 @@ def new_planner(model: ModelArrays, method: str, steps: int, kappa: float = 0.0,
     n_states, n_actions, slots = model.successor.shape
     n_pairs = n_states * n_actions
     planner = Planner(
-        method=PLAN_METHODS[method], steps=int(steps), kappa=float(kappa), theta=float(theta), tolerance=float(tolerance),
+        method=PLAN_METHODS[method], steps=int(steps), kappa=float(kappa), theta=float(theta),
+        tolerance=float(tolerance),
         known=np.zeros(n_pairs, np.int64), position=np.full(n_pairs, -1, np.int64),
         counters=np.zeros(5, np.int64), last_tried=np.zeros((n_states, n_actions), np.int64),
         heap_pair=np.zeros(n_pairs, np.int64), heap_priority=np.zeros(n_pairs, np.float64),

@@ -54,8 +54,8 @@ def planner_record(planner: Planner) -> dict[str, Any]:
 
 
 def planning_learner(plan: str, options: Baselines = DEFAULTS):
-    """The ``learn`` of a planning method (``core.planning.PLAN_METHODS``): Q-learning with its step after each real one,
-    planning on the started model (every pair of the pre-trained model known, the queue empty)."""
+    """The ``learn`` of a planning method (``core.planning.PLAN_METHODS``): Q-learning with its step after
+    each real one, planning on the started model (every pair of the pre-trained model known, the queue empty)."""
 
     def learn(name: str, start: Start, ctx: AfterDrift) -> dict[str, Any]:
         planner = new_planner(start.model, plan, options.planning_steps, kappa=options.kappa, theta=options.theta,
