@@ -2,8 +2,9 @@
 
 Issue 2's targets: ``TabularQ.learn`` >= 2x the naive torch implementation and >= 0.6x the
 plain gymnasium loop. The three learners run the same Q-learning (constant epsilon, same
-alpha and gamma) on the same environment, side by side in one process, so the ratios are
-meaningful even on a noisy machine. Each figure is the best of ``--repeats`` runs.
+alpha and gamma) on the same environment, side by side in one process, their repeats
+interleaved, each timed in CPU seconds of this (single-threaded) process: so the ratios
+hold even on a machine shared with other jobs. Each figure is the best of ``--repeats`` runs.
 
     python benchmarks/bench_steps.py [--steps 100000] [--repeats 3]
 """
@@ -101,14 +102,15 @@ LEARNERS: dict[str, Callable[[str, dict, int], None]] = {
 }
 
 
-def steps_per_second(learner: Callable[[str, dict, int], None], env_id: str, env_kwargs: dict,
-                     steps: int, repeats: int) -> float:
-    best = float("inf")
+def steps_per_second(env_id: str, env_kwargs: dict, steps: int, repeats: int) -> dict[str, float]:
+    """Best rate of each learner, in steps per CPU second; repeats go round the learners in turn."""
+    best = dict.fromkeys(LEARNERS, float("inf"))
     for _ in range(repeats):
-        begin = time.perf_counter()
-        learner(env_id, env_kwargs, steps)
-        best = min(best, time.perf_counter() - begin)
-    return steps / best
+        for name, learner in LEARNERS.items():
+            begin = time.process_time()
+            learner(env_id, env_kwargs, steps)
+            best[name] = min(best[name], time.process_time() - begin)
+    return {name: steps / seconds for name, seconds in best.items()}
 
 
 def main() -> None:
@@ -118,11 +120,11 @@ def main() -> None:
     args = parser.parse_args()
     tabular_q("sb3_incrl/Maze-v0", {}, 1000)  # compile (numba cache) outside the timings
     torch.set_num_threads(1)
-    print(f"{args.steps} steps, best of {args.repeats}, epsilon {EPSILON}, alpha {ALPHA}\n")
+    print(f"{args.steps} steps, best of {args.repeats}, steps per CPU second, epsilon {EPSILON}, alpha {ALPHA}\n")
     print(f"| environment | {' | '.join(LEARNERS)} | TabularQ / plain | TabularQ / torch |")
     print("|---|" + "---:|" * (len(LEARNERS) + 2))
     for name, (env_id, env_kwargs) in ENVS.items():
-        rates = {k: steps_per_second(f, env_id, env_kwargs, args.steps, args.repeats) for k, f in LEARNERS.items()}
+        rates = steps_per_second(env_id, env_kwargs, args.steps, args.repeats)
         ours = rates["TabularQ.learn"]
         cells = " | ".join(f"{rate:,.0f}/s" for rate in rates.values())
         print(f"| {name} | {cells} | {ours / rates['plain gymnasium loop (numpy)']:.2f}x "

@@ -8,6 +8,7 @@ the per-step work (action choice, Q update, model record) is the compiled code o
 from __future__ import annotations
 
 import io
+import math
 import os
 import sys
 import time
@@ -309,6 +310,8 @@ class TabularQ(BaseAlgorithm):
                 next_obs[start:], terminals[start:], alpha, self.gamma,
             )
             abs_td += more
+        if not math.isfinite(abs_td):  # finite rewards so large that Q overflowed (e.g. 1e308)
+            self._refuse_non_finite_q(obs, actions, rewards)
         self._abs_td_sum += abs_td
         self._n_td += obs.shape[0]
         self._after_update(obs, actions, rewards, next_obs, terminals, dones)
@@ -339,6 +342,15 @@ class TabularQ(BaseAlgorithm):
             next_obs[i] = self.policy.state_indices(infos[i]["terminal_observation"], "terminal observation")
             terminals[i] = not infos[i].get("TimeLimit.truncated", False)
         return next_obs, terminals
+
+    def _refuse_non_finite_q(self, obs: np.ndarray, actions: np.ndarray, rewards: np.ndarray) -> None:
+        """Name the step, state and action whose update left Q non-finite."""
+        bad = int(np.flatnonzero(~np.isfinite(self.q_table[obs, actions]))[0])
+        raise ValueError(
+            f"Q(state index {int(obs[bad])}, action index {int(actions[bad])}) became "
+            f"{self.q_table[obs[bad], actions[bad]]} at step {self.num_timesteps} (env {bad}, reward "
+            f"{float(rewards[bad])!r}): the rewards are too large for float64 Q-values"
+        )
 
     def _learning_rate(self) -> float:
         """alpha now: the schedule's value, refused unless in (0, 1] (NaN or 5.0 would poison the table)."""

@@ -25,6 +25,7 @@ import pytest
 from gymnasium import spaces
 from gymnasium.wrappers import TransformReward
 from stable_baselines3 import DQN
+from stable_baselines3.common.vec_env import DummyVecEnv, VecEnvWrapper
 
 from sb3_incrl import IncrementalAdapt, TabularQ
 from sb3_incrl.cli import main
@@ -345,3 +346,22 @@ def test_ctrl_c_during_an_atomic_write_leaves_no_temporary_file(tmp_path) -> Non
     proc.send_signal(signal.SIGINT)
     assert proc.wait(timeout=60) != 0
     assert os.listdir(tmp_path) == []  # neither a half file nor the temporary one
+
+
+class _HugeRewards(VecEnvWrapper):
+    """A user's VecEnv wrapper returning float64 rewards near the float64 limit (SB3's buffers are float32)."""
+
+    def reset(self):
+        return self.venv.reset()
+
+    def step_wait(self):
+        obs, rewards, dones, infos = self.venv.step_wait()
+        return obs, rewards.astype(np.float64) * 1e308, dones, infos
+
+
+def test_q_values_overflowing_to_inf_stop_learn_naming_the_step() -> None:
+    env = _HugeRewards(DummyVecEnv([lambda: ScriptedEnv(reward=1.0, length=50)]))
+    model = TabularQ("TabularPolicy", env, learning_rate=1.0, gamma=1.0, seed=0)
+    with pytest.raises(ValueError, match=r"Q\(state index \d, action index \d\) became inf at step \d+ \(env 0, "
+                                         r"reward 1e\+308\): the rewards are too large for float64 Q-values"):
+        model.learn(300)
