@@ -365,3 +365,13 @@ def test_q_values_overflowing_to_inf_stop_learn_naming_the_step() -> None:
     with pytest.raises(ValueError, match=r"Q\(state index \d, action index \d\) became inf at step \d+ \(env 0, "
                                          r"reward 1e\+308\): the rewards are too large for float64 Q-values"):
         model.learn(300)
+
+
+def test_a_loaded_model_explores_exactly_as_the_saved_one_would_have(tmp_path) -> None:
+    model = TabularQ("TabularPolicy", gym.make("FrozenLake-v1"), exploration_final_eps=0.3, seed=1).learn(1_500)
+    model.save(tmp_path / "model.zip")
+    loaded = TabularQ.load(tmp_path / "model.zip")
+    observations = np.arange(16).repeat(4)
+    ours, theirs = model.predict(observations)[0], loaded.predict(observations)[0]
+    assert loaded.exploration_rate == 0.3 and np.array_equal(ours, theirs)  # same rate, same random stream
+    assert 0 < np.count_nonzero(ours != model.predict(observations, deterministic=True)[0]) < 40
