@@ -14,6 +14,7 @@ from collections.abc import Mapping, Sequence
 from typing import Any, SupportsFloat
 
 import gymnasium
+import numpy as np
 
 from sb3_incrl.jsonio import jsonable
 
@@ -145,3 +146,27 @@ class DriftSchedule(gymnasium.Wrapper, gymnasium.utils.RecordConstructorArgs):
         if self._next < len(self.drifts) and not self._deferred:
             self._apply_due(in_episode=True, info=info)
         return obs, reward, terminated, truncated, info
+
+
+class RewardNoise(gymnasium.Wrapper):
+    """Add Gaussian noise of standard deviation ``sd`` to every reward (noisy rewards, issue 11).
+
+    The noise is drawn from the wrapper's own generator, seeded by ``reset(seed=...)``, so the
+    same seed gives the same rewards; ``unwrapped`` (what drifts change) is the inner env's.
+    """
+
+    def __init__(self, env: gymnasium.Env, sd: float) -> None:
+        super().__init__(env)
+        if isinstance(sd, bool) or not isinstance(sd, (int, float)) or not 0.0 <= sd < float("inf"):
+            raise ValueError(f"sd={sd!r} must be a finite number >= 0")
+        self.sd = float(sd)
+        self._noise = np.random.default_rng()
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
+        if seed is not None:
+            self._noise = np.random.default_rng(seed)
+        return self.env.reset(seed=seed, options=options)
+
+    def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        return obs, float(reward) + self.sd * float(self._noise.standard_normal()), terminated, truncated, info
