@@ -16,7 +16,8 @@ from stable_baselines3.common.callbacks import BaseCallback
 from sb3_incrl.algorithm import TabularQ
 from sb3_incrl.core.detection import DetectionResult, detect_drift, merge_detections
 from sb3_incrl.core.local_detection import detect_online
-from sb3_incrl.core.model import DEPARTS, VARIES, drift_test, worst_verdict
+from sb3_incrl.core.change_test import DEFAULT_FALSE_ALARM_RATE, ChangeMonitor
+from sb3_incrl.core.model import DEPARTS, VARIES, drift_test, empty_model, with_more_slots, worst_verdict
 from sb3_incrl.core.rng import make_rng
 from sb3_incrl.core.scheme import CHANGE_TESTS, SCHEME_DEFAULTS, Adaptation, adapt_q_table
 from sb3_incrl.jsonio import write_json_atomic
@@ -75,9 +76,12 @@ class IncrementalAdapt(BaseCallback):
         the paper's deterministic rewards: they are compared with the last recorded one, up to
         float32 rounding). A pair whose record varies (several successors, or several rewards
         with a tolerance of 0) is not judged by the exact test; a warning says so, once.
-    :param change_test: ``"exact"``, the test for deterministic pairs above; a statistical test
-        for stochastic pairs and noisy rewards plugs in as another name (``CHANGE_TESTS``).
-    :param false_alarm_rate: the statistical test's one knob (None with ``"exact"``).
+    :param change_test: ``"exact"``, the test for deterministic pairs above, or ``"statistical"``
+        for stochastic pairs and noisy rewards (:mod:`sb3_incrl.core.change_test`: adaptive CUSUMs
+        on each pair's successors and rewards; a changed pair's record is replaced by its new
+        outcomes and is the drift pair, found from the learner's own steps, with no detector-agent).
+    :param false_alarm_rate: the statistical test's one knob: expected false drifts per step in a
+        stationary world (default 1e-8: none measured in 3 x 10 x 10^6 steps, docs/drift_tests.md).
     :param detector_env: the environment the detector explores: an env or a factory called
         at each drift. Default: a deep copy of the first training env's unwrapped env in its
         current (drifted) layout, taken through ``VecEnv.get_attr("unwrapped")`` (with a
@@ -122,6 +126,7 @@ class IncrementalAdapt(BaseCallback):
             raise ValueError(
                 f"false_alarm_rate={false_alarm_rate!r} applies to a statistical change_test, not to 'exact'")
         self.false_alarm_rate = false_alarm_rate
+        self._monitor = ChangeMonitor(false_alarm_rate or DEFAULT_FALSE_ALARM_RATE) if change_test == "statistical" else None
         if detector_env is not None and not (isinstance(detector_env, gym.Env) or callable(detector_env)):
             raise TypeError(
                 f"detector_env={detector_env!r} must be a gymnasium.Env, a callable returning one, or None"
@@ -145,11 +150,29 @@ class IncrementalAdapt(BaseCallback):
 
     def _on_step(self) -> bool:
         step = self._observed_step()
+        if self._monitor is not None:
+            return self._statistical_step(step)
         verdict = worst_verdict(self.model.env_model.arrays, *step, self.reward_tolerance)
         if verdict == DEPARTS:
             self.adapt(*step)
         elif verdict == VARIES:
             self._warn_varies(step)
+        return True
+
+    def _statistical_step(self, step: Step) -> bool:
+        """The statistical change test: the pairs it found changed at the last step (their records now
+        replaced by their new outcomes) are the drift pairs; no detector-agent (docs/drift_tests.md)."""
+        arrays = self.model.env_model.arrays
+        drift = self._monitor.flush(arrays)
+        if drift is not None:
+            started = time.perf_counter()
+            detection = DetectionResult(drift, empty_model(*drift.shape, 1), 0, 0, 0, 0, 1.0, True)
+            adaptation = adapt_q_table(self.model.q_table, arrays, detection, self.m, self.model.gamma, self.theta,
+                                       self.max_sweeps)
+            self._install(adaptation, detection)
+            self._publish(self._history_record([], detection, adaptation, time.perf_counter() - started))
+        self.model.env_model.arrays = self._monitor.observe(
+            self.model.env_model.arrays, *step, grow=lambda m: with_more_slots(m, 2 * m.successor.shape[2]))
         return True
 
     def _warn_varies(self, step: Step) -> None:

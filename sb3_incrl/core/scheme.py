@@ -35,8 +35,8 @@ SCHEME_DEFAULTS = SchemeDefaults()
 
 
 #: the drift tests a user can choose: "exact" is :func:`sb3_incrl.core.model.drift_test` (deterministic
-#: pairs); a statistical test for stochastic pairs and noisy rewards plugs in here (core/change_test.py)
-CHANGE_TESTS = ("exact",)
+#: pairs); "statistical" is :mod:`sb3_incrl.core.change_test` (stochastic pairs and noisy rewards)
+CHANGE_TESTS = ("exact", "statistical")
 
 
 class Adaptation(NamedTuple):
