@@ -158,16 +158,28 @@ def _fmt(value: float | None, digits: int = 0) -> str:
 
 def matrix_table(cells: Sequence[Mapping[str, Any]]) -> str:
     """The matrix as Markdown (printed, pasted in docs/benchmark.md)."""
-    lines = ["| problem | exploration | method | total interaction | / limit | episodes to optimal "
-             "| detector steps | planning backups | seconds |",
-             "|---|---|---|---:|---:|---:|---:|---:|---:|"]
+    lines = ["| problem | exploration | method | steps/episode, first 100 | total interaction | / limit "
+             "| episodes to optimal | detector steps | planning backups | seconds |",
+             "|---|---|---|---:|---:|---:|---:|---:|---:|---:|"]
     for c in cells:
         reach = _fmt(c["episodes_to_optimal"], 1)
         if c["runs_never_optimal"]:
             reach += f" ({c['runs_never_optimal']}/{c['runs']} never)"
-        lines.append(f"| {c['problem']} | {c['exploration']} | {c['method']} | {_fmt(c['total_steps'])} "
+        lines.append(f"| {c['problem']} | {c['exploration']} | {c['method']} | {_fmt(c['mean_steps_early'], 1)} "
+                     f"| {_fmt(c['total_steps'])} "
                      f"+- {_fmt(c['total_steps_se'])} | {c['ratio_to_limit']:.3f} | {reach} "
                      f"| {_fmt(c['detector_steps'])} | {_fmt(c['planning_backups'])} | {c['seconds']:.3f} |")
+    return "\n".join(lines)
+
+
+def limits_table(limits: Mapping[tuple[str, str], Mapping[str, Any]]) -> str:
+    """The physical limits as Markdown: per problem and exploration, random and first-index ties."""
+    lines = ["| problem | exploration | optimal route | limit (random ties) | limit (first-index ties) |",
+             "|---|---|---:|---:|---:|"]
+    for (problem, exploration), lim in limits.items():
+        first = lim.get("total_first_index_ties")
+        lines.append(f"| {problem} | {exploration} | {lim['optimal_steps']} | {lim['total']:,.1f} "
+                     f"| {'-' if first is None else f'{first:,.1f}'} |")
     return "\n".join(lines)
 
 
@@ -227,6 +239,8 @@ def run(args: argparse.Namespace) -> int:
         "limits": {f"{p}/{e}": {k: v for k, v in lim.items() if k != "per_episode"} for (p, e), lim in limits.items()},
     })
     _figures(problems, explorations, records, cells, args, out)
+    print(limits_table(limits))
+    print()
     print(matrix_table(cells))
     print(f"\n{len(todo)} runs computed in {elapsed:.1f} s ({len(everything) - len(todo)} resumed); results in {out}/")
     return 0
