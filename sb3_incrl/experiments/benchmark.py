@@ -238,7 +238,7 @@ def run(args: argparse.Namespace) -> int:
         "seconds": elapsed, "cells": cells,
         "limits": {f"{p}/{e}": {k: v for k, v in lim.items() if k != "per_episode"} for (p, e), lim in limits.items()},
     })
-    _figures(problems, explorations, records, cells, args, out)
+    _figures(problems, explorations, records, limits, cells, args, out)
     print(limits_table(limits))
     print()
     print(matrix_table(cells))
@@ -247,7 +247,8 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _figures(problems: list[Problem], explorations: list[str], records: Mapping[tuple[str, str], list[dict[str, Any]]],
-             cells: list[dict[str, Any]], args: argparse.Namespace, out: Path) -> None:
+             limits: Mapping[tuple[str, str], Mapping[str, Any]], cells: list[dict[str, Any]],
+             args: argparse.Namespace, out: Path) -> None:
     """Per exploration the ratios to the limit (problem x method), per problem the learning curves."""
     for e in explorations:
         ratios = {(c["problem"], c["method"]): c["ratio_to_limit"] for c in cells if c["exploration"] == e}
@@ -256,5 +257,6 @@ def _figures(problems: list[Problem], explorations: list[str], records: Mapping[
     for p in problems:
         panels = [Panel({m: results.steps_matrix(records[p.name, e], m) for m in args.methods},
                         records[p.name, e][0]["optimal_steps"]["drifted"],
-                        f"{p.env_id} after the drift, {e.replace('_', '-')}, {args.runs} runs") for e in explorations]
+                        f"{p.name} after the drift, {e.replace('_', '-')}, {args.runs} runs",
+                        np.array(limits[p.name, e]["per_episode"])) for e in explorations]
         plot_panels(panels, out / f"{p.name}.png")

@@ -35,6 +35,7 @@ class Panel(NamedTuple):
     steps_by_method: Mapping[str, np.ndarray]
     optimal_steps: float
     title: str
+    limit: np.ndarray | None = None  # expected steps per episode of the physical limit (benchmark)
 
 
 def _draw_panel(ax: plt.Axes, panel: Panel) -> None:
@@ -46,6 +47,9 @@ def _draw_panel(ax: plt.Axes, panel: Panel) -> None:
     label = (f"optimal path ({panel.optimal_steps:g} steps)" if float(panel.optimal_steps).is_integer()
              else f"optimal path (mean over robots: {panel.optimal_steps:.1f} steps)")
     ax.axhline(panel.optimal_steps, color="grey", linestyle=":", linewidth=1, label=label)
+    if panel.limit is not None:
+        x, y = binned_means(panel.limit[None, :])
+        ax.plot(x, y, color="black", linewidth=1, label="physical limit (Q* under the same exploration)")
     ax.set_yscale("log")
     ax.set_xlabel(f"episodes after the drift (means over bins of {BIN})")
     ax.set_ylabel("learning steps per episode")
