@@ -73,3 +73,14 @@ def test_an_out_holding_another_matrix_is_refused(tmp_path: Path, capsys) -> Non
     other = [a if a != "with,incremental" else "with" for a in ARGS]
     assert main([*other, "--runs", "1", "--out", str(tmp_path)]) == 2
     assert "differs in: methods" in capsys.readouterr().err
+
+
+def test_a_damaged_run_file_is_named_and_recomputed_with_resume(tmp_path: Path, capsys) -> None:
+    first = _benchmark(tmp_path, "--runs", "1")
+    damaged = tmp_path / "runs" / "simple-maze" / "epsilon_greedy" / "run_0000.json"
+    damaged.write_text('{"problem": ')
+    assert main([*ARGS, "--runs", "1", "--out", str(tmp_path)]) == 2
+    assert "run_0000.json" in capsys.readouterr().err
+    again = _benchmark(tmp_path, "--runs", "1", "--resume")
+    assert again["computed_runs"] == 1
+    assert [c["total_steps"] for c in again["cells"]] == [c["total_steps"] for c in first["cells"]]

@@ -42,7 +42,7 @@ from sb3_incrl.experiments.figures import Panel, plot_panels, plot_ratios
 from sb3_incrl.experiments.limits import physical_limit
 from sb3_incrl.experiments.methods import METHODS, run_one
 from sb3_incrl.experiments.problems import PROBLEMS, Problem
-from sb3_incrl.experiments.reproduce import _check_resumable, _jobs, _out_dir, _positive_int
+from sb3_incrl.experiments.reproduce import _check_resumable, _finished, _jobs, _out_dir, _positive_int
 from sb3_incrl.jsonio import atomic_path, jsonable, write_json_atomic
 
 #: the problems of the matrix when ``--problems`` is not given
@@ -81,6 +81,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="output folder (default results/benchmark)")
     parser.add_argument("--backend", choices=BACKENDS, default="loky",
                         help="loky: local processes; ray: a Ray cluster (pip install 'sb3-incrl[ray]')")
+    parser.add_argument("--resume", action="store_true",
+                        help="also recompute run files that do not read back (finished runs are always kept)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -217,7 +219,7 @@ def run(args: argparse.Namespace) -> int:
 
     everything = [(p, e, i) for p in problems for e in explorations for i in range(args.runs)]
     todo = [(p, protocol, e, args.seed, i, args.methods) for p, e, i in everything
-            if not results.run_path(out, e, i, p.name).is_file()]
+            if not _finished(out, e, i, p.name, args.resume)]
     bar = tqdm(total=len(everything), initial=len(everything) - len(todo), unit="run", desc="benchmark",
                disable=args.no_progress, file=sys.stderr)
     with bar:
@@ -227,8 +229,11 @@ def run(args: argparse.Namespace) -> int:
     elapsed = time.perf_counter() - started
 
     limits = {(p.name, e): _load(_limit_path(out, p.name, e)) for p in problems for e in explorations}
-    records = {(p.name, e): [results.load_run(out, e, i, p.name) for i in range(args.runs)]
-               for p in problems for e in explorations}
+    try:
+        records = {(p.name, e): [results.load_run(out, e, i, p.name) for i in range(args.runs)]
+                   for p in problems for e in explorations}
+    except results.DamagedRunFile as err:
+        return _error(f"{err}; run again with --resume to recompute it")
     cells = [{"problem": p, "exploration": e, **cell_summary(records[p, e], m, limits[p, e])}
              for (p, e) in records for m in args.methods]
     write_matrix_csv(out / "matrix.csv", cells)
