@@ -120,6 +120,10 @@ PAPER_METHODS = ("without", "with", "incremental")
 METHOD_LABELS = {name: method.label for name, method in METHODS.items()}
 
 
+#: the costs a method's start and its learning may both have: the record holds their sum
+COSTS = ("detector_steps", "planning_backups")
+
+
 def check_methods(names: Sequence[str]) -> None:
     """ValueError naming the first unknown method and the allowed ones."""
     for name in names:
@@ -138,8 +142,9 @@ def after_drift(method: str, q_old: np.ndarray, model_old: ModelArrays, drifted:
     record = entry.learn(method, start, ctx)
     seconds = time.perf_counter() - began
     record["route"] = greedy_route(start.q, drifted)
-    record.update({"detector_steps": 0, **start.record})
-    record["planning_backups"] = int(record.get("planning_backups", 0))
+    record.update({k: v for k, v in start.record.items() if k not in COSTS})
+    for key in COSTS:  # what starting cost plus what learning cost
+        record[key] = int(start.record.get(key, 0)) + int(record.get(key, 0))
     record["total_steps"] = record["learning_steps"] + record["detector_steps"]
     record["seconds"] = seconds
     return record
