@@ -113,6 +113,8 @@ register_method(Method("incremental", "incremental learning", start_adapted,
 # The baselines register themselves (Dyna-Q, Dyna-Q+, prioritized sweeping, PRQL, replan), here: they
 # build on the entries above, and the labels below include them.
 from sb3_incrl.experiments import baselines  # noqa: E402, F401
+# The methods that learn with an agent's timing (the scheme started by a surprise) register themselves.
+from sb3_incrl.experiments import surprise  # noqa: E402, F401
 
 #: the paper's three methods, what ``sb3-incrl reproduce`` runs
 PAPER_METHODS = ("without", "with", "incremental")
