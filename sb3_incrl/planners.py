@@ -213,6 +213,14 @@ class PRQL(TabularQ):
     def _excluded_save_params(self) -> list[str]:
         return [*super()._excluded_save_params(), "_old_q_table"]
 
+    def _setup_learn(self, total_timesteps: int, callback: Any = None, reset_num_timesteps: bool = True,
+                     *args: Any, **kwargs: Any) -> Any:
+        resets = reset_num_timesteps or self._last_obs is None  # SB3 resets the envs then: new episodes
+        result = super()._setup_learn(total_timesteps, callback, reset_num_timesteps, *args, **kwargs)
+        if resets:
+            self.reuse_starting[:] = True
+        return result
+
     def _select_actions(self, obs: np.ndarray, code: int) -> np.ndarray:
         return reuse_actions(self.q_table, self.reuse, obs, code, self.exploration_rate, self._rng)
 
