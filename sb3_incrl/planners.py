@@ -85,16 +85,12 @@ class _Planning(TabularQ):
         """The planner's state as the compiled code takes it (views of the saved attributes)."""
         if self.planner_known is None:
             self.reset_planner()
-        arrays = self.env_model.arrays
-        if self.planner_predecessors.shape[0] < arrays.successor.size:  # the model grew more slots
-            self.planner_predecessors = np.zeros(arrays.successor.size, np.int64)
-            grown = True
-        else:
-            grown = False
         planner = Planner(PLAN_METHODS[self.plan_method], self.planning_steps, self.kappa, self.theta,
-                          self.reward_tolerance,
-                          *(getattr(self, f"planner_{name}") for name in _PLANNER_ARRAYS))
-        if grown:
+                          self.reward_tolerance, *(getattr(self, f"planner_{name}") for name in _PLANNER_ARRAYS))
+        arrays = self.env_model.arrays
+        if planner.predecessors.shape[0] < arrays.successor.size:  # the model grew more slots: room for them
+            self.planner_predecessors = np.zeros(arrays.successor.size, np.int64)
+            planner = planner._replace(predecessors=self.planner_predecessors)
             index_predecessors(planner, arrays)
         return planner
 

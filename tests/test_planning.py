@@ -8,6 +8,7 @@ import pytest
 
 from sb3_incrl import PRQL, DynaQ, DynaQPlus, PrioritizedSweepingQ, TabularQ
 from sb3_incrl.core.model import empty_model, record_transition
+from sb3_incrl.core.neighbourhood import predecessor_index
 from sb3_incrl.core.planning import (
     BACKUPS, CLOCK, EVALUATIONS, HEAP_SIZE, after_real_step, bonus_backup, dyna_q_step, keep_newest,
     new_planner, planned_episode, pop_top_pair, queue_pair, sweeping_step,
@@ -204,6 +205,19 @@ def test_save_load_round_trip(tmp_path, cls, kwargs: dict) -> None:
     for name in names:
         np.testing.assert_array_equal(getattr(loaded, name), getattr(agent, name))
     loaded.learn(200)  # and it goes on learning from there
+
+
+def test_the_planner_follows_a_model_that_grew_slots() -> None:
+    """After ``EnvModel.grow`` (a pair met more next states than slots), the reversed graph has room for them."""
+    agent = _agent(PrioritizedSweepingQ, 2, 0.3, planning_steps=3)
+    agent.learn(300)
+    agent.env_model.grow()
+    indptr, pairs = predecessor_index(agent.env_model.arrays)
+    planner = agent.planner
+    assert planner.predecessors.shape[0] == agent.env_model.arrays.successor.size
+    np.testing.assert_array_equal(planner.indptr, indptr)
+    np.testing.assert_array_equal(planner.predecessors[:pairs.size], pairs)
+    agent.learn(300, reset_num_timesteps=False)
 
 
 def test_bad_planner_arguments_are_refused() -> None:
