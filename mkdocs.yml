@@ -18,6 +18,7 @@ nav:
       - TensorBoard: tensorboard.md
       - "Statistical change test (stochastic worlds, noisy rewards)": drift_tests.md
       - NS-Gym worlds: nsgym.md
+      - MiniGrid worlds: minigrid.md
   - API reference:
       - sb3_incrl: api/sb3_incrl.md
       - sb3_incrl.core: api/core.md
@@ -25,7 +26,7 @@ nav:
       - sb3_incrl.experiments: api/experiments.md
 
 validation:
-  omitted_files: warn
+  omitted_files: info
   absolute_links: warn
   unrecognized_links: warn
   anchors: warn
