@@ -12,8 +12,8 @@ MiniGrid world (its layout is the same in every episode) into what ``TabularQ`` 
 * rewards the scheme can compare exactly: a **constant goal reward** (``goal_reward``,
   default 1.0) instead of MiniGrid's step-count reward, which differs at every episode and
   would look like a drift each time; lava pays ``lava_reward`` (default -1.0: MiniGrid's 0 for
-  lava equals a free step, so a lava strip that moves would change no reward and the reward
-  test could not see it). ``goal_reward=None`` keeps MiniGrid's reward (then use a
+  lava equals a free step, so a lava strip that moves would change only the termination,
+  not the reward the paper's scheme compares). ``goal_reward=None`` keeps MiniGrid's reward (then use a
   statistical drift test, ``sb3_incrl.core.change_test``, not the exact comparison);
 * ``transition_table()`` computed by stepping a copy of the world from every state with
   every action (MiniGrid's own rules, nothing re-implemented), and steps taken from that
