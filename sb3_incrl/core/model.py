@@ -170,42 +170,45 @@ def _union_size(model: ModelArrays, other: ModelArrays, s: int, a: int) -> int:
 
 
 @nb.njit(cache=True)
-def _slots_needed(original: ModelArrays, detector: ModelArrays, replaced: np.ndarray) -> int:
+def _slots_needed(original: ModelArrays, detector: ModelArrays, replaced: np.ndarray, pairs: np.ndarray) -> int:
     needed = max(original.successor.shape[2], detector.successor.shape[2])
-    for s in range(original.count.shape[0]):
-        for a in range(original.count.shape[1]):
-            if detector.count[s, a] > 0 and not replaced[s, a]:
-                needed = max(needed, _union_size(original, detector, s, a))
+    n_actions = original.count.shape[1]
+    for p in pairs:
+        s, a = p // n_actions, p % n_actions
+        if detector.count[s, a] > 0 and not replaced[s, a]:
+            needed = max(needed, _union_size(original, detector, s, a))
     return needed
 
 
 @nb.njit(cache=True)
-def _add_records(into: ModelArrays, detector: ModelArrays, replaced: np.ndarray) -> None:
-    """Write the detector's record of each pair it took: instead of ``into``'s where ``replaced``, else added to it."""
-    for s in range(into.count.shape[0]):
-        for a in range(into.count.shape[1]):
-            if detector.count[s, a] == 0:
+def _add_records(into: ModelArrays, detector: ModelArrays, replaced: np.ndarray, pairs: np.ndarray) -> None:
+    """Write the detector's record of each of the flat ``pairs`` it took: instead of ``into``'s where ``replaced``,
+    else added to it."""
+    n_actions = into.count.shape[1]
+    for p in pairs:
+        s, a = p // n_actions, p % n_actions
+        if detector.count[s, a] == 0:
+            continue
+        if replaced[s, a]:
+            into.count[s, a] = 0
+            into.reward_sum[s, a] = 0.0
+            into.successor[s, a, :] = -1
+            into.successor_count[s, a, :] = 0
+            into.successor_terminal[s, a, :] = False
+        into.count[s, a] += detector.count[s, a]
+        into.reward_sum[s, a] += detector.reward_sum[s, a]
+        into.reward_last[s, a] = detector.reward_last[s, a]
+        for j in range(detector.successor.shape[2]):
+            x = detector.successor[s, a, j]
+            if x < 0:
                 continue
-            if replaced[s, a]:
-                into.count[s, a] = 0
-                into.reward_sum[s, a] = 0.0
-                into.successor[s, a, :] = -1
-                into.successor_count[s, a, :] = 0
-                into.successor_terminal[s, a, :] = False
-            into.count[s, a] += detector.count[s, a]
-            into.reward_sum[s, a] += detector.reward_sum[s, a]
-            into.reward_last[s, a] = detector.reward_last[s, a]
-            for j in range(detector.successor.shape[2]):
-                x = detector.successor[s, a, j]
-                if x < 0:
-                    continue
-                for k in range(into.successor.shape[2]):
-                    if into.successor[s, a, k] == -1:
-                        into.successor[s, a, k] = x
-                        into.successor_terminal[s, a, k] = detector.successor_terminal[s, a, j]
-                    if into.successor[s, a, k] == x and into.successor_terminal[s, a, k] == detector.successor_terminal[s, a, j]:
-                        into.successor_count[s, a, k] += detector.successor_count[s, a, j]
-                        break
+            for k in range(into.successor.shape[2]):
+                if into.successor[s, a, k] == -1:
+                    into.successor[s, a, k] = x
+                    into.successor_terminal[s, a, k] = detector.successor_terminal[s, a, j]
+                if into.successor[s, a, k] == x and into.successor_terminal[s, a, k] == detector.successor_terminal[s, a, j]:
+                    into.successor_count[s, a, k] += detector.successor_count[s, a, j]
+                    break
 
 
 def newest_model(original: ModelArrays, detector: ModelArrays, changed: np.ndarray | None = None) -> ModelArrays:
@@ -217,6 +220,24 @@ def newest_model(original: ModelArrays, detector: ModelArrays, changed: np.ndarr
     the evidence of a stochastic pair (several successors) is kept; the others keep the original.
     """
     replaced = detector.count > 0 if changed is None else np.asarray(changed, np.bool_)
-    grown = with_more_slots(original, int(_slots_needed(original, detector, replaced)))
-    _add_records(grown, detector, replaced)
+    pairs = np.flatnonzero(detector.count)
+    grown = with_more_slots(original, int(_slots_needed(original, detector, replaced, pairs)))
+    _add_records(grown, detector, replaced, pairs)
     return grown
+
+
+def update_newest_model(model: ModelArrays, detector: ModelArrays, pairs: np.ndarray, changed: np.ndarray
+                        ) -> ModelArrays:
+    """:func:`newest_model` in O(len(pairs)), written into ``model`` itself: ``pairs`` are the flat indices
+    s * A + a of the pairs the detector took, ``changed`` the (S, A) mask of drift pairs.
+
+    Only when a pair needs more successor slots than ``model`` has is a grown copy written
+    instead; returns the model written.
+    """
+    pairs = np.asarray(pairs, np.int64)
+    replaced = np.asarray(changed, np.bool_)
+    needed = int(_slots_needed(model, detector, replaced, pairs))
+    if needed > model.successor.shape[2]:
+        model = with_more_slots(model, needed)
+    _add_records(model, detector, replaced, pairs)
+    return model

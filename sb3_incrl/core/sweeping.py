@@ -49,16 +49,24 @@ def _sweep(q, model, order, gamma, theta, max_sweeps):
     return sweeps, delta_max
 
 
-def prioritized_sweeping(
-    q_old: np.ndarray, model: ModelArrays, order: np.ndarray, gamma: float, theta: float, max_sweeps: int
+def sweep_in_place(
+    q: np.ndarray, model: ModelArrays, order: np.ndarray, gamma: float, theta: float, max_sweeps: int
 ) -> SweepResult:
-    """In-place sweeps over ``order`` (E_dn^m by increasing NEI) until Delta_max < theta.
+    """Sweeps over ``order`` (E_dn^m by increasing NEI) until Delta_max < theta, writing into ``q`` itself.
 
-    Starts from the old Q, reads the old Q outside the neighbourhood, backs up with the
-    newest ``model``. ``max_sweeps`` bounds the work; the result says whether theta was met.
+    Only the pairs of ``order`` are written, and every other pair is read as it was: the
+    table left behind is Q_dn on the neighbourhood and the old Q elsewhere, i.e. already the
+    fusion Q_n of Algorithm 3 (line 14), at a cost of O(pairs swept), never a copy of Q.
+    ``max_sweeps`` bounds the work; the result says whether theta was met.
     """
-    q = q_old.copy()
     if order.size == 0:
         return SweepResult(q, 0, 0, 0.0, True)
     sweeps, delta_max = _sweep(q, model, order, gamma, theta, max_sweeps)
     return SweepResult(q, int(sweeps), int(sweeps * order.size), float(delta_max), bool(delta_max < theta))
+
+
+def prioritized_sweeping(
+    q_old: np.ndarray, model: ModelArrays, order: np.ndarray, gamma: float, theta: float, max_sweeps: int
+) -> SweepResult:
+    """:func:`sweep_in_place` on a copy of the old Q (which is left as it was)."""
+    return sweep_in_place(q_old.copy(), model, order, gamma, theta, max_sweeps)
