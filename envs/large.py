@@ -10,7 +10,8 @@ and ``seed``, and ``kind``:
   whose seed then knocks down a fraction ``loops`` of the remaining inner walls: a maze with
   loops, where a blocked corridor has a real detour.
 
-The start is the top-left free cell, the goal the bottom-right one; rewards follow
+The warehouse's start is its top-left free cell and its goal the bottom-right one, the maze's
+start its bottom-left room and its goal the top-right one; rewards follow
 :class:`~sb3_incrl.envs.grid_maze.GridMaze` (+100 goal, -100 bump, 0 otherwise), whose drifts
 (``add_obstacle``, ``remove_obstacle``, ...) apply, plus :meth:`LargeGrid.close_segment`
 (a run of cells closed at once: a closed aisle segment). Layouts and tables are built with
@@ -82,10 +83,15 @@ def maze_walls(size: int, rng: np.random.Generator, loops: float) -> np.ndarray:
     return walls
 
 
-def corner_cells(walls: np.ndarray) -> tuple[Cell, Cell]:
-    """The first free cell in row-major order (start) and the last one (goal)."""
+def corner_cells(walls: np.ndarray, kind: str) -> tuple[Cell, Cell]:
+    """(start, goal): warehouse: the first and the last free cell in row-major order; maze: the bottom-left and the
+    top-right room (a binary-tree maze's routes to its top-right corner wind through the whole maze, whereas
+    between the other two corners they run along its open top row and right column)."""
     free = np.flatnonzero(~walls.ravel())
     cols = walls.shape[1]
+    if kind == "maze":
+        last_room = 2 * ((cols - 1) // 2) - 1
+        return (last_room, 1), (1, last_room)
     return divmod(int(free[0]), cols), divmod(int(free[-1]), cols)
 
 
@@ -134,18 +140,58 @@ class LargeGrid(GridMaze):
         self.observation_space = spaces.Discrete(self.rows * self.cols)
         self.action_space = spaces.Discrete(len(ACTION_NAMES))
         self._agent = None
-        self._set(walls, *corner_cells(walls))
+        self._set(walls, *corner_cells(walls, kind))
 
     def _set(self, walls: np.ndarray, start: Cell, goal: Cell) -> None:
-        """Install a layout; the table stays numpy arrays (a million cells as Python lists would cost GBs)."""
+        """Install a layout; the table stays numpy arrays (a million cells as Python lists would cost GBs).
+
+        A drift that keeps the goal rebuilds only the rows around the cells it changed, on
+        copies of the arrays (the old ones may be held as a :meth:`table`).
+        """
+        previous = getattr(self, "_walls", None)
+        if previous is not None and goal == self._goal:
+            changed = np.argwhere(previous != walls)
+            tables = (self._next_state.copy(), self._reward.copy(), self._terminal.copy())
+            for row, col in changed:
+                self._rebuild_around(walls, goal, tables, int(row), int(col))
+        else:
+            tables = grid_table(walls, goal, self.goal_reward, self.wall_reward, self.step_reward)
         self._walls, self._start, self._goal = walls, start, goal
-        self._next_state, self._reward, self._terminal = grid_table(
-            walls, goal, self.goal_reward, self.wall_reward, self.step_reward
-        )
+        self._next_state, self._reward, self._terminal = tables
+
+    def _rebuild_around(self, walls: np.ndarray, goal: Cell, tables: tuple, row: int, col: int) -> None:
+        """Rows of the cells within one step of (row, col), from ``grid_table`` of a window around them.
+
+        The window reaches 3 cells beyond those rows, so their moves never see its edge, and
+        the goal is given as the window's corner when it lies outside (no row within reach of
+        the changed cell can enter that corner).
+        """
+        top, left = max(row - 4, 0), max(col - 4, 0)
+        window = walls[top : row + 5, left : col + 5]
+        inside_goal = top <= goal[0] < top + window.shape[0] and left <= goal[1] < left + window.shape[1]
+        local_goal = (goal[0] - top, goal[1] - left) if inside_goal else (0, 0)
+        local = grid_table(window, local_goal, self.goal_reward, self.wall_reward, self.step_reward)
+        w_rows, w_cols = window.shape
+        for r, c in ((row, col), (row - 1, col), (row + 1, col), (row, col - 1), (row, col + 1)):
+            if 0 <= r < self.rows and 0 <= c < self.cols:
+                here = (r - top) * w_cols + (c - left)
+                lr, lc = np.divmod(local[0][here], w_cols)
+                tables[0][r * self.cols + c] = (lr + top) * self.cols + lc + left
+                tables[1][r * self.cols + c] = local[1][here]
+                tables[2][r * self.cols + c] = local[2][here]
 
     def table(self) -> TransitionTable:
-        """The current dynamics as a checked :class:`~sb3_incrl.core.table.TransitionTable` (copies)."""
-        return transition_table(*self.transition_table(), self.cell_to_state(self._start))
+        """The current dynamics as a :class:`~sb3_incrl.core.table.TransitionTable` of read-only views, not copies.
+
+        A drift installs new arrays and never writes the old ones, so the views stay the
+        table of the moment they were taken (at 10^6 cells a copy is 68 MB).
+        """
+        views = []
+        for array in (self._next_state, self._reward, self._terminal):
+            view = array.view()
+            view.flags.writeable = False
+            views.append(view)
+        return transition_table(*views, self.cell_to_state(self._start))
 
     def close_segment(self, cell: Any, length: int, direction: str = "right") -> None:
         """Close ``length`` cells from ``cell`` going ``direction`` ("right" or "down"); walls on the way stay."""
@@ -291,3 +337,59 @@ def solve_table(table: TransitionTable, gamma: float, theta: float = 1e-10, max_
                      order, q, v) < 0:
         raise RuntimeError(f"solve_table did not converge in {max_sweeps} sweeps")
     return q, v
+
+
+@nb.njit(cache=True)
+def grid_distances(walls: np.ndarray, row: int, col: int) -> np.ndarray:
+    """Steps from (row, col) to every free cell by 4-neighbour moves (-1: unreachable); moves are symmetric on a grid."""
+    rows, cols = walls.shape
+    dist = np.full(rows * cols, -1, np.int64)
+    queue = np.empty(rows * cols, np.int64)
+    dist[row * cols + col] = 0
+    queue[0] = row * cols + col
+    head, tail = 0, 1
+    while head < tail:
+        s = queue[head]
+        head += 1
+        r, c = s // cols, s % cols
+        for dr, dc in ((-1, 0), (1, 0), (0, -1), (0, 1)):
+            nr, nc = r + dr, c + dc
+            if 0 <= nr < rows and 0 <= nc < cols and not walls[nr, nc] and dist[nr * cols + nc] < 0:
+                dist[nr * cols + nc] = dist[s] + 1
+                queue[tail] = nr * cols + nc
+                tail += 1
+    return dist
+
+
+def route_bottlenecks(env: LargeGrid) -> np.ndarray:
+    """States every shortest route from the start to the goal passes (an obstacle there makes the route longer).
+
+    A cell is on a shortest route when its distances from the start and to the goal add up to
+    the optimum; it is a bottleneck when it is the only such cell at its distance from the
+    start. Ordered by distance from the start; the start and goal are left out.
+    """
+    walls = np.asarray(env.walls)
+    from_start = grid_distances(walls, *env.start)
+    to_goal = grid_distances(walls, *env.goal)
+    best = from_start[env.cell_to_state(env.goal)]
+    on_route = np.flatnonzero((from_start >= 0) & (to_goal >= 0) & (from_start + to_goal == best))
+    depth = from_start[on_route]
+    unique = np.bincount(depth, minlength=best + 1)[depth] == 1
+    cells = on_route[unique & (depth > 0) & (depth < best)]
+    return cells[np.argsort(from_start[cells])]
+
+
+def detour_cell(env: LargeGrid) -> Cell:
+    """The route bottleneck nearest the middle of the route whose closing leaves the goal reachable: an obstacle
+    there forces a real detour (tried outwards from the middle, one breadth-first search per candidate)."""
+    cells = route_bottlenecks(env)
+    walls = np.asarray(env.walls).copy()
+    middle = cells.size // 2
+    for i in sorted(range(cells.size), key=lambda i: abs(i - middle)):
+        cell = env.state_to_cell(int(cells[i]))
+        walls[cell] = True
+        reachable = grid_distances(walls, *env.start)[env.cell_to_state(env.goal)] >= 0
+        walls[cell] = False
+        if reachable:
+            return cell
+    raise ValueError("every bottleneck of the route is a cut: no obstacle on it leaves the goal reachable")
