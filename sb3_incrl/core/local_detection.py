@@ -13,7 +13,7 @@ state space. Two detectors here look only where the learner was surprised:
   such as a row of new obstacles, is followed along). The agent walks, really
   stepping the table / environment, along routes planned on the newest knowledge (its own
   observations where it has them, the recorded model elsewhere) to the nearest untaken pair
-  of the neighbourhood, takes it, and so on. A step that does not go where the plan said
+  of the neighbourhood (once inside it, within ``max_route`` steps), takes it, and so on. A step that does not go where the plan said
   (the drift itself) is recorded and the route replanned. It stops when no untaken pair of
   the neighbourhood can be reached (pairs a drift sealed off stay untaken) or when the step
   budget runs out. Pairs whose recorded transition ends the episode are taken last, because
@@ -134,16 +134,22 @@ def expand_region(original: ModelArrays, search: LocalSearch, centre: int, radiu
 
 
 @nb.njit(cache=True)
-def plan_route(original: ModelArrays, observed: ModelArrays, search: LocalSearch, current: int) -> tuple[int, int]:
+def plan_route(
+    original: ModelArrays, observed: ModelArrays, search: LocalSearch, current: int, max_route: int
+) -> tuple[int, int]:
     """Breadth-first on the newest knowledge from ``current`` to the nearest untaken pair of the neighbourhood.
 
     Returns ``(route length, action to take at its end)``; the route's actions are
     ``search.route[:length]``. A pair that ends the episode is chosen only when no other is in
-    reach. ``(NO_ROUTE, -1)`` when no untaken pair of the neighbourhood can be reached.
+    reach. Routes longer than ``max_route`` steps are not searched, so that the last search
+    (nothing left in reach) costs the neighbourhood's surroundings, not the whole world; the
+    drivers lift the limit for the first search after a reset.
+    ``(NO_ROUTE, -1)`` when no untaken pair of the neighbourhood can be reached.
     """
     search.size[2] += 1
     mark = search.size[2]
     search.stamp[current] = mark
+    search.depth[current] = 0
     search.queue[0] = current
     head, tail = 0, 1
     goal, goal_action = -1, -1
@@ -160,10 +166,13 @@ def plan_route(original: ModelArrays, observed: ModelArrays, search: LocalSearch
                 fallback_action = _untaken_target(original, observed, x, True)
                 if fallback_action >= 0:
                     fallback = x
+        if search.depth[x] == max_route:
+            continue
         for a in range(original.count.shape[1]):
             y, ends = predicted_step(original, observed, x, a)
             if y >= 0 and not ends and search.stamp[y] != mark:
                 search.stamp[y] = mark
+                search.depth[y] = search.depth[x] + 1
                 search.parent[y] = x
                 search.parent_action[y] = a
                 search.queue[tail] = y
@@ -210,11 +219,14 @@ def observe_local_step(
 
 
 @nb.njit(cache=True)
-def _local_on_table(table, original, observed, drift, search, current, radius, max_steps, reward_tolerance):
+def _local_on_table(table, original, observed, drift, search, current, radius, max_steps, max_route, reward_tolerance):
+    n_states = table.next_state.shape[0]
     steps = 0
     episodes = 1
+    limit = max_route
     while steps < max_steps:
-        length, final = plan_route(original, observed, search, current)
+        length, final = plan_route(original, observed, search, current, limit)
+        limit = max_route
         if length == NO_ROUTE:
             return steps, episodes, True
         search.route[length] = final
@@ -229,6 +241,8 @@ def _local_on_table(table, original, observed, drift, search, current, radius, m
             steps += 1
             current = table.start if done else s_next
             episodes += done
+            if done:  # from the start, the way back to the neighbourhood can be long
+                limit = n_states
             if done or s_next != expected or steps >= max_steps:
                 break
     return steps, episodes, False
@@ -249,9 +263,10 @@ def _start_search(original: ModelArrays, trigger_states: np.ndarray, radius: int
     return search, trigger_states
 
 
-def _check_budget(max_steps: int, reward_tolerance: float) -> None:
-    if isinstance(max_steps, bool) or not isinstance(max_steps, (int, np.integer)) or max_steps < 1:
-        raise ValueError(f"max_steps={max_steps!r} must be an integer >= 1")
+def _check_budget(max_steps: int, reward_tolerance: float, max_route: int) -> None:
+    for name, value in (("max_steps", max_steps), ("max_route", max_route)):
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+            raise ValueError(f"{name}={value!r} must be an integer >= 1")
     if not reward_tolerance >= 0.0:
         raise ValueError(f"reward_tolerance={reward_tolerance!r} must be >= 0")
 
@@ -277,14 +292,16 @@ def detect_local_on_table(
     max_steps: int = 10_000,
     reward_tolerance: float = 0.0,
     start_state: int | None = None,
+    max_route: int = 64,
 ) -> DetectionResult:
     """The directed detector on a deterministic table, starting at ``start_state`` (default: the first trigger state).
 
     After a transition that ends an episode it goes on from ``table.start``. ``reached``
-    says whether the neighbourhood was covered (every reachable pair of it taken) within
-    ``max_steps``; ``region`` lists the neighbourhood's states and ``taken`` the pairs taken.
+    says whether the neighbourhood was covered (every pair of it within ``max_route`` steps
+    taken) within ``max_steps``; ``region`` lists the neighbourhood's states and ``taken`` the
+    pairs taken. A pair reachable only by a longer detour is left untaken (``covered`` shows it).
     """
-    _check_budget(max_steps, reward_tolerance)
+    _check_budget(max_steps, reward_tolerance, max_route)
     search, trigger_states = _start_search(original, trigger_states, radius)
     n_states, n_actions = original.count.shape
     current = int(trigger_states[0]) if start_state is None else int(start_state)
@@ -295,7 +312,8 @@ def detect_local_on_table(
     observed = empty_model(n_states, n_actions, original.successor.shape[2])
     drift = np.zeros((n_states, n_actions), np.bool_)
     steps, episodes, finished = _local_on_table(
-        table, original, observed, drift, search, current, int(radius), int(max_steps), float(reward_tolerance)
+        table, original, observed, drift, search, current, int(radius), int(max_steps), int(max_route),
+        float(reward_tolerance),
     )
     return _local_result(original, observed, drift, search, steps, episodes, finished)
 
@@ -308,6 +326,7 @@ def detect_local(
     max_steps: int = 10_000,
     reward_tolerance: float = 0.0,
     seed: int | None = None,
+    max_route: int = 64,
 ) -> DetectionResult:
     """The directed detector in a gymnasium environment (Discrete spaces): it starts where ``env.reset`` puts it.
 
@@ -315,15 +334,17 @@ def detect_local(
     reset state to the neighbourhood; those steps count (they are real interaction). A
     truncated episode (time limit) starts over like a terminal one.
     """
-    _check_budget(max_steps, reward_tolerance)
+    _check_budget(max_steps, reward_tolerance, max_route)
     search, _ = _start_search(original, trigger_states, radius)
     n_states, n_actions = original.count.shape
     observed = empty_model(n_states, n_actions, original.successor.shape[2])
     drift = np.zeros((n_states, n_actions), np.bool_)
     current = int(env.reset(seed=seed)[0])
     steps, episodes, finished = 0, 1, False
+    limit = n_states  # from a reset, the way to the neighbourhood can be long
     while steps < max_steps:
-        length, final = plan_route(original, observed, search, current)
+        length, final = plan_route(original, observed, search, current, limit)
+        limit = max_route
         if length == NO_ROUTE:
             finished = True
             break
@@ -339,6 +360,7 @@ def detect_local(
             if terminated or truncated:
                 current = int(env.reset()[0])
                 episodes += 1
+                limit = n_states
             if terminated or truncated or s_next != expected or steps >= max_steps:
                 break
     return _local_result(original, observed, drift, search, steps, episodes, finished)
