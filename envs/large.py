@@ -105,7 +105,7 @@ class LargeGrid(GridMaze):
     :param loops: maze: fraction of the inner walls between rooms knocked down, in [0, 1].
     """
 
-    drift_kinds = (*GridMaze.drift_kinds, "close_segment")
+    drift_kinds = ("add_obstacle", "remove_obstacle", "move_goal", "set_layout", "close_segment")
 
     def __init__(
         self,
@@ -140,6 +140,7 @@ class LargeGrid(GridMaze):
         self.observation_space = spaces.Discrete(self.rows * self.cols)
         self.action_space = spaces.Discrete(len(ACTION_NAMES))
         self._agent = None
+        self._slip, self._holes, self._doors = 0.0, set(), {}  # GridMaze's other drift kinds stay off here
         self._set(walls, *corner_cells(walls, kind))
 
     def _set(self, walls: np.ndarray, start: Cell, goal: Cell) -> None:
@@ -209,6 +210,11 @@ class LargeGrid(GridMaze):
         for closed in cells:
             walls[closed] = True
         self._set(walls, self._start, self._goal)
+
+    def _unsupported(self, *args: Any, **kwargs: Any) -> None:
+        raise ValueError(f"LargeGrid supports the drift kinds {self.drift_kinds}; slips, holes and doors are GridMaze's")
+
+    set_slip = add_hole = add_door = _unsupported
 
     def step(self, action: int) -> tuple[int, SupportsFloat, bool, bool, dict[str, Any]]:
         if self._agent is None:

@@ -9,7 +9,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_incrl import IncrementalAdapt, TabularQ
 from sb3_incrl.core.local_detection import detect_online
-from sb3_incrl.core.model import reward_differs
+from sb3_incrl.core.model import DEPARTS, drift_test
 from sb3_incrl.core.neighbourhood import graph_index
 from sb3_incrl.core.scheme import adapt_in_place
 from sb3_incrl.envs import greedy_path, reachable_states, shortest_path_lengths, value_iteration
@@ -74,6 +74,8 @@ def test_bad_parameters_are_named() -> None:
         LargeGrid(kind="city")
     with pytest.raises(ValueError, match="direction"):
         LargeGrid(size=23).close_segment((1, 2), 2, "up")
+    with pytest.raises(ValueError, match="drift kinds"):
+        LargeGrid(size=23).set_slip(0.1)
 
 
 class OnlineAdapt(BaseCallback):
@@ -88,9 +90,9 @@ class OnlineAdapt(BaseCallback):
         if self.index is None:
             self.index = graph_index(arrays)
         s, a, r = int(self.locals["obs"][0]), int(self.locals["actions"][0]), float(self.locals["rewards"][0])
-        if reward_differs(arrays, s, a, r, 0.0):
-            s_next = int(self.locals["new_obs"][0])
-            found = detect_online(arrays, s, a, r, s_next, bool(self.locals["dones"][0]))
+        s_next, ended = int(self.locals["new_obs"][0]), bool(self.locals["dones"][0])
+        if not ended and drift_test(arrays, s, a, r, s_next, ended, 0.0) == DEPARTS:
+            found = detect_online(arrays, s, a, r, s_next, ended)
             done = adapt_in_place(self.model.q_table, arrays, found, self.m, self.model.gamma, 1e-12, 10_000,
                                   index=self.index, changed=np.array([s * 4 + a]))
             self.model.env_model.arrays = done.model
