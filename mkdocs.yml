@@ -19,6 +19,7 @@ nav:
       - "Statistical change test (stochastic worlds, noisy rewards)": drift_tests.md
       - NS-Gym worlds: nsgym.md
       - MiniGrid worlds: minigrid.md
+      - "Scale: large worlds, local and online detection": scale.md
   - API reference:
       - sb3_incrl: api/sb3_incrl.md
       - sb3_incrl.core: api/core.md

@@ -95,7 +95,10 @@ def adapt_in_place(
     """
     taken = detector_pairs(detection)
     model = update_newest_model(model, detection.observed, taken, detection.drift)
-    drift_pairs = taken[detection.drift.reshape(-1)[taken]]
+    if detection.taken is None:  # a detection that does not list its pairs may mark drift pairs it did not take
+        drift_pairs = np.flatnonzero(detection.drift)
+    else:
+        drift_pairs = taken[detection.drift.reshape(-1)[taken]]
     if index is not None and changed is None:
         changed = taken
     found = neighbourhood(model, drift_pairs, m, index, changed)
