@@ -124,3 +124,12 @@ def test_ns_gym_cliff_walking_table_and_bad_wrapping():
     np.testing.assert_allclose(table.probability.sum(axis=2), 1.0)
     with pytest.raises(ValueError, match="no NS-Gym wrapper"):
         NSGymDiscrete(gym.make("FrozenLake-v1"))
+
+
+def test_slip_change_problems_build_their_tables_through_ns_gym():
+    from sb3_incrl.experiments.problems import SLIP_CHANGES
+
+    for world, old, new in SLIP_CHANGES.values():
+        before, after = slip_change_tables(world, old, new)
+        assert before.next_state.shape[:2] == after.next_state.shape[:2]  # K: the outcomes each world has
+        assert not np.allclose(optimal_values(before, GAMMA)[1], optimal_values(after, GAMMA)[1])

@@ -202,3 +202,11 @@ register_experiment(Experiment(
     description="Kiva-like warehouse (docs/warehouse.md): one drift of each type, over the robots it affects",
     route_pictures=True,
 ))
+
+#: stochastic problems (issue 11) for the batch engine's stochastic loop (``sb3_incrl.core.stochastic``):
+#: name -> (NS-Gym world, slip before, slip after); ``sb3_incrl.envs.nsgym.slip_change_tables(*entry)`` gives
+#: the (S, A, K) tables before and after NS-Gym makes the change (needs the ``nsgym`` extra)
+SLIP_CHANGES: dict[str, tuple[str, tuple[float, ...], tuple[float, ...]]] = {
+    "ns-frozenlake-8x8-slip": ("frozen_lake", (0.8, 0.1, 0.1), (1 / 3, 1 / 3, 1 / 3)),
+    "ns-cliffwalking-slip": ("cliff_walking", (1.0, 0.0, 0.0, 0.0), (0.7, 0.1, 0.1, 0.1)),
+}
