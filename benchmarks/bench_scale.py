@@ -94,8 +94,7 @@ def detect(detector: str, table: TransitionTable, model: ModelArrays, s: int, a:
         return detect_online(model, s, a, table.reward[s, a], table.next_state[s, a], table.terminal[s, a])
     if detector == "local":
         return detect_local_on_table(table, model, np.array([s]), RADIUS, max_steps=10_000)
-    return detect_drift_on_table(table.next_state, table.reward, table.terminal, table.start, model, RHO,
-                                 UNIFORM_BUDGET, EPISODE_CAP, 0.0, make_rng(0))
+    return detect_drift_on_table(table, model, RHO, UNIFORM_BUDGET, EPISODE_CAP, 0.0, make_rng(0))
 
 
 def adapt_and_undo(q: np.ndarray, q_old: np.ndarray, model: ModelArrays, found, index,
