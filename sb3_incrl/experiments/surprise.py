@@ -137,8 +137,8 @@ def learn_at_surprises(detector: Callable[[AfterDrift], Detector]) -> LearnFn:
     """A method's ``learn``: ``learn_on_surprise`` over the drifted table with ``detector(ctx)``."""
     def learn(name: str, start: Start, ctx: AfterDrift) -> dict[str, Any]:
         params = ctx.protocol.schedule(ctx.exploration, pretrain=False).values(ctx.protocol.episodes)
-        return learn_on_surprise(start.q, start.model, ctx.tables.table, ctx.tables.optimal_return, ctx.exploration, params, ctx.protocol, ctx.rng(name),
-                                 detector(ctx), ctx.rng("detector"))
+        return learn_on_surprise(start.q, start.model, ctx.tables.table, ctx.tables.optimal_return, ctx.exploration,
+                                 params, ctx.protocol, ctx.rng(name), detector(ctx), ctx.rng("detector"))
     return learn
 
 
