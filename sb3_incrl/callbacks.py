@@ -15,11 +15,11 @@ from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_incrl.algorithm import TabularQ
 from sb3_incrl.core.detection import DetectionResult, detect_drift, merge_detections
-from sb3_incrl.core.local_detection import detect_online
+from sb3_incrl.core.local_detection import detect_local, detect_online
 from sb3_incrl.core.change_test import DEFAULT_FALSE_ALARM_RATE, ChangeMonitor
 from sb3_incrl.core.model import DEPARTS, VARIES, drift_test, empty_model, with_more_slots, worst_verdict
 from sb3_incrl.core.rng import make_rng
-from sb3_incrl.core.scheme import CHANGE_TESTS, SCHEME_DEFAULTS, Adaptation, adapt_q_table
+from sb3_incrl.core.scheme import CHANGE_TESTS, DETECTORS, SCHEME_DEFAULTS, Adaptation, adapt_q_table
 from sb3_incrl.jsonio import write_json_atomic
 from sb3_incrl.validation import (
     NON_NEGATIVE,
@@ -82,6 +82,21 @@ class IncrementalAdapt(BaseCallback):
         outcomes and is the drift pair, found from the learner's own steps, with no detector-agent).
     :param false_alarm_rate: the statistical test's one knob: expected false drifts per step in a
         stationary world (default 1e-8: none measured in 3 x 10 x 10^6 steps, docs/drift_tests.md).
+    :param detector: what runs after a surprise. ``"uniform"``: the paper's detector-agent
+        (random actions until rho of the model's pairs are retaken); ``"local"``: a directed
+        detector routed on the model that takes the pairs within ``local_radius`` steps of the
+        surprise (and of each drift pair it finds) and stops when they are covered;
+        ``"none"``: no detector, the surprising pairs are the drift pairs, swept at once (every
+        later surprise adapts again). The learner's own departing steps are drift pairs in every mode.
+    :param local_radius: the ``"local"`` detector's neighbourhood radius, in steps on the model.
+    :param notice_key: an info key (e.g. ``"drift"``, which ``DriftSchedule`` sets when it
+        applies a drift) that announces a drift: the detector runs at that step, surprise or not.
+        :meth:`notify_drift` does the same from code. A notice without a surprise has no place to
+        look at, so it runs the uniform detector in every mode.
+    :param check_every: run a periodic check every this many learner steps (None: never): the
+        uniform detector with a budget of ``check_budget`` steps. It is the only way to find a
+        drift that opens a route (a shortcut): it surprises no step the learner takes.
+    :param check_budget: detector steps of one periodic check.
     :param detector_env: the environment the detector explores: an env or a factory called
         at each drift. Default: a deep copy of the first training env's unwrapped env in its
         current (drifted) layout, taken through ``VecEnv.get_attr("unwrapped")`` (with a
@@ -107,6 +122,11 @@ class IncrementalAdapt(BaseCallback):
         reward_tolerance: float = SCHEME_DEFAULTS.reward_tolerance,
         change_test: str = SCHEME_DEFAULTS.change_test,
         false_alarm_rate: float | None = None,
+        detector: str = SCHEME_DEFAULTS.detector,
+        local_radius: int = 3,
+        notice_key: str | None = None,
+        check_every: int | None = None,
+        check_budget: int = 10_000,
         detector_env: DetectorEnv | None = None,
         history_path: str | os.PathLike | None = None,
         verbose: int = 0,
@@ -127,6 +147,13 @@ class IncrementalAdapt(BaseCallback):
                 f"false_alarm_rate={false_alarm_rate!r} applies to a statistical change_test, not to 'exact'")
         self.false_alarm_rate = false_alarm_rate
         self._monitor = ChangeMonitor(false_alarm_rate or DEFAULT_FALSE_ALARM_RATE) if change_test == "statistical" else None
+        self.detector = check_choice("detector", detector, DETECTORS)
+        self.local_radius = check_count("local_radius", local_radius, minimum=0)
+        if notice_key is not None and not isinstance(notice_key, str):
+            raise TypeError(f"notice_key={notice_key!r} must be a string (an info key) or None")
+        self.notice_key = notice_key
+        self.check_every = check_count("check_every", check_every, allow_none=True)
+        self.check_budget = check_count("check_budget", check_budget)
         if detector_env is not None and not (isinstance(detector_env, gym.Env) or callable(detector_env)):
             raise TypeError(
                 f"detector_env={detector_env!r} must be a gymnasium.Env, a callable returning one, or None"
@@ -135,12 +162,21 @@ class IncrementalAdapt(BaseCallback):
         self.history_path = history_path
         self.history: list[dict[str, Any]] = []
         self._warned_varies = False
+        self._notified = False
+        self._next_check = 0
 
     def _init_callback(self) -> None:
         if not isinstance(self.model, TabularQ):
             raise TypeError(f"IncrementalAdapt works with a TabularQ model, got {type(self.model).__name__}")
         seed = self.model.seed
         self._rng = make_rng(None if seed is None else np.random.SeedSequence([seed, 0x1D5]))
+        self._after_reset = True  # the first step of a learn call also reads the reset infos of every env
+        if self.check_every is not None:
+            self._next_check = self.model.num_timesteps + self.check_every
+
+    def notify_drift(self) -> None:
+        """Announce a drift: the detector runs at the next step, whether the learner is surprised or not."""
+        self._notified = True
 
     def _observed_step(self) -> Step:
         """This vectorised step as the model will record it: (s, a, r, s', terminal) per environment."""
@@ -153,10 +189,16 @@ class IncrementalAdapt(BaseCallback):
         if self._monitor is not None:
             return self._statistical_step(step)
         verdict = worst_verdict(self.model.env_model.arrays, *step, self.reward_tolerance)
+        if verdict == VARIES:
+            self._warn_varies(step)
         if verdict == DEPARTS:
             self.adapt(*step)
-        elif verdict == VARIES:
-            self._warn_varies(step)
+        elif self._notified or self._noticed():
+            self.adapt(*step, cause="notice")
+        elif self.check_every is not None and self.model.num_timesteps >= self._next_check:
+            self._next_check = self.model.num_timesteps + self.check_every
+            self.adapt(*step, cause="check")
+        self._notified = False
         return True
 
     def _statistical_step(self, step: Step) -> bool:
@@ -175,6 +217,18 @@ class IncrementalAdapt(BaseCallback):
             self.model.env_model.arrays, *step, grow=lambda m: with_more_slots(m, 2 * m.successor.shape[2]))
         return True
 
+    def _noticed(self) -> bool:
+        """Whether this step's infos (or, after an episode end, the next episode's reset info) hold the notice key."""
+        if self.notice_key is None:
+            return False
+        infos = list(self.locals["infos"])
+        reset_infos = getattr(self.training_env, "reset_infos", None)
+        if reset_infos is not None:
+            ended = range(len(reset_infos)) if self._after_reset else np.flatnonzero(self.locals["dones"])
+            infos += [reset_infos[i] for i in ended]
+        self._after_reset = False
+        return any(info.get(self.notice_key) for info in infos)
+
     def _warn_varies(self, step: Step) -> None:
         """Once: the exact drift test met a pair whose record varies, so it cannot see a drift there."""
         if self._warned_varies:
@@ -190,8 +244,8 @@ class IncrementalAdapt(BaseCallback):
             stacklevel=2,
         )
 
-    def _make_detector_env(self) -> tuple[gym.Env, int, bool]:
-        """The env the detector explores, its per-episode step cap, and whether this callback made it."""
+    def _make_detector_env(self) -> tuple[gym.Env, bool]:
+        """The env the detector explores, and whether this callback made it (and so closes it)."""
         if isinstance(self.detector_env, gym.Env):
             env, made = self.detector_env, False
         elif self.detector_env is not None:
@@ -199,25 +253,57 @@ class IncrementalAdapt(BaseCallback):
         else:
             env, made = copy.deepcopy(self.training_env.get_attr("unwrapped", [0])[0]), True
         check_detector_spaces(env, self.model.observation_space, self.model.action_space)
+        return env, made
+
+    def _episode_cap(self) -> int:
+        """The uniform detector's per-episode step cap: the parameter, else the training env's time limit."""
         cap = self.max_detector_episode_steps
         if cap is None:
             spec = self.training_env.get_attr("spec", [0])[0]
             cap = getattr(spec, "max_episode_steps", None) or DEFAULT_DETECTOR_EPISODE_STEPS
-        return env, int(cap), made
+        return int(cap)
 
     def adapt(self, obs: np.ndarray, actions: np.ndarray, rewards: np.ndarray, next_obs: np.ndarray,
-              terminals: np.ndarray) -> dict[str, Any]:
-        """Run detection, neighbourhood, sweeping and fusion now for this step; return the history record."""
+              terminals: np.ndarray, cause: str = "surprise") -> dict[str, Any] | None:
+        """Detection, neighbourhood, sweeping and fusion now, for this step; return the history record.
+
+        ``cause`` is what started it (``"surprise"``, ``"notice"`` or ``"check"``); a periodic
+        check that finds no drift pair only counts its detector steps and returns None.
+        """
         started = time.perf_counter()
         step = (obs, actions, np.asarray(rewards, dtype=np.float64), next_obs, terminals)
         trigger = self._trigger(step)
-        detection = merge_detections(self._surprises(step), self._run_detector())
+        detection = self._detect(step, cause)
+        if cause == "check" and not detection.drift.any():
+            self.model.detector_timesteps += detection.steps
+            self.logger.record("incremental/check_steps", detection.steps)
+            return None
         adaptation = adapt_q_table(self.model.q_table, self.model.env_model.arrays, detection, self.m,
                                    self.model.gamma, self.theta, self.max_sweeps)
         self._install(adaptation, detection)
         record = self._history_record(trigger, detection, adaptation, time.perf_counter() - started)
+        record.update(cause=cause, detector=self.detector)
         self._publish(record)
         return record
+
+    def _detect(self, step: Step, cause: str) -> DetectionResult:
+        """The drift pairs: the learner's surprises, plus what the chosen detector finds around them.
+
+        A notice or a periodic check without a surprise has no place to look at: the uniform
+        detector runs (with ``check_budget`` steps for a check).
+        """
+        surprises = self._surprises(step)
+        if surprises is not None and self.detector == "none":
+            return surprises
+        if surprises is not None and self.detector == "local":
+            states = np.flatnonzero(surprises.drift.any(axis=1))
+            return merge_detections(surprises, self._run_detector(
+                lambda env, arrays, seed: detect_local(env, arrays, states, self.local_radius, self.max_detector_steps,
+                                                       self.reward_tolerance, seed)))
+        budget = self.check_budget if cause == "check" else self.max_detector_steps
+        return merge_detections(surprises, self._run_detector(
+            lambda env, arrays, seed: detect_drift(env, arrays, self.rho, budget, self._episode_cap(),
+                                                   self.reward_tolerance, self._rng, seed)))
 
     def _trigger(self, step: Step) -> list[dict[str, Any]]:
         """What the learner saw on each departing pair, beside what the model had recorded."""
@@ -238,13 +324,12 @@ class IncrementalAdapt(BaseCallback):
                 found = merge_detections(found, detect_online(arrays, s, a, r, s2, t, self.reward_tolerance))
         return found
 
-    def _run_detector(self) -> DetectionResult:
-        """Algorithm 1 in a copy of the new environment (closed afterwards if this callback made it)."""
-        env, episode_cap, made = self._make_detector_env()
+    def _run_detector(self, run: Callable[[gym.Env, Any, int | None], DetectionResult]) -> DetectionResult:
+        """A detector in a copy of the new environment (closed afterwards if this callback made it)."""
+        env, made = self._make_detector_env()
         seed = None if self.model.seed is None else self.model.seed + len(self.history)
         try:
-            return detect_drift(env, self.model.env_model.arrays, self.rho, self.max_detector_steps, episode_cap,
-                                self.reward_tolerance, self._rng, seed)
+            return run(env, self.model.env_model.arrays, seed)
         finally:
             if made:
                 env.close()

@@ -33,6 +33,7 @@ class SchemeDefaults(NamedTuple):
     max_detector_steps: int = 200_000
     reward_tolerance: float = 0.0
     change_test: str = "exact"
+    detector: str = "uniform"
 
 
 SCHEME_DEFAULTS = SchemeDefaults()
@@ -41,6 +42,9 @@ SCHEME_DEFAULTS = SchemeDefaults()
 #: the drift tests a user can choose: "exact" is :func:`sb3_incrl.core.model.drift_test` (deterministic
 #: pairs); "statistical" is :mod:`sb3_incrl.core.change_test` (stochastic pairs and noisy rewards)
 CHANGE_TESTS = ("exact", "statistical")
+#: what runs after a surprise: the paper's random detector, the directed local one
+#: (core.local_detection), or none (the surprising pairs are the drift pairs)
+DETECTORS = ("uniform", "local", "none")
 
 
 class Adaptation(NamedTuple):

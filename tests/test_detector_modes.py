@@ -1,0 +1,113 @@
+"""IncrementalAdapt's detector modes and its timing beside a surprise: a notice, an info key, a periodic check."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+from sb3_incrl import IncrementalAdapt, TabularQ
+from sb3_incrl.envs import DriftSchedule
+
+from conftest import greedy_steps, pretrained, table_of
+
+MAZE = "sb3_incrl/Maze-v0"
+SIMPLE = "sb3_incrl/SimpleMaze-v0"
+OBSTACLE = {"kind": "add_obstacle", "cell": [13, 10]}
+#: removing this obstacle of SimpleMaze opens a 5-step route beside the learned 7-step one
+SHORTCUT = {"kind": "remove_obstacle", "cell": [9, 3]}
+
+
+def pretrained_model(env: gym.Env, env_id: str, epsilon: float, seed: int = 0) -> TabularQ:
+    q, arrays = pretrained(env_id, seed)
+    model = TabularQ("TabularPolicy", env, learning_rate=0.01, exploration_initial_eps=epsilon,
+                     exploration_final_eps=epsilon, seed=seed)
+    model.q_table[:] = q
+    model.env_model.arrays = arrays
+    return model
+
+
+def after(env_id: str, drift: dict):
+    env = gym.make(env_id)
+    getattr(env.unwrapped, drift["kind"])(drift["cell"])
+    return table_of(env)
+
+
+@pytest.mark.parametrize("detector", ["uniform", "local", "none"])
+def test_each_detector_mode_adapts_to_an_unannounced_drift(detector: str) -> None:
+    env = DriftSchedule(gym.make(MAZE), [{"at_timestep": 10, **OBSTACLE}])
+    model = pretrained_model(env, MAZE, epsilon=0.1)
+    adapt = IncrementalAdapt(detector=detector)
+    model.learn(3_000, callback=adapt)
+    first = adapt.history[0]
+    assert first["cause"] == "surprise" and first["detector"] == detector and first["timestep"] > 10
+    (trigger,) = first["trigger"]
+    assert [trigger["state"], trigger["action"]] in first["drift_pair_list"]
+    assert greedy_steps(model.q_table, after(MAZE, OBSTACLE)) == 43  # the new optimal route
+    steps = first["detector_steps"]
+    if detector == "uniform":
+        assert steps > 10_000 and first["coverage_reached"]
+    elif detector == "local":
+        assert 0 < steps < 2_000 and first["coverage_reached"]
+    else:
+        assert steps == 0 and model.detector_timesteps == 0
+    assert len(adapt.history) <= 2  # at most the other move into the obstacle, once
+
+
+def shortcut_run(epsilon: float, steps: int, **kwargs) -> tuple[TabularQ, IncrementalAdapt]:
+    """A greedy learner on SimpleMaze; the shortcut opens after 20 steps; it never surprises the learner."""
+    env = DriftSchedule(gym.make(SIMPLE), [{"at_timestep": 20, **SHORTCUT}])
+    model = pretrained_model(env, SIMPLE, epsilon)
+    adapt = IncrementalAdapt(**kwargs)
+    model.learn(steps, callback=adapt)
+    return model, adapt
+
+
+def test_a_shortcut_is_never_found_without_a_notice_or_a_check() -> None:
+    model, adapt = shortcut_run(0.0, 2_000)
+    assert adapt.history == [] and model.detector_timesteps == 0
+    assert greedy_steps(model.q_table, after(SIMPLE, SHORTCUT)) == 7
+
+
+def test_info_key_announces_the_drift_at_its_step() -> None:
+    model, adapt = shortcut_run(0.0, 200, notice_key="drift")  # DriftSchedule sets info["drift"]
+    (record,) = adapt.history
+    assert record["cause"] == "notice" and record["timestep"] == 20 and record["trigger"] == []
+    assert {tuple(p) for p in record["drift_pair_list"]} <= {(99, 1), (110, 3), (112, 2)} and record["drift_pairs"]
+    assert greedy_steps(model.q_table, after(SIMPLE, SHORTCUT)) == 5
+
+
+def test_notify_drift_runs_the_detector_at_the_next_step() -> None:
+    env = gym.make(SIMPLE)
+    model = pretrained_model(env, SIMPLE, 0.0)
+    adapt = IncrementalAdapt()
+    model.learn(100, callback=adapt)
+    assert adapt.history == []
+    env.unwrapped.remove_obstacle(SHORTCUT["cell"])
+    adapt.notify_drift()
+    model.learn(100, callback=adapt, reset_num_timesteps=False)
+    (record,) = adapt.history
+    assert record["cause"] == "notice" and record["timestep"] == 101
+    assert greedy_steps(model.q_table, after(SIMPLE, SHORTCUT)) == 5
+
+
+def test_periodic_check_finds_a_shortcut_within_its_budget() -> None:
+    model, adapt = shortcut_run(0.0, 2_000, check_every=500, check_budget=5_000)
+    (record,) = adapt.history
+    assert record["cause"] == "check" and record["timestep"] == 500 and record["detector_steps"] <= 5_000
+    assert greedy_steps(model.q_table, after(SIMPLE, SHORTCUT)) == 5
+    # the later checks find nothing: they cost their steps and write no record
+    assert model.detector_timesteps > record["detector_steps"]
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    ({"detector": "random"}, r"detector='random' is unknown; allowed: \['local', 'none', 'uniform'\]"),
+    ({"check_every": 0}, r"check_every=0 must be an integer >= 1 or None"),
+    ({"check_budget": 0}, r"check_budget=0 must be an integer >= 1"),
+    ({"local_radius": -1}, r"local_radius=-1 must be an integer >= 0"),
+    ({"change_test": "bayes"}, r"change_test='bayes' is unknown"),
+    ({"false_alarm_rate": 0.01}, r"false_alarm_rate=0.01 applies to a statistical change_test"),
+])
+def test_invalid_detector_options(kwargs: dict, match: str) -> None:
+    with pytest.raises(ValueError, match=match):
+        IncrementalAdapt(**kwargs)
