@@ -71,7 +71,8 @@ def test_sb3_incrl_train_optimize_then_train_with_the_best_trial(tmp_path, conf)
     best = study.best_params
     assert saved["learning_rate"] == best["learning_rate"] and saved["gamma"] == 1.0 - best["one_minus_gamma"]
     adapt = saved["callback"][0]["sb3_incrl.callbacks.IncrementalAdapt"]
-    assert adapt == {"max_detector_steps": 30000, "m": best["m"], "rho": best["rho"], "theta": best["theta"]}
+    searched = {"detector": best["detector"]} if "detector" in best else {}  # once IncrementalAdapt has modes
+    assert adapt == {"max_detector_steps": 30000, "m": best["m"], "rho": best["rho"], "theta": best["theta"], **searched}
     model = TabularQ.load(run / f"{ENV_NAME}.zip")
     assert model.gamma == saved["gamma"] and model.exploration == best["exploration"]
 
