@@ -90,6 +90,17 @@ def test_step_reward_maze_finds_exactly_the_six_drift_pairs_once() -> None:
     assert record["coverage_reached"] and record["varying_pairs"] == 0
 
 
+def test_statistical_test_sees_no_drift_in_a_stationary_slippery_lake() -> None:
+    """Where the exact test warns, the statistical one (its default false-alarm rate) stays quiet:
+    measured over 100k steps: 0 adaptations on FrozenLake 4x4 and 8x8 (the exact test: 4 and 29)."""
+    model = TabularQ("TabularPolicy", gym.make("FrozenLake-v1", is_slippery=True), seed=0)
+    adapt = IncrementalAdapt(change_test="statistical")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        model.learn(20_000, callback=adapt)
+    assert adapt.history == [] and model.detector_timesteps == 0 and model.env_model.n_pairs > 40
+
+
 def test_stochastic_env_warns_once_pointing_to_the_statistical_test() -> None:
     model = TabularQ("TabularPolicy", gym.make("FrozenLake-v1", is_slippery=True), seed=0)
     with warnings.catch_warnings(record=True) as caught:
@@ -132,7 +143,8 @@ class RouteWatch(BaseCallback):
         return True
 
 
-def test_new_hole_with_the_same_reward_is_found_and_avoided() -> None:
+@pytest.mark.parametrize("change_test", ["exact", "statistical"])
+def test_new_hole_with_the_same_reward_is_found_and_avoided(change_test: str) -> None:
     model = TabularQ("TabularPolicy", lake(), learning_rate=0.1, seed=0, exploration_final_eps=0.0)
     model.learn(60_000)
     route = greedy_route(model.q_table, lake())
@@ -142,15 +154,23 @@ def test_new_hole_with_the_same_reward_is_found_and_avoided() -> None:
     drifted = DriftSchedule(lake(), [{"at_episode": 0, "kind": "add_hole", "cell": list(cell), "reward": 0.0}])
     model.set_env(drifted)
     model.exploration_schedule = lambda _: 0.05
-    adapt = IncrementalAdapt()
+    adapt = IncrementalAdapt(change_test=change_test)
     watch = RouteWatch(drifted, hole)
     model.learn(3_000, callback=[adapt, watch], reset_num_timesteps=False)
     first = adapt.history[0]
-    (trigger,) = first["trigger"]
-    assert trigger["next_state"] == hole and trigger["terminal"] and not trigger["recorded_terminal"]
-    assert trigger["reward"] == trigger["recorded"] == 0.0  # the reward did not change
-    assert [trigger["state"], trigger["action"]] in first["drift_pair_list"]
-    # Safe from the end of the very episode in which the hole was met (the issue allows 5), and stays safe.
-    assert watch.met_at is not None and all(watch.safe_after)
+    if change_test == "exact":  # found at the learner's step into the hole
+        (trigger,) = first["trigger"]
+        assert trigger["next_state"] == hole and trigger["terminal"] and not trigger["recorded_terminal"]
+        assert trigger["reward"] == trigger["recorded"] == 0.0  # the reward did not change
+        assert [trigger["state"], trigger["action"]] in first["drift_pair_list"]
+    else:  # found at that step too, adapted at the next one (once the model holds it)
+        (pair,) = first["drift_pair_list"]
+        successors, _, terminal = model.env_model.next_state_distribution(*pair)
+        assert (hole, True) in zip(successors.tolist(), terminal.tolist())
+    # Safe from the end of the very episode in which the hole was met with the exact test, from the
+    # third with the statistical one (it alarms at a later meeting; the issue allows 5), and stays safe.
+    assert watch.met_at is not None and True in watch.safe_after
+    first_safe = watch.safe_after.index(True)
+    assert first_safe == {"exact": 0, "statistical": 2}[change_test] and all(watch.safe_after[first_safe:])
     print(f"\nhole {cell}: drift pairs {first['drift_pairs']}, detector steps {first['detector_steps']}, "
           f"safe after episodes {watch.safe_after[:6]}, adaptations {len(adapt.history)}")
