@@ -375,3 +375,46 @@ def test_a_loaded_model_explores_exactly_as_the_saved_one_would_have(tmp_path) -
     ours, theirs = model.predict(observations)[0], loaded.predict(observations)[0]
     assert loaded.exploration_rate == 0.3 and np.array_equal(ours, theirs)  # same rate, same random stream
     assert 0 < np.count_nonzero(ours != model.predict(observations, deterministic=True)[0]) < 40
+
+
+# ------------------------------------------------------------------ a detector env that lies about its space
+class LyingEnv(gym.Wrapper):
+    """FrozenLake 4x4 that declares Discrete(16) but, from its 2nd step, returns ``obs`` / ``reward`` instead."""
+
+    def __init__(self, obs, reward) -> None:
+        super().__init__(gym.make("FrozenLake-v1", is_slippery=False))
+        self.bad_obs, self.bad_reward, self.steps = obs, reward, 0
+
+    def step(self, action):
+        s, r, terminated, truncated, info = self.env.step(action)
+        self.steps += 1
+        if self.steps >= 2:
+            s = s if self.bad_obs is None else self.bad_obs
+            r = r if self.bad_reward is None else self.bad_reward
+        return s, r, terminated, truncated, info
+
+
+@pytest.fixture(scope="module")
+def frozen_lake_model():
+    return TabularQ("TabularPolicy", gym.make("FrozenLake-v1", is_slippery=False), seed=0).learn(3_000).env_model.arrays
+
+
+@pytest.mark.parametrize(("obs", "reward", "message"), [
+    (16, None, r"the detector env's observation 16 is not a state of the model \[0, 16\)"),
+    (10**9, None, r"observation 1000000000 is not a state"),
+    (-1, None, r"observation -1 is not a state"),
+    (1.7, None, r"observation 1.7 is not a state"),
+    (None, float("nan"), r"returned the reward nan \(not finite\)"),
+    (None, float("inf"), r"returned the reward inf \(not finite\)"),
+])
+def test_a_detector_env_returning_bad_steps_is_refused_before_compiled_code(frozen_lake_model, obs, reward,
+                                                                            message) -> None:
+    from sb3_incrl.core.detection import detect_drift
+    from sb3_incrl.core.local_detection import detect_local
+    from sb3_incrl.core.rng import make_rng
+
+    with pytest.raises(ValueError, match=message):
+        detect_drift(LyingEnv(obs, reward), frozen_lake_model, 1.0, 10_000, 100, 0.0, make_rng(0), seed=0)
+    with pytest.raises(ValueError, match=message):
+        # the directed detector walks from the reset state towards the pairs around state 14
+        detect_local(LyingEnv(obs, reward), frozen_lake_model, np.array([14]), radius=20, max_steps=10_000, seed=0)

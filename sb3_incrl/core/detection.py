@@ -17,6 +17,8 @@ table cannot: it gives each pair one successor, and the table driver's model has
 
 from __future__ import annotations
 
+import math
+
 from typing import NamedTuple
 
 import gymnasium as gym
@@ -140,6 +142,27 @@ def _result(original, drift, observed, steps, episodes, covered, n_sum, rho) -> 
     )
 
 
+def checked_state(value: object, n_states: int, what: str) -> int:
+    """An env's observation as a table index, refused before compiled code if it is not one.
+
+    The detector steps an env the caller chose; an out-of-range state would be an unchecked
+    write in the compiled model update, so it is checked here, at the boundary.
+    """
+    state = int(value)
+    if state != value or not 0 <= state < n_states:
+        raise ValueError(f"the detector env's {what} {value!r} is not a state of the model [0, {n_states})")
+    return state
+
+
+def checked_step(env: gym.Env, action: int, n_states: int) -> tuple[int, float, bool, bool]:
+    """``env.step`` for a detector: (next state, reward, terminated, truncated), with the state and reward checked."""
+    s_next, r, terminated, truncated, _ = env.step(action)
+    r = float(r)
+    if not math.isfinite(r):
+        raise ValueError(f"the detector env returned the reward {r} (not finite) for action {action}")
+    return checked_state(s_next, n_states, "observation"), r, bool(terminated), bool(truncated)
+
+
 def detect_drift(
     env: gym.Env,
     original: ModelArrays,
@@ -158,14 +181,12 @@ def detect_drift(
     n_actions = original.count.shape[1]
     covered = steps = episodes = 0
     while detection_goes_on(covered, n_sum, rho, steps, max_steps):
-        s, _ = env.reset(seed=seed if episodes == 0 else None)
-        s = int(s)
+        s = checked_state(env.reset(seed=seed if episodes == 0 else None)[0], original.count.shape[0], "reset state")
         episodes += 1
         episode_steps = 0
         while True:
             a = uniform_action(n_actions, rng)
-            s_next, r, terminated, truncated, _ = env.step(a)
-            s_next, r = int(s_next), float(r)
+            s_next, r, terminated, truncated = checked_step(env, a, original.count.shape[0])
             code = observe_detector_step(original, observed, drift, s, a, r, s_next, terminated, reward_tolerance)
             while code == SLOTS_FULL:
                 observed = with_more_slots(observed, 2 * observed.successor.shape[2])

@@ -33,7 +33,7 @@ import gymnasium as gym
 import numba as nb
 import numpy as np
 
-from sb3_incrl.core.detection import NEW_PAIR, DetectionResult, observe_detector_step
+from sb3_incrl.core.detection import NEW_PAIR, DetectionResult, checked_state, checked_step, observe_detector_step
 from sb3_incrl.core.model import SLOTS_FULL, ModelArrays, empty_model
 from sb3_incrl.core.table import TransitionTable
 
@@ -339,7 +339,7 @@ def detect_local(
     n_states, n_actions = original.count.shape
     observed = empty_model(n_states, n_actions, original.successor.shape[2])
     drift = np.zeros((n_states, n_actions), np.bool_)
-    current = int(env.reset(seed=seed)[0])
+    current = checked_state(env.reset(seed=seed)[0], n_states, "reset state")
     steps, episodes, finished = 0, 1, False
     limit = n_states  # from a reset, the way to the neighbourhood can be long
     while steps < max_steps:
@@ -350,15 +350,14 @@ def detect_local(
             break
         for a in [*search.route[:length].tolist(), final]:
             expected, _ = predicted_step(original, observed, current, a)
-            s_next, r, terminated, truncated, _ = env.step(a)
-            s_next = int(s_next)
-            if observe_local_step(original, observed, drift, search, current, a, float(r), s_next, bool(terminated),
+            s_next, r, terminated, truncated = checked_step(env, a, n_states)
+            if observe_local_step(original, observed, drift, search, current, a, r, s_next, terminated,
                                   int(radius), float(reward_tolerance)) == SLOTS_FULL:
                 raise ValueError("the detector's model has too few successor slots for this environment")
             steps += 1
             current = s_next
             if terminated or truncated:
-                current = int(env.reset()[0])
+                current = checked_state(env.reset()[0], n_states, "reset state")
                 episodes += 1
                 limit = n_states
             if terminated or truncated or s_next != expected or steps >= max_steps:
