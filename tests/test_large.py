@@ -8,10 +8,6 @@ import pytest
 from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_incrl import IncrementalAdapt, TabularQ
-from sb3_incrl.core.local_detection import detect_online
-from sb3_incrl.core.model import DEPARTS, drift_test
-from sb3_incrl.core.neighbourhood import graph_index
-from sb3_incrl.core.scheme import adapt_in_place
 from sb3_incrl.envs import greedy_path, reachable_states, shortest_path_lengths, value_iteration
 from sb3_incrl.envs.grid_maze import grid_table
 from sb3_incrl.envs.large import LargeGrid, detour_cell, model_of_table, route_bottlenecks, solve_table
@@ -78,28 +74,6 @@ def test_bad_parameters_are_named() -> None:
         LargeGrid(size=23).set_slip(0.1)
 
 
-class OnlineAdapt(BaseCallback):
-    """The online mode from the pure functions: a surprising step is the drift pair, adapted at once."""
-
-    def __init__(self, m: int) -> None:
-        super().__init__()
-        self.m, self.adaptations, self.index = m, [], None
-
-    def _on_step(self) -> bool:
-        arrays = self.model.env_model.arrays
-        if self.index is None:
-            self.index = graph_index(arrays)
-        s, a, r = int(self.locals["obs"][0]), int(self.locals["actions"][0]), float(self.locals["rewards"][0])
-        s_next, ended = int(self.locals["new_obs"][0]), bool(self.locals["dones"][0])
-        if not ended and drift_test(arrays, s, a, r, s_next, ended, 0.0) == DEPARTS:
-            found = detect_online(arrays, s, a, r, s_next, ended)
-            done = adapt_in_place(self.model.q_table, arrays, found, self.m, self.model.gamma, 1e-12, 10_000,
-                                  index=self.index, changed=np.array([s * 4 + a]))
-            self.model.env_model.arrays = done.model
-            self.adaptations.append((s, a, done.neighbourhood_pairs))
-        return True
-
-
 def well_learned_agent(env: gym.Env) -> TabularQ:
     """TabularQ started from value iteration's Q and a model of every pair (no pre-training)."""
     table = env.unwrapped.table()
@@ -148,11 +122,13 @@ def test_tabular_q_adapts_online_to_an_obstacle_on_its_route_at_300_x_300(route_
     agent, env, before = drifted_300(route_300)
     table = env.unwrapped.table()
     _, v_new = solve_table(table, GAMMA)
-    callback = OnlineAdapt(m=12)
-    agent.learn(3_000, callback=callback)
-    s, a, pairs = callback.adaptations[0]
+    adapt = IncrementalAdapt(detector="none", m=12, theta=1e-12)
+    agent.learn(3_000, callback=adapt)
+    first = adapt.history[0]
+    (s, a), = first["drift_pair_list"]
     assert s == before and table.next_state[s, a] == s  # the learner's bump into the obstacle
-    assert 0 < pairs < 1_000  # a local neighbourhood out of 360,000 pairs
+    assert first["detector_steps"] == 0 and agent.detector_timesteps == 0
+    assert 0 < first["neighbourhood_pairs"] < 1_000  # a local neighbourhood out of 360,000 pairs
     path = greedy_path(table.next_state, table.terminal, agent.q_table, table.start, 10**6)
     assert len(path) - 1 == shortest_path_lengths(table.next_state, table.terminal, table.start)
     assert np.isclose(100.0 * GAMMA ** (len(path) - 2), v_new[table.start], rtol=1e-9)
