@@ -22,7 +22,6 @@ import numpy as np
 from sb3_incrl.core.detection import detect_drift_on_table
 from sb3_incrl.core.model import ModelArrays, empty_model
 from sb3_incrl.core.qlearning import EXPLORATIONS, q_learning_episode
-from sb3_incrl.core.table import TransitionTable
 from sb3_incrl.core.rng import make_rng
 from sb3_incrl.core.scheme import SCHEME_DEFAULTS, adapt_q_table
 from sb3_incrl.core.table import TransitionTable
