@@ -28,7 +28,6 @@ from __future__ import annotations
 
 from typing import Any, SupportsFloat
 
-import gymnasium
 import numba as nb
 import numpy as np
 from gymnasium import spaces

@@ -31,7 +31,7 @@ from stable_baselines3.common.vec_env.patch_gym import _patch_env
 from sb3_incrl.core.qlearning import EXPLORATIONS, act_batch, learn_batch
 from sb3_incrl.core.rng import make_rng
 from sb3_incrl.env_model import EnvModel
-from sb3_incrl.model_file import ModelFileError, file_name, read_model_zip, restore, to_json_data
+from sb3_incrl.model_file import file_name, read_model_zip, restore, to_json_data
 from sb3_incrl.policy import TabularPolicy
 from sb3_incrl.validation import (
     ANY_FINITE,

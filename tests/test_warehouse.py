@@ -18,7 +18,6 @@ from sb3_incrl.core.detection import detect_drift_on_table
 from sb3_incrl.core.table import TransitionTable
 from sb3_incrl.core.model import ModelArrays, empty_model
 from sb3_incrl.core.qlearning import EPSILON_GREEDY, run_episodes
-from sb3_incrl.core.table import TransitionTable
 from sb3_incrl.core.rng import make_rng
 from sb3_incrl.core.scheme import adapt_q_table
 from sb3_incrl.envs import DriftSchedule, Warehouse, greedy_path, robot_env_fns, shortest_path_lengths, value_iteration
