@@ -107,6 +107,27 @@ def _untaken_target(original: ModelArrays, observed: ModelArrays, s: int, termin
 
 
 @nb.njit(cache=True)
+def _enqueue_successors(
+    original: ModelArrays, observed: ModelArrays, search: LocalSearch, x: int, mark: int, tail: int
+) -> int:
+    """One breadth-first expansion of ``x`` on the predicted steps (terminal ones are not walked through).
+
+    Each new state gets its depth and the step that reached it (``parent``, ``parent_action``:
+    the route back, which ``plan_route`` follows); returns the queue's new tail.
+    """
+    for a in range(original.count.shape[1]):
+        y, ends = predicted_step(original, observed, x, a)
+        if y >= 0 and not ends and search.stamp[y] != mark:
+            search.stamp[y] = mark
+            search.depth[y] = search.depth[x] + 1
+            search.parent[y] = x
+            search.parent_action[y] = a
+            search.queue[tail] = y
+            tail += 1
+    return tail
+
+
+@nb.njit(cache=True)
 def expand_region(original: ModelArrays, search: LocalSearch, centre: int, radius: int) -> None:
     """Add to the neighbourhood every state within ``radius`` steps of ``centre`` on the recorded model."""
     search.size[2] += 1
@@ -124,13 +145,7 @@ def expand_region(original: ModelArrays, search: LocalSearch, centre: int, radiu
             search.size[0] += 1
         if search.depth[x] == radius:
             continue
-        for a in range(original.count.shape[1]):
-            y, ends = predicted_step(original, original, x, a)
-            if y >= 0 and not ends and search.stamp[y] != mark:
-                search.stamp[y] = mark
-                search.depth[y] = search.depth[x] + 1
-                search.queue[tail] = y
-                tail += 1
+        tail = _enqueue_successors(original, original, search, x, mark, tail)
 
 
 @nb.njit(cache=True)
@@ -168,15 +183,7 @@ def plan_route(
                     fallback = x
         if search.depth[x] == max_route:
             continue
-        for a in range(original.count.shape[1]):
-            y, ends = predicted_step(original, observed, x, a)
-            if y >= 0 and not ends and search.stamp[y] != mark:
-                search.stamp[y] = mark
-                search.depth[y] = search.depth[x] + 1
-                search.parent[y] = x
-                search.parent_action[y] = a
-                search.queue[tail] = y
-                tail += 1
+        tail = _enqueue_successors(original, observed, search, x, mark, tail)
     if goal < 0:
         goal, goal_action = fallback, fallback_action
     if goal < 0:
