@@ -12,7 +12,7 @@ from sb3_incrl.core.rng import make_rng
 from sb3_incrl.experiments.engine import Protocol, pretrain, stage_rng
 from sb3_incrl.experiments.methods import PAPER_METHODS, after_drift, run_one
 from sb3_incrl.experiments.problems import PROBLEMS
-from sb3_incrl.experiments.sb3_path import after_drift_sb3, run_one_sb3
+from sb3_incrl.experiments.sb3_path import SB3_METHODS, after_drift_sb3, run_one_sb3
 
 SEEDS = range(20)
 
@@ -93,6 +93,41 @@ def test_sb3_path_gives_the_engine_curves_on_maze_after_the_drift() -> None:
         assert _z(a, b) < 4, (first, last, a.mean(), b.mean())
     assert all(r["drift_pairs"] == 2 for r in e + s)  # the 2 moves into the paper's obstacle
     assert all(r["adaptations"] == 1 for r in s)
+
+
+@pytest.fixture(scope="module")
+def simple_maze_pretrained():
+    """SimpleMaze-v0's pre-trained Q and model (the engine's), shared by the per-method comparisons."""
+    problem = PROBLEMS["simple-maze"]
+    protocol = Protocol(episodes=15, pretrain_episodes=0)
+    q_old, model_old, pre = pretrain(problem.tables(drifted=False), protocol, "epsilon_greedy",
+                                     stage_rng(0, 0, "epsilon_greedy", "pretrain"))
+    assert pre["optimal"]
+    return problem, protocol, q_old, model_old
+
+
+@pytest.mark.parametrize("method", [m for m in SB3_METHODS if m not in PAPER_METHODS])
+def test_sb3_path_gives_the_engine_curves_for_every_other_method(method: str, simple_maze_pretrained) -> None:
+    """Each baseline and scheme variant through model.learn (its SB3 class or IncrementalAdapt's options) learns
+    as the engine's method does from the same pre-trained Q: the same curve and costs within 4 standard errors."""
+    problem, protocol, q_old, model_old = simple_maze_pretrained
+    drifted = problem.tables(drifted=True)
+    e = [after_drift(method, q_old, model_old, drifted, protocol, "epsilon_greedy", 0, i) for i in SEEDS]
+    s = [after_drift_sb3(method, q_old, model_old, problem, protocol, "epsilon_greedy", 0, i) for i in SEEDS]
+    for first, last in ((0, 3), (3, 15)):
+        a, b = (np.array([np.mean(r["steps"][first:last]) for r in rs]) for rs in (e, s))
+        assert _z(a, b) < 4, (first, last, a.mean(), b.mean())
+    for key in ("detector_steps", "planning_backups"):
+        a, b = (np.array([r.get(key, 0) for r in rs], float) for rs in (e, s))
+        assert _z(a, b) < 4, (key, a.mean(), b.mean())
+    assert sum(r["planning_backups"] for r in e) > 0 or method == "prql"  # a method that computes was compared
+
+
+def test_sb3_path_refuses_a_method_it_does_not_have() -> None:
+    problem = PROBLEMS["simple-maze"]
+    q = np.zeros(problem.tables(False).next_state.shape)
+    with pytest.raises(ValueError, match="'dyna' has no SB3 path; allowed: .*'replan'"):
+        after_drift_sb3("dyna", q, empty_model(*q.shape), problem, Protocol(), "epsilon_greedy", 0, 0)
 
 
 def test_runs_are_reproducible_and_independent() -> None:

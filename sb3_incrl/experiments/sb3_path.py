@@ -1,9 +1,9 @@
 """The protocol of :mod:`~sb3_incrl.experiments.engine` through Stable-Baselines3 (``--engine sb3``).
 
-Each stage is a ``TabularQ`` model learning with ``model.learn`` in a gymnasium environment;
-the incremental method adds the ``IncrementalAdapt`` callback, which adapts when it first sees
-a reward that departs from the model (so, unlike the batch engine, the steps until the drift
-is noticed are in the first episode). Slow (a VecEnv step per environment step), it exists to
+Each stage is a ``TabularQ`` model (or a planner class, or ``PRQL``) learning with
+``model.learn`` in a gymnasium environment; the scheme's methods add the ``IncrementalAdapt``
+callback, which adapts when a step first departs from the model (so, unlike the batch engine's
+``incremental`` and ``replan``, the steps until the drift is noticed are in the first episode). Slow (a VecEnv step per environment step), it exists to
 check the batch engine: the records have the same keys, and ``tests/test_engine.py`` compares
 the learning curves.
 """
@@ -18,11 +18,13 @@ from stable_baselines3.common.callbacks import BaseCallback
 from sb3_incrl.algorithm import TabularQ
 from sb3_incrl.callbacks import IncrementalAdapt
 from sb3_incrl.core.model import ModelArrays
+from sb3_incrl.experiments.baselines import DEFAULTS as BASELINES
 from sb3_incrl.experiments.engine import (
     Protocol, copy_model, greedy_route, greedy_route_is_optimal, run_record, stage_record, stage_seed,
 )
 from sb3_incrl.experiments.methods import PAPER_METHODS
 from sb3_incrl.experiments.problems import Problem, Tables
+from sb3_incrl.planners import PRQL, DynaQ, DynaQPlus, PrioritizedSweepingQ
 
 
 class EpisodeTracker(BaseCallback):
@@ -95,11 +97,11 @@ class EpisodeTracker(BaseCallback):
         return record
 
 
-def _model(problem: Problem, protocol: Protocol, exploration: str, drifted: bool, seed: np.random.SeedSequence
-           ) -> TabularQ:
+def _model(problem: Problem, protocol: Protocol, exploration: str, drifted: bool, seed: np.random.SeedSequence,
+           cls: type[TabularQ] = TabularQ, **kwargs: Any) -> TabularQ:
     env = problem.make_env(drifted, max_episode_steps=protocol.max_episode_steps)
-    return TabularQ("TabularPolicy", env, learning_rate=protocol.alpha, gamma=protocol.gamma,
-                    exploration=exploration, seed=int(seed.generate_state(1)[0]))
+    return cls("TabularPolicy", env, learning_rate=protocol.alpha, gamma=protocol.gamma, exploration=exploration,
+               seed=int(seed.generate_state(1)[0]), **kwargs)
 
 
 def _learn(model: TabularQ, tracker: EpisodeTracker, protocol: Protocol, extra: list[BaseCallback]) -> None:
@@ -120,42 +122,90 @@ def pretrain_sb3(problem: Problem, protocol: Protocol, exploration: str, seed: i
     return model.q_table.copy(), copy_model(model.env_model.arrays), pre
 
 
+#: the engine's methods that are the scheme, as ``IncrementalAdapt``'s options beyond the protocol's
+#: (the callback adapts at the first surprise, so ``incremental`` / ``replan``, which the engine starts at
+#: the drift, see the same drift a few steps later; ``"m": None`` is m = the number of states)
+SCHEME_METHODS: dict[str, dict[str, Any]] = {
+    "incremental": {},
+    "incremental-surprise": {},
+    "incremental-online": {"detector": "none"},
+    "replan": {"m": None},
+}
+#: the engine's planning baselines as the SB3 classes a user passes to ``model.learn``
+PLANNERS: dict[str, type[TabularQ]] = {"dyna-q": DynaQ, "dyna-q+": DynaQPlus,
+                                       "prioritized-sweeping": PrioritizedSweepingQ}
+#: every method ``after_drift_sb3`` runs
+SB3_METHODS = (*PAPER_METHODS, *(m for m in SCHEME_METHODS if m not in PAPER_METHODS), *PLANNERS, "prql")
+
+
+def _planner_options(cls: type[TabularQ], protocol: Protocol) -> dict[str, Any]:
+    """The baselines' parameters (``experiments.baselines.DEFAULTS``) as the SB3 class takes them."""
+    options = {"planning_steps": BASELINES.planning_steps, "reward_tolerance": protocol.reward_tolerance}
+    if cls is DynaQPlus:
+        options["kappa"] = BASELINES.kappa
+    if cls is PrioritizedSweepingQ:
+        options["theta"] = BASELINES.theta
+    return options
+
+
+def _scheme(protocol: Protocol, n_states: int, options: dict[str, Any]) -> IncrementalAdapt:
+    m = options.get("m", protocol.m)
+    return IncrementalAdapt(
+        rho=protocol.rho, m=n_states if m is None else m, theta=protocol.theta, max_sweeps=protocol.max_sweeps,
+        max_detector_steps=protocol.max_detector_steps, max_detector_episode_steps=protocol.max_episode_steps,
+        reward_tolerance=protocol.reward_tolerance, detector=options.get("detector", "uniform"),
+    )
+
+
+def _scheme_record(history: list[dict[str, Any]]) -> dict[str, Any]:
+    """What the engine records of the scheme, from ``model.adaptation_history``."""
+    first = history[0] if history else {}
+    backups = int(sum(h["sweep_backups"] for h in history))
+    return {
+        "detector_episodes": int(sum(h["detector_episodes"] for h in history)),
+        "detector_coverage": float(first.get("detector_coverage", 0.0)),
+        "coverage_reached": bool(first.get("coverage_reached", False)),
+        "drift_pairs": int(first.get("drift_pairs", 0)),
+        "neighbourhood_pairs": int(first.get("neighbourhood_pairs", 0)),
+        "sweeps": int(sum(h["sweeps"] for h in history)),
+        "sweep_backups": backups,
+        "planning_backups": backups,
+        "sweep_converged": all(h["sweep_converged"] for h in history),
+        "adaptations": len(history),
+    }
+
+
 def after_drift_sb3(method: str, q_old: np.ndarray, model_old: ModelArrays, problem: Problem, protocol: Protocol,
                     exploration: str, seed: int, run_index: int) -> dict[str, Any]:
-    """The engine's ``after_drift`` through ``model.learn`` (and ``IncrementalAdapt`` for the scheme)."""
-    if method not in PAPER_METHODS:
-        raise ValueError(f"method {method!r} is unknown; allowed: {list(PAPER_METHODS)}")
-    model = _model(problem, protocol, exploration, True, stage_seed(seed, run_index, exploration, method))
-    if method != "without":
+    """The engine's ``after_drift`` through ``model.learn``: ``TabularQ`` (with ``IncrementalAdapt`` for the
+    scheme's methods), a planner class, or ``PRQL``; the same record keys as the engine's."""
+    if method not in SB3_METHODS:
+        raise ValueError(f"method {method!r} has no SB3 path; allowed: {list(SB3_METHODS)}")
+    stage = stage_seed(seed, run_index, exploration, method)
+    if method in PLANNERS:
+        model = _model(problem, protocol, exploration, True, stage, PLANNERS[method],
+                       **_planner_options(PLANNERS[method], protocol))
+    elif method == "prql":
+        model = _model(problem, protocol, exploration, True, stage, PRQL, old_q_table=q_old, psi=BASELINES.psi,
+                       nu=BASELINES.nu, upsilon=BASELINES.upsilon, delta_tau=BASELINES.delta_tau)
+    else:
+        model = _model(problem, protocol, exploration, True, stage)
+    if method not in ("without", "prql"):  # PRQL learns a new Q, reusing the old one as a policy
         model.q_table[:] = q_old
         model.env_model.arrays = copy_model(model_old)
     extra: list[BaseCallback] = []
-    if method == "incremental":
-        extra.append(IncrementalAdapt(
-            rho=protocol.rho, m=protocol.m, theta=protocol.theta, max_sweeps=protocol.max_sweeps,
-            max_detector_steps=protocol.max_detector_steps, max_detector_episode_steps=protocol.max_episode_steps,
-            reward_tolerance=protocol.reward_tolerance,
-        ))
+    if method in SCHEME_METHODS:
+        extra.append(_scheme(protocol, q_old.shape[0], SCHEME_METHODS[method]))
     params = protocol.schedule(exploration, pretrain=False).values(protocol.episodes)
     tracker = EpisodeTracker(problem.tables(True, protocol.gamma), protocol.gamma, params, protocol.episodes,
                              protocol.episodes, stop_when_optimal=False)
     _learn(model, tracker, protocol, extra)
     record = tracker.record()
     record["detector_steps"] = int(model.detector_timesteps)
-    if method == "incremental":
-        history = model.adaptation_history
-        first = history[0] if history else {}
-        record.update({
-            "detector_episodes": int(sum(h["detector_episodes"] for h in history)),
-            "detector_coverage": float(first.get("detector_coverage", 0.0)),
-            "coverage_reached": bool(first.get("coverage_reached", False)),
-            "drift_pairs": int(first.get("drift_pairs", 0)),
-            "neighbourhood_pairs": int(first.get("neighbourhood_pairs", 0)),
-            "sweeps": int(sum(h["sweeps"] for h in history)),
-            "sweep_backups": int(sum(h["sweep_backups"] for h in history)),
-            "sweep_converged": all(h["sweep_converged"] for h in history),
-            "adaptations": len(history),
-        })
+    if method in SCHEME_METHODS:
+        record.update(_scheme_record(model.adaptation_history))
+    if method in PLANNERS:
+        record.update(planning_backups=model.planning_backups, priority_evaluations=model.priority_evaluations)
     record["total_steps"] = record["learning_steps"] + record["detector_steps"]
     return record
 
