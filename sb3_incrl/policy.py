@@ -65,8 +65,10 @@ class TabularPolicy(BasePolicy):
         return self._predict(obs, deterministic)
 
     def _predict(self, observation: th.Tensor, deterministic: bool = True) -> th.Tensor:
-        """Greedy actions (first index on ties, so that evaluation is repeatable)."""
-        return self.q_table[observation.long().reshape(-1)].argmax(dim=1)
+        """Greedy env actions for env observations as a tensor (e.g. an exported policy called directly):
+        the same rows and offsets as :meth:`predict`, first index on ties, so that evaluation is repeatable."""
+        rows = th.as_tensor(self.state_indices(observation.detach().cpu().numpy()).reshape(-1))
+        return self.env_actions(self.q_table[rows].argmax(dim=1))
 
     def predict(
         self,

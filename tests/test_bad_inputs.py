@@ -21,6 +21,7 @@ from pathlib import Path
 import cloudpickle
 import gymnasium as gym
 import numpy as np
+import torch as th
 import pytest
 from gymnasium import spaces
 from gymnasium.wrappers import TransformReward
@@ -152,6 +153,10 @@ def test_discrete_start_offsets_learn_exactly_what_zero_based_spaces_learn() -> 
     assert action == q[0].predict(3, deterministic=True)[0] - 3
     actions, _ = q[1].predict(np.array([7, 8, 9]), deterministic=False)
     assert actions.shape == (3,) and set(actions.tolist()) <= {-3, -2}
+    forward = q[1].policy(th.tensor([7, 8, 9, 10, 11]))  # the policy called as a torch module: the same offsets
+    np.testing.assert_array_equal(forward.numpy(), q[1].predict(np.arange(7, 12), deterministic=True)[0])
+    with pytest.raises(ValueError, match=r"observation 12 is outside the state range \[7, 12\)"):
+        q[1].policy(th.tensor([12]))
 
 
 # ------------------------------------------------------------------ predict
