@@ -168,6 +168,7 @@ def learn_steps(
     n_steps: int,
     cursor: np.ndarray,
     rng: np.ndarray,
+    stop_at_episode_end: bool = False,
 ) -> tuple[int, int, int]:
     """Q-learning for ``n_steps`` steps over a stochastic table, with the change test on each step.
 
@@ -175,6 +176,8 @@ def learn_steps(
     exploration, evaluate the policy, or adapt). Stops right after a step whose change test
     alarms, the pair's record already replaced: returns (verdict, state, action) of that step,
     ``(NO_CHANGE, -1, -1)`` when the steps ran out. ``h = inf`` learns without the test.
+    ``stop_at_episode_end``: also stop when an episode ends (``(NO_CHANGE, -1, -1)``, the cursor at
+    the start), so that a caller can work episode by episode (an exploration schedule per episode).
     """
     for _ in range(n_steps):
         s = cursor[STATE]
@@ -201,6 +204,8 @@ def learn_steps(
             cursor[STATE] = s_next
         if verdict != NO_CHANGE:
             return verdict, s, a
+        if stop_at_episode_end and cursor[EPISODE_STEP] == 0:
+            return NO_CHANGE, -1, -1
     return NO_CHANGE, -1, -1
 
 

@@ -27,9 +27,9 @@ import importlib.util
 import json
 import sys
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 from tqdm import tqdm
@@ -41,7 +41,11 @@ from sb3_incrl.experiments.engine import Protocol
 from sb3_incrl.experiments.figures import Panel, plot_panels, plot_ratios
 from sb3_incrl.experiments.limits import physical_limit
 from sb3_incrl.experiments.methods import METHODS, run_one
-from sb3_incrl.experiments.problems import PROBLEMS, Problem
+from sb3_incrl.experiments.problems import PROBLEMS, STOCHASTIC_PROBLEMS, Problem, StochasticProblem
+from sb3_incrl.experiments.stochastic_methods import (
+    STOCHASTIC_EXPLORATIONS, STOCHASTIC_METHODS, StochasticProtocol, check_exploration, check_stochastic_methods,
+    run_one_stochastic,
+)
 from sb3_incrl.experiments.reproduce import _check_resumable, _finished, _jobs, _out_dir, _positive_int
 from sb3_incrl.jsonio import atomic_path, jsonable, write_json_atomic
 
@@ -53,9 +57,85 @@ FORMAT = 1
 RUN_KEYS = ("total_steps", "learning_steps", "detector_steps", "episodes_to_optimal", "planning_backups", "seconds")
 
 
-def _names(allowed: Sequence[str], what: str):
-    """An argparse type: a comma-separated list of names from ``allowed`` (or ``all``)."""
-    def parse(text: str) -> list[str]:
+class Kind(NamedTuple):
+    """What the benchmark runs for a kind of problem: its methods, explorations, runs and limit's world."""
+
+    name: str
+    methods: Mapping[str, Any]  # name -> entry with a ``label``
+    explorations: tuple[str, ...]
+    run_one: Callable[..., dict[str, Any]]  # (problem, protocol, exploration, seed, run_index, methods) -> record
+    check_methods: Callable[[Sequence[str], str], None]  # ValueError naming a method the kind cannot run
+    check_exploration: Callable[[str], None]
+
+
+def _check_deterministic_methods(methods: Sequence[str], problem: str) -> None:
+    unknown = [m for m in methods if m not in METHODS]
+    if unknown:
+        raise ValueError(f"method {unknown[0]!r} is unknown for {problem}; allowed: {', '.join(METHODS)}")
+
+
+def _any_exploration(exploration: str) -> None:
+    """The deterministic protocol runs every exploration (``--exploration`` already refused unknown ones)."""
+
+
+DETERMINISTIC = Kind("deterministic", METHODS, tuple(EXPLORATIONS), run_one, _check_deterministic_methods,
+                     _any_exploration)
+#: NS-Gym's slip changes: (S, A, K) tables, the methods of ``stochastic_methods``, epsilon-greedy only
+STOCHASTIC = Kind("stochastic", STOCHASTIC_METHODS, STOCHASTIC_EXPLORATIONS, run_one_stochastic,
+                  check_stochastic_methods, check_exploration)
+#: every problem of the benchmark, deterministic and stochastic
+ALL_PROBLEMS: dict[str, Problem | StochasticProblem] = {**PROBLEMS, **STOCHASTIC_PROBLEMS}
+
+
+def kind_of(problem: Problem | StochasticProblem) -> Kind:
+    return STOCHASTIC if isinstance(problem, StochasticProblem) else DETERMINISTIC
+
+
+def run_problem(problem: Problem | StochasticProblem, protocol: Protocol | StochasticProtocol, exploration: str,
+                seed: int, run_index: int, methods: Sequence[str]) -> dict[str, Any]:
+    """One run of any problem (a task of ``run_tasks``): its kind's ``run_one``."""
+    return kind_of(problem).run_one(problem, protocol, exploration, seed, run_index, methods)
+
+
+class Plan(NamedTuple):
+    """The methods and explorations of each problem, and each kind's protocol."""
+
+    methods: dict[str, list[str]]
+    explorations: dict[str, list[str]]
+    protocols: dict[str, Protocol | StochasticProtocol]  # by kind name
+
+    def protocol(self, problem: Problem | StochasticProblem) -> Protocol | StochasticProtocol:
+        return self.protocols[kind_of(problem).name]
+
+
+def plan(problems: Sequence[Problem | StochasticProblem], methods: Sequence[str] | None, exploration: str,
+         episodes: int | None) -> Plan:
+    """Per problem its methods (``None``: every method of its kind) and explorations (``both``: every one of
+    its kind); ValueError naming a method or exploration a problem's kind cannot run."""
+    per_method, per_exploration = {}, {}
+    for p in problems:
+        kind = kind_of(p)
+        chosen = list(kind.methods) if methods is None else list(methods)
+        kind.check_methods(chosen, repr(p.name))
+        per_method[p.name] = chosen
+        if exploration == "both":
+            per_exploration[p.name] = [e for e in EXPLORATIONS if e in kind.explorations]
+        else:
+            kind.check_exploration(exploration)
+            per_exploration[p.name] = [exploration]
+    episodes_kw = {} if episodes is None else {"episodes": episodes}
+    kinds = {kind_of(p).name for p in problems}
+    protocols = {name: cls(**episodes_kw) for name, cls in (("deterministic", Protocol), ("stochastic", StochasticProtocol))
+                 if name in kinds}
+    return Plan(per_method, per_exploration, protocols)
+
+
+def _names(allowed: Sequence[str], what: str, all_means_each_kinds: bool = False):
+    """An argparse type: a comma-separated list of names from ``allowed`` (or ``all``; with
+    ``all_means_each_kinds``, ``all`` is None: every name each problem's kind has)."""
+    def parse(text: str) -> list[str] | None:
+        if text == "all" and all_means_each_kinds:
+            return None
         names = list(allowed) if text == "all" else [n.strip() for n in text.split(",") if n.strip()]
         unknown = [n for n in names if n not in allowed]
         if unknown or not names:
@@ -66,15 +146,18 @@ def _names(allowed: Sequence[str], what: str):
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--problems", type=_names(list(PROBLEMS), "problem"), default=list(DEFAULT_PROBLEMS),
-                        help=f"comma-separated problems, or all (default {','.join(DEFAULT_PROBLEMS)})")
-    parser.add_argument("--methods", type=_names(list(METHODS), "method"), default=list(METHODS),
-                        help=f"comma-separated methods, or all (default all: {','.join(METHODS)})")
+    parser.add_argument("--problems", type=_names(list(ALL_PROBLEMS), "problem"), default=list(DEFAULT_PROBLEMS),
+                        help=f"comma-separated problems, or all (default {','.join(DEFAULT_PROBLEMS)}; stochastic: "
+                             f"{','.join(STOCHASTIC_PROBLEMS)})")
+    parser.add_argument("--methods", type=_names(list(METHODS), "method", all_means_each_kinds=True), default=None,
+                        help=f"comma-separated methods, or all (default all: every method of a problem's kind; "
+                             f"deterministic: {','.join(METHODS)}; stochastic: {','.join(STOCHASTIC_METHODS)})")
     parser.add_argument("--exploration", choices=[*EXPLORATIONS, "both"], default="both",
-                        help="exploration of every stage (default both)")
+                        help="exploration of every stage (default both; stochastic problems: epsilon_greedy only)")
     parser.add_argument("--runs", type=_positive_int, default=10, help="independent runs per cell (default 10)")
-    parser.add_argument("--episodes", type=_positive_int, default=Protocol.episodes,
-                        help=f"episodes after the drift (default {Protocol.episodes})")
+    parser.add_argument("--episodes", type=_positive_int, default=None,
+                        help=f"episodes after the drift (default {Protocol.episodes}; stochastic problems: "
+                             f"{StochasticProtocol.episodes})")
     parser.add_argument("--jobs", type=_jobs, default=-1, help="worker processes (default -1: all cores)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the benchmark (default 0)")
     parser.add_argument("--out", type=_out_dir, default=Path("results") / "benchmark",
@@ -86,9 +169,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
-def limit_record(problem: Problem, protocol: Protocol, exploration: str) -> dict[str, Any]:
+def limit_record(problem: Problem | StochasticProblem, protocol: Protocol | StochasticProtocol,
+                 exploration: str) -> dict[str, Any]:
     """The physical limit of one problem and exploration (random ties; first-index ties for epsilon-greedy)."""
-    tables = problem.tables(True, protocol.gamma)
+    if isinstance(problem, StochasticProblem):
+        tables, protocol = problem.tables(True), protocol.for_problem(problem)
+    else:
+        tables = problem.tables(True, protocol.gamma)
     limit = physical_limit(tables, protocol, exploration)
     record = {"problem": problem.name, "exploration": exploration, "total": limit.total,
               "per_episode": limit.per_episode, "cap_bound": limit.cap_bound, "optimal_steps": limit.optimal_steps}
@@ -106,15 +193,22 @@ def _load(path: Path) -> dict[str, Any]:
         return json.load(handle)
 
 
-def cell_summary(records: Sequence[Mapping[str, Any]], method: str, limit: Mapping[str, Any]) -> dict[str, Any]:
-    """One cell of the matrix: means over runs (standard error of the total), ratios to the limit."""
+def cell_summary(records: Sequence[Mapping[str, Any]], method: str, limit: Mapping[str, Any],
+                 label: str) -> dict[str, Any]:
+    """One cell of the matrix: means over runs (standard error of the total), ratios to the limit.
+
+    ``steps_to_optimal``: the steps of the episodes before the greedy policy was first optimal (over
+    the runs where it was), the stochastic problems' headline (``bench_slip_change``'s number).
+    """
     items = [r["methods"][method] for r in records]
     total = np.array([m["total_steps"] for m in items], float)
     reached = [m["episodes_to_optimal"] for m in items if m["episodes_to_optimal"] >= 0]
+    before = [int(np.sum(m["steps"][:m["episodes_to_optimal"]])) + m["detector_steps"] for m in items
+              if m["episodes_to_optimal"] >= 0]
     early = min(results.EARLY_EPISODES, len(items[0]["steps"]))
     cell = {
         "method": method,
-        "label": METHODS[method].label,
+        "label": label,
         "runs": len(items),
         "total_steps": float(total.mean()),
         "total_steps_se": float(total.std(ddof=1) / np.sqrt(total.size)) if total.size > 1 else 0.0,
@@ -122,8 +216,11 @@ def cell_summary(records: Sequence[Mapping[str, Any]], method: str, limit: Mappi
         "ratio_to_limit": float(total.mean() / limit["total"]),
         "mean_steps_early": float(np.mean([np.mean(m["steps"][:early]) for m in items])),
         "episodes_to_optimal": float(np.mean(reached)) if reached else None,
+        "steps_to_optimal": float(np.mean(before)) if before else None,
         "runs_never_optimal": len(items) - len(reached),
     }
+    if "changes_found" in items[0]:
+        cell["changes_found"] = float(np.mean([m["changes_found"] for m in items]))
     if "total_first_index_ties" in limit:
         cell["ratio_to_first_index_limit"] = float(total.mean() / limit["total_first_index_ties"])
     for key in ("learning_steps", "detector_steps", "planning_backups", "seconds"):
@@ -131,20 +228,20 @@ def cell_summary(records: Sequence[Mapping[str, Any]], method: str, limit: Mappi
     return cell
 
 
-def write_runs_csv(path: Path, records: Sequence[Mapping[str, Any]], methods: Sequence[str]) -> None:
-    """One row per (problem, exploration, run, method): the scalar numbers of ``RUN_KEYS``."""
+def write_runs_csv(path: Path, records: Sequence[Mapping[str, Any]]) -> None:
+    """One row per (problem, exploration, run, method of the run): the scalar numbers of ``RUN_KEYS``."""
     with atomic_path(path) as tmp, open(tmp, "w", newline="") as handle:
         writer = csv.writer(handle)
         writer.writerow(["problem", "exploration", "run", "method", *RUN_KEYS])
         for r in records:
-            for method in methods:
+            for method in r["methods"]:
                 writer.writerow([r["problem"], r["exploration"], r["run"], method,
                                  *(r["methods"][method][k] for k in RUN_KEYS)])
 
 
-_MATRIX_COLUMNS = ("problem", "exploration", "method", "runs", "total_steps", "total_steps_se", "limit",
+_MATRIX_COLUMNS = ("problem", "exploration", "kind", "method", "runs", "total_steps", "total_steps_se", "limit",
                    "ratio_to_limit", "ratio_to_first_index_limit", "mean_steps_early", "episodes_to_optimal",
-                   "runs_never_optimal", "learning_steps", "detector_steps", "planning_backups", "seconds")
+                   "steps_to_optimal", "runs_never_optimal", "changes_found", "learning_steps", "detector_steps", "planning_backups", "seconds")
 
 
 def write_matrix_csv(path: Path, cells: Sequence[Mapping[str, Any]]) -> None:
@@ -175,19 +272,45 @@ def matrix_table(cells: Sequence[Mapping[str, Any]]) -> str:
 
 
 def limits_table(limits: Mapping[tuple[str, str], Mapping[str, Any]]) -> str:
-    """The physical limits as Markdown: per problem and exploration, random and first-index ties."""
+    """The physical limits as Markdown: per problem and exploration, random and first-index ties
+    (a stochastic problem's "optimal route" is the greedy Q* policy's expected episode length)."""
     lines = ["| problem | exploration | optimal route | limit (random ties) | limit (first-index ties) |",
              "|---|---|---:|---:|---:|"]
     for (problem, exploration), lim in limits.items():
-        first = lim.get("total_first_index_ties")
-        lines.append(f"| {problem} | {exploration} | {lim['optimal_steps']} | {lim['total']:,.1f} "
-                     f"| {'-' if first is None else f'{first:,.1f}'} |")
+        first, route = lim.get("total_first_index_ties"), lim["optimal_steps"]
+        lines.append(f"| {problem} | {exploration} | {route if isinstance(route, int) else f'{route:.1f}'} "
+                     f"| {lim['total']:,.1f} | {'-' if first is None else f'{first:,.1f}'} |")
     return "\n".join(lines)
 
 
-def _config(args: argparse.Namespace, protocol: Protocol, explorations: list[str]) -> dict[str, Any]:
-    return {"format": FORMAT, "seed": args.seed, "problems": args.problems, "methods": args.methods,
-            "explorations": explorations, "protocol": protocol.to_dict()}
+def stochastic_table(cells: Sequence[Mapping[str, Any]]) -> str:
+    """The stochastic problems' cells as Markdown: steps until the greedy policy is within 5 % of V*(start) first."""
+    lines = ["| problem | method | episodes to optimal | steps to optimal | steps/episode, first 100 | total interaction "
+             "| / limit | changes found | planning backups | seconds |",
+             "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for c in cells:
+        never = f" ({c['runs_never_optimal']}/{c['runs']} never)" if c["runs_never_optimal"] else ""
+        lines.append(f"| {c['problem']} | {c['method']} | {_fmt(c['episodes_to_optimal'], 1)}{never} "
+                     f"| {_fmt(c['steps_to_optimal'])} | {_fmt(c['mean_steps_early'], 1)} | {_fmt(c['total_steps'])} "
+                     f"+- {_fmt(c['total_steps_se'])} | {c['ratio_to_limit']:.3f} | {c['changes_found']:.1f} "
+                     f"| {_fmt(c['planning_backups'])} | {c['seconds']:.3f} |")
+    return "\n".join(lines)
+
+
+def _union(per_problem: Mapping[str, list[str]], problems: Sequence[str]) -> list[str]:
+    """Every name the problems have, in order (a deterministic matrix: its list, as before stochastic problems)."""
+    return list(dict.fromkeys(x for p in problems for x in per_problem[p]))
+
+
+def _config(args: argparse.Namespace, the_plan: Plan) -> dict[str, Any]:
+    """What resume compares: the chosen problems, their methods and explorations (as lists), the protocols."""
+    config = {"format": FORMAT, "seed": args.seed, "problems": args.problems,
+              "methods": _union(the_plan.methods, args.problems), "explorations": _union(the_plan.explorations, args.problems)}
+    if "deterministic" in the_plan.protocols:
+        config["protocol"] = the_plan.protocols["deterministic"].to_dict()
+    if "stochastic" in the_plan.protocols:
+        config["stochastic_protocol"] = the_plan.protocols["stochastic"].to_dict()
+    return config
 
 
 def _error(message: str) -> int:
@@ -196,9 +319,12 @@ def _error(message: str) -> int:
 
 
 def run(args: argparse.Namespace) -> int:
-    protocol = Protocol(episodes=args.episodes)
-    explorations = list(EXPLORATIONS) if args.exploration == "both" else [args.exploration]
-    config = _config(args, protocol, explorations)
+    problems = [ALL_PROBLEMS[name] for name in args.problems]
+    try:
+        the_plan = plan(problems, args.methods, args.exploration, args.episodes)
+    except ValueError as err:
+        return _error(str(err))
+    config = _config(args, the_plan)
     why = _check_resumable(args.out, config)
     if args.backend == "ray" and importlib.util.find_spec("ray") is None:
         why = "--backend ray needs Ray: pip install 'sb3-incrl[ray]'"
@@ -207,61 +333,64 @@ def run(args: argparse.Namespace) -> int:
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
     write_json_atomic(out / "config.json", config)
-    problems = [PROBLEMS[name] for name in args.problems]
     started = time.perf_counter()
+    cases = [(p, e) for p in problems for e in the_plan.explorations[p.name]]
 
-    limit_tasks = [(p, protocol, e) for p in problems for e in explorations
-                   if not _limit_path(out, p.name, e).is_file()]
+    limit_tasks = [(p, the_plan.protocol(p), e) for p, e in cases if not _limit_path(out, p.name, e).is_file()]
     for record in run_tasks(limit_record, limit_tasks, args.jobs, args.backend):
         path = _limit_path(out, record["problem"], record["exploration"])
         path.parent.mkdir(parents=True, exist_ok=True)
         write_json_atomic(path, jsonable(record), indent=None)
 
-    everything = [(p, e, i) for p in problems for e in explorations for i in range(args.runs)]
-    todo = [(p, protocol, e, args.seed, i, args.methods) for p, e, i in everything
+    everything = [(p, e, i) for p, e in cases for i in range(args.runs)]
+    todo = [(p, the_plan.protocol(p), e, args.seed, i, the_plan.methods[p.name]) for p, e, i in everything
             if not _finished(out, e, i, p.name, args.resume)]
     bar = tqdm(total=len(everything), initial=len(everything) - len(todo), unit="run", desc="benchmark",
                disable=args.no_progress, file=sys.stderr)
     with bar:
-        for record in run_tasks(run_one, todo, args.jobs, args.backend):
+        for record in run_tasks(run_problem, todo, args.jobs, args.backend):
             results.save_run(out, record, nested=True)
             bar.update()
     elapsed = time.perf_counter() - started
 
-    limits = {(p.name, e): _load(_limit_path(out, p.name, e)) for p in problems for e in explorations}
+    limits = {(p.name, e): _load(_limit_path(out, p.name, e)) for p, e in cases}
     try:
-        records = {(p.name, e): [results.load_run(out, e, i, p.name) for i in range(args.runs)]
-                   for p in problems for e in explorations}
+        records = {(p.name, e): [results.load_run(out, e, i, p.name) for i in range(args.runs)] for p, e in cases}
     except results.DamagedRunFile as err:
         return _error(f"{err}; run again with --resume to recompute it")
-    cells = [{"problem": p, "exploration": e, **cell_summary(records[p, e], m, limits[p, e])}
-             for (p, e) in records for m in args.methods]
+    cells = [{"problem": p.name, "exploration": e, "kind": kind_of(p).name,
+              **cell_summary(records[p.name, e], m, limits[p.name, e], kind_of(p).methods[m].label)}
+             for p, e in cases for m in the_plan.methods[p.name]]
     write_matrix_csv(out / "matrix.csv", cells)
-    write_runs_csv(out / "runs.csv", [r for recs in records.values() for r in recs], args.methods)
+    write_runs_csv(out / "runs.csv", [r for recs in records.values() for r in recs])
     write_json_atomic(out / "summary.json", {
         "config": config, "runs": args.runs, "computed_runs": len(todo), "resumed_runs": len(everything) - len(todo),
         "seconds": elapsed, "cells": cells,
         "limits": {f"{p}/{e}": {k: v for k, v in lim.items() if k != "per_episode"} for (p, e), lim in limits.items()},
     })
-    _figures(problems, explorations, records, limits, cells, args, out)
+    _figures(problems, the_plan, records, limits, cells, args.runs, out)
     print(limits_table(limits))
     print()
     print(matrix_table(cells))
+    stochastic = [c for c in cells if c["kind"] == STOCHASTIC.name]
+    if stochastic:
+        print("\nStochastic problems (optimal: the greedy policy's exact value within 5 % of V*(start)):\n")
+        print(stochastic_table(stochastic))
     print(f"\n{len(todo)} runs computed in {elapsed:.1f} s ({len(everything) - len(todo)} resumed); results in {out}/")
     return 0
 
 
-def _figures(problems: list[Problem], explorations: list[str], records: Mapping[tuple[str, str], list[dict[str, Any]]],
-             limits: Mapping[tuple[str, str], Mapping[str, Any]], cells: list[dict[str, Any]],
-             args: argparse.Namespace, out: Path) -> None:
+def _figures(problems: list[Problem | StochasticProblem], the_plan: Plan,
+             records: Mapping[tuple[str, str], list[dict[str, Any]]], limits: Mapping[tuple[str, str], Mapping[str, Any]],
+             cells: list[dict[str, Any]], runs: int, out: Path) -> None:
     """Per exploration the ratios to the limit (problem x method), per problem the learning curves."""
-    for e in explorations:
+    for e in dict.fromkeys(c["exploration"] for c in cells):
         ratios = {(c["problem"], c["method"]): c["ratio_to_limit"] for c in cells if c["exploration"] == e}
-        plot_ratios(ratios, f"total interaction / physical limit, {e.replace('_', '-')}, {args.runs} runs",
+        plot_ratios(ratios, f"total interaction / physical limit, {e.replace('_', '-')}, {runs} runs",
                     out / f"ratio_{e}.png")
     for p in problems:
-        panels = [Panel({m: results.steps_matrix(records[p.name, e], m) for m in args.methods},
+        panels = [Panel({m: results.steps_matrix(records[p.name, e], m) for m in the_plan.methods[p.name]},
                         records[p.name, e][0]["optimal_steps"]["drifted"],
-                        f"{p.name} after the drift, {e.replace('_', '-')}, {args.runs} runs",
-                        np.array(limits[p.name, e]["per_episode"])) for e in explorations]
+                        f"{p.name} after the drift, {e.replace('_', '-')}, {runs} runs",
+                        np.array(limits[p.name, e]["per_episode"])) for e in the_plan.explorations[p.name]]
         plot_panels(panels, out / f"{p.name}.png")

@@ -13,7 +13,10 @@ exactly, not sampled:
   Q* / temperature_e (softmax). On Maze-v0 the tie rule matters by 0.3 %: 45,308 steps over the
   protocol with random ties, 45,165 with first-index ties;
 - **the chain** of that policy over the states reachable from the start, with the
-  terminal pairs absorbing: P[s, s'] = sum of pi(a | s) over the non-terminal pairs leading to s';
+  terminal outcomes absorbing: P[s, s'] = sum_a pi(a | s) P(s' | s, a) over the non-terminal
+  outcomes (a deterministic table is one outcome per pair, K = 1; a stochastic one,
+  :class:`~sb3_incrl.core.stochastic.StochasticTable`, K successors with their probabilities,
+  and Q* is then its value iteration over the expected backups);
 - **the expected episode length** t solves (I - P) t = 1 (a linear system, solved directly);
 - **the episode cap** H (``Protocol.max_episode_steps``): the capped length is
   E[min(T, H)] = E[T] - E[(T - H)^+]. From any state the chain ends within m = 2 max_s t(s)
@@ -33,6 +36,7 @@ from typing import NamedTuple
 import numpy as np
 
 from sb3_incrl.core.qlearning import EPSILON_GREEDY, EXPLORATIONS
+from sb3_incrl.core.stochastic import StochasticTable, optimal_values
 from sb3_incrl.envs import value_iteration
 from sb3_incrl.experiments.engine import Protocol
 from sb3_incrl.experiments.problems import Tables
@@ -68,28 +72,43 @@ def behaviour_policy(q: np.ndarray, exploration: str, param: float, ties: str = 
     return weights / weights.sum(axis=1, keepdims=True)
 
 
-def reachable_under(next_state: np.ndarray, terminal: np.ndarray, pi: np.ndarray, start: int) -> np.ndarray:
-    """States (sorted) the chain can visit from ``start`` before an episode ends."""
+Outcomes = tuple[np.ndarray, np.ndarray, np.ndarray]
+
+
+def outcomes(tables: Tables | StochasticTable) -> Outcomes:
+    """(next_state, probability, terminal) as ``(S, A, K)`` arrays: a deterministic table is K = 1."""
+    if isinstance(tables, StochasticTable):
+        return tables.next_state, tables.probability, tables.terminal
+    return tables.next_state[..., None], np.ones(tables.next_state.shape + (1,)), tables.terminal[..., None]
+
+
+def reachable_under(world: Outcomes, pi: np.ndarray, start: int) -> np.ndarray:
+    """States (sorted) the chain of ``pi`` over ``world`` (:func:`outcomes`) can visit from ``start``
+    before an episode ends."""
+    next_state, probability, terminal = world
     seen = np.zeros(next_state.shape[0], bool)
     seen[start] = True
     frontier = np.array([start])
     while frontier.size:
-        taken = (pi[frontier] > 0) & ~terminal[frontier]
+        taken = (pi[frontier] > 0)[..., None] & (probability[frontier] > 0) & ~terminal[frontier]
         successors = np.unique(next_state[frontier][taken])
         frontier = successors[~seen[successors]]
         seen[frontier] = True
     return np.flatnonzero(seen)
 
 
-def chain_matrix(next_state: np.ndarray, terminal: np.ndarray, pi: np.ndarray, states: np.ndarray) -> np.ndarray:
-    """Sub-stochastic P over ``states``: the probability of going on to each of them (the rest ends the episode)."""
+def chain_matrix(world: Outcomes, pi: np.ndarray, states: np.ndarray) -> np.ndarray:
+    """Sub-stochastic P over ``states``: P[s, s'] = sum_a pi(a | s) sum_k p_k(s, a) over the
+    non-terminal outcomes k leading to s' (the rest of the mass ends the episode)."""
+    next_state, probability, terminal = world
     index = np.full(next_state.shape[0], -1)
     index[states] = np.arange(states.size)
     p = np.zeros((states.size, states.size))
-    rows = np.repeat(np.arange(states.size), next_state.shape[1])
+    rows = np.repeat(np.arange(states.size), next_state.shape[1] * next_state.shape[2])
     cols = index[next_state[states]].ravel()
-    going_on = ~terminal[states].ravel() & (pi[states].ravel() > 0)
-    np.add.at(p, (rows[going_on], cols[going_on]), pi[states].ravel()[going_on])
+    weight = (pi[states][..., None] * probability[states] * ~terminal[states]).ravel()
+    going_on = weight > 0
+    np.add.at(p, (rows[going_on], cols[going_on]), weight[going_on])
     return p
 
 
@@ -101,15 +120,16 @@ class EpisodeExpectation(NamedTuple):
     exact_cap: bool
 
 
-def expected_episode_length(tables: Tables, pi: np.ndarray, max_episode_steps: int,
+def expected_episode_length(tables: Tables | StochasticTable, pi: np.ndarray, max_episode_steps: int,
                             states: np.ndarray | None = None) -> EpisodeExpectation:
     """E[min(T, H)] of the chain of ``pi`` from the start; ValueError if an episode could go on forever.
 
     ``states``: ``reachable_under(..., pi, ...)`` if known (it depends only on where pi > 0).
     """
+    world = outcomes(tables)
     if states is None:
-        states = reachable_under(tables.next_state, tables.terminal, pi, tables.start)
-    p = chain_matrix(tables.next_state, tables.terminal, pi, states)
+        states = reachable_under(world, pi, tables.start)
+    p = chain_matrix(world, pi, states)
     system = np.eye(states.size) - p
     try:
         t = np.linalg.solve(system, np.ones(states.size))
@@ -145,12 +165,31 @@ class Limit(NamedTuple):
     per_episode: np.ndarray
     total: float
     cap_bound: float  # the largest per-episode bound on what the cap could remove (0: cap computed exactly)
-    optimal_steps: int  # the greedy route's length (epsilon = 0)
+    optimal_steps: float  # the greedy route's length (a stochastic world: the greedy Q* policy's expected length)
 
 
-def physical_limit(tables: Tables, protocol: Protocol, exploration: str, ties: str = "random") -> Limit:
-    """The expected interaction of Q* of ``tables`` under the protocol's post-drift schedule, summed over its episodes."""
-    q_star, _ = value_iteration(tables.next_state, tables.reward, tables.terminal, protocol.gamma)
+def optimal_q(tables: Tables | StochasticTable, gamma: float) -> np.ndarray:
+    """Q* of the world by value iteration (a stochastic world: over its successor distributions)."""
+    if isinstance(tables, StochasticTable):
+        return optimal_values(tables, gamma)[0]
+    return value_iteration(tables.next_state, tables.reward, tables.terminal, gamma)[0]
+
+
+def greedy_expected_steps(tables: Tables | StochasticTable, q_star: np.ndarray, max_episode_steps: int,
+                          ties: str = "random") -> float:
+    """Expected (capped) episode length of the greedy policy on ``q_star``: a stochastic world's "optimal route"."""
+    return expected_episode_length(tables, behaviour_policy(q_star, "epsilon_greedy", 0.0, ties), max_episode_steps).steps
+
+
+def physical_limit(tables: Tables | StochasticTable, protocol: Protocol, exploration: str,
+                   ties: str = "random") -> Limit:
+    """The expected interaction of Q* of ``tables`` under the protocol's post-drift schedule, summed over its episodes.
+
+    ``protocol``: anything with ``gamma``, ``episodes``, ``max_episode_steps`` and ``schedule()``
+    (:class:`~sb3_incrl.experiments.engine.Protocol`, or the stochastic problems' protocol).
+    """
+    q_star = optimal_q(tables, protocol.gamma)
+    world = outcomes(tables)
     params = protocol.schedule(exploration, pretrain=False).values(protocol.episodes)
     distinct, where = np.unique(params, return_inverse=True)
     reachable: dict[bytes, np.ndarray] = {}  # per support of pi: epsilon > 0 all share one
@@ -159,7 +198,11 @@ def physical_limit(tables: Tables, protocol: Protocol, exploration: str, ties: s
         pi = behaviour_policy(q_star, exploration, float(x), ties)
         support = np.packbits(pi > 0).tobytes()
         if support not in reachable:
-            reachable[support] = reachable_under(tables.next_state, tables.terminal, pi, tables.start)
+            reachable[support] = reachable_under(world, pi, tables.start)
         results.append(expected_episode_length(tables, pi, protocol.max_episode_steps, reachable[support]))
     per_episode = np.array([r.steps for r in results])[where]
-    return Limit(per_episode, float(per_episode.sum()), max(r.cap_bound for r in results), tables.optimal_steps)
+    if isinstance(tables, StochasticTable):
+        optimal_steps = greedy_expected_steps(tables, q_star, protocol.max_episode_steps, ties)
+    else:
+        optimal_steps = tables.optimal_steps
+    return Limit(per_episode, float(per_episode.sum()), max(r.cap_bound for r in results), optimal_steps)

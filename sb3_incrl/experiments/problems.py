@@ -21,6 +21,7 @@ import gymnasium as gym
 import numpy as np
 
 import sb3_incrl.envs  # noqa: F401  (registers the mazes and the warehouse)
+from sb3_incrl.core.stochastic import StochasticTable
 from sb3_incrl.core.table import TransitionTable
 from sb3_incrl.envs import greedy_path, sutton_barto, value_iteration
 from sb3_incrl.envs.drift import apply_drift
@@ -210,3 +211,51 @@ SLIP_CHANGES: dict[str, tuple[str, tuple[float, ...], tuple[float, ...]]] = {
     "ns-frozenlake-8x8-slip": ("frozen_lake", (0.8, 0.1, 0.1), (1 / 3, 1 / 3, 1 / 3)),
     "ns-cliffwalking-slip": ("cliff_walking", (1.0, 0.0, 0.0, 0.0), (0.7, 0.1, 0.1, 0.1)),
 }
+#: each world's episode cap: gymnasium's FrozenLake8x8-v1 (200); CliffWalking has none in gymnasium,
+#: ``ns_cliff_walking``'s default (1000)
+EPISODE_CAPS = {"frozen_lake": 200, "cliff_walking": 1000}
+
+
+@dataclass(frozen=True)
+class StochasticProblem:
+    """A stochastic world whose slip distribution NS-Gym changes: ``slip_before`` -> ``slip_after``.
+
+    Its tables are ``(S, A, K)`` :class:`~sb3_incrl.core.stochastic.StochasticTable` s; the
+    benchmark runs it with the stochastic methods (``sb3_incrl.experiments.stochastic_methods``).
+    """
+
+    name: str
+    world: str  # a key of ``sb3_incrl.envs.nsgym.WORLDS``
+    slip_before: tuple[float, ...]
+    slip_after: tuple[float, ...]
+    max_episode_steps: int
+    description: str = ""
+
+    def tables(self, drifted: bool) -> StochasticTable:
+        """The world before or after the slip change, made by NS-Gym (cached per process)."""
+        key = repr(self)
+        if key not in _STOCHASTIC_TABLES:
+            from sb3_incrl.envs.nsgym import slip_change_tables  # the optional nsgym extra
+
+            _STOCHASTIC_TABLES[key] = slip_change_tables(self.world, self.slip_before, self.slip_after)
+        return _STOCHASTIC_TABLES[key][int(drifted)]
+
+
+_STOCHASTIC_TABLES: dict[str, tuple[StochasticTable, StochasticTable]] = {}
+STOCHASTIC_PROBLEMS: dict[str, StochasticProblem] = {}
+
+
+def register_stochastic_problem(problem: StochasticProblem) -> None:
+    """Make a stochastic problem available to ``sb3-incrl benchmark`` (not to ``reproduce``: the paper's protocol is
+    deterministic)."""
+    if problem.name in PROBLEMS:
+        raise ValueError(f"problem {problem.name!r} is already a deterministic problem")
+    STOCHASTIC_PROBLEMS[problem.name] = problem
+
+
+for _name, (_world, _old, _new) in SLIP_CHANGES.items():
+    register_stochastic_problem(StochasticProblem(
+        name=_name, world=_world, slip_before=_old, slip_after=_new, max_episode_steps=EPISODE_CAPS[_world],
+        description=f"NS-Gym's {_world.replace('_', ' ')}: the slip distribution "
+                    f"{'/'.join(f'{p:.2g}' for p in _old)} becomes {'/'.join(f'{p:.2g}' for p in _new)}",
+    ))
