@@ -198,7 +198,9 @@ def cell_summary(records: Sequence[Mapping[str, Any]], method: str, limit: Mappi
     """One cell of the matrix: means over runs (standard error of the total), ratios to the limit.
 
     ``steps_to_optimal``: the steps of the episodes before the greedy policy was first optimal (over
-    the runs where it was), the stochastic problems' headline (``bench_slip_change``'s number).
+    the runs where it was), the stochastic problems' headline (``bench_slip_change``'s number);
+    ``final_value_gap``: how far the last greedy policy's exact value falls short of V*(start), as a
+    fraction of |V*(start)| (stochastic problems; "optimal" is a gap <= 5 %).
     """
     items = [r["methods"][method] for r in records]
     total = np.array([m["total_steps"] for m in items], float)
@@ -217,10 +219,13 @@ def cell_summary(records: Sequence[Mapping[str, Any]], method: str, limit: Mappi
         "mean_steps_early": float(np.mean([np.mean(m["steps"][:early]) for m in items])),
         "episodes_to_optimal": float(np.mean(reached)) if reached else None,
         "steps_to_optimal": float(np.mean(before)) if before else None,
+        "steps_to_optimal_se": float(np.std(before, ddof=1) / np.sqrt(len(before))) if len(before) > 1 else 0.0,
         "runs_never_optimal": len(items) - len(reached),
     }
-    if "changes_found" in items[0]:
+    if "changes_found" in items[0]:  # a stochastic problem: the change test's alarms, the last greedy policy's value
         cell["changes_found"] = float(np.mean([m["changes_found"] for m in items]))
+        v_star = np.array([r["optimal_return"]["drifted"] for r in records])
+        cell["final_value_gap"] = float(np.mean((v_star - [m["value"] for m in items]) / np.abs(v_star)))
     if "total_first_index_ties" in limit:
         cell["ratio_to_first_index_limit"] = float(total.mean() / limit["total_first_index_ties"])
     for key in ("learning_steps", "detector_steps", "planning_backups", "seconds"):
@@ -241,7 +246,8 @@ def write_runs_csv(path: Path, records: Sequence[Mapping[str, Any]]) -> None:
 
 _MATRIX_COLUMNS = ("problem", "exploration", "kind", "method", "runs", "total_steps", "total_steps_se", "limit",
                    "ratio_to_limit", "ratio_to_first_index_limit", "mean_steps_early", "episodes_to_optimal",
-                   "steps_to_optimal", "runs_never_optimal", "changes_found", "learning_steps", "detector_steps", "planning_backups", "seconds")
+                   "steps_to_optimal", "steps_to_optimal_se", "runs_never_optimal", "changes_found", "final_value_gap",
+                   "learning_steps", "detector_steps", "planning_backups", "seconds")
 
 
 def write_matrix_csv(path: Path, cells: Sequence[Mapping[str, Any]]) -> None:
@@ -286,13 +292,14 @@ def limits_table(limits: Mapping[tuple[str, str], Mapping[str, Any]]) -> str:
 def stochastic_table(cells: Sequence[Mapping[str, Any]]) -> str:
     """The stochastic problems' cells as Markdown: steps until the greedy policy is within 5 % of V*(start) first."""
     lines = ["| problem | method | episodes to optimal | steps to optimal | steps/episode, first 100 | total interaction "
-             "| / limit | changes found | planning backups | seconds |",
-             "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+             "| / limit | last greedy policy's gap to V* | changes found | planning backups | seconds |",
+             "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for c in cells:
         never = f" ({c['runs_never_optimal']}/{c['runs']} never)" if c["runs_never_optimal"] else ""
         lines.append(f"| {c['problem']} | {c['method']} | {_fmt(c['episodes_to_optimal'], 1)}{never} "
-                     f"| {_fmt(c['steps_to_optimal'])} | {_fmt(c['mean_steps_early'], 1)} | {_fmt(c['total_steps'])} "
-                     f"+- {_fmt(c['total_steps_se'])} | {c['ratio_to_limit']:.3f} | {c['changes_found']:.1f} "
+                     f"| {_fmt(c['steps_to_optimal'])} +- {_fmt(c['steps_to_optimal_se'])} "
+                     f"| {_fmt(c['mean_steps_early'], 1)} | {_fmt(c['total_steps'])} +- {_fmt(c['total_steps_se'])} "
+                     f"| {c['ratio_to_limit']:.3f} | {100 * c['final_value_gap']:.1f} % | {c['changes_found']:.1f} "
                      f"| {_fmt(c['planning_backups'])} | {c['seconds']:.3f} |")
     return "\n".join(lines)
 
@@ -389,8 +396,9 @@ def _figures(problems: list[Problem | StochasticProblem], the_plan: Plan,
         plot_ratios(ratios, f"total interaction / physical limit, {e.replace('_', '-')}, {runs} runs",
                     out / f"ratio_{e}.png")
     for p in problems:
-        panels = [Panel({m: results.steps_matrix(records[p.name, e], m) for m in the_plan.methods[p.name]},
-                        records[p.name, e][0]["optimal_steps"]["drifted"],
+        optimum = records[p.name, the_plan.explorations[p.name][0]][0]["optimal_steps"]["drifted"]
+        label = (f"greedy Q* policy (expected {optimum:.1f} steps)" if kind_of(p) is STOCHASTIC else None)
+        panels = [Panel({m: results.steps_matrix(records[p.name, e], m) for m in the_plan.methods[p.name]}, optimum,
                         f"{p.name} after the drift, {e.replace('_', '-')}, {runs} runs",
-                        np.array(limits[p.name, e]["per_episode"])) for e in the_plan.explorations[p.name]]
+                        np.array(limits[p.name, e]["per_episode"]), label) for e in the_plan.explorations[p.name]]
         plot_panels(panels, out / f"{p.name}.png")

@@ -36,6 +36,7 @@ class Panel(NamedTuple):
     optimal_steps: float
     title: str
     limit: np.ndarray | None = None  # expected steps per episode of the physical limit (benchmark)
+    optimal_label: str | None = None  # what the optimum's line is called (default: the optimal path's length)
 
 
 def _draw_panel(ax: plt.Axes, panel: Panel) -> None:
@@ -44,8 +45,9 @@ def _draw_panel(ax: plt.Axes, panel: Panel) -> None:
         x, y = binned_means(steps)
         color, style = _STYLES.get(method, (None, "-."))  # other methods: matplotlib's next colour
         ax.plot(x, y, style, color=color, label=METHOD_LABELS[method], linewidth=1.6)
-    label = (f"optimal path ({panel.optimal_steps:g} steps)" if float(panel.optimal_steps).is_integer()
-             else f"optimal path (mean over robots: {panel.optimal_steps:.1f} steps)")
+    label = panel.optimal_label or (f"optimal path ({panel.optimal_steps:g} steps)"
+                                    if float(panel.optimal_steps).is_integer()
+                                    else f"optimal path (mean over robots: {panel.optimal_steps:.1f} steps)")
     ax.axhline(panel.optimal_steps, color="grey", linestyle=":", linewidth=1, label=label)
     if panel.limit is not None:
         x, y = binned_means(panel.limit[None, :])
