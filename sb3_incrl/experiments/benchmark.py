@@ -296,8 +296,9 @@ def stochastic_table(cells: Sequence[Mapping[str, Any]]) -> str:
              "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for c in cells:
         never = f" ({c['runs_never_optimal']}/{c['runs']} never)" if c["runs_never_optimal"] else ""
+        reached_se = "" if c["steps_to_optimal"] is None else f" +- {_fmt(c['steps_to_optimal_se'])}"
         lines.append(f"| {c['problem']} | {c['method']} | {_fmt(c['episodes_to_optimal'], 1)}{never} "
-                     f"| {_fmt(c['steps_to_optimal'])} +- {_fmt(c['steps_to_optimal_se'])} "
+                     f"| {_fmt(c['steps_to_optimal'])}{reached_se} "
                      f"| {_fmt(c['mean_steps_early'], 1)} | {_fmt(c['total_steps'])} +- {_fmt(c['total_steps_se'])} "
                      f"| {c['ratio_to_limit']:.3f} | {100 * c['final_value_gap']:.1f} % | {c['changes_found']:.1f} "
                      f"| {_fmt(c['planning_backups'])} | {c['seconds']:.3f} |")
