@@ -16,6 +16,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from sb3_incrl.algorithm import TabularQ
 from sb3_incrl.core.detection import DetectionResult, detect_drift, merge_detections
 from sb3_incrl.core.local_detection import detect_local, detect_online
+from sb3_incrl.core.route_search import detect_route
 from sb3_incrl.core.change_test import DEFAULT_FALSE_ALARM_RATE, ChangeMonitor
 from sb3_incrl.core.model import DEPARTS, VARIES, drift_test, empty_model, with_more_slots, worst_verdict
 from sb3_incrl.core.rng import make_rng
@@ -87,7 +88,11 @@ class IncrementalAdapt(BaseCallback):
         detector routed on the model that takes the pairs within ``local_radius`` steps of the
         surprise (and of each drift pair it finds) and stops when they are covered;
         ``"none"``: no detector, the surprising pairs are the drift pairs, swept at once (every
-        later surprise adapts again). The learner's own departing steps are drift pairs in every mode.
+        later surprise adapts again); ``"route"``: as ``"none"``, but when the newest model then knows
+        no route from the start to the goal, a detector re-verifies the pairs recorded as blocked
+        (self-loops) and the untried ones, nearest first, until a route is known
+        (:mod:`sb3_incrl.core.route_search`; no step at all when a route is left). The learner's own
+        departing steps are drift pairs in every mode.
     :param local_radius: the ``"local"`` detector's neighbourhood radius, in steps on the model.
     :param notice_key: an info key (e.g. ``"drift"``, which ``DriftSchedule`` sets when it
         applies a drift) that announces a drift: the detector runs at that step, surprise or not.
@@ -295,6 +300,9 @@ class IncrementalAdapt(BaseCallback):
         surprises = self._surprises(step)
         if surprises is not None and self.detector == "none":
             return surprises
+        if surprises is not None and self.detector == "route":
+            return self._run_detector(lambda env, arrays, seed: detect_route(
+                env, arrays, surprises, self.max_detector_steps, self.reward_tolerance, seed))
         if surprises is not None and self.detector == "local":
             states = np.flatnonzero(surprises.drift.any(axis=1))
             return merge_detections(surprises, self._run_detector(

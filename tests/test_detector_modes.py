@@ -32,7 +32,7 @@ def after(env_id: str, drift: dict):
     return table_of(env)
 
 
-@pytest.mark.parametrize("detector", ["uniform", "local", "none"])
+@pytest.mark.parametrize("detector", ["uniform", "local", "none", "route"])
 def test_each_detector_mode_adapts_to_an_unannounced_drift(detector: str) -> None:
     env = DriftSchedule(gym.make(MAZE), [{"at_timestep": 10, **OBSTACLE}])
     model = pretrained_model(env, MAZE, epsilon=0.1)
@@ -100,7 +100,7 @@ def test_periodic_check_finds_a_shortcut_within_its_budget() -> None:
 
 
 @pytest.mark.parametrize("kwargs, match", [
-    ({"detector": "random"}, r"detector='random' is unknown; allowed: \['local', 'none', 'uniform'\]"),
+    ({"detector": "random"}, r"detector='random' is unknown; allowed: \['local', 'none', 'route', 'uniform'\]"),
     ({"check_every": 0}, r"check_every=0 must be an integer >= 1 or None"),
     ({"check_budget": 0}, r"check_budget=0 must be an integer >= 1"),
     ({"local_radius": -1}, r"local_radius=-1 must be an integer >= 0"),

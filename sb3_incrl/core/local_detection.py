@@ -107,7 +107,31 @@ def _untaken_target(original: ModelArrays, observed: ModelArrays, s: int, termin
 
 
 @nb.njit(cache=True)
-def _enqueue_successors(
+def begin_search(search: LocalSearch, origin: int) -> int:
+    """Start a breadth-first search at ``origin`` (queue slot 0, depth 0); returns the search's mark."""
+    search.size[2] += 1
+    mark = search.size[2]
+    search.stamp[origin] = mark
+    search.depth[origin] = 0
+    search.queue[0] = origin
+    return mark
+
+
+@nb.njit(cache=True)
+def trace_route(search: LocalSearch, current: int, goal: int) -> int:
+    """The searched route from ``current`` to ``goal`` into ``search.route`` (by the parents); returns its length."""
+    length = 0
+    x = goal
+    while x != current:
+        search.route[length] = search.parent_action[x]
+        x = search.parent[x]
+        length += 1
+    search.route[:length] = search.route[:length][::-1].copy()
+    return length
+
+
+@nb.njit(cache=True)
+def enqueue_successors(
     original: ModelArrays, observed: ModelArrays, search: LocalSearch, x: int, mark: int, tail: int
 ) -> int:
     """One breadth-first expansion of ``x`` on the predicted steps (terminal ones are not walked through).
@@ -130,11 +154,7 @@ def _enqueue_successors(
 @nb.njit(cache=True)
 def expand_region(original: ModelArrays, search: LocalSearch, centre: int, radius: int) -> None:
     """Add to the neighbourhood every state within ``radius`` steps of ``centre`` on the recorded model."""
-    search.size[2] += 1
-    mark = search.size[2]
-    search.stamp[centre] = mark
-    search.depth[centre] = 0
-    search.queue[0] = centre
+    mark = begin_search(search, centre)
     head, tail = 0, 1
     while head < tail:
         x = search.queue[head]
@@ -145,7 +165,7 @@ def expand_region(original: ModelArrays, search: LocalSearch, centre: int, radiu
             search.size[0] += 1
         if search.depth[x] == radius:
             continue
-        tail = _enqueue_successors(original, original, search, x, mark, tail)
+        tail = enqueue_successors(original, original, search, x, mark, tail)
 
 
 @nb.njit(cache=True)
@@ -161,11 +181,7 @@ def plan_route(
     drivers lift the limit for the first search after a reset.
     ``(NO_ROUTE, -1)`` when no untaken pair of the neighbourhood can be reached.
     """
-    search.size[2] += 1
-    mark = search.size[2]
-    search.stamp[current] = mark
-    search.depth[current] = 0
-    search.queue[0] = current
+    mark = begin_search(search, current)
     head, tail = 0, 1
     goal, goal_action = -1, -1
     fallback, fallback_action = -1, -1
@@ -183,19 +199,12 @@ def plan_route(
                     fallback = x
         if search.depth[x] == max_route:
             continue
-        tail = _enqueue_successors(original, observed, search, x, mark, tail)
+        tail = enqueue_successors(original, observed, search, x, mark, tail)
     if goal < 0:
         goal, goal_action = fallback, fallback_action
     if goal < 0:
         return NO_ROUTE, -1
-    length = 0
-    x = goal
-    while x != current:
-        search.route[length] = search.parent_action[x]
-        x = search.parent[x]
-        length += 1
-    search.route[:length] = search.route[:length][::-1].copy()
-    return length, goal_action
+    return trace_route(search, current, goal), goal_action
 
 
 @nb.njit(cache=True)

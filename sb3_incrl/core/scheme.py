@@ -43,8 +43,9 @@ SCHEME_DEFAULTS = SchemeDefaults()
 #: pairs); "statistical" is :mod:`sb3_incrl.core.change_test` (stochastic pairs and noisy rewards)
 CHANGE_TESTS = ("exact", "statistical")
 #: what runs after a surprise: the paper's random detector, the directed local one
-#: (core.local_detection), or none (the surprising pairs are the drift pairs)
-DETECTORS = ("uniform", "local", "none")
+#: (core.local_detection), none (the surprising pairs are the drift pairs), or none unless the newest
+#: model knows no route to the goal (core.route_search: then blocked and untried pairs are re-verified)
+DETECTORS = ("uniform", "local", "none", "route")
 
 
 class Adaptation(NamedTuple):

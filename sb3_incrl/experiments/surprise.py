@@ -25,14 +25,17 @@ import numba as nb
 import numpy as np
 
 from sb3_incrl.core.detection import DetectionResult, detect_drift_on_table, merge_detections
-from sb3_incrl.core.local_detection import detect_online
+from sb3_incrl.core.local_detection import detect_local_on_table, detect_online
 from sb3_incrl.core.model import DEPARTS, SLOTS_FULL, ModelArrays, drift_test, record_transition
 from sb3_incrl.core.qlearning import EXPLORATIONS, q_update, select_action
+from sb3_incrl.core.route_search import detect_route_on_table
 from sb3_incrl.core.scheme import adapt_q_table
 from sb3_incrl.core.table import TransitionTable
 from sb3_incrl.experiments.engine import greedy_route_is_optimal, stage_record
 from sb3_incrl.experiments.methods import AfterDrift, LearnFn, Method, Start, register_method, start_from_old
 
+#: the local detector's neighbourhood radius (``IncrementalAdapt(local_radius=3)``'s default)
+LOCAL_RADIUS = 3
 #: ``steps_until_surprise`` outcomes
 ENDED = 0
 SURPRISED = 1
@@ -65,9 +68,10 @@ def steps_until_surprise(q: np.ndarray, model: ModelArrays, table: TransitionTab
     return ENDED
 
 
-#: what a method's detector finds once the learner is surprised: (model, table, rng) -> DetectionResult;
-#: None: nothing beyond the surprising step itself (the online scheme, no extra interaction)
-Detector = Callable[[ModelArrays, TransitionTable, np.ndarray], DetectionResult] | None
+#: what a method's detector finds once the learner is surprised: (model, table, rng, surprise, state) -> the
+#: detection of this drift including ``surprise`` (``detect_online`` of the learner's step; ``state``: where the
+#: learner is now); None: nothing beyond the surprising step itself (the online scheme, no extra interaction)
+Detector = Callable[[ModelArrays, TransitionTable, np.ndarray, DetectionResult, int], DetectionResult] | None
 
 
 def learn_on_surprise(q: np.ndarray, model: ModelArrays, table: TransitionTable, optimal_return: float,
@@ -113,7 +117,7 @@ def _adapt(q: np.ndarray, model: ModelArrays, table: TransitionTable, surprise: 
     s, a, r, s_next, done = surprise
     detection = detect_online(model, s, a, r, s_next, done, protocol.reward_tolerance)
     if detector is not None:
-        detection = merge_detections(detection, detector(model, table, rng))
+        detection = detector(model, table, rng, detection, s_next)
     adaptation = adapt_q_table(q, model, detection, protocol.m, protocol.gamma, protocol.theta, protocol.max_sweeps)
     q[:] = adaptation.q
     scheme["adaptations"] += 1
@@ -129,8 +133,23 @@ def _adapt(q: np.ndarray, model: ModelArrays, table: TransitionTable, surprise: 
 def uniform_detector(ctx: AfterDrift) -> Detector:
     """The paper's detector-agent (Algorithm 1) on the new table, started by a surprise."""
     p = ctx.protocol
-    return lambda model, table, rng: detect_drift_on_table(table, model, p.rho, p.max_detector_steps,
-                                                           p.max_episode_steps, p.reward_tolerance, rng)
+    return lambda model, table, rng, surprise, state: merge_detections(surprise, detect_drift_on_table(
+        table, model, p.rho, p.max_detector_steps, p.max_episode_steps, p.reward_tolerance, rng))
+
+
+def local_detector(ctx: AfterDrift) -> Detector:
+    """The directed local detector (``core.local_detection``) around the surprising state, from where the learner is."""
+    p = ctx.protocol
+    return lambda model, table, rng, surprise, state: merge_detections(surprise, detect_local_on_table(
+        table, model, np.flatnonzero(surprise.drift.any(axis=1)), LOCAL_RADIUS, p.max_detector_steps,
+        p.reward_tolerance, start_state=state))
+
+
+def route_detector(ctx: AfterDrift) -> Detector:
+    """The route detector (``core.route_search``): re-verify blocked and untried pairs only when no route is known."""
+    p = ctx.protocol
+    return lambda model, table, rng, surprise, state: detect_route_on_table(
+        table, model, surprise, state, p.max_detector_steps, p.reward_tolerance)
 
 
 def learn_at_surprises(detector: Callable[[AfterDrift], Detector]) -> LearnFn:
@@ -150,3 +169,11 @@ register_method(Method("incremental-online", "incremental, no detector (online)"
                        learn_at_surprises(lambda ctx: None),
                        description="the scheme with the learner's surprising step as the drift pair: its neighbourhood "
                                    "swept at once, again at every new surprise; no extra interaction"))
+register_method(Method("incremental-local", "incremental, local detector at each surprise", start_from_old,
+                       learn_at_surprises(local_detector),
+                       description="the scheme started at a surprise with the directed local detector: the pairs within "
+                                   f"{LOCAL_RADIUS} steps of the surprise (and of every drift pair it finds) retaken"))
+register_method(Method("incremental-route", "incremental, route detector at each surprise", start_from_old,
+                       learn_at_surprises(route_detector),
+                       description="the online scheme, plus, when the newest model knows no route to the goal, blocked "
+                                   "and untried pairs re-verified nearest-first until a route is known"))

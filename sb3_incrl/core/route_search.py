@@ -1,0 +1,216 @@
+"""Re-verifying what blocks when a drift leaves no known route to the goal (issue 10).
+
+A drift can close the route *and* open another one (Sutton & Barto's blocking maze: the right
+gap closes, one opens on the left). The learner's own surprise shows the closed pair, but its
+model still records the opened pair as blocked (a bump seen hundreds of times before the drift,
+never tried since: its Q-value says it costs a bump), so after the sweep the newest model knows
+no route to the goal and the learner wanders until exploration happens to retry that one pair.
+
+The route detector (:func:`detect_route_on_table`, :func:`detect_route`) runs only then: if
+the newest knowledge (the surprise and the detector's own steps over the recorded model) has no
+route from the start to a goal transition (a terminal transition paying the best terminal
+reward the model recorded), it re-verifies *candidates* nearest-first: pairs recorded before
+the surprise whose record blocks (a deterministic self-loop: the move stayed where it was) and
+pairs never tried, i.e. R-max's optimism, bounded to those pairs. It walks to the nearest
+candidate along the newest knowledge, takes it, and stops as soon as a route to the goal is
+known again (or no candidate is reachable, or the step budget runs out). A drift that leaves a
+route (an obstacle with a detour) costs nothing: no step is taken.
+
+Every step goes through :func:`~sb3_incrl.core.detection.observe_detector_step` (the same
+record-and-drift-test rule as every detector); the routes are the local detector's
+breadth-first searches (:mod:`sb3_incrl.core.local_detection`) with another target.
+"""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numba as nb
+import numpy as np
+
+from sb3_incrl.core.detection import DetectionResult, checked_state, checked_step, observe_detector_step
+from sb3_incrl.core.local_detection import (
+    NO_ROUTE, LocalSearch, begin_search, enqueue_successors, local_search, predicted_step, trace_route,
+)
+from sb3_incrl.core.model import SLOTS_FULL, ModelArrays, with_more_slots
+from sb3_incrl.core.table import TransitionTable
+
+
+def goal_reward(model: ModelArrays) -> float:
+    """The best reward of a recorded terminal transition (-inf if the model recorded none): what "the goal" pays."""
+    ends = model.successor_terminal.any(axis=2) & (model.count > 0)
+    if not ends.any():
+        return -np.inf
+    return float((model.reward_sum[ends] / model.count[ends]).max())
+
+
+@nb.njit(cache=True)
+def newest_reward(original: ModelArrays, observed: ModelArrays, s: int, a: int) -> float:
+    """The pair's mean reward by the newest knowledge (the detector's observation wins)."""
+    model = observed if observed.count[s, a] > 0 else original
+    return model.reward_sum[s, a] / model.count[s, a]
+
+
+@nb.njit(cache=True)
+def knows_goal_route(original: ModelArrays, observed: ModelArrays, search: LocalSearch, start: int, goal: float,
+                     tolerance: float) -> bool:
+    """Whether the newest knowledge has a route from ``start`` to a terminal transition paying >= ``goal``."""
+    mark = begin_search(search, start)
+    head, tail = 0, 1
+    while head < tail:
+        x = search.queue[head]
+        head += 1
+        for a in range(original.count.shape[1]):
+            y, ends = predicted_step(original, observed, x, a)
+            if y >= 0 and ends and newest_reward(original, observed, x, a) >= goal - tolerance:
+                return True
+        tail = enqueue_successors(original, observed, search, x, mark, tail)
+    return False
+
+
+@nb.njit(cache=True)
+def is_candidate(original: ModelArrays, observed: ModelArrays, s: int, a: int) -> bool:
+    """A pair to re-verify: not taken since the surprise, and either never tried or recorded as a
+    deterministic self-loop (it blocked: the move stayed in ``s``)."""
+    if observed.count[s, a] > 0:
+        return False
+    if original.count[s, a] == 0:
+        return True
+    single = original.successor.shape[2] == 1 or original.successor[s, a, 1] < 0
+    return single and original.successor[s, a, 0] == s and not original.successor_terminal[s, a, 0]
+
+
+@nb.njit(cache=True)
+def plan_to_candidate(original: ModelArrays, observed: ModelArrays, search: LocalSearch, current: int
+                      ) -> tuple[int, int]:
+    """Breadth-first on the newest knowledge from ``current`` to the nearest state with a candidate pair.
+
+    Returns ``(route length, candidate action)``, the route in ``search.route[:length]``;
+    ``(NO_ROUTE, -1)`` when no candidate can be reached.
+    """
+    mark = begin_search(search, current)
+    head, tail = 0, 1
+    while head < tail:
+        x = search.queue[head]
+        head += 1
+        for a in range(original.count.shape[1]):
+            if is_candidate(original, observed, x, a):
+                return trace_route(search, current, x), a
+        tail = enqueue_successors(original, observed, search, x, mark, tail)
+    return NO_ROUTE, -1
+
+
+@nb.njit(cache=True)
+def observe_route_step(original: ModelArrays, observed: ModelArrays, drift: np.ndarray, search: LocalSearch,
+                       s: int, a: int, r: float, s_next: int, terminal: bool, reward_tolerance: float) -> int:
+    """One real step of the route detector: the detectors' per-step rule, and the pair listed once as taken."""
+    code = observe_detector_step(original, observed, drift, s, a, r, s_next, terminal, reward_tolerance)
+    if code != SLOTS_FULL and observed.count[s, a] == 1:
+        search.taken[search.size[1]] = s * original.count.shape[1] + a
+        search.size[1] += 1
+    return code
+
+
+@nb.njit(cache=True)
+def _route_on_table(table, original, observed, drift, search, current, goal, max_steps, reward_tolerance):
+    steps, episodes = 0, 1
+    while steps < max_steps:
+        if knows_goal_route(original, observed, search, table.start, goal, reward_tolerance):
+            return steps, episodes, True
+        length, final = plan_to_candidate(original, observed, search, current)
+        if length == NO_ROUTE:
+            return steps, episodes, False
+        search.route[length] = final
+        for i in range(length + 1):
+            a = search.route[i]
+            expected, _ = predicted_step(original, observed, current, a)
+            s_next, done = table.next_state[current, a], table.terminal[current, a]
+            if observe_route_step(original, observed, drift, search, current, a, table.reward[current, a], s_next,
+                                  done, reward_tolerance) == SLOTS_FULL:
+                raise ValueError("the detector's model has too few successor slots for this table")
+            steps += 1
+            current = table.start if done else s_next
+            episodes += done
+            if done or s_next != expected or steps >= max_steps:
+                break
+    return steps, episodes, knows_goal_route(original, observed, search, table.start, goal, reward_tolerance)
+
+
+def _start_route_search(original: ModelArrays, surprise: DetectionResult, max_steps: int
+                        ) -> tuple[ModelArrays, np.ndarray, LocalSearch]:
+    """The detector's knowledge seeded with the surprise (its observation, drift marks and taken pairs)."""
+    if isinstance(max_steps, bool) or not isinstance(max_steps, (int, np.integer)) or max_steps < 1:
+        raise ValueError(f"max_steps={max_steps!r} must be an integer >= 1")
+    if surprise.observed.count.shape != original.count.shape:
+        raise ValueError(f"the surprise's model is {surprise.observed.count.shape} (states, actions), "
+                         f"the recorded model {original.count.shape}")
+    observed = with_more_slots(surprise.observed, max(surprise.observed.successor.shape[2], original.successor.shape[2]))
+    search = local_search(*original.count.shape)
+    taken = np.flatnonzero(observed.count) if surprise.taken is None else np.asarray(surprise.taken, np.int64)
+    search.taken[:taken.size] = taken
+    search.size[1] = taken.size
+    return observed, surprise.drift.copy(), search
+
+
+def _route_result(surprise: DetectionResult, observed, drift, search, steps, episodes, found) -> DetectionResult:
+    """The surprise's detection with the route detector's steps and observations added (``reached``: a route is known)."""
+    taken = search.taken[: search.size[1]].copy()
+    return surprise._replace(drift=drift, observed=observed, steps=surprise.steps + int(steps),
+                             episodes=surprise.episodes + int(episodes), reached=bool(found), taken=taken,
+                             covered=int(taken.size), n_sum=int(taken.size), coverage=1.0)
+
+
+def detect_route_on_table(table: TransitionTable, original: ModelArrays, surprise: DetectionResult, start_state: int,
+                          max_steps: int = 10_000, reward_tolerance: float = 0.0) -> DetectionResult:
+    """The route detector on a deterministic table, from ``start_state`` (where the learner is after the surprise).
+
+    ``surprise`` is the learner's own detection (``detect_online``); the result is it plus what
+    the detector found. No step is taken when the newest knowledge already has a route from
+    ``table.start`` to the goal, or when the model recorded no terminal transition at all.
+    """
+    n_states, n_actions = original.count.shape
+    if table.next_state.shape != (n_states, n_actions):
+        raise ValueError(f"the table is {table.next_state.shape} (states, actions), the model {(n_states, n_actions)}")
+    if not 0 <= int(start_state) < n_states:
+        raise ValueError(f"start_state={start_state!r} is outside the state range [0, {n_states})")
+    observed, drift, search = _start_route_search(original, surprise, max_steps)
+    goal = goal_reward(original)
+    if goal == -np.inf:
+        return _route_result(surprise, observed, drift, search, 0, 0, False)
+    steps, episodes, found = _route_on_table(table, original, observed, drift, search, int(start_state), goal,
+                                             int(max_steps), float(reward_tolerance))
+    return _route_result(surprise, observed, drift, search, steps, episodes if steps else 0, found)
+
+
+def detect_route(env: gym.Env, original: ModelArrays, surprise: DetectionResult, max_steps: int = 10_000,
+                 reward_tolerance: float = 0.0, seed: int | None = None) -> DetectionResult:
+    """The route detector in a gymnasium environment (Discrete spaces), started where ``env.reset`` puts it.
+
+    The same rule as :func:`detect_route_on_table`; the route is judged from the reset state
+    (a reset is not a step: a drift that leaves a route costs nothing here either).
+    """
+    n_states = original.count.shape[0]
+    observed, drift, search = _start_route_search(original, surprise, max_steps)
+    goal = goal_reward(original)
+    if goal == -np.inf:
+        return _route_result(surprise, observed, drift, search, 0, 0, False)
+    start = checked_state(env.reset(seed=seed)[0], n_states, "reset state")
+    current, steps, episodes, tolerance = start, 0, 1, float(reward_tolerance)
+    while steps < max_steps and not knows_goal_route(original, observed, search, start, goal, tolerance):
+        length, final = plan_to_candidate(original, observed, search, current)
+        if length == NO_ROUTE:
+            break
+        for a in [*search.route[:length].tolist(), final]:
+            expected, _ = predicted_step(original, observed, current, a)
+            s_next, r, terminated, truncated = checked_step(env, a, n_states)
+            if observe_route_step(original, observed, drift, search, current, a, r, s_next, terminated,
+                                  tolerance) == SLOTS_FULL:
+                raise ValueError("the detector's model has too few successor slots for this environment")
+            steps += 1
+            current = s_next
+            if terminated or truncated:
+                current = checked_state(env.reset()[0], n_states, "reset state")
+                episodes += 1
+            if terminated or truncated or s_next != expected or steps >= max_steps:
+                break
+    found = knows_goal_route(original, observed, search, start, goal, tolerance)
+    return _route_result(surprise, observed, drift, search, steps, episodes if steps else 0, found)
