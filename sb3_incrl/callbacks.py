@@ -91,8 +91,9 @@ class IncrementalAdapt(BaseCallback):
         later surprise adapts again); ``"route"``: as ``"none"``, but when the newest model then knows
         no route from the start to the goal, a detector re-verifies the pairs recorded as blocked
         (self-loops) and the untried ones, nearest first, until a route is known
-        (:mod:`sb3_incrl.core.route_search`; no step at all when a route is left). The learner's own
-        departing steps are drift pairs in every mode.
+        (:mod:`sb3_incrl.core.route_search`; no step at all when a route is left); ``"local-route"``:
+        the local detector, then the route detector (the benchmark's best on blocking drifts with
+        ``local_radius=1``, docs/benchmark.md). The learner's own departing steps are drift pairs in every mode.
     :param local_radius: the ``"local"`` detector's neighbourhood radius, in steps on the model.
     :param notice_key: an info key (e.g. ``"drift"``, which ``DriftSchedule`` sets when it
         applies a drift) that announces a drift: the detector runs at that step, surprise or not.
@@ -300,14 +301,17 @@ class IncrementalAdapt(BaseCallback):
         surprises = self._surprises(step)
         if surprises is not None and self.detector == "none":
             return surprises
-        if surprises is not None and self.detector == "route":
-            return self._run_detector(lambda env, arrays, seed: detect_route(
-                env, arrays, surprises, self.max_detector_steps, self.reward_tolerance, seed))
-        if surprises is not None and self.detector == "local":
+        if surprises is not None and self.detector in ("local", "local-route"):
             states = np.flatnonzero(surprises.drift.any(axis=1))
-            return merge_detections(surprises, self._run_detector(
+            surprises = merge_detections(surprises, self._run_detector(
                 lambda env, arrays, seed: detect_local(env, arrays, states, self.local_radius, self.max_detector_steps,
                                                        self.reward_tolerance, seed)))
+        if surprises is not None and self.detector in ("route", "local-route"):
+            known = surprises
+            return self._run_detector(lambda env, arrays, seed: detect_route(
+                env, arrays, known, self.max_detector_steps, self.reward_tolerance, seed))
+        if surprises is not None and self.detector == "local":
+            return surprises
         budget = self.check_budget if cause == "check" else self.max_detector_steps
         return merge_detections(surprises, self._run_detector(
             lambda env, arrays, seed: detect_drift(env, arrays, self.rho, budget, self._episode_cap(),

@@ -32,7 +32,7 @@ def after(env_id: str, drift: dict):
     return table_of(env)
 
 
-@pytest.mark.parametrize("detector", ["uniform", "local", "none", "route"])
+@pytest.mark.parametrize("detector", ["uniform", "local", "none", "route", "local-route"])
 def test_each_detector_mode_adapts_to_an_unannounced_drift(detector: str) -> None:
     env = DriftSchedule(gym.make(MAZE), [{"at_timestep": 10, **OBSTACLE}])
     model = pretrained_model(env, MAZE, epsilon=0.1)
@@ -46,7 +46,7 @@ def test_each_detector_mode_adapts_to_an_unannounced_drift(detector: str) -> Non
     steps = first["detector_steps"]
     if detector == "uniform":
         assert steps > 10_000 and first["coverage_reached"]
-    elif detector == "local":
+    elif detector in ("local", "local-route"):  # the route check after it takes no step: the detour is known
         assert 0 < steps < 2_000 and first["coverage_reached"]
     else:
         assert steps == 0 and model.detector_timesteps == 0
@@ -100,7 +100,7 @@ def test_periodic_check_finds_a_shortcut_within_its_budget() -> None:
 
 
 @pytest.mark.parametrize("kwargs, match", [
-    ({"detector": "random"}, r"detector='random' is unknown; allowed: \['local', 'none', 'route', 'uniform'\]"),
+    ({"detector": "random"}, r"detector='random' is unknown; allowed: \['local', 'local-route', 'none', 'route', 'uniform'\]"),
     ({"check_every": 0}, r"check_every=0 must be an integer >= 1 or None"),
     ({"check_budget": 0}, r"check_budget=0 must be an integer >= 1"),
     ({"local_radius": -1}, r"local_radius=-1 must be an integer >= 0"),

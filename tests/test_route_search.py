@@ -168,3 +168,28 @@ def test_incremental_local_is_a_benchmark_method_whose_detector_starts_at_the_su
     record = after_drift("incremental-local", q_old, model_old, problem.tables(True), protocol, "epsilon_greedy", 0, 0)
     assert record["first_surprise_episode"] == 1 and 0 < record["detector_steps"] < 2_000
     assert record["drift_pairs"] >= 2  # the surprise and the obstacle's other sides the local detector retakes
+
+
+def test_sb3_and_engine_agree_on_what_the_route_detector_finds_after_the_same_surprise() -> None:
+    """The blocking maze, pre-trained, drifted: ``IncrementalAdapt(detector="route")`` through ``model.learn``
+    (a greedy learner, so its first surprise is the closed gap's pair) and the engine's driver from the
+    start state find the same drift pairs with the same detector steps."""
+    env_id = "sb3_incrl/BlockingMaze-v0"
+    q, arrays = pretrained(env_id, 0)
+    after = gym.make(env_id)
+    after.unwrapped.set_layout(LAYOUTS["blocking"][1])
+    env = DriftSchedule(gym.make(env_id), [{"at_timestep": 1, "kind": "set_layout", "layout": LAYOUTS["blocking"][1]}])
+    model = TabularQ("TabularPolicy", env, learning_rate=0.01, exploration_initial_eps=0.0,
+                     exploration_final_eps=0.0, seed=0)
+    model.q_table[:] = q
+    model.env_model.arrays = arrays
+    adapt = IncrementalAdapt(detector="route")
+    model.learn(60, callback=adapt)
+    first = adapt.history[0]
+    (trigger,) = first["trigger"]
+    new = table_of(after)
+    new = TransitionTable(new.next_state, new.reward, new.terminal, new.start)
+    surprise = surprise_at(arrays, new, trigger["state"], trigger["action"])
+    engine = detect_route_on_table(new, arrays, surprise, new.start)
+    assert first["detector_steps"] == engine.steps > 0
+    assert first["drift_pair_list"] == [[int(s), int(a)] for s, a in zip(*np.nonzero(engine.drift))]

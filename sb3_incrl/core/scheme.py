@@ -44,8 +44,9 @@ SCHEME_DEFAULTS = SchemeDefaults()
 CHANGE_TESTS = ("exact", "statistical")
 #: what runs after a surprise: the paper's random detector, the directed local one
 #: (core.local_detection), none (the surprising pairs are the drift pairs), or none unless the newest
-#: model knows no route to the goal (core.route_search: then blocked and untried pairs are re-verified)
-DETECTORS = ("uniform", "local", "none", "route")
+#: model knows no route to the goal (core.route_search: then blocked and untried pairs are re-verified),
+#: or the local one followed by that route check
+DETECTORS = ("uniform", "local", "none", "route", "local-route")
 
 
 class Adaptation(NamedTuple):

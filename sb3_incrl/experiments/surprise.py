@@ -36,6 +36,9 @@ from sb3_incrl.experiments.methods import AfterDrift, LearnFn, Method, Start, re
 
 #: the local detector's neighbourhood radius (``IncrementalAdapt(local_radius=3)``'s default)
 LOCAL_RADIUS = 3
+#: the radius of the local detector before the route check in ``incremental-local-route``: the pairs entering
+#: a changed state are within 1 step of it (the benchmark measured radius 1 cheaper than 2 and 3, as good)
+VERIFY_RADIUS = 1
 #: ``steps_until_surprise`` outcomes
 ENDED = 0
 SURPRISED = 1
@@ -137,19 +140,27 @@ def uniform_detector(ctx: AfterDrift) -> Detector:
         table, model, p.rho, p.max_detector_steps, p.max_episode_steps, p.reward_tolerance, rng))
 
 
-def local_detector(ctx: AfterDrift) -> Detector:
+def local_detector(radius: int = LOCAL_RADIUS) -> Callable[[AfterDrift], Detector]:
     """The directed local detector (``core.local_detection``) around the surprising state, from where the learner is."""
-    p = ctx.protocol
-    return lambda model, table, rng, surprise, state: merge_detections(surprise, detect_local_on_table(
-        table, model, np.flatnonzero(surprise.drift.any(axis=1)), LOCAL_RADIUS, p.max_detector_steps,
-        p.reward_tolerance, start_state=state))
+    def detector(ctx: AfterDrift) -> Detector:
+        p = ctx.protocol
+        return lambda model, table, rng, surprise, state: merge_detections(surprise, detect_local_on_table(
+            table, model, np.flatnonzero(surprise.drift.any(axis=1)), radius, p.max_detector_steps,
+            p.reward_tolerance, start_state=state))
+    return detector
 
 
-def route_detector(ctx: AfterDrift) -> Detector:
-    """The route detector (``core.route_search``): re-verify blocked and untried pairs only when no route is known."""
-    p = ctx.protocol
-    return lambda model, table, rng, surprise, state: detect_route_on_table(
-        table, model, surprise, state, p.max_detector_steps, p.reward_tolerance)
+def route_detector(first: Callable[[AfterDrift], Detector] | None = None) -> Callable[[AfterDrift], Detector]:
+    """The route detector (``core.route_search``: blocked and untried pairs re-verified only when no route to the
+    goal is known), after ``first``'s detection if given (else right after the surprise)."""
+    def detector(ctx: AfterDrift) -> Detector:
+        p, before = ctx.protocol, None if first is None else first(ctx)
+
+        def detect(model, table, rng, surprise, state):
+            known = surprise if before is None else before(model, table, rng, surprise, state)
+            return detect_route_on_table(table, model, known, state, p.max_detector_steps, p.reward_tolerance)
+        return detect
+    return detector
 
 
 def learn_at_surprises(detector: Callable[[AfterDrift], Detector]) -> LearnFn:
@@ -170,10 +181,14 @@ register_method(Method("incremental-online", "incremental, no detector (online)"
                        description="the scheme with the learner's surprising step as the drift pair: its neighbourhood "
                                    "swept at once, again at every new surprise; no extra interaction"))
 register_method(Method("incremental-local", "incremental, local detector at each surprise", start_from_old,
-                       learn_at_surprises(local_detector),
+                       learn_at_surprises(local_detector()),
                        description="the scheme started at a surprise with the directed local detector: the pairs within "
                                    f"{LOCAL_RADIUS} steps of the surprise (and of every drift pair it finds) retaken"))
 register_method(Method("incremental-route", "incremental, route detector at each surprise", start_from_old,
-                       learn_at_surprises(route_detector),
+                       learn_at_surprises(route_detector()),
                        description="the online scheme, plus, when the newest model knows no route to the goal, blocked "
                                    "and untried pairs re-verified nearest-first until a route is known"))
+register_method(Method("incremental-local-route", "incremental, local (radius 1) + route detectors at each surprise",
+                       start_from_old, learn_at_surprises(route_detector(local_detector(VERIFY_RADIUS))),
+                       description=f"the local detector (radius {VERIFY_RADIUS}) at each surprise, then the route detector "
+                                   "when the newest model knows no route to the goal"))
