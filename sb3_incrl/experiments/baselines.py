@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from sb3_incrl.core.model import empty_model
+from sb3_incrl.core.model import ModelArrays, empty_model
 from sb3_incrl.core.planning import BACKUPS, EVALUATIONS, Planner, new_planner, planned_episode
 from sb3_incrl.core.prql import new_reuse, prql_episode
 from sb3_incrl.experiments.engine import adapt, learn_stage
@@ -27,7 +27,10 @@ from sb3_incrl.experiments.methods import AfterDrift, Method, Start, register_me
 class Baselines:
     """The baselines' parameters; defaults: the issue's reference (50 full backups per real step).
 
-    ``kappa`` is Dyna-Q+'s bonus weight; ``theta`` prioritized sweeping's queue threshold;
+    ``kappa`` is Dyna-Q+'s bonus weight per unit of the problem's reward scale (:func:`reward_scale`): the
+    book's 1e-3 was set for rewards of 1, and a bonus in reward units must scale with them (on the
+    +-100 problems the planner's kappa is 0.1; docs/benchmark.md measures 1e-3 to 1 there);
+    ``theta`` prioritized sweeping's queue threshold;
     ``psi`` / ``nu`` / ``upsilon`` / ``delta_tau`` PRQ-learning's (see ``sb3_incrl.core.prql``).
     """
 
@@ -47,6 +50,15 @@ def _schedule(ctx: AfterDrift) -> np.ndarray:
     return ctx.protocol.schedule(ctx.exploration, pretrain=False).values(ctx.protocol.episodes)
 
 
+def reward_scale(model: ModelArrays) -> float:
+    """The largest |mean reward| of a recorded pair (1 when none is recorded or all pay 0): the problem's reward unit."""
+    taken = model.count > 0
+    if not taken.any():
+        return 1.0
+    scale = float(np.abs(model.reward_sum[taken] / model.count[taken]).max())
+    return scale if scale > 0.0 else 1.0
+
+
 def planner_record(planner: Planner) -> dict[str, Any]:
     """The compute a planner did."""
     return {"planning_backups": int(planner.counters[BACKUPS]),
@@ -58,7 +70,8 @@ def planning_learner(plan: str, options: Baselines = DEFAULTS):
     each real one, planning on the started model (every pair of the pre-trained model known, the queue empty)."""
 
     def learn(name: str, start: Start, ctx: AfterDrift) -> dict[str, Any]:
-        planner = new_planner(start.model, plan, options.planning_steps, kappa=options.kappa, theta=options.theta,
+        kappa = options.kappa * reward_scale(ctx.model_old)
+        planner = new_planner(start.model, plan, options.planning_steps, kappa=kappa, theta=options.theta,
                               tolerance=ctx.protocol.reward_tolerance)
         record = learn_stage(start.q, start.model, ctx.tables, ctx.protocol, ctx.exploration, _schedule(ctx),
                              ctx.rng(name), False, planned_episode, planner)
@@ -96,7 +109,8 @@ def start_replanned(ctx: AfterDrift) -> Start:
 register_method(Method("dyna-q", "Dyna-Q", start_from_old, planning_learner("dyna_q"),
                        "Dyna-Q from the old Q and model: 50 full backups of uniformly drawn tried pairs per step"))
 register_method(Method("dyna-q+", "Dyna-Q+", start_from_old, planning_learner("dyna_q_plus"),
-                       "Dyna-Q with the bonus kappa sqrt(tau) on pairs untried for tau steps (kappa = 1e-3)"))
+                       "Dyna-Q with the bonus kappa sqrt(tau) on pairs untried for tau steps (kappa = 1e-3 x the reward "
+                       "scale: 0.1 on the +-100 problems)"))
 register_method(Method("prioritized-sweeping", "prioritized sweeping", start_from_old,
                        planning_learner("prioritized_sweeping"),
                        "prioritized sweeping from the old Q and model: at most 50 queue pops per step, theta 1e-3"))
