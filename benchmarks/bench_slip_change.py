@@ -2,11 +2,14 @@
 
 FrozenLake 8x8 in NS-Gym (``sb3_incrl.envs.nsgym.ns_frozen_lake``); Q-learning (epsilon 0.1,
 alpha 0.1, gamma 0.99) in the batch engine (``sb3_incrl.core.stochastic.learn_steps``) for the
-pre-training, then the slip distribution changes through NS-Gym's update function, and three
-methods learn on: from scratch (Q = 0), continuing (the old Q, no change test), and adapted (the
+pre-training, then the slip distribution changes through NS-Gym's update function, and four
+methods learn on: from scratch (Q = 0), continuing (the old Q, no change test), adapted (the
 old Q; each pair the change test flags gets its record replaced and its neighbourhood swept:
-``adapt_after_change``). The greedy policy's value is evaluated exactly on the true new P
-(``policy_values``) every ``--check`` steps. Prints a table; run:
+``adapt_after_change``), and re-measured (adapted, but at a change every other record is
+forgotten and re-learned from the new world, with a re-plan each time a pair's new evidence
+doubles: ``remeasure_after_change``, ``learn_steps(..., measure_until)``). The greedy policy's
+value is evaluated exactly on the true new P (``policy_values``) every ``--check`` steps. Prints
+a table per change (both directions by default); run:
 ``python benchmarks/bench_slip_change.py [--seeds 10]``.
 """
 
@@ -17,38 +20,54 @@ import time
 
 import numpy as np
 
-from sb3_incrl.core.change_test import DEFAULT_FALSE_ALARM_RATE, empty_stats, threshold
+from sb3_incrl.core.change_test import (
+    DEFAULT_FALSE_ALARM_RATE, REMEASURED, empty_stats, estimator_window, threshold,
+)
 from sb3_incrl.core.model import ModelArrays, empty_model
 from sb3_incrl.core.qlearning import EPSILON_GREEDY
 from sb3_incrl.core.rng import make_rng
 from sb3_incrl.core.stochastic import (
-    adapt_after_change, greedy_policy, learn_steps, new_cursor, optimal_values, policy_values,
+    adapt_after_change, greedy_policy, learn_steps, new_cursor, optimal_values, policy_values, remeasure_after_change,
 )
 from sb3_incrl.envs.nsgym import slip_change_tables
 
 GAMMA, ALPHA, EPSILON, EPISODE_STEPS, THETA = 0.99, 0.1, 0.1, 200, 1e-4
 M = 12
+PEAKED, UNIFORM = [0.8, 0.1, 0.1], [1 / 3, 1 / 3, 1 / 3]
+#: the methods after the change, and how each adapts (None: plain Q-learning, no change test)
+METHODS = {"scratch": None, "continue": None, "adapted": "adapted", "re-measured": "re-measured"}
 
 
-def run(table, q, model, stats, h, steps, rng, target, check, adapt):
-    """Learn ``steps`` steps; return (first step at which V^greedy(start) >= target or -1, alarms)."""
+def run(table, q, model, stats, h, steps, rng, target, check, method):
+    """Learn ``steps`` steps; return (first step at which V^greedy(start) >= target or -1, alarms, re-plans, model).
+
+    ``method``: None learns on; "adapted" adapts each flagged pair (``adapt_after_change``);
+    "re-measured" also forgets every other record at a change and re-plans as the new records
+    double (``remeasure_after_change``, ``learn_steps(..., measure_until)``).
+    """
     cursor = new_cursor(table)
-    alarms, reached = 0, -1
+    alarms, replans, reached, remeasuring = 0, 0, -1, False
+    until = estimator_window(h)
     while cursor[3] < steps:
         chunk = min(check - cursor[3] % check, steps - cursor[3])
         verdict, s, a = learn_steps(q, model, stats, table, EPSILON_GREEDY, EPSILON, ALPHA, GAMMA, EPISODE_STEPS, h,
-                                    chunk, cursor, rng)
+                                    chunk, cursor, rng, False, until if remeasuring else 0)
         if verdict:
-            alarms += 1
-            if adapt:
+            alarms += verdict != REMEASURED
+            replans += verdict == REMEASURED
+            if method == "adapted":
                 adaptation = adapt_after_change(q, model, s, a, M, GAMMA, THETA, 10_000)
+            elif method == "re-measured":
+                adaptation = remeasure_after_change(q, model, stats, verdict, s, a, M, GAMMA, THETA, 10_000)
+                remeasuring = True
+            if method is not None:
                 q[:] = adaptation.q
                 model = adaptation.model
         if cursor[3] % check == 0 and reached < 0 and target is not None:
             if policy_values(table, greedy_policy(q), GAMMA)[table.start] >= target:
                 reached = int(cursor[3])
                 break
-    return reached, alarms, model
+    return reached, alarms, replans, model
 
 
 def main() -> None:
@@ -59,40 +78,52 @@ def main() -> None:
     parser.add_argument("--budget", type=int, default=3_000_000)
     parser.add_argument("--check", type=int, default=1000)
     parser.add_argument("--rate", type=float, default=DEFAULT_FALSE_ALARM_RATE)
-    parser.add_argument("--old", type=float, nargs=3, default=[0.8, 0.1, 0.1])
-    parser.add_argument("--new", type=float, nargs=3, default=[1 / 3, 1 / 3, 1 / 3])
+    parser.add_argument("--old", type=float, nargs=3, help="one change old -> new (default: both below)")
+    parser.add_argument("--new", type=float, nargs=3)
     args = parser.parse_args()
     globals()["M"] = args.m
-    before, after = slip_change_tables("frozen_lake", args.old, args.new)
+    changes = [(args.old, args.new)] if args.old and args.new else [(PEAKED, UNIFORM), (UNIFORM, PEAKED)]
+    for old, new in changes:
+        compare(args, old, new)
+
+
+def compare(args: argparse.Namespace, old: list[float], new: list[float]) -> None:
+    """The table of one slip change: steps to 95 % of the new optimum per method, over the seeds."""
+    before, after = slip_change_tables("frozen_lake", old, new)
     _, v_new = optimal_values(after, GAMMA)
     _, v_old = optimal_values(before, GAMMA)
     target = 0.95 * v_new[after.start]
     print(f"V*(start): old {v_old[before.start]:.4f}, new {v_new[after.start]:.4f}; target {target:.4f}")
     h = threshold(args.rate)
     S, A, K = after.next_state.shape
-    steps: dict[str, list[int]] = {"scratch": [], "continue": [], "adapted": []}
+    steps: dict[str, list[int]] = {name: [] for name in METHODS}
     for seed in range(args.seeds):
         rng = make_rng(seed)
         q0 = np.zeros((S, A)); m0 = empty_model(S, A, K + 2); s0 = empty_stats(S, A, K + 2)
-        _, pre_alarms, m0 = run(before, q0, m0, s0, h, args.pretrain, rng, None, args.check, True)
+        _, pre_alarms, _, m0 = run(before, q0, m0, s0, h, args.pretrain, rng, None, args.check, "adapted")
         v_old_greedy = policy_values(after, greedy_policy(q0), GAMMA)[after.start]
         print(f"seed {seed}: {pre_alarms} false drifts in pre-training; old greedy policy at "
               f"{v_old_greedy / v_new[after.start]:.2f} of the new optimum")
-        for name, adapt in (("scratch", False), ("continue", False), ("adapted", True)):
+        for name, method in METHODS.items():
             t0 = time.perf_counter()
             if name == "scratch":
                 q, m, st = np.zeros((S, A)), empty_model(S, A, K + 2), empty_stats(S, A, K + 2)
             else:
                 q, m, st = q0.copy(), ModelArrays(*(x.copy() for x in m0)), type(s0)(*(x.copy() for x in s0))
-            reached, alarms, _ = run(after, q, m, st, h if adapt else np.inf, args.budget, make_rng([seed, 1]), target,
-                                     args.check, adapt)
+            reached, alarms, replans, _ = run(after, q, m, st, h if method else np.inf, args.budget, make_rng([seed, 1]),
+                                     target, args.check, method)
             steps[name].append(reached if reached >= 0 else args.budget)
-            print(f"  {name}: {reached:,} steps ({alarms} changes found, {time.perf_counter() - t0:.1f} s)")
-    print(f"\n| slip {fmt(args.old)} -> {fmt(args.new)}, m = {M} | mean steps to 95 % | median | seeds faster than adapted |")
+            print(f"  {name}: {reached:,} steps ({alarms} changes found, {replans} re-plans, "
+                  f"{time.perf_counter() - t0:.1f} s)")
+    print(f"\n| slip {fmt(old)} -> {fmt(new)}, m = {M} | mean steps to 95 % | median | "
+          "seeds re-measured is faster (ties) |")
     print("|---|---:|---:|---:|")
     for name, values in steps.items():
-        wins = sum(v < a for v, a in zip(values, steps["adapted"]))
-        print(f"| {name} | {np.mean(values):,.0f} | {np.median(values):,.0f} | {wins}/{args.seeds} |")
+        wins = sum(r < v for v, r in zip(values, steps["re-measured"]))
+        ties = sum(r == v for v, r in zip(values, steps["re-measured"]))
+        versus = f"{wins}/{args.seeds} ({ties})" if name != "re-measured" else ""
+        print(f"| {name} | {np.mean(values):,.0f} | {np.median(values):,.0f} | {versus} |")
+    print()
 
 
 def fmt(slip: list[float]) -> str:

@@ -47,6 +47,8 @@ NO_CHANGE = 0
 SUCCESSOR_CHANGE = 1
 #: the reward of one successor slot changed
 REWARD_CHANGE = 2
+#: not a change: a pair being re-measured after one doubled its fresh evidence (re-plan)
+REMEASURED = 3
 
 #: concentration of the Chinese-restaurant null and of the alternative's shrinkage (a non-informative 1)
 _ALPHA = 1.0
@@ -290,6 +292,28 @@ def replace_record(model: ModelArrays, stats: ChangeStats, s: int, a: int, verdi
     stats.cycle_total[s, a] = 0
 
 
+def forget_records(model: ModelArrays, stats: ChangeStats, keep: np.ndarray) -> None:
+    """After a change is found, every pair's record is suspect: clear all but ``keep``'s, to re-measure them.
+
+    A slip changes every pair at once, and a record the test has not yet flagged still holds
+    the old world: backing it up would pull Q back to the old values. Each pair is re-learned
+    from its next outcomes and, until it has one, is not backed up (the neighbourhood only
+    reaches pairs with a record). ``keep``, an (S, A) mask, holds the pairs found changed,
+    whose records the test already replaced by their new outcomes.
+    """
+    suspect = ~np.asarray(keep, np.bool_)
+    for array in (*model, *stats):
+        array[suspect] = 0
+    model.successor[suspect] = -1
+
+
+@nb.njit(cache=True, _nrt=False)
+def evidence_doubled(model: ModelArrays, s: int, a: int, measure_until: int) -> bool:
+    """Whether the step just recorded made (s, a)'s count a power of two no larger than ``measure_until``."""
+    n = model.count[s, a]
+    return 0 < n <= measure_until and n & (n - 1) == 0
+
+
 #: the default of ``false_alarm_rate``: no false drift in 3 x 10 x 10^6 stationary steps measured
 #: (slippery FrozenLake 8x8, noisy Maze-v0; docs/drift_tests.md)
 DEFAULT_FALSE_ALARM_RATE = 1e-8
@@ -314,23 +338,39 @@ def change_test_batch(model: ModelArrays, stats: ChangeStats, obs: np.ndarray, a
 class ChangeMonitor:
     """The statistical change test over a learner's steps, for a callback that sees each step
     *before* the model records it (SB3's ``on_step``): a changed pair's record is replaced at
-    the next call, once the model holds the step that alarmed."""
+    the next call, once the model holds the step that alarmed.
 
-    def __init__(self, false_alarm_rate: float = DEFAULT_FALSE_ALARM_RATE) -> None:
+    ``remeasure``: at a change every other record is forgotten (:func:`forget_records`) and,
+    from then on, a pair whose new evidence doubles (:func:`evidence_doubled`, up to the test's
+    window) is handed back as a drift pair too, to re-plan from new-world records (what
+    ``learn_steps(..., measure_until)`` does in the batch engine).
+    """
+
+    def __init__(self, false_alarm_rate: float = DEFAULT_FALSE_ALARM_RATE, remeasure: bool = False) -> None:
         self.h = threshold(false_alarm_rate)
+        self.remeasure = remeasure
+        self.remeasuring = False
         self.stats: ChangeStats | None = None
         self._pending: list[tuple[int, int, int, int, bool]] = []
+        self._last_pairs: tuple[np.ndarray, np.ndarray] | None = None
 
     def flush(self, model: ModelArrays) -> np.ndarray | None:
-        """Replace the records of the pairs found changed at the last step; their (S, A) mask, or None."""
-        if not self._pending:
-            return None
+        """Replace the records of the pairs found changed at the last step (re-measuring: forget the
+        others'); the (S, A) mask of the pairs to adapt at, or None."""
         drift = np.zeros(model.count.shape, np.bool_)
         for s, a, verdict, s_next, terminal in self._pending:
             replace_record(model, self._fit(model), s, a, verdict, s_next, terminal)
             drift[s, a] = True
         self._pending.clear()
-        return drift
+        if drift.any() and self.remeasure:
+            forget_records(model, self._fit(model), drift)
+            self.remeasuring = True
+        elif self.remeasuring and self._last_pairs is not None:
+            until = estimator_window(self.h)
+            for s, a in zip(*self._last_pairs):
+                drift[s, a] = evidence_doubled(model, s, a, until)
+        self._last_pairs = None
+        return drift if drift.any() else None
 
     def observe(self, model: ModelArrays, obs: np.ndarray, actions: np.ndarray, rewards: np.ndarray,
                 next_obs: np.ndarray, terminals: np.ndarray, grow) -> ModelArrays:
@@ -347,6 +387,7 @@ class ChangeMonitor:
                 break
             start += full
             model = grow(model)
+        self._last_pairs = (obs, actions)
         for i in np.flatnonzero(verdicts):
             self._pending.append((int(obs[i]), int(actions[i]), int(verdicts[i]), int(next_obs[i]), bool(terminals[i])))
         return model

@@ -19,7 +19,9 @@ from typing import Any, NamedTuple
 import numba as nb
 import numpy as np
 
-from sb3_incrl.core.change_test import NO_CHANGE, ChangeStats, change_test, replace_record
+from sb3_incrl.core.change_test import (
+    NO_CHANGE, REMEASURED, ChangeStats, change_test, evidence_doubled, forget_records, replace_record,
+)
 from sb3_incrl.core.detection import DetectionResult
 from sb3_incrl.core.model import SLOTS_FULL, ModelArrays, empty_model, record_transition
 from sb3_incrl.core.qlearning import q_update, select_action
@@ -169,6 +171,7 @@ def learn_steps(
     cursor: np.ndarray,
     rng: np.ndarray,
     stop_at_episode_end: bool = False,
+    measure_until: int = 0,
 ) -> tuple[int, int, int]:
     """Q-learning for ``n_steps`` steps over a stochastic table, with the change test on each step.
 
@@ -178,6 +181,13 @@ def learn_steps(
     ``(NO_CHANGE, -1, -1)`` when the steps ran out. ``h = inf`` learns without the test.
     ``stop_at_episode_end``: also stop when an episode ends (``(NO_CHANGE, -1, -1)``, the cursor at
     the start), so that a caller can work episode by episode (an exploration schedule per episode).
+
+    ``measure_until`` > 0 while the records are re-measured (after :func:`remeasure_after_change`):
+    also stops after a step that doubles a pair's new evidence (its count reaches a power of
+    two, up to ``measure_until``), returning ``(REMEASURED, state, action)``, to re-plan from the
+    records then: the doubling rule of UCRL2 (Jaksch, Ortner & Auer 2010), at most
+    log2(measure_until) + 1 re-plans per pair (if that step also ended an episode, the cursor
+    is at the start).
     """
     for _ in range(n_steps):
         s = cursor[STATE]
@@ -204,6 +214,8 @@ def learn_steps(
             cursor[STATE] = s_next
         if verdict != NO_CHANGE:
             return verdict, s, a
+        if evidence_doubled(model, s, a, measure_until):
+            return REMEASURED, s, a
         if stop_at_episode_end and cursor[EPISODE_STEP] == 0:
             return NO_CHANGE, -1, -1
     return NO_CHANGE, -1, -1
@@ -253,3 +265,16 @@ def adapt_after_change(q: np.ndarray, model: ModelArrays, s: int, a: int, m: int
     drift[s, a] = True
     found = DetectionResult(drift, empty_model(*q.shape, 1), 0, 0, 0, 0, 1.0, True)
     return adapt_q_table(q, model, found, m, gamma, theta, max_sweeps)
+
+
+def remeasure_after_change(q: np.ndarray, model: ModelArrays, stats: ChangeStats, verdict: int, s: int, a: int,
+                           m: int, gamma: float, theta: float, max_sweeps: int) -> Adaptation:
+    """:func:`adapt_after_change` that re-measures: after a change found at (s, a) (not a
+    ``REMEASURED`` re-plan) every other pair's record is forgotten first (``forget_records``),
+    so the sweep backs up only records of the new world; learn on with ``learn_steps(...,
+    measure_until=estimator_window(h))``."""
+    if verdict != REMEASURED:
+        keep = np.zeros(model.count.shape, np.bool_)
+        keep[s, a] = True
+        forget_records(model, stats, keep)
+    return adapt_after_change(q, model, s, a, m, gamma, theta, max_sweeps)
