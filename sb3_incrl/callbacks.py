@@ -83,6 +83,12 @@ class IncrementalAdapt(BaseCallback):
         outcomes and is the drift pair, found from the learner's own steps, with no detector-agent).
     :param false_alarm_rate: the statistical test's one knob: expected false drifts per step in a
         stationary world (default 1e-8: none measured in 3 x 10 x 10^6 steps, docs/drift_tests.md).
+    :param remeasure: for a change that moves every pair at once (a slip change, NS-Gym): at a
+        change found by the statistical test, every other pair's record is forgotten and
+        re-learned from the new world, with a re-plan each time a pair's new evidence doubles,
+        so the sweep never backs up old-world records (faster than continuing and than plain
+        adaptation on both slip changes of docs/drift_tests.md). Off: the paper's local
+        adaptation, right for a local drift (an obstacle), whose other records stay valid.
     :param detector: what runs after a surprise. ``"uniform"``: the paper's detector-agent
         (random actions until rho of the model's pairs are retaken); ``"local"``: a directed
         detector routed on the model that takes the pairs within ``local_radius`` steps of the
@@ -128,6 +134,7 @@ class IncrementalAdapt(BaseCallback):
         reward_tolerance: float = SCHEME_DEFAULTS.reward_tolerance,
         change_test: str = SCHEME_DEFAULTS.change_test,
         false_alarm_rate: float | None = None,
+        remeasure: bool = False,
         detector: str = SCHEME_DEFAULTS.detector,
         local_radius: int = 3,
         notice_key: str | None = None,
@@ -152,7 +159,11 @@ class IncrementalAdapt(BaseCallback):
             raise ValueError(
                 f"false_alarm_rate={false_alarm_rate!r} applies to a statistical change_test, not to 'exact'")
         self.false_alarm_rate = false_alarm_rate
-        self._monitor = ChangeMonitor(false_alarm_rate or DEFAULT_FALSE_ALARM_RATE) if change_test == "statistical" else None
+        if not isinstance(remeasure, bool) or (remeasure and change_test != "statistical"):
+            raise ValueError(f"remeasure={remeasure!r} must be a bool, and True only with change_test='statistical'")
+        self.remeasure = remeasure
+        self._monitor = (ChangeMonitor(false_alarm_rate or DEFAULT_FALSE_ALARM_RATE, remeasure)
+                         if change_test == "statistical" else None)
         self.detector = check_choice("detector", detector, DETECTORS)
         self.local_radius = check_count("local_radius", local_radius, minimum=0)
         if notice_key is not None and not isinstance(notice_key, str):
