@@ -18,7 +18,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from sb3_incrl.algorithm import TabularQ
 from sb3_incrl.callbacks import IncrementalAdapt
 from sb3_incrl.core.model import ModelArrays
-from sb3_incrl.experiments.baselines import DEFAULTS as BASELINES
+from sb3_incrl.experiments.baselines import DEFAULTS as BASELINES, reward_scale
 from sb3_incrl.experiments.engine import (
     Protocol, copy_model, greedy_route, greedy_route_is_optimal, run_record, stage_record, stage_seed,
 )
@@ -138,11 +138,12 @@ PLANNERS: dict[str, type[TabularQ]] = {"dyna-q": DynaQ, "dyna-q+": DynaQPlus,
 SB3_METHODS = (*PAPER_METHODS, *(m for m in SCHEME_METHODS if m not in PAPER_METHODS), *PLANNERS, "prql")
 
 
-def _planner_options(cls: type[TabularQ], protocol: Protocol) -> dict[str, Any]:
-    """The baselines' parameters (``experiments.baselines.DEFAULTS``) as the SB3 class takes them."""
+def _planner_options(cls: type[TabularQ], protocol: Protocol, model_old: ModelArrays) -> dict[str, Any]:
+    """The baselines' parameters (``experiments.baselines.DEFAULTS``, kappa in the old model's reward
+    units as the engine sets it) as the SB3 class takes them."""
     options = {"planning_steps": BASELINES.planning_steps, "reward_tolerance": protocol.reward_tolerance}
     if cls is DynaQPlus:
-        options["kappa"] = BASELINES.kappa
+        options["kappa"] = BASELINES.kappa * reward_scale(model_old)
     if cls is PrioritizedSweepingQ:
         options["theta"] = BASELINES.theta
     return options
@@ -184,7 +185,7 @@ def after_drift_sb3(method: str, q_old: np.ndarray, model_old: ModelArrays, prob
     stage = stage_seed(seed, run_index, exploration, method)
     if method in PLANNERS:
         model = _model(problem, protocol, exploration, True, stage, PLANNERS[method],
-                       **_planner_options(PLANNERS[method], protocol))
+                       **_planner_options(PLANNERS[method], protocol, model_old))
     elif method == "prql":
         model = _model(problem, protocol, exploration, True, stage, PRQL, old_q_table=q_old, psi=BASELINES.psi,
                        nu=BASELINES.nu, upsilon=BASELINES.upsilon, delta_tau=BASELINES.delta_tau)
