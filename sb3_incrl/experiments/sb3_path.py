@@ -24,6 +24,7 @@ from sb3_incrl.experiments.engine import (
 )
 from sb3_incrl.experiments.methods import PAPER_METHODS
 from sb3_incrl.experiments.problems import Problem, Tables
+from sb3_incrl.experiments.surprise import LOCAL_RADIUS, VERIFY_RADIUS
 from sb3_incrl.planners import PRQL, DynaQ, DynaQPlus, PrioritizedSweepingQ
 
 
@@ -130,6 +131,9 @@ SCHEME_METHODS: dict[str, dict[str, Any]] = {
     "incremental-surprise": {},
     "incremental-online": {"detector": "none"},
     "replan": {"m": None},
+    "incremental-local": {"detector": "local", "local_radius": LOCAL_RADIUS},
+    "incremental-route": {"detector": "route"},
+    "incremental-local-route": {"detector": "local-route", "local_radius": VERIFY_RADIUS},
 }
 #: the engine's planning baselines as the SB3 classes a user passes to ``model.learn``
 PLANNERS: dict[str, type[TabularQ]] = {"dyna-q": DynaQ, "dyna-q+": DynaQPlus,
@@ -155,6 +159,7 @@ def _scheme(protocol: Protocol, n_states: int, options: dict[str, Any]) -> Incre
         rho=protocol.rho, m=n_states if m is None else m, theta=protocol.theta, max_sweeps=protocol.max_sweeps,
         max_detector_steps=protocol.max_detector_steps, max_detector_episode_steps=protocol.max_episode_steps,
         reward_tolerance=protocol.reward_tolerance, detector=options.get("detector", "uniform"),
+        local_radius=options.get("local_radius", LOCAL_RADIUS),
     )
 
 
