@@ -115,13 +115,17 @@ def compare(args: argparse.Namespace, old: list[float], new: list[float]) -> Non
             steps[name].append(reached if reached >= 0 else args.budget)
             print(f"  {name}: {reached:,} steps ({alarms} changes found, {replans} re-plans, "
                   f"{time.perf_counter() - t0:.1f} s)")
-    print(f"\n| slip {fmt(old)} -> {fmt(new)}, m = {M} | mean steps to 95 % | median | "
-          "seeds re-measured is faster (ties) |")
+    print_table(f"slip {fmt(old)} -> {fmt(new)}, m = {M}", steps)
+
+
+def print_table(title: str, steps: dict[str, list[int]]) -> None:
+    """Mean and median steps per method, and in how many seeds re-measuring was faster."""
+    print(f"\n| {title} | mean steps to 95 % | median | seeds re-measured is faster (ties) |")
     print("|---|---:|---:|---:|")
     for name, values in steps.items():
         wins = sum(r < v for v, r in zip(values, steps["re-measured"]))
         ties = sum(r == v for v, r in zip(values, steps["re-measured"]))
-        versus = f"{wins}/{args.seeds} ({ties})" if name != "re-measured" else ""
+        versus = f"{wins}/{len(values)} ({ties})" if name != "re-measured" else ""
         print(f"| {name} | {np.mean(values):,.0f} | {np.median(values):,.0f} | {versus} |")
     print()
 

@@ -19,6 +19,7 @@ import gymnasium as gym
 import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 
+from bench_slip_change import print_table
 from sb3_incrl import IncrementalAdapt, TabularQ
 from sb3_incrl.core.model import ModelArrays
 from sb3_incrl.core.stochastic import StochasticTable, greedy_policy, optimal_values, policy_values, table_from_env
@@ -72,14 +73,7 @@ def compare(old: float, new: float, seeds: int, pretrain: int, budget: int) -> N
             model.learn(budget, callback=CallbackList(adapt + [stop]), reset_num_timesteps=False)
             steps[name].append(budget if stop.reached is None else stop.reached)
             print(f"seed {seed} {name}: {steps[name][-1]:,} steps ({time.perf_counter() - started:.1f} s)", flush=True)
-    print(f"\n| SB3 loop, slip p {old:.2g} -> {new:.2g} | mean steps to 95 % | median | seeds re-measured is faster (ties) |")
-    print("|---|---:|---:|---:|")
-    for name, values in steps.items():
-        wins = sum(r < v for v, r in zip(values, steps["re-measured"]))
-        ties = sum(r == v for v, r in zip(values, steps["re-measured"]))
-        versus = f"{wins}/{seeds} ({ties})" if name != "re-measured" else ""
-        print(f"| {name} | {np.mean(values):,.0f} | {np.median(values):,.0f} | {versus} |")
-    print()
+    print_table(f"SB3 loop, slip p {old:.2g} -> {new:.2g}", steps)
 
 
 def main() -> None:
