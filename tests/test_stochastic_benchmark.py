@@ -142,8 +142,19 @@ def test_bad_arguments_for_stochastic_problems_exit_2_with_a_message(argv: list[
 
 
 def test_the_api_refuses_a_planner_on_a_stochastic_problem() -> None:
-    with pytest.raises(ValueError, match="methods for stochastic problems: without, with, incremental, replan"):
+    with pytest.raises(ValueError, match="methods for stochastic problems: without, with, incremental, incremental-remeasure, replan"):
         run_one_stochastic(STOCHASTIC_PROBLEMS["ns-cliffwalking-slip"], StochasticProtocol(), "epsilon_greedy", 0, 0,
                            ["dyna-q"])
     with pytest.raises(ValueError, match="pretrain_steps=5 must be in"):
         StochasticProtocol(pretrain_steps=5, pretrain_max_steps=4)
+
+
+def test_the_remeasuring_method_replans_from_new_records_and_incremental_does_not() -> None:
+    """FrozenLake 0.8/0.1/0.1 -> uniform, 60 episodes: both find the change; only the re-measuring method forgets
+    the other records and re-plans as their new evidence doubles (core.stochastic.remeasure_after_change)."""
+    record = run_one_stochastic(STOCHASTIC_PROBLEMS["ns-frozenlake-8x8-slip"], StochasticProtocol(episodes=60),
+                                "epsilon_greedy", 0, 0, ["incremental", "incremental-remeasure"])
+    plain, remeasured = record["methods"]["incremental"], record["methods"]["incremental-remeasure"]
+    assert plain["changes_found"] >= 1 and remeasured["changes_found"] >= 1
+    assert plain["replans"] == 0 and remeasured["replans"] > 0
+    assert remeasured["planning_backups"] > 0 and remeasured["learning_steps"] == sum(remeasured["steps"])

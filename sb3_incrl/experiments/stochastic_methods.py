@@ -30,15 +30,18 @@ from typing import Any
 
 import numpy as np
 
-from sb3_incrl.core.change_test import DEFAULT_FALSE_ALARM_RATE, ChangeStats, empty_stats, threshold
+from sb3_incrl.core.change_test import (
+    DEFAULT_FALSE_ALARM_RATE, REMEASURED, ChangeStats, empty_stats, estimator_window, threshold,
+)
 from sb3_incrl.core.model import ModelArrays, empty_model
 from sb3_incrl.core.qlearning import EXPLORATIONS
 from sb3_incrl.core.stochastic import (
     EPISODES, STEPS, StochasticTable, adapt_after_change, greedy_policy, learn_steps, new_cursor, optimal_values,
-    policy_values,
+    policy_values, remeasure_after_change,
 )
 from sb3_incrl.experiments.engine import Schedule, copy_model, stage_record, stage_rng
 from sb3_incrl.experiments.limits import greedy_expected_steps
+from sb3_incrl.experiments.methods import METHOD_LABELS
 from sb3_incrl.experiments.problems import StochasticProblem
 from sb3_incrl.validation import POSITIVE, UNIT, UNIT_OPEN_LOW, check_count, check_number
 
@@ -109,24 +112,41 @@ def check_exploration(exploration: str) -> None:
 @dataclass
 class Learner:
     """What a method learns with: Q, its model and the change test's statistics (``h`` its threshold,
-    inf: no test), and ``m``: on an alarm, sweep the m-neighbourhood of the changed pair (None: do not adapt)."""
+    inf: no test), and ``m``: on an alarm, sweep the m-neighbourhood of the changed pair (None: do not adapt).
+
+    ``remeasure``: at a change every other record is forgotten and re-measured, with a re-plan each
+    time a pair's new evidence doubles (``remeasure_after_change``, ``learn_steps(..., measure_until)``);
+    ``measuring`` once that started.
+    """
 
     q: np.ndarray
     model: ModelArrays
     stats: ChangeStats
     h: float
     m: int | None
+    remeasure: bool = False
+    measuring: bool = False
     alarms: int = 0
+    replans: int = 0
     backups: int = 0
 
 
-def on_alarm(learner: Learner, s: int, a: int, protocol: StochasticProtocol) -> None:
-    """The change test flagged (s, a) (its record already replaced): the scheme, if the method adapts."""
-    learner.alarms += 1
+def on_alarm(learner: Learner, verdict: int, s: int, a: int, protocol: StochasticProtocol) -> None:
+    """The change test flagged (s, a) (its record already replaced), or a re-measured pair's evidence doubled
+    (``REMEASURED``): the scheme, if the method adapts."""
+    if verdict == REMEASURED:
+        learner.replans += 1
+    else:
+        learner.alarms += 1
     if learner.m is None:
         return
-    adaptation = adapt_after_change(learner.q, learner.model, s, a, learner.m, protocol.gamma, protocol.theta,
-                                    protocol.max_sweeps)
+    if learner.remeasure:
+        adaptation = remeasure_after_change(learner.q, learner.model, learner.stats, verdict, s, a, learner.m,
+                                            protocol.gamma, protocol.theta, protocol.max_sweeps)
+        learner.measuring = True
+    else:
+        adaptation = adapt_after_change(learner.q, learner.model, s, a, learner.m, protocol.gamma, protocol.theta,
+                                        protocol.max_sweeps)
     learner.q[:] = adaptation.q
     learner.model = adaptation.model
     learner.backups += adaptation.sweep.backups
@@ -137,11 +157,12 @@ def learn_episode(learner: Learner, table: StochasticTable, protocol: Stochastic
     """One whole episode from ``cursor`` (at the start), the change test and the scheme at each alarm; its steps."""
     episodes, steps = cursor[EPISODES], cursor[STEPS]
     while cursor[EPISODES] == episodes:
+        until = estimator_window(learner.h) if learner.measuring else 0
         verdict, s, a = learn_steps(learner.q, learner.model, learner.stats, table, EXPLORATIONS[exploration], param,
                                     protocol.alpha, protocol.gamma, protocol.max_episode_steps, learner.h,
-                                    protocol.max_episode_steps, cursor, rng, True)
+                                    protocol.max_episode_steps, cursor, rng, True, until)
         if verdict:
-            on_alarm(learner, s, a, protocol)
+            on_alarm(learner, verdict, s, a, protocol)
     return int(cursor[STEPS] - steps)
 
 
@@ -190,8 +211,9 @@ class Pretrained:
     def __init__(self, learner: Learner, record: dict[str, Any]) -> None:
         self.q, self.model, self.stats, self.record = learner.q, learner.model, learner.stats, record
 
-    def copy(self, h: float, m: int | None) -> Learner:
-        return Learner(self.q.copy(), copy_model(self.model), ChangeStats(*(x.copy() for x in self.stats)), h, m)
+    def copy(self, h: float, m: int | None, remeasure: bool = False) -> Learner:
+        return Learner(self.q.copy(), copy_model(self.model), ChangeStats(*(x.copy() for x in self.stats)), h, m,
+                       remeasure)
 
 
 def pretrain(table: StochasticTable, protocol: StochasticProtocol, exploration: str, rng: np.ndarray,
@@ -228,8 +250,9 @@ STOCHASTIC_METHODS: dict[str, StochasticMethod] = {}
 
 
 def register_stochastic_method(method: StochasticMethod) -> None:
-    """Make a method available to ``sb3-incrl benchmark`` on the stochastic problems."""
+    """Make a method available to ``sb3-incrl benchmark`` on the stochastic problems (its label to the figures)."""
     STOCHASTIC_METHODS[method.name] = method
+    METHOD_LABELS.setdefault(method.name, method.label)
 
 
 def start_from_scratch(pre: Pretrained, protocol: StochasticProtocol, slots: int) -> Learner:
@@ -246,6 +269,10 @@ def start_adapting(pre: Pretrained, protocol: StochasticProtocol, slots: int) ->
     return pre.copy(threshold(protocol.false_alarm_rate), protocol.m)
 
 
+def start_remeasuring(pre: Pretrained, protocol: StochasticProtocol, slots: int) -> Learner:
+    return pre.copy(threshold(protocol.false_alarm_rate), protocol.m, remeasure=True)
+
+
 def start_replanning(pre: Pretrained, protocol: StochasticProtocol, slots: int) -> Learner:
     return pre.copy(threshold(protocol.false_alarm_rate), pre.q.shape[0])
 
@@ -257,6 +284,10 @@ register_stochastic_method(StochasticMethod(
 register_stochastic_method(StochasticMethod(
     "incremental", "incremental learning", start_adapting,
     "the old Q; the change test on every step, each flagged pair's m-neighbourhood swept (adapt_after_change)"))
+register_stochastic_method(StochasticMethod(
+    "incremental-remeasure", "incremental learning, re-measured", start_remeasuring,
+    "as incremental, but at a change every other record is forgotten and re-measured, re-planning each time a "
+    "pair's new evidence doubles (remeasure_after_change)"))
 register_stochastic_method(StochasticMethod(
     "replan", "replan after each change", start_replanning,
     "as incremental with m = the number of states: every pair that can reach the flagged one is swept"))
@@ -283,7 +314,7 @@ def after_change(method: str, pre: Pretrained, table: StochasticTable, protocol:
                                             stage_rng(seed, run_index, exploration, method), optimal)
     record = stage_record(steps, first, last_bad)
     record.update({"detector_steps": 0, "total_steps": record["learning_steps"], "planning_backups": learner.backups,
-                   "changes_found": learner.alarms, "value": optimal.value,
+                   "changes_found": learner.alarms, "replans": learner.replans, "value": optimal.value,
                    "seconds": time.perf_counter() - began})
     return record
 
