@@ -125,6 +125,9 @@ def plan(problems: Sequence[Problem | StochasticProblem], methods: Sequence[str]
             per_exploration[p.name] = [exploration]
     episodes_kw = {} if episodes is None else {"episodes": episodes}
     kinds = {kind_of(p).name for p in problems}
+    if STOCHASTIC.name in kinds and importlib.util.find_spec("ns_gym") is None:
+        raise ValueError(f"the stochastic problems ({', '.join(p.name for p in problems if kind_of(p) is STOCHASTIC)}) "
+                         "need NS-Gym: pip install -e '.[nsgym]'")
     protocols = {name: cls(**episodes_kw) for name, cls in (("deterministic", Protocol), ("stochastic", StochasticProtocol))
                  if name in kinds}
     return Plan(per_method, per_exploration, protocols)
