@@ -147,17 +147,17 @@ def test_incremental_route_in_the_engine_is_optimal_after_the_first_surprise_and
         problem = PROBLEMS[name]
         q_old, model_old, _ = pretrain(problem.tables(False), protocol, "epsilon_greedy",
                                        stage_rng(0, 0, "epsilon_greedy", "pretrain"))
-        record = after_drift("incremental-route", q_old, model_old, problem.tables(True), protocol, "epsilon_greedy",
-                             0, 0)
-        assert record["first_surprise_episode"] == 1
-        assert record["episodes_to_optimal"] == 1, name  # optimal at the end of the surprise's episode
-        if detour:
-            assert record["detector_steps"] == 0  # the model knew the detour: the online scheme as is
-        else:
-            assert 0 < record["detector_steps"] < 100
-            online = after_drift("incremental-online", q_old, model_old, problem.tables(True), protocol,
-                                 "epsilon_greedy", 0, 0)
-            assert record["total_steps"] < online["total_steps"] / 3  # online wanders for the left gap
+        online = after_drift("incremental-online", q_old, model_old, problem.tables(True), protocol,
+                             "epsilon_greedy", 0, 0)
+        for method in ("incremental-route", "incremental-local-route"):
+            record = after_drift(method, q_old, model_old, problem.tables(True), protocol, "epsilon_greedy", 0, 0)
+            assert record["first_surprise_episode"] == 1
+            assert record["episodes_to_optimal"] == 1, (name, method)  # optimal at the end of the surprise's episode
+            if detour and method == "incremental-route":
+                assert record["detector_steps"] == 0  # the model knew the detour: the online scheme as is
+            elif not detour:
+                assert 0 < record["detector_steps"] < 200
+                assert record["total_steps"] < online["total_steps"] / 3  # online wanders for the left gap
 
 
 def test_incremental_local_is_a_benchmark_method_whose_detector_starts_at_the_surprise() -> None:

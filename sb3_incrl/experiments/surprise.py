@@ -71,10 +71,12 @@ def steps_until_surprise(q: np.ndarray, model: ModelArrays, table: TransitionTab
     return ENDED
 
 
-#: what a method's detector finds once the learner is surprised: (model, table, rng, surprise, state) -> the
-#: detection of this drift including ``surprise`` (``detect_online`` of the learner's step; ``state``: where the
-#: learner is now); None: nothing beyond the surprising step itself (the online scheme, no extra interaction)
-Detector = Callable[[ModelArrays, TransitionTable, np.ndarray, DetectionResult, int], DetectionResult] | None
+#: what a method's detector finds once the learner is surprised: (model, table, rng, surprise) -> the
+#: detection of this drift including ``surprise`` (``detect_online`` of the learner's step); every detector
+#: starts from the table's start state, as ``IncrementalAdapt``'s starts from a reset of its copy of the
+#: environment (its steps are an episode of their own); None: nothing beyond the surprising step itself
+#: (the online scheme, no extra interaction)
+Detector = Callable[[ModelArrays, TransitionTable, np.ndarray, DetectionResult], DetectionResult] | None
 
 
 def learn_on_surprise(q: np.ndarray, model: ModelArrays, table: TransitionTable, optimal_return: float,
@@ -120,7 +122,7 @@ def _adapt(q: np.ndarray, model: ModelArrays, table: TransitionTable, surprise: 
     s, a, r, s_next, done = surprise
     detection = detect_online(model, s, a, r, s_next, done, protocol.reward_tolerance)
     if detector is not None:
-        detection = detector(model, table, rng, detection, s_next)
+        detection = detector(model, table, rng, detection)
     adaptation = adapt_q_table(q, model, detection, protocol.m, protocol.gamma, protocol.theta, protocol.max_sweeps)
     q[:] = adaptation.q
     scheme["adaptations"] += 1
@@ -136,17 +138,17 @@ def _adapt(q: np.ndarray, model: ModelArrays, table: TransitionTable, surprise: 
 def uniform_detector(ctx: AfterDrift) -> Detector:
     """The paper's detector-agent (Algorithm 1) on the new table, started by a surprise."""
     p = ctx.protocol
-    return lambda model, table, rng, surprise, state: merge_detections(surprise, detect_drift_on_table(
+    return lambda model, table, rng, surprise: merge_detections(surprise, detect_drift_on_table(
         table, model, p.rho, p.max_detector_steps, p.max_episode_steps, p.reward_tolerance, rng))
 
 
 def local_detector(radius: int = LOCAL_RADIUS) -> Callable[[AfterDrift], Detector]:
-    """The directed local detector (``core.local_detection``) around the surprising state, from where the learner is."""
+    """The directed local detector (``core.local_detection``) around the surprising state."""
     def detector(ctx: AfterDrift) -> Detector:
         p = ctx.protocol
-        return lambda model, table, rng, surprise, state: merge_detections(surprise, detect_local_on_table(
+        return lambda model, table, rng, surprise: merge_detections(surprise, detect_local_on_table(
             table, model, np.flatnonzero(surprise.drift.any(axis=1)), radius, p.max_detector_steps,
-            p.reward_tolerance, start_state=state))
+            p.reward_tolerance, start_state=table.start))
     return detector
 
 
@@ -156,9 +158,9 @@ def route_detector(first: Callable[[AfterDrift], Detector] | None = None) -> Cal
     def detector(ctx: AfterDrift) -> Detector:
         p, before = ctx.protocol, None if first is None else first(ctx)
 
-        def detect(model, table, rng, surprise, state):
-            known = surprise if before is None else before(model, table, rng, surprise, state)
-            return detect_route_on_table(table, model, known, state, p.max_detector_steps, p.reward_tolerance)
+        def detect(model, table, rng, surprise):
+            known = surprise if before is None else before(model, table, rng, surprise)
+            return detect_route_on_table(table, model, known, table.start, p.max_detector_steps, p.reward_tolerance)
         return detect
     return detector
 
