@@ -27,9 +27,8 @@ from sb3_incrl.experiments.methods import AfterDrift, Method, Start, register_me
 class Baselines:
     """The baselines' parameters; defaults: the issue's reference (50 full backups per real step).
 
-    ``kappa`` is Dyna-Q+'s bonus weight per unit of the problem's reward scale (:func:`reward_scale`): the
-    book's 1e-3 was set for rewards of 1, and a bonus in reward units must scale with them (on the
-    +-100 problems the planner's kappa is 0.1; docs/benchmark.md measures 1e-3 to 1 there);
+    ``kappa`` is Dyna-Q+'s bonus weight (the book's 1e-3; ``dyna-q+-scaled`` multiplies it by the problem's
+    reward scale, :func:`reward_scale`: 0.1 on the +-100 problems, docs/benchmark.md measures both);
     ``theta`` prioritized sweeping's queue threshold;
     ``psi`` / ``nu`` / ``upsilon`` / ``delta_tau`` PRQ-learning's (see ``sb3_incrl.core.prql``).
     """
@@ -65,12 +64,13 @@ def planner_record(planner: Planner) -> dict[str, Any]:
             "priority_evaluations": int(planner.counters[EVALUATIONS])}
 
 
-def planning_learner(plan: str, options: Baselines = DEFAULTS):
+def planning_learner(plan: str, options: Baselines = DEFAULTS, scaled_kappa: bool = False):
     """The ``learn`` of a planning method (``core.planning.PLAN_METHODS``): Q-learning with its step after
-    each real one, planning on the started model (every pair of the pre-trained model known, the queue empty)."""
+    each real one, planning on the started model (every pair of the pre-trained model known, the queue empty);
+    ``scaled_kappa``: Dyna-Q+'s kappa times the pre-trained model's reward scale."""
 
     def learn(name: str, start: Start, ctx: AfterDrift) -> dict[str, Any]:
-        kappa = options.kappa * reward_scale(ctx.model_old)
+        kappa = options.kappa * (reward_scale(ctx.model_old) if scaled_kappa else 1.0)
         planner = new_planner(start.model, plan, options.planning_steps, kappa=kappa, theta=options.theta,
                               tolerance=ctx.protocol.reward_tolerance)
         record = learn_stage(start.q, start.model, ctx.tables, ctx.protocol, ctx.exploration, _schedule(ctx),
@@ -109,8 +109,11 @@ def start_replanned(ctx: AfterDrift) -> Start:
 register_method(Method("dyna-q", "Dyna-Q", start_from_old, planning_learner("dyna_q"),
                        "Dyna-Q from the old Q and model: 50 full backups of uniformly drawn tried pairs per step"))
 register_method(Method("dyna-q+", "Dyna-Q+", start_from_old, planning_learner("dyna_q_plus"),
-                       "Dyna-Q with the bonus kappa sqrt(tau) on pairs untried for tau steps (kappa = 1e-3 x the reward "
-                       "scale: 0.1 on the +-100 problems)"))
+                       "Dyna-Q with the bonus kappa sqrt(tau) on pairs untried for tau steps (kappa = 1e-3)"))
+register_method(Method("dyna-q+-scaled", "Dyna-Q+ (kappa x reward scale)", start_from_old,
+                       planning_learner("dyna_q_plus", scaled_kappa=True),
+                       "Dyna-Q+ with the book's kappa in the problem's reward units: 1e-3 x the largest |reward| "
+                       "(0.1 on the +-100 problems)"))
 register_method(Method("prioritized-sweeping", "prioritized sweeping", start_from_old,
                        planning_learner("prioritized_sweeping"),
                        "prioritized sweeping from the old Q and model: at most 50 queue pops per step, theta 1e-3"))

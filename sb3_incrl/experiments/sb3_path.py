@@ -136,18 +136,19 @@ SCHEME_METHODS: dict[str, dict[str, Any]] = {
     "incremental-local-route": {"detector": "local-route", "local_radius": VERIFY_RADIUS},
 }
 #: the engine's planning baselines as the SB3 classes a user passes to ``model.learn``
-PLANNERS: dict[str, type[TabularQ]] = {"dyna-q": DynaQ, "dyna-q+": DynaQPlus,
+PLANNERS: dict[str, type[TabularQ]] = {"dyna-q": DynaQ, "dyna-q+": DynaQPlus, "dyna-q+-scaled": DynaQPlus,
                                        "prioritized-sweeping": PrioritizedSweepingQ}
 #: every method ``after_drift_sb3`` runs
 SB3_METHODS = (*PAPER_METHODS, *(m for m in SCHEME_METHODS if m not in PAPER_METHODS), *PLANNERS, "prql")
 
 
-def _planner_options(cls: type[TabularQ], protocol: Protocol, model_old: ModelArrays) -> dict[str, Any]:
-    """The baselines' parameters (``experiments.baselines.DEFAULTS``, kappa in the old model's reward
-    units as the engine sets it) as the SB3 class takes them."""
+def _planner_options(method: str, protocol: Protocol, model_old: ModelArrays) -> dict[str, Any]:
+    """The baselines' parameters (``experiments.baselines.DEFAULTS``; ``dyna-q+-scaled``: kappa in the old
+    model's reward units, as the engine sets it) as the SB3 class takes them."""
+    cls = PLANNERS[method]
     options = {"planning_steps": BASELINES.planning_steps, "reward_tolerance": protocol.reward_tolerance}
     if cls is DynaQPlus:
-        options["kappa"] = BASELINES.kappa * reward_scale(model_old)
+        options["kappa"] = BASELINES.kappa * (reward_scale(model_old) if method == "dyna-q+-scaled" else 1.0)
     if cls is PrioritizedSweepingQ:
         options["theta"] = BASELINES.theta
     return options
@@ -190,7 +191,7 @@ def after_drift_sb3(method: str, q_old: np.ndarray, model_old: ModelArrays, prob
     stage = stage_seed(seed, run_index, exploration, method)
     if method in PLANNERS:
         model = _model(problem, protocol, exploration, True, stage, PLANNERS[method],
-                       **_planner_options(PLANNERS[method], protocol, model_old))
+                       **_planner_options(method, protocol, model_old))
     elif method == "prql":
         model = _model(problem, protocol, exploration, True, stage, PRQL, old_q_table=q_old, psi=BASELINES.psi,
                        nu=BASELINES.nu, upsilon=BASELINES.upsilon, delta_tau=BASELINES.delta_tau)
