@@ -119,10 +119,7 @@ def test_sb3_path_gives_the_engine_curves_for_every_other_method(method: str, si
         assert _z(a, b) < 4, (first, last, a.mean(), b.mean())
     for key in ("detector_steps", "planning_backups"):
         a, b = (np.array([r.get(key, 0) for r in rs], float) for rs in (e, s))
-        # the gym local detector starts at the env's reset, the engine's where the learner is: a few steps more
-        # or fewer, at almost no variance, so the local detectors' costs are compared within 5 % instead
-        close = "local" in method and key == "detector_steps" and abs(a.mean() - b.mean()) <= 0.05 * a.mean()
-        assert close or _z(a, b) < 4, (key, a.mean(), b.mean())
+        assert _z(a, b) < 4, (key, a.mean(), b.mean())
     assert sum(r["planning_backups"] for r in e) > 0 or method == "prql"  # a method that computes was compared
 
 
