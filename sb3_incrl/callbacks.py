@@ -229,7 +229,9 @@ class IncrementalAdapt(BaseCallback):
             adaptation = adapt_q_table(self.model.q_table, arrays, detection, self.m, self.model.gamma, self.theta,
                                        self.max_sweeps)
             self._install(adaptation, detection)
-            self._publish(self._history_record([], detection, adaptation, time.perf_counter() - started))
+            record = self._history_record([], detection, adaptation, time.perf_counter() - started)
+            record.update(cause=self._monitor.cause)  # "change", or "remeasure": a re-plan while re-measuring
+            self._publish(record)
         self.model.env_model.arrays = self._monitor.observe(
             self.model.env_model.arrays, *step, grow=lambda m: with_more_slots(m, 2 * m.successor.shape[2]))
         return True

@@ -136,6 +136,8 @@ def test_sb3_loop_re_measures_after_a_slip_change():
     model.learn(drift_at + 20_000, callback=adapt)
     assert adapt.history and all(record["timestep"] > drift_at for record in adapt.history)
     assert adapt._monitor.remeasuring
+    causes = [record["cause"] for record in adapt.history]
+    assert causes[0] == "change" and causes.count("remeasure") > 50  # re-plans as records double (1 + 225 measured)
     arrays = model.env_model.arrays
     assert arrays.count.sum() <= 20_000  # the records hold the new slip's outcomes alone (19 949 measured)
     after = table_from_env(env.unwrapped)

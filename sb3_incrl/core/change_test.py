@@ -353,6 +353,8 @@ class ChangeMonitor:
         self.stats: ChangeStats | None = None
         self._pending: list[tuple[int, int, int, int, bool]] = []
         self._last_pairs: tuple[np.ndarray, np.ndarray] | None = None
+        #: why the last mask :meth:`flush` returned was given: "change" (found by the test) or "remeasure"
+        self.cause = "change"
 
     def flush(self, model: ModelArrays) -> np.ndarray | None:
         """Replace the records of the pairs found changed at the last step (re-measuring: forget the
@@ -362,6 +364,7 @@ class ChangeMonitor:
             replace_record(model, self._fit(model), s, a, verdict, s_next, terminal)
             drift[s, a] = True
         self._pending.clear()
+        self.cause = "change" if drift.any() else "remeasure"
         if drift.any() and self.remeasure:
             forget_records(model, self._fit(model), drift)
             self.remeasuring = True
