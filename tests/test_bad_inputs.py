@@ -305,11 +305,13 @@ def test_a_saved_model_holds_json_only_and_loads_back_as_it_was(saved) -> None:
 
 
 # ------------------------------------------------------------------ results folders
-def test_reproduce_into_a_foreign_folder_is_refused_and_leaves_it_alone(tmp_path, capsys) -> None:
+@pytest.mark.parametrize("command", [["reproduce", "simple-maze"], ["benchmark", "--problems", "simple-maze"]])
+def test_a_run_into_a_foreign_folder_is_refused_and_leaves_it_alone(tmp_path, capsys, command) -> None:
     (tmp_path / "summary.json").write_text('{"mine": true}')
-    assert main(["reproduce", "simple-maze", "--runs", "1", "--episodes", "5", "--out", str(tmp_path), "--no-progress"]) == 2
+    assert main([*command, "--runs", "1", "--episodes", "5", "--out", str(tmp_path), "--no-progress"]) == 2
     err = capsys.readouterr().err
-    assert f"{tmp_path} is not empty (it holds summary.json) and has no config.json of sb3-incrl reproduce" in err
+    assert (f"{tmp_path} is not empty (it holds summary.json) and has no config.json of sb3-incrl {command[0]}"
+            in err)
     assert [p.name for p in tmp_path.iterdir()] == ["summary.json"] and "mine" in (tmp_path / "summary.json").read_text()
 
 

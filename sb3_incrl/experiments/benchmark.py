@@ -42,11 +42,11 @@ from sb3_incrl.experiments.figures import Panel, plot_panels, plot_ratios
 from sb3_incrl.experiments.limits import physical_limit
 from sb3_incrl.experiments.methods import METHODS, run_one
 from sb3_incrl.experiments.problems import PROBLEMS, STOCHASTIC_PROBLEMS, Problem, StochasticProblem
+from sb3_incrl.experiments.run_folder import check_resumable, finished, jobs, out_dir, positive_int
 from sb3_incrl.experiments.stochastic_methods import (
     STOCHASTIC_EXPLORATIONS, STOCHASTIC_METHODS, StochasticProtocol, check_exploration, check_stochastic_methods,
     run_one_stochastic,
 )
-from sb3_incrl.experiments.reproduce import _check_resumable, _finished, _jobs, _out_dir, _positive_int
 from sb3_incrl.jsonio import atomic_path, jsonable, write_json_atomic
 
 #: the problems of the matrix when ``--problems`` is not given
@@ -157,13 +157,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              f"deterministic: {','.join(METHODS)}; stochastic: {','.join(STOCHASTIC_METHODS)})")
     parser.add_argument("--exploration", choices=[*EXPLORATIONS, "both"], default="both",
                         help="exploration of every stage (default both; stochastic problems: epsilon_greedy only)")
-    parser.add_argument("--runs", type=_positive_int, default=10, help="independent runs per cell (default 10)")
-    parser.add_argument("--episodes", type=_positive_int, default=None,
+    parser.add_argument("--runs", type=positive_int, default=10, help="independent runs per cell (default 10)")
+    parser.add_argument("--episodes", type=positive_int, default=None,
                         help=f"episodes after the drift (default {Protocol.episodes}; stochastic problems: "
                              f"{StochasticProtocol.episodes})")
-    parser.add_argument("--jobs", type=_jobs, default=-1, help="worker processes (default -1: all cores)")
+    parser.add_argument("--jobs", type=jobs, default=-1, help="worker processes (default -1: all cores)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the benchmark (default 0)")
-    parser.add_argument("--out", type=_out_dir, default=Path("results") / "benchmark",
+    parser.add_argument("--out", type=out_dir, default=Path("results") / "benchmark",
                         help="output folder (default results/benchmark)")
     parser.add_argument("--backend", choices=BACKENDS, default="loky",
                         help="loky: local processes; ray: a Ray cluster (pip install 'sb3-incrl[ray]')")
@@ -336,7 +336,7 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as err:
         return _error(str(err))
     config = _config(args, the_plan)
-    why = _check_resumable(args.out, config)
+    why = check_resumable(args.out, config, "sb3-incrl benchmark")
     if args.backend == "ray" and importlib.util.find_spec("ray") is None:
         why = "--backend ray needs Ray: pip install 'sb3-incrl[ray]'"
     if why:
@@ -355,7 +355,7 @@ def run(args: argparse.Namespace) -> int:
 
     everything = [(p, e, i) for p, e in cases for i in range(args.runs)]
     todo = [(p, the_plan.protocol(p), e, args.seed, i, the_plan.methods[p.name]) for p, e, i in everything
-            if not _finished(out, e, i, p.name, args.resume)]
+            if not finished(out, e, i, p.name, args.resume)]
     bar = tqdm(total=len(everything), initial=len(everything) - len(todo), unit="run", desc="benchmark",
                disable=args.no_progress, file=sys.stderr)
     with bar:

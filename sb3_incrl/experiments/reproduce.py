@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
-import json
 import sys
 import time
 from pathlib import Path
@@ -29,6 +28,7 @@ from sb3_incrl.experiments.engine import Protocol
 from sb3_incrl.experiments.methods import METHOD_LABELS, PAPER_METHODS, run_one
 from sb3_incrl.experiments.figures import Panel, plot_learning_steps, plot_panels, plot_pictures
 from sb3_incrl.experiments.problems import EXPERIMENTS, Experiment, Problem
+from sb3_incrl.experiments.run_folder import check_resumable, finished, jobs, out_dir, positive_int
 
 #: ``--engine`` choices: both give the same record per run (see ``_runner``)
 ENGINES = ("batch", "sb3")
@@ -36,43 +36,16 @@ ENGINES = ("batch", "sb3")
 FORMAT = 2  # 2: greedy routes judged by return and recorded
 
 
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"{value} must be >= 1")
-    return value
-
-
-def _jobs(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if value == 0 or value < -1:
-        raise argparse.ArgumentTypeError(f"{value} is not allowed: give a number of processes >= 1, or -1 for all cores")
-    return value
-
-
-def _out_dir(text: str) -> Path:
-    path = Path(text)
-    if path.exists() and not path.is_dir():
-        raise argparse.ArgumentTypeError(f"{text!r} exists and is not a directory; give a new or an existing folder")
-    return path
-
-
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("problem", choices=sorted(EXPERIMENTS), help="which experiment")
-    parser.add_argument("--runs", type=_positive_int, default=100, help="independent runs per exploration (default 100)")
-    parser.add_argument("--episodes", type=_positive_int, default=Protocol.episodes,
+    parser.add_argument("--runs", type=positive_int, default=100, help="independent runs per exploration (default 100)")
+    parser.add_argument("--episodes", type=positive_int, default=Protocol.episodes,
                         help=f"episodes after the drift (default {Protocol.episodes})")
     parser.add_argument("--exploration", choices=[*EXPLORATIONS, "both"], default="both",
                         help="exploration of every stage (default both, one figure each)")
-    parser.add_argument("--jobs", type=_jobs, default=-1, help="worker processes (default -1: all cores)")
+    parser.add_argument("--jobs", type=jobs, default=-1, help="worker processes (default -1: all cores)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the experiment (default 0)")
-    parser.add_argument("--out", type=_out_dir, default=None, help="output folder (default results/<problem>)")
+    parser.add_argument("--out", type=out_dir, default=None, help="output folder (default results/<problem>)")
     parser.add_argument("--engine", choices=ENGINES, default="batch",
                         help="batch: compiled engine (fast); sb3: TabularQ + IncrementalAdapt via model.learn (slow)")
     parser.add_argument("--backend", choices=BACKENDS, default="loky",
@@ -96,29 +69,6 @@ def _config(args: argparse.Namespace, protocol: Protocol) -> dict[str, Any]:
             "protocol": protocol.to_dict()}
 
 
-def _check_resumable(out: Path, config: dict[str, Any]) -> str | None:
-    """Why ``out`` cannot hold this experiment, or None (new folder, or the same experiment)."""
-    path = out / "config.json"
-    if not path.is_file():
-        present = sorted(out.iterdir()) if out.is_dir() else []
-        if present:
-            return (f"{out} is not empty (it holds {present[0].name}) and has no config.json of sb3-incrl reproduce: "
-                    "its files were not written by this project and would be overwritten; use another --out")
-        return None
-    try:
-        with open(path) as handle:
-            saved = json.load(handle)
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
-        return f"{path} is unreadable ({err}); use another --out"
-    if not isinstance(saved, dict) or "format" not in saved:
-        return f"{path} was not written by sb3-incrl reproduce (no 'format' key); use another --out"
-    if saved != config:
-        changed = sorted(k for k in config if saved.get(k) != config[k])
-        return (f"{out} holds a different experiment (differs in: {', '.join(changed)}); "
-                "run with the same arguments to resume, or use another --out")
-    return None
-
-
 Records = dict[str, dict[str, list[dict[str, Any]]]]  # problem -> exploration -> runs
 
 
@@ -128,7 +78,7 @@ def run(args: argparse.Namespace) -> int:
     out = args.out if args.out is not None else Path("results") / args.problem
     explorations = list(EXPLORATIONS) if args.exploration == "both" else [args.exploration]
     config = _config(args, protocol)
-    problem_why = _check_resumable(out, config)
+    problem_why = check_resumable(out, config, "sb3-incrl reproduce")
     if args.backend == "ray" and importlib.util.find_spec("ray") is None:
         problem_why = "--backend ray needs Ray: pip install 'sb3-incrl[ray]'"
     if problem_why:
@@ -140,7 +90,7 @@ def run(args: argparse.Namespace) -> int:
     nested = not experiment.single
     folder = {p.name: (p.name if nested else None) for p in experiment.problems}
     everything = [(p, e, i) for p in experiment.problems for e in explorations for i in range(args.runs)]
-    todo = [(p, e, i) for p, e, i in everything if not _finished(out, e, i, folder[p.name], args.resume)]
+    todo = [(p, e, i) for p, e, i in everything if not finished(out, e, i, folder[p.name], args.resume)]
     done = len(everything) - len(todo)
     started = time.perf_counter()
     tasks = [(p, protocol, e, args.seed, i) for p, e, i in todo]
@@ -175,13 +125,6 @@ def run(args: argparse.Namespace) -> int:
     print(table)
     print(f"\n{len(todo)} runs computed in {elapsed:.1f} s ({done} resumed); results in {out}/")
     return 0
-
-
-def _finished(out: Path, exploration: str, run_index: int, problem: str | None, check: bool) -> bool:
-    """Whether a run is done: its file exists (and, with ``check`` (``--resume``), reads back)."""
-    if check:
-        return results.run_is_readable(out, exploration, run_index, problem)
-    return results.run_path(out, exploration, run_index, problem).is_file()
 
 
 def _pool(records: Records, problems: tuple[Problem, ...]) -> dict[str, list[dict[str, Any]]]:
