@@ -38,6 +38,8 @@ from sb3_incrl.core.model import SLOTS_FULL, ModelArrays, empty_model
 from sb3_incrl.core.table import TransitionTable
 
 #: ``plan_route`` found no untaken pair of the neighbourhood within reach
+#: the radius of a walk that does not grow the neighbourhood (the route detector's)
+NO_GROWTH = -1
 NO_ROUTE = -1
 
 
@@ -217,6 +219,7 @@ def observe_local_step(
     It grows around the drift pair's state and around its recorded successors (the changed
     cell, as the model knew it), so that a drift spanning several cells is followed along.
 
+    With ``radius`` = ``NO_GROWTH`` (the route detector's walks) it only lists the pair as taken.
     Returns the code of ``observe_detector_step`` (``SLOTS_FULL``: nothing recorded).
     """
     was_drift = drift[s, a]
@@ -226,12 +229,54 @@ def observe_local_step(
     if observed.count[s, a] == 1:
         search.taken[search.size[1]] = s * original.count.shape[1] + a
         search.size[1] += 1
-    if drift[s, a] and not was_drift:
+    if radius != NO_GROWTH and drift[s, a] and not was_drift:
         expand_region(original, search, s, radius)
         for k in range(original.successor.shape[2]):  # the cell that changed, as the model knew it
             if original.successor[s, a, k] >= 0:
                 expand_region(original, search, original.successor[s, a, k], radius)
     return code
+
+
+@nb.njit(cache=True)
+def walk_route_on_table(table: TransitionTable, original: ModelArrays, observed: ModelArrays, drift: np.ndarray,
+                        search: LocalSearch, current: int, length: int, radius: int, steps: int, max_steps: int,
+                        reward_tolerance: float) -> tuple[int, int, bool]:
+    """Take the planned actions ``search.route[:length + 1]`` on the table, each step observed, until the route
+    is done, a step departs from the prediction, an episode ends (then on from ``table.start``) or ``steps``
+    reaches ``max_steps``. Returns (steps, current state, whether an episode ended)."""
+    for i in range(length + 1):
+        a = search.route[i]
+        expected, _ = predicted_step(original, observed, current, a)
+        s_next, done = table.next_state[current, a], table.terminal[current, a]
+        if observe_local_step(original, observed, drift, search, current, a, table.reward[current, a], s_next, done,
+                              radius, reward_tolerance) == SLOTS_FULL:
+            raise ValueError("the detector's model has too few successor slots for this table")
+        steps += 1
+        current = table.start if done else s_next
+        if done or s_next != expected or steps >= max_steps:
+            return steps, current, done
+    return steps, current, False
+
+
+def walk_route_in_env(env: gym.Env, original: ModelArrays, observed: ModelArrays, drift: np.ndarray,
+                      search: LocalSearch, current: int, actions: list[int], radius: int, steps: int, max_steps: int,
+                      reward_tolerance: float) -> tuple[int, int, bool]:
+    """:func:`walk_route_on_table` in a gymnasium environment: ``actions`` taken through ``checked_step``; an
+    episode that ends (terminated or truncated) goes on from ``env.reset``."""
+    n_states = original.count.shape[0]
+    for a in actions:
+        expected, _ = predicted_step(original, observed, current, a)
+        s_next, r, terminated, truncated = checked_step(env, a, n_states)
+        if observe_local_step(original, observed, drift, search, current, a, r, s_next, terminated, radius,
+                              reward_tolerance) == SLOTS_FULL:
+            raise ValueError("the detector's model has too few successor slots for this environment")
+        steps += 1
+        current = s_next
+        if terminated or truncated:
+            return steps, checked_state(env.reset()[0], n_states, "reset state"), True
+        if s_next != expected or steps >= max_steps:
+            return steps, current, False
+    return steps, current, False
 
 
 @nb.njit(cache=True)
@@ -246,21 +291,11 @@ def _local_on_table(table, original, observed, drift, search, current, radius, m
         if length == NO_ROUTE:
             return steps, episodes, True
         search.route[length] = final
-        for i in range(length + 1):
-            a = search.route[i]
-            expected, _ = predicted_step(original, observed, current, a)
-            s_next = table.next_state[current, a]
-            done = table.terminal[current, a]
-            if observe_local_step(original, observed, drift, search, current, a, table.reward[current, a], s_next,
-                                  done, radius, reward_tolerance) == SLOTS_FULL:
-                raise ValueError("the detector's model has too few successor slots for this table")
-            steps += 1
-            current = table.start if done else s_next
-            episodes += done
-            if done:  # from the start, the way back to the neighbourhood can be long
-                limit = n_states
-            if done or s_next != expected or steps >= max_steps:
-                break
+        steps, current, ended = walk_route_on_table(table, original, observed, drift, search, current, length, radius,
+                                                    steps, max_steps, reward_tolerance)
+        if ended:  # from the start, the way back to the neighbourhood can be long
+            episodes += 1
+            limit = n_states
     return steps, episodes, False
 
 
@@ -364,20 +399,12 @@ def detect_local(
         if length == NO_ROUTE:
             finished = True
             break
-        for a in [*search.route[:length].tolist(), final]:
-            expected, _ = predicted_step(original, observed, current, a)
-            s_next, r, terminated, truncated = checked_step(env, a, n_states)
-            if observe_local_step(original, observed, drift, search, current, a, r, s_next, terminated,
-                                  int(radius), float(reward_tolerance)) == SLOTS_FULL:
-                raise ValueError("the detector's model has too few successor slots for this environment")
-            steps += 1
-            current = s_next
-            if terminated or truncated:
-                current = checked_state(env.reset()[0], n_states, "reset state")
-                episodes += 1
-                limit = n_states
-            if terminated or truncated or s_next != expected or steps >= max_steps:
-                break
+        steps, current, ended = walk_route_in_env(env, original, observed, drift, search, current,
+                                                  [*search.route[:length].tolist(), final], int(radius), steps,
+                                                  max_steps, float(reward_tolerance))
+        if ended:
+            episodes += 1
+            limit = n_states
     return _local_result(original, observed, drift, search, steps, episodes, finished)
 
 

@@ -18,7 +18,7 @@ route (an obstacle with a detour) costs nothing: no step is taken.
 
 Every step goes through :func:`~sb3_incrl.core.detection.observe_detector_step` (the same
 record-and-drift-test rule as every detector); the routes are the local detector's
-breadth-first searches (:mod:`sb3_incrl.core.local_detection`) with another target.
+breadth-first searches and walks (:mod:`sb3_incrl.core.local_detection`) with another target.
 """
 
 from __future__ import annotations
@@ -27,11 +27,12 @@ import gymnasium as gym
 import numba as nb
 import numpy as np
 
-from sb3_incrl.core.detection import DetectionResult, checked_state, checked_step, observe_detector_step
+from sb3_incrl.core.detection import DetectionResult, checked_state
 from sb3_incrl.core.local_detection import (
-    NO_ROUTE, LocalSearch, begin_search, enqueue_successors, local_search, predicted_step, trace_route,
+    NO_GROWTH, NO_ROUTE, LocalSearch, begin_search, enqueue_successors, local_search, predicted_step, trace_route,
+    walk_route_in_env, walk_route_on_table,
 )
-from sb3_incrl.core.model import SLOTS_FULL, ModelArrays, with_more_slots
+from sb3_incrl.core.model import ModelArrays, with_more_slots
 from sb3_incrl.core.table import TransitionTable
 
 
@@ -100,17 +101,6 @@ def plan_to_candidate(original: ModelArrays, observed: ModelArrays, search: Loca
 
 
 @nb.njit(cache=True)
-def observe_route_step(original: ModelArrays, observed: ModelArrays, drift: np.ndarray, search: LocalSearch,
-                       s: int, a: int, r: float, s_next: int, terminal: bool, reward_tolerance: float) -> int:
-    """One real step of the route detector: the detectors' per-step rule, and the pair listed once as taken."""
-    code = observe_detector_step(original, observed, drift, s, a, r, s_next, terminal, reward_tolerance)
-    if code != SLOTS_FULL and observed.count[s, a] == 1:
-        search.taken[search.size[1]] = s * original.count.shape[1] + a
-        search.size[1] += 1
-    return code
-
-
-@nb.njit(cache=True)
 def _route_on_table(table, original, observed, drift, search, current, goal, max_steps, reward_tolerance):
     steps, episodes = 0, 1
     while steps < max_steps:
@@ -120,18 +110,9 @@ def _route_on_table(table, original, observed, drift, search, current, goal, max
         if length == NO_ROUTE:
             return steps, episodes, False
         search.route[length] = final
-        for i in range(length + 1):
-            a = search.route[i]
-            expected, _ = predicted_step(original, observed, current, a)
-            s_next, done = table.next_state[current, a], table.terminal[current, a]
-            if observe_route_step(original, observed, drift, search, current, a, table.reward[current, a], s_next,
-                                  done, reward_tolerance) == SLOTS_FULL:
-                raise ValueError("the detector's model has too few successor slots for this table")
-            steps += 1
-            current = table.start if done else s_next
-            episodes += done
-            if done or s_next != expected or steps >= max_steps:
-                break
+        steps, current, ended = walk_route_on_table(table, original, observed, drift, search, current, length,
+                                                    NO_GROWTH, steps, max_steps, reward_tolerance)
+        episodes += ended
     return steps, episodes, knows_goal_route(original, observed, search, table.start, goal, reward_tolerance)
 
 
@@ -199,18 +180,9 @@ def detect_route(env: gym.Env, original: ModelArrays, surprise: DetectionResult,
         length, final = plan_to_candidate(original, observed, search, current)
         if length == NO_ROUTE:
             break
-        for a in [*search.route[:length].tolist(), final]:
-            expected, _ = predicted_step(original, observed, current, a)
-            s_next, r, terminated, truncated = checked_step(env, a, n_states)
-            if observe_route_step(original, observed, drift, search, current, a, r, s_next, terminated,
-                                  tolerance) == SLOTS_FULL:
-                raise ValueError("the detector's model has too few successor slots for this environment")
-            steps += 1
-            current = s_next
-            if terminated or truncated:
-                current = checked_state(env.reset()[0], n_states, "reset state")
-                episodes += 1
-            if terminated or truncated or s_next != expected or steps >= max_steps:
-                break
+        steps, current, ended = walk_route_in_env(env, original, observed, drift, search, current,
+                                                  [*search.route[:length].tolist(), final], NO_GROWTH, steps,
+                                                  max_steps, tolerance)
+        episodes += ended
     found = knows_goal_route(original, observed, search, start, goal, tolerance)
     return _route_result(surprise, observed, drift, search, steps, episodes if steps else 0, found)
