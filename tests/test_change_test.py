@@ -10,8 +10,9 @@ from sb3_incrl.core.change_test import (
     NO_CHANGE, REWARD_CHANGE, SUCCESSOR_CHANGE, change_test, empty_stats, replace_record, threshold,
 )
 from sb3_incrl.core.model import empty_model, record_transition
+from sb3_incrl.core.qlearning import EPSILON_GREEDY
 from sb3_incrl.core.rng import make_rng, random_uniform
-from sb3_incrl.core.stochastic import gaussian
+from sb3_incrl.core.stochastic import gaussian, learn_steps, new_cursor, stochastic_table
 
 H = threshold(1e-8)
 
@@ -78,13 +79,42 @@ def test_noisy_reward_shift_is_found_and_its_mean_replaced():
     assert model.reward_sum[0, 0] / model.count[0, 0] < -60.0  # the new rewards only, not averaged with 2000 old
 
 
-def test_deterministic_reward_change_is_a_change_at_once_and_equal_rewards_never_are():
+def test_deterministic_reward_change_is_found_at_the_fourth_visit_and_equal_rewards_never_are():
     model, stats = _pair()
     step, _ = _stream(model, stats, np.array([1.0]), np.array([-0.1]), 0.0, 1000, H, make_rng(0))
     assert step == -1
     step, verdict = _stream(model, stats, np.array([1.0]), np.array([-0.2]), 0.0, 10, H, make_rng(0))
-    assert (step, verdict) == (0, REWARD_CHANGE)
-    assert model.count[0, 0] == 1 and model.reward_sum[0, 0] == pytest.approx(-0.2)
+    # ~log(1000 / 2) nats a visit: 5.5, 6.5, 6.0, 5.6 reach h = 19.1 at the 4th (step 3)
+    assert (step, verdict) == (3, REWARD_CHANGE)
+    assert model.count[0, 0] == 4 and model.reward_sum[0, 0] == pytest.approx(-0.8)  # the new rewards alone
+
+
+def _two_reward_world(bump_reward: float):
+    """State 0 (start), action 0: back to 0 paying -1 (p 0.65) or -100 (p 0.05, CliffWalking's cliff:
+    the same successor as the bump), or the terminal 1 (p 0.3); action 1: the terminal 1 paying ``bump_reward``."""
+    next_state = np.array([[[0, 0, 1], [1, 1, 1]], [[1, 1, 1], [1, 1, 1]]])
+    probability = np.array([[[0.65, 0.05, 0.3], [1.0, 0.0, 0.0]], [[1.0, 0.0, 0.0], [1.0, 0.0, 0.0]]])
+    terminal = np.array([[[False, False, True], [True, True, True]], [[True] * 3, [True] * 3]])
+    reward = np.array([[[-1.0, -100.0, 0.0], [bump_reward, 0.0, 0.0]], [[0.0] * 3, [0.0] * 3]])
+    return stochastic_table(next_state, probability, terminal, reward, start=0)
+
+
+def test_a_two_reward_successor_is_no_change_and_a_deterministic_reward_change_is_found_in_a_few_visits():
+    table = _two_reward_world(-1.0)
+    q, model, stats = np.zeros((2, 2)), empty_model(2, 2, 4), empty_stats(2, 2, 4)
+    cursor, rng = new_cursor(table), make_rng(3)  # (the rule "equal rewards are deterministic" alarmed here)
+    # actions at random: (0, 0) is taken ~5 x 10^4 times, its successor 0 pays -1 or -100 at random
+    assert learn_steps(q, model, stats, table, EPSILON_GREEDY, 1.0, 0.1, 0.9, 100, H, 100_000, cursor, rng) \
+        == (NO_CHANGE, -1, -1)
+    k = int(np.flatnonzero((model.successor[0, 0] == 0) & ~model.successor_terminal[0, 0])[0])
+    values, counts = stats.reward_values[0, 0, k], stats.reward_value_n[0, 0, k]
+    assert model.count[0, 0] > 45_000 and not stats.reward_varied[0, 0, k] and sorted(values) == [-100.0, -1.0]
+    assert counts[values == -100.0][0] / counts.sum() == pytest.approx(1 / 14, abs=0.01)
+    start = cursor[3]  # greedy from here: every step takes (0, 1) (Q(0, 1) ~ -1 > Q(0, 0) ~ -11)
+    verdict, s, a = learn_steps(q, model, stats, _two_reward_world(-5.0), EPSILON_GREEDY, 0.0, 0.1, 0.9, 100, H,
+                                100, cursor, rng)
+    assert (verdict, s, a) == (REWARD_CHANGE, 0, 1) and cursor[3] - start <= 3
+    assert model.reward_sum[0, 1] / model.count[0, 1] == pytest.approx(-5.0)
 
 
 def test_change_monitor_replaces_the_record_once_the_model_holds_the_step_and_grows_slots():

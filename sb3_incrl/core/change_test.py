@@ -8,12 +8,16 @@ non-anticipating plug-in alternative of Lorden & Pollak 2005) on the outcomes it
   record, Chinese-restaurant smoothed (``N_k / (N + 1)``, a new successor ``1 / (N + 1)``);
   the alternative by the outcomes since the CUSUM last restarted (its *cycle*), shrunk with
   weight 1 to the uniform over the recorded successors and "a new one";
-* **rewards**, per successor slot (r(s, a, s') is what a slip does not change): Hawkins'
-  self-starting test (1987). With a Gaussian reward the studentized recursive residual
-  ``T = (r - mean) / (sd * sqrt(1 + 1/n))`` of the n previous rewards is exactly Student-t
-  with n - 1 degrees of freedom and independent of the past, whatever the unknown mean and
-  spread; the alternative is the t shifted by the cycle's mean residual. A record of equal
-  rewards is deterministic: a different reward after two equal ones is a change for sure.
+* **rewards**, per successor slot (r(s, a, s') is what a slip does not change), in two modes.
+  While the slot's rewards take at most ``REWARD_VALUES`` distinct values (a deterministic
+  reward, or a discrete mixture such as CliffWalking's start, reached both by a wall bump at -1
+  and by the cliff at -100) they are *categorical*, tested exactly as the successors are: a
+  Chinese-restaurant null over the recorded values against the cycle's plug-in. Once more values
+  come (continuous noise) Hawkins' self-starting test (1987): with a Gaussian reward the
+  studentized recursive residual ``T = (r - mean) / (sd * sqrt(1 + 1/n))`` of the n previous
+  rewards is exactly Student-t with n - 1 degrees of freedom and independent of the past,
+  whatever the unknown mean and spread; the alternative is the t shifted by the cycle's mean
+  residual.
 
 Both are likelihood-ratio CUSUMs ``W = max(0, W + log q(x)/p(x))`` with a predictable q
 (estimated from the last ``estimator_window(h)`` outcomes of the cycle), so each cycle's
@@ -22,7 +26,8 @@ inequality, reaches ``e^h`` with probability at most ``e^-h``. A step starts at 
 per test, so the expected number of false alarms per step is at most ``2 e^-h``: the user
 gives that rate (``false_alarm_rate``) and ``h = log(2 / false_alarm_rate)``, no tolerances.
 (For rewards the bound is exact under Gaussian noise; for successors it holds as the record
-grows, since the record then estimates the null; ``benchmarks/bench_false_drift.py`` measures it.)
+grows, since the record then estimates the null, and so it does for categorical rewards;
+``benchmarks/bench_false_drift.py`` measures it.)
 
 On an alarm the pair's record is *replaced* by the cycle's outcomes (the outcomes since the
 estimated change), not averaged with the old ones: :func:`replace_record`.
@@ -52,6 +57,9 @@ REMEASURED = 3
 
 #: concentration of the Chinese-restaurant null and of the alternative's shrinkage (a non-informative 1)
 _ALPHA = 1.0
+#: distinct rewards a slot may take and stay categorical (two: a deterministic reward and one
+#: mixture of two events, CliffWalking's wall and cliff); a slot with more is judged by Hawkins' test
+REWARD_VALUES = 2
 
 
 class ChangeStats(NamedTuple):
@@ -59,10 +67,11 @@ class ChangeStats(NamedTuple):
 
     Successor test: ``successor_cusum`` W, ``cycle_total`` / ``cycle_count`` the outcomes of
     the current cycle per slot. Reward test, per slot: the record's reward stream (``reward_n``,
-    Welford ``reward_mean`` / ``reward_m2``, ``reward_first`` and ``reward_varied``: whether
-    two rewards ever differed), ``reward_cusum`` W and the cycle's ``cycle_rewards``,
-    ``cycle_reward_sum`` / ``cycle_reward_sq`` (of the rewards) and ``cycle_residual_sum``
-    (of the residuals T, for the alternative's shift).
+    Welford ``reward_mean`` / ``reward_m2``; its distinct values ``reward_values`` with their
+    counts ``reward_value_n``, (S, A, K, REWARD_VALUES), filled from the front; ``reward_varied``:
+    it took more values than that, Hawkins' test judges it), ``reward_cusum`` W and the cycle's
+    ``cycle_rewards``, ``cycle_value_n`` (per value), ``cycle_reward_sum`` / ``cycle_reward_sq``
+    (of the rewards) and ``cycle_residual_sum`` (of the residuals T, for the alternative's shift).
     """
 
     successor_cusum: np.ndarray
@@ -71,10 +80,12 @@ class ChangeStats(NamedTuple):
     reward_n: np.ndarray
     reward_mean: np.ndarray
     reward_m2: np.ndarray
-    reward_first: np.ndarray
+    reward_values: np.ndarray
+    reward_value_n: np.ndarray
     reward_varied: np.ndarray
     reward_cusum: np.ndarray
     cycle_rewards: np.ndarray
+    cycle_value_n: np.ndarray
     cycle_reward_sum: np.ndarray
     cycle_reward_sq: np.ndarray
     cycle_residual_sum: np.ndarray
@@ -83,12 +94,14 @@ class ChangeStats(NamedTuple):
 def empty_stats(n_states: int, n_actions: int, slots: int) -> ChangeStats:
     """Statistics of a model in which no pair was taken yet."""
     pair, slot = (n_states, n_actions), (n_states, n_actions, slots)
+    value = (*slot, REWARD_VALUES)
     return ChangeStats(
         successor_cusum=np.zeros(pair), cycle_total=np.zeros(pair, np.int64), cycle_count=np.zeros(slot, np.int64),
         reward_n=np.zeros(slot, np.int64), reward_mean=np.zeros(slot), reward_m2=np.zeros(slot),
-        reward_first=np.zeros(slot), reward_varied=np.zeros(slot, np.bool_), reward_cusum=np.zeros(slot),
-        cycle_rewards=np.zeros(slot, np.int64), cycle_reward_sum=np.zeros(slot), cycle_reward_sq=np.zeros(slot),
-        cycle_residual_sum=np.zeros(slot),
+        reward_values=np.zeros(value), reward_value_n=np.zeros(value, np.int64),
+        reward_varied=np.zeros(slot, np.bool_), reward_cusum=np.zeros(slot),
+        cycle_rewards=np.zeros(slot, np.int64), cycle_value_n=np.zeros(value, np.int64),
+        cycle_reward_sum=np.zeros(slot), cycle_reward_sq=np.zeros(slot), cycle_residual_sum=np.zeros(slot),
     )
 
 
@@ -104,7 +117,7 @@ def with_more_stat_slots(stats: ChangeStats, slots: int) -> ChangeStats:
     n_states, n_actions, k = stats.cycle_count.shape
     grown = empty_stats(n_states, n_actions, slots)
     for old, new in zip(stats, grown):
-        if old.ndim == 3:
+        if old.ndim >= 3:  # per slot (S, A, K) or per slot and value (S, A, K, REWARD_VALUES)
             new[:, :, :k] = old
         else:
             new[:] = old
@@ -166,41 +179,107 @@ def _log_t(x: float, dof: float) -> float:
 
 
 @nb.njit(cache=True, _nrt=False)
-def reward_log_ratio(stats: ChangeStats, s: int, a: int, k: int, r: float) -> tuple[float, float, bool]:
-    """(log q/p of reward ``r`` in slot ``k``, its residual T, whether a deterministic record departs).
-
-    Fewer than two rewards recorded (or a new slot) give no evidence: the test is self-starting.
-    """
-    n = stats.reward_n[s, a, k]
-    if n == 0:
-        return 0.0, 0.0, False
-    if not stats.reward_varied[s, a, k]:
-        departs = r != stats.reward_first[s, a, k] and n >= 2
-        return 0.0, 0.0, departs
-    if n < 2:
-        return 0.0, 0.0, False
-    sd = math.sqrt(stats.reward_m2[s, a, k] / (n - 1))
-    if sd == 0.0:  # rewards that differed by less than rounding: nothing to judge by
-        return 0.0, 0.0, False
-    residual = (r - stats.reward_mean[s, a, k]) / (sd * math.sqrt(1.0 + 1.0 / n))
-    shift = stats.cycle_residual_sum[s, a, k] / (stats.cycle_rewards[s, a, k] + 1.0)
-    dof = float(n - 1)
-    return _log_t(residual - shift, dof) - _log_t(residual, dof), residual, False
+def value_index(stats: ChangeStats, s: int, a: int, k: int, r: float) -> int:
+    """The position of reward ``r`` among slot k's recorded values (its own, else the first free one), -1 when full."""
+    for j in range(REWARD_VALUES):
+        if stats.reward_value_n[s, a, k, j] == 0 or stats.reward_values[s, a, k, j] == r:
+            return j
+    return -1
 
 
 @nb.njit(cache=True, _nrt=False)
-def _add_reward(stats: ChangeStats, s: int, a: int, k: int, r: float) -> None:
-    """Welford's update of slot k's reward stream."""
+def categorical_log_ratio(stats: ChangeStats, s: int, a: int, k: int, j: int) -> float:
+    """log q/p of the reward at value position ``j`` (-1: a value beyond the room), as for successors.
+
+    The null is the record's Chinese-restaurant predictive (``N_j / (N + 1)``, a value never seen
+    ``1 / (N + 1)``); the alternative the cycle's counts shrunk to the uniform over the recorded
+    values and "a new one". A deterministic reward that changes thus gains ~log(N / 2) per visit
+    (a record of 1000 equal rewards: found at the 4th visit of the new one), never at once.
+    """
+    n = stats.reward_n[s, a, k]
+    kinds = 1
+    for i in range(REWARD_VALUES):
+        if stats.reward_value_n[s, a, k, i] > 0:
+            kinds += 1
+    n_j = stats.reward_value_n[s, a, k, j] if j >= 0 else 0
+    null = (n_j if n_j > 0 else _ALPHA) / (n + _ALPHA)
+    cycle_j = stats.cycle_value_n[s, a, k, j] if j >= 0 else 0
+    alternative = (cycle_j + _ALPHA / kinds) / (stats.cycle_rewards[s, a, k] + _ALPHA)
+    return math.log(alternative / null)
+
+
+@nb.njit(cache=True, _nrt=False)
+def reward_log_ratio(stats: ChangeStats, s: int, a: int, k: int, r: float, j: int) -> tuple[float, float]:
+    """(log q/p of reward ``r`` in slot ``k``, its residual T for Hawkins' test, 0 while categorical).
+
+    The first reward of a slot gives no evidence: the test is self-starting.
+    """
     n = stats.reward_n[s, a, k]
     if n == 0:
-        stats.reward_first[s, a, k] = r
-    elif r != stats.reward_first[s, a, k]:
+        return 0.0, 0.0
+    if not stats.reward_varied[s, a, k]:
+        return categorical_log_ratio(stats, s, a, k, j), 0.0
+    if n < 2:
+        return 0.0, 0.0
+    sd = math.sqrt(stats.reward_m2[s, a, k] / (n - 1))
+    if sd == 0.0:  # rewards that differed by less than rounding: nothing to judge by
+        return 0.0, 0.0
+    residual = (r - stats.reward_mean[s, a, k]) / (sd * math.sqrt(1.0 + 1.0 / n))
+    shift = stats.cycle_residual_sum[s, a, k] / (stats.cycle_rewards[s, a, k] + 1.0)
+    dof = float(n - 1)
+    return _log_t(residual - shift, dof) - _log_t(residual, dof), residual
+
+
+@nb.njit(cache=True, _nrt=False)
+def _add_reward(stats: ChangeStats, s: int, a: int, k: int, r: float, j: int) -> None:
+    """Welford's update of slot k's reward stream, and its value counts while it is categorical."""
+    if j >= 0:
+        stats.reward_values[s, a, k, j] = r
+        stats.reward_value_n[s, a, k, j] += 1
+    else:
         stats.reward_varied[s, a, k] = True
-    n += 1
+    n = stats.reward_n[s, a, k] + 1
     delta = r - stats.reward_mean[s, a, k]
     stats.reward_mean[s, a, k] += delta / n
     stats.reward_m2[s, a, k] += delta * (r - stats.reward_mean[s, a, k])
     stats.reward_n[s, a, k] = n
+
+
+@nb.njit(cache=True, _nrt=False)
+def _restart_reward_cycle(stats: ChangeStats, s: int, a: int, k: int) -> None:
+    """Slot k's reward cycle starts again, empty."""
+    stats.cycle_rewards[s, a, k] = 0
+    stats.cycle_value_n[s, a, k, :] = 0
+    stats.cycle_reward_sum[s, a, k] = 0.0
+    stats.cycle_reward_sq[s, a, k] = 0.0
+    stats.cycle_residual_sum[s, a, k] = 0.0
+
+
+@nb.njit(cache=True, _nrt=False)
+def _reward_test(stats: ChangeStats, s: int, a: int, k: int, r: float, h: float) -> bool:
+    """One step of slot k's reward CUSUM (before the reward is recorded); whether it alarms.
+
+    The cycle restarts when W falls to 0 or fills the window. A categorical cycle starts *after*
+    the outcome that brought W to 0 (it favoured the record, and the cycle is what replaces the
+    record at an alarm); Hawkins' cycle starts with it (a t shifted by an empty cycle's 0 would
+    never leave 0).
+    """
+    j = value_index(stats, s, a, k, r)
+    categorical = not stats.reward_varied[s, a, k]
+    log_ratio, residual = reward_log_ratio(stats, s, a, k, r, j)
+    w = stats.reward_cusum[s, a, k] + log_ratio
+    stats.reward_cusum[s, a, k] = max(w, 0.0)
+    if w <= 0.0 or stats.cycle_rewards[s, a, k] >= estimator_window(h):
+        _restart_reward_cycle(stats, s, a, k)
+    if w > 0.0 or not categorical:
+        stats.cycle_rewards[s, a, k] += 1
+        stats.cycle_reward_sum[s, a, k] += r
+        stats.cycle_reward_sq[s, a, k] += r * r
+        stats.cycle_residual_sum[s, a, k] += residual
+        if categorical and j >= 0:
+            stats.cycle_value_n[s, a, k, j] += 1
+    _add_reward(stats, s, a, k, r, j)
+    return w >= h
 
 
 @nb.njit(cache=True, _nrt=False)
@@ -215,9 +294,8 @@ def change_test(
     """
     k = successor_slot(model, s, a, s_next, terminal)
     verdict = NO_CHANGE
-    window = estimator_window(h)
     w = stats.successor_cusum[s, a] + successor_log_ratio(model, stats, s, a, k)
-    if w <= 0.0 or stats.cycle_total[s, a] >= window:  # the estimate restarts at this outcome
+    if w <= 0.0 or stats.cycle_total[s, a] >= estimator_window(h):  # the estimate restarts at this outcome
         stats.cycle_count[s, a, :] = 0
         stats.cycle_total[s, a] = 0
     stats.successor_cusum[s, a] = max(w, 0.0)
@@ -225,37 +303,32 @@ def change_test(
         verdict = SUCCESSOR_CHANGE
     stats.cycle_count[s, a, k] += 1
     stats.cycle_total[s, a] += 1
-
-    log_ratio, residual, departs = reward_log_ratio(stats, s, a, k, r)
-    w = stats.reward_cusum[s, a, k] + log_ratio
-    if w <= 0.0 or departs or stats.cycle_rewards[s, a, k] >= window:  # (departs: from this reward alone)
-        stats.reward_cusum[s, a, k] = max(w, 0.0) if not departs else 0.0
-        stats.cycle_rewards[s, a, k] = 0
-        stats.cycle_reward_sum[s, a, k] = 0.0
-        stats.cycle_reward_sq[s, a, k] = 0.0
-        stats.cycle_residual_sum[s, a, k] = 0.0
-    else:
-        stats.reward_cusum[s, a, k] = w
-    if departs or w >= h:
+    if _reward_test(stats, s, a, k, r, h):
         verdict = REWARD_CHANGE
-    stats.cycle_rewards[s, a, k] += 1
-    stats.cycle_reward_sum[s, a, k] += r
-    stats.cycle_reward_sq[s, a, k] += r * r
-    stats.cycle_residual_sum[s, a, k] += residual
-    _add_reward(stats, s, a, k, r)
     return verdict
 
 
 @nb.njit(cache=True, _nrt=False)
 def _restart_reward_stream(stats: ChangeStats, s: int, a: int, k: int) -> None:
-    """Slot k's reward stream becomes its cycle's rewards alone."""
+    """Slot k's reward stream becomes its cycle's rewards alone (its values too, while categorical)."""
     n = stats.cycle_rewards[s, a, k]
     mean = stats.cycle_reward_sum[s, a, k] / n
     stats.reward_n[s, a, k] = n
     stats.reward_mean[s, a, k] = mean
     stats.reward_m2[s, a, k] = max(stats.cycle_reward_sq[s, a, k] - n * mean * mean, 0.0)
-    stats.reward_first[s, a, k] = mean
-    stats.reward_varied[s, a, k] = stats.reward_m2[s, a, k] > 0.0
+    if not stats.reward_varied[s, a, k]:
+        kept = 0
+        for j in range(REWARD_VALUES):  # the cycle's values, moved to the front
+            if stats.cycle_value_n[s, a, k, j] > 0:
+                stats.reward_values[s, a, k, kept] = stats.reward_values[s, a, k, j]
+                stats.reward_value_n[s, a, k, kept] = stats.cycle_value_n[s, a, k, j]
+                kept += 1
+        stats.reward_value_n[s, a, k, kept:] = 0
+    elif stats.reward_m2[s, a, k] == 0.0:  # a noisy reward that became deterministic: categorical again
+        stats.reward_varied[s, a, k] = False
+        stats.reward_values[s, a, k, 0] = mean
+        stats.reward_value_n[s, a, k, 0] = n
+        stats.reward_value_n[s, a, k, 1:] = 0
     stats.reward_cusum[s, a, k] = 0.0
     stats.cycle_residual_sum[s, a, k] = 0.0
 
