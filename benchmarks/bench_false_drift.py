@@ -4,6 +4,8 @@ Runs Q-learning (epsilon 0.1, alpha 0.1) in the batch engine (``learn_steps``: t
 functions of ``TabularQ.learn`` plus ``change_test``) and counts the change test's alarms:
 
 * slippery FrozenLake 8x8 (gymnasium's P), stationary, ``--steps`` steps per seed;
+* NS-Gym's CliffWalking 4x12 with a stationary slip 0.7/0.1/0.1/0.1 (the start is reached both by
+  a wall bump paying -1 and by the cliff paying -100: one successor, two rewards), stationary;
 * Maze-v0 with Gaussian reward noise (sd 10 on the +-100 scale), stationary;
 * Maze-v0 with the same noise and the paper's drift (obstacle at (13, 10)): a learner that
   knows the old optimum (Q = Q* of the old maze, so that it walks the path the obstacle cuts)
@@ -35,6 +37,13 @@ ALPHA, EPSILON = 0.1, 0.1
 
 def frozen_lake() -> tuple[StochasticTable, float, int]:
     return table_from_env(gym.make("FrozenLake-v1", map_name="8x8", is_slippery=True)), 0.99, 200
+
+
+def cliff_walking() -> tuple[StochasticTable, float, int]:
+    from sb3_incrl.envs.nsgym import slip_change_tables  # needs the nsgym extra
+
+    slip = (0.7, 0.1, 0.1, 0.1)
+    return slip_change_tables("cliff_walking", slip, slip)[1], 0.99, 1000
 
 
 def maze(drifted: bool) -> tuple[StochasticTable, float, int]:
@@ -73,7 +82,9 @@ def main() -> None:
     print("|---|---:|---:|---:|---|---|---:|---:|")
     for rate in args.rates:
         h = threshold(rate)
-        for name, build in (("slippery FrozenLake 8x8", frozen_lake), ("Maze-v0, reward sd 10", lambda: maze(False))):
+        worlds = (("slippery FrozenLake 8x8", frozen_lake), ("slippery CliffWalking 4x12", cliff_walking),
+                  ("Maze-v0, reward sd 10", lambda: maze(False)))
+        for name, build in worlds:
             table, gamma, cap = build()
             started = time.perf_counter()
             counts = [len(alarms(table, gamma, cap, h, args.steps, seed, *fresh(table))) for seed in range(args.seeds)]
