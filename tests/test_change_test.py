@@ -84,7 +84,7 @@ def test_deterministic_reward_change_is_found_at_the_fourth_visit_and_equal_rewa
     step, _ = _stream(model, stats, np.array([1.0]), np.array([-0.1]), 0.0, 1000, H, make_rng(0))
     assert step == -1
     step, verdict = _stream(model, stats, np.array([1.0]), np.array([-0.2]), 0.0, 10, H, make_rng(0))
-    # ~log(1000 / 2) nats a visit: 5.5, 6.5, 6.0, 5.6 reach h = 19.1 at the 4th (step 3)
+    # ~log(1000 / 2) nats a visit: 6.2, 6.5, 6.0, 5.6 reach h = 19.1 at the 4th (step 3)
     assert (step, verdict) == (3, REWARD_CHANGE)
     assert model.count[0, 0] == 4 and model.reward_sum[0, 0] == pytest.approx(-0.8)  # the new rewards alone
 

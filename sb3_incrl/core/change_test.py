@@ -387,8 +387,8 @@ def evidence_doubled(model: ModelArrays, s: int, a: int, measure_until: int) -> 
     return 0 < n <= measure_until and n & (n - 1) == 0
 
 
-#: the default of ``false_alarm_rate``: no false drift in 3 x 10 x 10^6 stationary steps measured
-#: (slippery FrozenLake 8x8, noisy Maze-v0; docs/drift_tests.md)
+#: the default of ``false_alarm_rate``: no false drift in 4 x 10 x 10^6 stationary steps measured
+#: (slippery FrozenLake 8x8 and CliffWalking 4x12, noisy Maze-v0; docs/drift_tests.md)
 DEFAULT_FALSE_ALARM_RATE = 1e-8
 
 
