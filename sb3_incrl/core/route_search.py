@@ -52,23 +52,6 @@ def newest_reward(original: ModelArrays, observed: ModelArrays, s: int, a: int) 
 
 
 @nb.njit(cache=True)
-def knows_goal_route(original: ModelArrays, observed: ModelArrays, search: LocalSearch, start: int, goal: float,
-                     tolerance: float) -> bool:
-    """Whether the newest knowledge has a route from ``start`` to a terminal transition paying >= ``goal``."""
-    mark = begin_search(search, start)
-    head, tail = 0, 1
-    while head < tail:
-        x = search.queue[head]
-        head += 1
-        for a in range(original.count.shape[1]):
-            y, ends = predicted_step(original, observed, x, a)
-            if y >= 0 and ends and newest_reward(original, observed, x, a) >= goal - tolerance:
-                return True
-        tail = enqueue_successors(original, observed, search, x, mark, tail)
-    return False
-
-
-@nb.njit(cache=True)
 def is_candidate(original: ModelArrays, observed: ModelArrays, s: int, a: int) -> bool:
     """A pair to re-verify: not taken since the surprise, and either never tried or recorded as a
     deterministic self-loop (it blocked: the move stayed in ``s``)."""
@@ -80,6 +63,45 @@ def is_candidate(original: ModelArrays, observed: ModelArrays, s: int, a: int) -
     return single and original.successor[s, a, 0] == s and not original.successor_terminal[s, a, 0]
 
 
+#: ``nearest_pair``'s targets: a transition to the goal, or a pair to re-verify
+GOAL_TRANSITION, CANDIDATE = 0, 1
+
+
+@nb.njit(cache=True)
+def is_target(original: ModelArrays, observed: ModelArrays, x: int, a: int, target: int, goal: float,
+              tolerance: float) -> bool:
+    """Whether (x, a) is a ``target`` pair: a terminal transition paying >= ``goal`` by the newest knowledge
+    (GOAL_TRANSITION), or a pair to re-verify (CANDIDATE, :func:`is_candidate`)."""
+    if target == CANDIDATE:
+        return is_candidate(original, observed, x, a)
+    y, ends = predicted_step(original, observed, x, a)
+    return y >= 0 and ends and newest_reward(original, observed, x, a) >= goal - tolerance
+
+
+@nb.njit(cache=True)
+def nearest_pair(original: ModelArrays, observed: ModelArrays, search: LocalSearch, start: int, target: int,
+                 goal: float, tolerance: float) -> tuple[int, int]:
+    """Breadth-first on the newest knowledge from ``start`` to the nearest state with a ``target`` pair:
+    ``(state, action)``, the search tree left in ``search`` for :func:`trace_route`; ``(-1, -1)`` if none."""
+    mark = begin_search(search, start)
+    head, tail = 0, 1
+    while head < tail:
+        x = search.queue[head]
+        head += 1
+        for a in range(original.count.shape[1]):
+            if is_target(original, observed, x, a, target, goal, tolerance):
+                return x, a
+        tail = enqueue_successors(original, observed, search, x, mark, tail)
+    return -1, -1
+
+
+@nb.njit(cache=True)
+def knows_goal_route(original: ModelArrays, observed: ModelArrays, search: LocalSearch, start: int, goal: float,
+                     tolerance: float) -> bool:
+    """Whether the newest knowledge has a route from ``start`` to a terminal transition paying >= ``goal``."""
+    return nearest_pair(original, observed, search, start, GOAL_TRANSITION, goal, tolerance)[0] >= 0
+
+
 @nb.njit(cache=True)
 def plan_to_candidate(original: ModelArrays, observed: ModelArrays, search: LocalSearch, current: int
                       ) -> tuple[int, int]:
@@ -88,16 +110,10 @@ def plan_to_candidate(original: ModelArrays, observed: ModelArrays, search: Loca
     Returns ``(route length, candidate action)``, the route in ``search.route[:length]``;
     ``(NO_ROUTE, -1)`` when no candidate can be reached.
     """
-    mark = begin_search(search, current)
-    head, tail = 0, 1
-    while head < tail:
-        x = search.queue[head]
-        head += 1
-        for a in range(original.count.shape[1]):
-            if is_candidate(original, observed, x, a):
-                return trace_route(search, current, x), a
-        tail = enqueue_successors(original, observed, search, x, mark, tail)
-    return NO_ROUTE, -1
+    x, a = nearest_pair(original, observed, search, current, CANDIDATE, 0.0, 0.0)
+    if x < 0:
+        return NO_ROUTE, -1
+    return trace_route(search, current, x), a
 
 
 @nb.njit(cache=True)
