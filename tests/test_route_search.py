@@ -120,24 +120,32 @@ def test_bad_inputs_are_refused_before_compiled_code() -> None:
         detect_route_on_table(new, model, surprise._replace(observed=empty_model(3, 4)), 0)
 
 
-def test_through_model_learn_the_route_mode_finds_the_left_gap_of_the_blocking_maze() -> None:
-    """Sutton & Barto's blocking maze, the drift unannounced: the learner bumps into the closed gap,
-    the route detector re-verifies the blocked pairs and finds the opened one; the greedy route is the new 16."""
+def greedy_route_learner_after_the_blocking_drift(at_timestep: int, steps: int):
+    """A greedy TabularQ pre-trained on the blocking maze, learning ``steps`` steps through ``model.learn`` with
+    ``IncrementalAdapt(detector="route")`` while the wall moves at ``at_timestep``: (model, callback, new maze env)."""
     env_id = "sb3_incrl/BlockingMaze-v0"
     q, arrays = pretrained(env_id, 0)
-    env = DriftSchedule(gym.make(env_id), [{"at_timestep": 5, "kind": "set_layout", "layout": LAYOUTS["blocking"][1]}])
+    env = DriftSchedule(gym.make(env_id), [{"at_timestep": at_timestep, "kind": "set_layout",
+                                            "layout": LAYOUTS["blocking"][1]}])
     model = TabularQ("TabularPolicy", env, learning_rate=0.01, exploration_initial_eps=0.0,
                      exploration_final_eps=0.0, seed=0)
     model.q_table[:] = q
     model.env_model.arrays = arrays
     adapt = IncrementalAdapt(detector="route")
-    model.learn(200, callback=adapt)
+    model.learn(steps, callback=adapt)
+    after = gym.make(env_id)
+    after.unwrapped.set_layout(LAYOUTS["blocking"][1])
+    return model, adapt, after
+
+
+def test_through_model_learn_the_route_mode_finds_the_left_gap_of_the_blocking_maze() -> None:
+    """Sutton & Barto's blocking maze, the drift unannounced: the learner bumps into the closed gap,
+    the route detector re-verifies the blocked pairs and finds the opened one; the greedy route is the new 16."""
+    model, adapt, after = greedy_route_learner_after_the_blocking_drift(at_timestep=5, steps=200)
     first = adapt.history[0]
     assert first["cause"] == "surprise" and first["detector"] == "route"
     assert 0 < first["detector_steps"] < 100
     assert [4 * 9 + 0, UP] in first["drift_pair_list"]  # (4, 0) up now leads into the opened gap
-    after = gym.make(env_id)
-    after.unwrapped.set_layout(LAYOUTS["blocking"][1])
     assert greedy_steps(model.q_table, table_of(after)) == 16
 
 
@@ -174,17 +182,8 @@ def test_sb3_and_engine_agree_on_what_the_route_detector_finds_after_the_same_su
     """The blocking maze, pre-trained, drifted: ``IncrementalAdapt(detector="route")`` through ``model.learn``
     (a greedy learner, so its first surprise is the closed gap's pair) and the engine's driver from the
     start state find the same drift pairs with the same detector steps."""
-    env_id = "sb3_incrl/BlockingMaze-v0"
-    q, arrays = pretrained(env_id, 0)
-    after = gym.make(env_id)
-    after.unwrapped.set_layout(LAYOUTS["blocking"][1])
-    env = DriftSchedule(gym.make(env_id), [{"at_timestep": 1, "kind": "set_layout", "layout": LAYOUTS["blocking"][1]}])
-    model = TabularQ("TabularPolicy", env, learning_rate=0.01, exploration_initial_eps=0.0,
-                     exploration_final_eps=0.0, seed=0)
-    model.q_table[:] = q
-    model.env_model.arrays = arrays
-    adapt = IncrementalAdapt(detector="route")
-    model.learn(60, callback=adapt)
+    _, adapt, after = greedy_route_learner_after_the_blocking_drift(at_timestep=1, steps=60)
+    _, arrays = pretrained("sb3_incrl/BlockingMaze-v0", 0)
     first = adapt.history[0]
     (trigger,) = first["trigger"]
     new = table_of(after)
