@@ -35,6 +35,7 @@ from sb3_incrl.core.change_test import (
 )
 from sb3_incrl.core.model import ModelArrays, empty_model
 from sb3_incrl.core.qlearning import EXPLORATIONS
+from sb3_incrl.core.scheme import SCHEME_DEFAULTS
 from sb3_incrl.core.stochastic import (
     EPISODES, STEPS, StochasticTable, adapt_after_change, greedy_policy, learn_steps, new_cursor, optimal_values,
     policy_values, remeasure_after_change,
@@ -66,9 +67,9 @@ class StochasticProtocol:
     gamma: float = 0.99
     max_episode_steps: int | None = None
     false_alarm_rate: float = DEFAULT_FALSE_ALARM_RATE
-    m: int = 12
+    m: int = SCHEME_DEFAULTS.m
     theta: float = 1e-4
-    max_sweeps: int = 10_000
+    max_sweeps: int = SCHEME_DEFAULTS.max_sweeps
     optimal_rtol: float = 0.05
 
     def __post_init__(self) -> None:
