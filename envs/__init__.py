@@ -3,17 +3,16 @@
 from __future__ import annotations
 
 import gymnasium
-
+from sb3_incrl.envs import sutton_barto
 from sb3_incrl.envs.drift import DriftSchedule
 from sb3_incrl.envs.grid_maze import GridMaze
-from sb3_incrl.envs import sutton_barto
-from sb3_incrl.envs.warehouse import Warehouse, robot_env_fns
 from sb3_incrl.envs.tables import (
     greedy_path,
     reachable_states,
     shortest_path_lengths,
     value_iteration,
 )
+from sb3_incrl.envs.warehouse import Warehouse, robot_env_fns
 
 __all__ = [
     "DriftSchedule",

@@ -15,7 +15,6 @@ from typing import Any, SupportsFloat
 
 import gymnasium
 import numpy as np
-
 from sb3_incrl.jsonio import jsonable
 
 #: the keys that say when a drift applies; the other keys are the drift itself
@@ -48,9 +47,7 @@ class DriftSchedule(gymnasium.Wrapper, gymnasium.utils.RecordConstructorArgs):
         kinds = tuple(getattr(env.unwrapped, "drift_kinds", ()))
         if isinstance(drifts, Mapping) or not isinstance(drifts, Sequence):
             raise ValueError(f"drifts must be a list of mappings, got {type(drifts).__name__}")
-        self.drifts: list[dict[str, Any]] = [
-            self._validate(i, drift, kinds) for i, drift in enumerate(drifts)
-        ]
+        self.drifts: list[dict[str, Any]] = [self._validate(i, drift, kinds) for i, drift in enumerate(drifts)]
         self._check_order()
         gymnasium.utils.RecordConstructorArgs.__init__(self, drifts=copy.deepcopy(self.drifts))
         # Fail early: replay the whole schedule on a copy, in the order it will apply.
@@ -74,19 +71,13 @@ class DriftSchedule(gymnasium.Wrapper, gymnasium.utils.RecordConstructorArgs):
         triggers = [key for key in TRIGGERS if key in drift]
         if len(triggers) != 1:
             raise ValueError(
-                f"drift {i} {drift}: give exactly one of at_episode or at_timestep, "
-                f"got {triggers or 'neither'}"
+                f"drift {i} {drift}: give exactly one of at_episode or at_timestep, got {triggers or 'neither'}"
             )
         when = drift[triggers[0]]
         if not isinstance(when, int) or isinstance(when, bool) or when < 0:
-            raise ValueError(
-                f"drift {i} {drift}: {triggers[0]} must be a non-negative int, got {when!r}"
-            )
+            raise ValueError(f"drift {i} {drift}: {triggers[0]} must be a non-negative int, got {when!r}")
         if drift.get("kind") not in kinds:
-            raise ValueError(
-                f"drift {i} {drift}: unknown kind {drift.get('kind')!r}; "
-                f"this env allows {list(kinds)}"
-            )
+            raise ValueError(f"drift {i} {drift}: unknown kind {drift.get('kind')!r}; this env allows {list(kinds)}")
         return drift
 
     def _check_order(self) -> None:
@@ -130,9 +121,7 @@ class DriftSchedule(gymnasium.Wrapper, gymnasium.utils.RecordConstructorArgs):
             info["drift"] = reported[-1]
             info["drifts"] = reported
 
-    def reset(
-        self, *, seed: int | None = None, options: dict[str, Any] | None = None
-    ) -> tuple[Any, dict[str, Any]]:
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
         self.episode += 1
         self._deferred = False
         pending: dict[str, Any] = {}

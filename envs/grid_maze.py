@@ -17,7 +17,6 @@ import gymnasium
 import numpy as np
 from gymnasium import spaces
 from gymnasium.error import ResetNeeded
-
 from sb3_incrl.core.stochastic import StochasticTable, stochastic_table
 
 UP, DOWN, LEFT, RIGHT = 0, 1, 2, 3
@@ -58,13 +57,10 @@ def read_layout_file(layout_file: str | os.PathLike) -> tuple[str, str]:
     name = os.fspath(layout_file)
     bare = isinstance(layout_file, str) and os.sep not in name and "/" not in name
     if bare and not Path(name).is_file():
-        resource = resources.files(_LAYOUT_PACKAGE).joinpath(
-            name if name.endswith(".txt") else name + ".txt"
-        )
+        resource = resources.files(_LAYOUT_PACKAGE).joinpath(name if name.endswith(".txt") else name + ".txt")
         if not resource.is_file():
             raise ValueError(
-                f"layout_file {name!r} is neither a file nor a packaged layout; "
-                f"packaged layouts: {packaged_layouts()}"
+                f"layout_file {name!r} is neither a file nor a packaged layout; packaged layouts: {packaged_layouts()}"
             )
         return resource.read_text(encoding="utf-8"), name
     try:
@@ -115,9 +111,7 @@ def _parse_layout(text: str, source: str) -> tuple[np.ndarray, Cell, Cell]:
     for char, what in (("S", "start"), ("G", "goal")):
         found = np.argwhere(grid == char)
         if len(found) != 1:
-            where = ", ".join(
-                f"line {line_numbers[r]} column {c + 1}" for r, c in found.tolist()
-            )
+            where = ", ".join(f"line {line_numbers[r]} column {c + 1}" for r, c in found.tolist())
             raise ValueError(
                 f"{source}: exactly one {char!r} ({what}) is required, found {len(found)}"
                 + (f" (at {where})" if where else "")
@@ -184,10 +178,7 @@ def check_cell(cell: Any, rows: int, cols: int, what: str) -> Cell:
         raise ValueError(f"{what}: cell must be (row, col), two ints; got {cell!r}")
     row, col = int(items[0]), int(items[1])
     if not (0 <= row < rows and 0 <= col < cols):
-        raise ValueError(
-            f"{what}: cell ({row}, {col}) is outside the grid; "
-            f"rows 0..{rows - 1}, cols 0..{cols - 1}"
-        )
+        raise ValueError(f"{what}: cell ({row}, {col}) is outside the grid; rows 0..{rows - 1}, cols 0..{cols - 1}")
     return row, col
 
 
@@ -217,8 +208,7 @@ class GridMaze(gymnasium.Env):
     ) -> None:
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(
-                f"render_mode {render_mode!r} is not supported; "
-                f"allowed: {self.metadata['render_modes']} or None"
+                f"render_mode {render_mode!r} is not supported; allowed: {self.metadata['render_modes']} or None"
             )
         self.render_mode = render_mode
         self.goal_reward = float(goal_reward)
@@ -236,9 +226,7 @@ class GridMaze(gymnasium.Env):
 
     # ------------------------------------------------------------------ layout state
     @staticmethod
-    def _layout_source(
-        layout: str | None, layout_file: str | os.PathLike | None
-    ) -> tuple[str, str]:
+    def _layout_source(layout: str | None, layout_file: str | os.PathLike | None) -> tuple[str, str]:
         """(text, source name for error messages) from exactly one of the two arguments."""
         if (layout is None) == (layout_file is None):
             raise ValueError("give exactly one of layout (ASCII text) or layout_file")
@@ -251,16 +239,11 @@ class GridMaze(gymnasium.Env):
         self._walls = walls
         self._start = start
         self._goal = goal
-        next_state, reward, terminal = grid_table(
-            walls, goal, self.goal_reward, self.wall_reward, self.step_reward
-        )
+        next_state, reward, terminal = grid_table(walls, goal, self.goal_reward, self.wall_reward, self.step_reward)
         with_holes_and_doors(next_state, reward, terminal, self._holes, self._doors)
         self._next_state, self._reward, self._terminal = next_state, reward, terminal
         # Nested Python lists of (s', r, terminal): the fastest lookup from step().
-        self._table = [
-            list(zip(n, r, t))
-            for n, r, t in zip(next_state.tolist(), reward.tolist(), terminal.tolist())
-        ]
+        self._table = [list(zip(n, r, t)) for n, r, t in zip(next_state.tolist(), reward.tolist(), terminal.tolist())]
 
     @property
     def start(self) -> Cell:
@@ -302,8 +285,13 @@ class GridMaze(gymnasium.Env):
         with slip / 2 (the batch engine's ``learn_steps`` and ``policy_values`` take it)."""
         moves = np.stack([np.arange(4), _PERPENDICULAR[:, 0], _PERPENDICULAR[:, 1]], axis=1)  # (A, 3) actions
         probability = np.broadcast_to([1.0 - self._slip, self._slip / 2, self._slip / 2], (self.rows * self.cols, 4, 3))
-        return stochastic_table(self._next_state[:, moves], probability, self._terminal[:, moves],
-                                self._reward[:, moves], self.cell_to_state(self._start))
+        return stochastic_table(
+            self._next_state[:, moves],
+            probability,
+            self._terminal[:, moves],
+            self._reward[:, moves],
+            self.cell_to_state(self._start),
+        )
 
     # ------------------------------------------------------------------ cells and states
     def _cell(self, cell: Any, what: str) -> Cell:
@@ -315,9 +303,7 @@ class GridMaze(gymnasium.Env):
 
     def state_to_cell(self, s: int) -> Cell:
         if not (isinstance(s, (int, np.integer)) and 0 <= s < self.rows * self.cols):
-            raise ValueError(
-                f"state_to_cell: state {s!r} is not an int in 0..{self.rows * self.cols - 1}"
-            )
+            raise ValueError(f"state_to_cell: state {s!r} is not an int in 0..{self.rows * self.cols - 1}")
         row, col = divmod(int(s), self.cols)
         return row, col
 
@@ -340,9 +326,7 @@ class GridMaze(gymnasium.Env):
         """Free a wall or obstacle cell; the outer ring stays, so the maze stays enclosed."""
         cell = self._cell(cell, "remove_obstacle")
         if not self._walls[cell]:
-            raise ValueError(
-                f"remove_obstacle: cell {cell} is not a wall; pick a wall or obstacle cell"
-            )
+            raise ValueError(f"remove_obstacle: cell {cell} is not a wall; pick a wall or obstacle cell")
         row, col = cell
         if row in (0, self.rows - 1) or col in (0, self.cols - 1):
             raise ValueError(
@@ -359,14 +343,10 @@ class GridMaze(gymnasium.Env):
         if self._walls[cell]:
             raise ValueError(f"move_goal: cell {cell} is a wall; pick a free cell")
         if cell == self._start:
-            raise ValueError(
-                f"move_goal: cell {cell} is the start; pick a free cell other than the start"
-            )
+            raise ValueError(f"move_goal: cell {cell} is the start; pick a free cell other than the start")
         self._set(self._walls, self._start, cell)
 
-    def set_layout(
-        self, layout: str | None = None, layout_file: str | os.PathLike | None = None
-    ) -> None:
+    def set_layout(self, layout: str | None = None, layout_file: str | os.PathLike | None = None) -> None:
         """Replace the whole layout; it must keep rows x cols (the observation space is fixed)."""
         walls, start, goal = _parse_layout(*self._layout_source(layout, layout_file))
         if walls.shape != (self.rows, self.cols):
@@ -410,9 +390,7 @@ class GridMaze(gymnasium.Env):
         return cell
 
     # ------------------------------------------------------------------ gymnasium API
-    def reset(
-        self, *, seed: int | None = None, options: dict[str, Any] | None = None
-    ) -> tuple[int, dict[str, Any]]:
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[int, dict[str, Any]]:
         super().reset(seed=seed)
         self._agent = self._start[0] * self.cols + self._start[1]
         return self._agent, {}
@@ -445,9 +423,7 @@ class GridMaze(gymnasium.Env):
             codes[self.state_to_cell(self._agent)] = _AGENT
         return paint_cells(codes, _PALETTE, 12)
 
-    def render_image(
-        self, path: Sequence[Sequence[int] | int] | None = None, cell_px: int = 12
-    ) -> np.ndarray:
+    def render_image(self, path: Sequence[Sequence[int] | int] | None = None, cell_px: int = 12) -> np.ndarray:
         """RGB uint8 (rows*cell_px, cols*cell_px, 3) picture of the maze with an optional path.
 
         ``path`` holds cells (row, col) or states (ints, as returned by ``greedy_path``).

@@ -32,7 +32,6 @@ import numba as nb
 import numpy as np
 from gymnasium import spaces
 from gymnasium.error import ResetNeeded
-
 from sb3_incrl.core.model import ModelArrays
 from sb3_incrl.core.table import TransitionTable, transition_table
 from sb3_incrl.envs.grid_maze import ACTION_NAMES, Cell, GridMaze, grid_table
@@ -131,7 +130,11 @@ class LargeGrid(GridMaze):
                 f"render_mode {render_mode!r} is not supported; allowed: {self.metadata['render_modes']} or None"
             )
         self.render_mode = render_mode
-        self.goal_reward, self.wall_reward, self.step_reward = float(goal_reward), float(wall_reward), float(step_reward)
+        self.goal_reward, self.wall_reward, self.step_reward = (
+            float(goal_reward),
+            float(wall_reward),
+            float(step_reward),
+        )
         rng = np.random.default_rng(seed)
         walls = warehouse_walls(size, rng, gap) if kind == "warehouse" else maze_walls(size, rng, loops)
         self.kind = kind
@@ -211,7 +214,9 @@ class LargeGrid(GridMaze):
         self._set(walls, self._start, self._goal)
 
     def _unsupported(self, *args: Any, **kwargs: Any) -> None:
-        raise ValueError(f"LargeGrid supports the drift kinds {self.drift_kinds}; slips, holes and doors are GridMaze's")
+        raise ValueError(
+            f"LargeGrid supports the drift kinds {self.drift_kinds}; slips, holes and doors are GridMaze's"
+        )
 
     set_slip = add_hole = add_door = _unsupported
 
@@ -323,8 +328,9 @@ def _gauss_seidel(next_state, reward, terminal, gamma, theta, max_sweeps, order,
     return -1
 
 
-def solve_table(table: TransitionTable, gamma: float, theta: float = 1e-10, max_sweeps: int = 100_000
-                ) -> tuple[np.ndarray, np.ndarray]:
+def solve_table(
+    table: TransitionTable, gamma: float, theta: float = 1e-10, max_sweeps: int = 100_000
+) -> tuple[np.ndarray, np.ndarray]:
     """Optimal ``(Q[S, A], V[S])`` of a deterministic table: value iteration, Gauss-Seidel, compiled.
 
     Sweeping states in backward breadth-first order from the terminal pairs makes a
@@ -338,8 +344,12 @@ def solve_table(table: TransitionTable, gamma: float, theta: float = 1e-10, max_
     q = np.zeros((n_states, n_actions))
     v = np.zeros(n_states)
     order = _backward_order(table.next_state, table.terminal)
-    if _gauss_seidel(table.next_state, table.reward, table.terminal, float(gamma), float(theta), int(max_sweeps),
-                     order, q, v) < 0:
+    if (
+        _gauss_seidel(
+            table.next_state, table.reward, table.terminal, float(gamma), float(theta), int(max_sweeps), order, q, v
+        )
+        < 0
+    ):
         raise RuntimeError(f"solve_table did not converge in {max_sweeps} sweeps")
     return q, v
 

@@ -32,11 +32,11 @@ import copy
 from typing import Any, SupportsFloat
 
 import gymnasium as gym
-import minigrid  # noqa: F401  (registers the MiniGrid-* ids)
 import numpy as np
 from minigrid.minigrid_env import MiniGridEnv
-
 from sb3_incrl.envs.tables import shortest_path_lengths
+
+import minigrid  # noqa: F401  (registers the MiniGrid-* ids)
 
 #: MiniGrid's action names and ids that leave a static world unchanged
 MOVES = {"left": 0, "right": 1, "forward": 2}
@@ -90,7 +90,9 @@ def world_table(
                     nx, ny = (int(v) for v in scratch.agent_pos)
                     next_state[s, i] = (ny * width + nx) * 4 + int(scratch.agent_dir)
                     terminal[s, i] = ended
-                    reward[s, i] = goal_reward if entered == "goal" else lava_reward if entered == "lava" else step_reward
+                    reward[s, i] = (
+                        goal_reward if entered == "goal" else lava_reward if entered == "lava" else step_reward
+                    )
     return next_state, reward, terminal
 
 
@@ -125,8 +127,10 @@ class MiniGridTabular(gym.Env):
     ) -> None:
         unknown = [a for a in actions if a not in MOVES]
         if unknown or not actions or len(set(actions)) != len(actions):
-            raise ValueError(f"actions={list(actions)!r}: give distinct names among {list(MOVES)} "
-                             "(the others change the world, which the state does not describe)")
+            raise ValueError(
+                f"actions={list(actions)!r}: give distinct names among {list(MOVES)} "
+                "(the others change the world, which the state does not describe)"
+            )
         for name, value in (("lava_reward", lava_reward), ("step_reward", step_reward), ("goal_reward", goal_reward)):
             if value is not None and not np.isfinite(value):
                 raise ValueError(f"{name}={value!r} must be a finite number")
@@ -150,7 +154,8 @@ class MiniGridTabular(gym.Env):
     def _tabulate(self) -> None:
         goal = 1.0 if self.goal_reward is None else float(self.goal_reward)
         self._next_state, self._reward, self._terminal = world_table(
-            self.world, self.moves, goal, self.lava_reward, self.step_reward)
+            self.world, self.moves, goal, self.lava_reward, self.step_reward
+        )
 
     def state_of(self, position: Any, direction: int) -> int:
         """The state index of the agent at ``position`` (x, y) facing ``direction`` (0 = east, clockwise)."""
@@ -169,8 +174,10 @@ class MiniGridTabular(gym.Env):
         Needs a constant goal reward: MiniGrid's depends on the step count.
         """
         if self.goal_reward is None:
-            raise ValueError("transition_table() needs a constant goal_reward; goal_reward=None pays "
-                             "MiniGrid's 1 - 0.9 * steps / max_steps, which no table holds")
+            raise ValueError(
+                "transition_table() needs a constant goal_reward; goal_reward=None pays "
+                "MiniGrid's 1 - 0.9 * steps / max_steps, which no table holds"
+            )
         return self._next_state.copy(), self._reward.copy(), self._terminal.copy()
 
     def goal_steps(self) -> int:
@@ -187,11 +194,15 @@ class MiniGridTabular(gym.Env):
         """Drift: the layout becomes ``env_id``'s (same size and start), e.g. DistShift1 -> DistShift2."""
         world = make_world(env_id, self.layout_seed, self.env_kwargs)
         if (world.width, world.height) != (self.world.width, self.world.height):
-            raise ValueError(f"env_id={env_id!r} is {world.width}x{world.height}, this world is "
-                             f"{self.world.width}x{self.world.height}")
+            raise ValueError(
+                f"env_id={env_id!r} is {world.width}x{world.height}, this world is "
+                f"{self.world.width}x{self.world.height}"
+            )
         if self.state_of(world.agent_pos, world.agent_dir) != self.start_state:
-            raise ValueError(f"env_id={env_id!r} starts at {tuple(world.agent_pos)} facing {world.agent_dir}; "
-                             f"this world starts at {self.position_of(self.start_state)}")
+            raise ValueError(
+                f"env_id={env_id!r} starts at {tuple(world.agent_pos)} facing {world.agent_dir}; "
+                f"this world starts at {self.position_of(self.start_state)}"
+            )
         self.world, self.env_id = world, env_id
         self._tabulate()
 
@@ -202,7 +213,11 @@ class MiniGridTabular(gym.Env):
 
     def step(self, action: int) -> tuple[int, SupportsFloat, bool, bool, dict[str, Any]]:
         s, a = self.state, int(action)
-        self.state, reward, terminated = int(self._next_state[s, a]), float(self._reward[s, a]), bool(self._terminal[s, a])
+        self.state, reward, terminated = (
+            int(self._next_state[s, a]),
+            float(self._reward[s, a]),
+            bool(self._terminal[s, a]),
+        )
         self.steps += 1
         if self.goal_reward is None and terminated and self._is_goal(self.state):
             reward = 1.0 - 0.9 * self.steps / self.max_steps  # MiniGrid's step-count reward
@@ -222,8 +237,11 @@ class MiniGridTabular(gym.Env):
 def register_envs() -> None:
     """``sb3_incrl/MiniGrid-DistShift1-v0``: DistShift1 as a MiniGridTabular (idempotent)."""
     if "sb3_incrl/MiniGrid-DistShift1-v0" not in gym.registry:
-        gym.register(id="sb3_incrl/MiniGrid-DistShift1-v0", entry_point="sb3_incrl.envs.minigrid:MiniGridTabular",
-                     kwargs={"env_id": "MiniGrid-DistShift1-v0"})
+        gym.register(
+            id="sb3_incrl/MiniGrid-DistShift1-v0",
+            entry_point="sb3_incrl.envs.minigrid:MiniGridTabular",
+            kwargs={"env_id": "MiniGrid-DistShift1-v0"},
+        )
 
 
 register_envs()

@@ -24,7 +24,6 @@ from collections.abc import Mapping, Sequence
 from typing import Any, SupportsFloat
 
 import gymnasium
-
 from sb3_incrl.core.stochastic import StochasticTable, table_from_env
 
 try:
@@ -57,8 +56,10 @@ class NSGymDiscrete(gymnasium.Wrapper):
         if notify_drift and not self.ns.change_notification:
             raise ValueError("notify_drift=True needs the NS-Gym wrapper built with change_notification=True")
         if global_time and not self.ns.persistent_params:
-            raise ValueError("global_time=True needs the NS-Gym wrapper built with persistent_params=True "
-                             "(otherwise NS-Gym restores the initial P at every reset)")
+            raise ValueError(
+                "global_time=True needs the NS-Gym wrapper built with persistent_params=True "
+                "(otherwise NS-Gym restores the initial P at every reset)"
+            )
         self.observation_space = space["state"]
         self.notify_drift = bool(notify_drift)
         self.global_time = bool(global_time)
@@ -97,28 +98,44 @@ def _slip_update(changes: Mapping[int, Sequence[float]]) -> DistributionStepWise
     return DistributionStepWiseUpdate(DiscreteScheduler(set(times)), [list(map(float, changes[t])) for t in times])
 
 
-def ns_frozen_lake(map_name: str = "8x8", slip: Sequence[float] = (1 / 3, 1 / 3, 1 / 3),
-                   changes: Mapping[int, Sequence[float]] | None = None, notify_drift: bool = False,
-                   max_episode_steps: int | None = None) -> NSGymDiscrete:
+def ns_frozen_lake(
+    map_name: str = "8x8",
+    slip: Sequence[float] = (1 / 3, 1 / 3, 1 / 3),
+    changes: Mapping[int, Sequence[float]] | None = None,
+    notify_drift: bool = False,
+    max_episode_steps: int | None = None,
+) -> NSGymDiscrete:
     """NS-Gym's FrozenLake whose slip distribution (intended, right of it, left of it) is ``slip``
     and becomes ``changes[t]`` after t steps of the whole run (``global_time``)."""
     limit = {} if max_episode_steps is None else {"max_episode_steps": max_episode_steps}
     base = gymnasium.make("FrozenLake-v1", map_name=map_name, is_slippery=False, **limit)
     env = ns_gym.wrappers.NSFrozenLakeWrapper(
-        base, {"P": _slip_update(changes or {10**18: slip})}, change_notification=notify_drift,
-        delta_change_notification=notify_drift, initial_prob_dist=list(slip), persistent_params=True,
+        base,
+        {"P": _slip_update(changes or {10**18: slip})},
+        change_notification=notify_drift,
+        delta_change_notification=notify_drift,
+        initial_prob_dist=list(slip),
+        persistent_params=True,
     )
     return NSGymDiscrete(env, notify_drift=notify_drift, global_time=True)
 
 
-def ns_cliff_walking(slip: Sequence[float] = (1.0, 0.0, 0.0, 0.0), changes: Mapping[int, Sequence[float]] | None = None,
-                     notify_drift: bool = False, max_episode_steps: int | None = 1000) -> NSGymDiscrete:
+def ns_cliff_walking(
+    slip: Sequence[float] = (1.0, 0.0, 0.0, 0.0),
+    changes: Mapping[int, Sequence[float]] | None = None,
+    notify_drift: bool = False,
+    max_episode_steps: int | None = 1000,
+) -> NSGymDiscrete:
     """NS-Gym's CliffWalking whose slip distribution (intended, right, left, back) becomes ``changes[t]``."""
     limit = {} if max_episode_steps is None else {"max_episode_steps": max_episode_steps}
     base = gymnasium.make("CliffWalking-v1", **limit)
     env = ns_gym.wrappers.NSCliffWalkingWrapper(
-        base, {"P": _slip_update(changes or {10**18: slip})}, change_notification=notify_drift,
-        delta_change_notification=notify_drift, initial_prob_dist=list(slip), persistent_params=True,
+        base,
+        {"P": _slip_update(changes or {10**18: slip})},
+        change_notification=notify_drift,
+        delta_change_notification=notify_drift,
+        initial_prob_dist=list(slip),
+        persistent_params=True,
     )
     return NSGymDiscrete(env, notify_drift=notify_drift, global_time=True)
 
@@ -127,8 +144,9 @@ def ns_cliff_walking(slip: Sequence[float] = (1.0, 0.0, 0.0, 0.0), changes: Mapp
 WORLDS = {"frozen_lake": ns_frozen_lake, "cliff_walking": ns_cliff_walking}
 
 
-def slip_change_tables(world: str, old: Sequence[float], new: Sequence[float], **kwargs: Any
-                       ) -> tuple[StochasticTable, StochasticTable]:
+def slip_change_tables(
+    world: str, old: Sequence[float], new: Sequence[float], **kwargs: Any
+) -> tuple[StochasticTable, StochasticTable]:
     """The tables of an NS-Gym world before and after its slip distribution changes from ``old`` to
     ``new``, the change made by NS-Gym itself (its step-wise update, at its first step)."""
     if world not in WORLDS:

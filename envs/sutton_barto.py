@@ -23,7 +23,6 @@ from __future__ import annotations
 from typing import Any
 
 import gymnasium
-
 from sb3_incrl.envs.drift import DriftSchedule
 from sb3_incrl.envs.grid_maze import GridMaze
 
@@ -65,5 +64,9 @@ def register() -> None:
     """Register the two mazes with gymnasium (ids already registered are left alone)."""
     for env_id, maze in IDS.items():
         if env_id not in gymnasium.registry:
-            gymnasium.register(id=env_id, entry_point="sb3_incrl.envs.sutton_barto:make_maze",
-                               kwargs={"maze": maze}, max_episode_steps=10_000)
+            gymnasium.register(
+                id=env_id,
+                entry_point="sb3_incrl.envs.sutton_barto:make_maze",
+                kwargs={"maze": maze},
+                max_episode_steps=10_000,
+            )

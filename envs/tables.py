@@ -14,17 +14,14 @@ def _check(next_state: np.ndarray, *others: np.ndarray) -> np.ndarray:
     next_state = np.asarray(next_state)
     if next_state.ndim != 2 or not np.issubdtype(next_state.dtype, np.integer):
         raise ValueError(
-            f"next_state must be an int [S, A] array, got {next_state.dtype} "
-            f"with shape {next_state.shape}"
+            f"next_state must be an int [S, A] array, got {next_state.dtype} with shape {next_state.shape}"
         )
     n_states = next_state.shape[0]
     if next_state.size and (next_state.min() < 0 or next_state.max() >= n_states):
         raise ValueError(f"next_state values must be states in 0..{n_states - 1}")
     for other in others:
         if np.shape(other) != next_state.shape:
-            raise ValueError(
-                f"tables must share the shape {next_state.shape}, got {np.shape(other)}"
-            )
+            raise ValueError(f"tables must share the shape {next_state.shape}, got {np.shape(other)}")
     return next_state.astype(np.int64, copy=False)
 
 
@@ -62,9 +59,7 @@ def value_iteration(
         v = v_new
         if delta < theta:
             return q, v
-    raise RuntimeError(
-        f"value_iteration did not converge in {max_iterations} sweeps (last change {delta:g})"
-    )
+    raise RuntimeError(f"value_iteration did not converge in {max_iterations} sweeps (last change {delta:g})")
 
 
 def greedy_path(

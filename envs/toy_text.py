@@ -14,7 +14,6 @@ from typing import Any
 
 import gymnasium
 import numpy as np
-
 from sb3_incrl.envs.grid_maze import check_cell
 
 
@@ -53,7 +52,9 @@ class ToyTextDrifts(gymnasium.Wrapper):
         lake = self.env.unwrapped
         row, col = check_cell(cell, lake.nrow, lake.ncol, "add_hole")
         if lake.desc[row, col] != b"F":
-            raise ValueError(f"add_hole: cell ({row}, {col}) is {lake.desc[row, col].decode()!r}; pick a frozen 'F' cell")
+            raise ValueError(
+                f"add_hole: cell ({row}, {col}) is {lake.desc[row, col].decode()!r}; pick a frozen 'F' cell"
+            )
         reward = float(min(lake.reward_range)) if reward is None else float(reward)
         hole = row * lake.ncol + col
         lake.desc[row, col] = b"H"

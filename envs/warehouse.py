@@ -25,7 +25,6 @@ import gymnasium
 import numpy as np
 from gymnasium import spaces
 from gymnasium.error import ResetNeeded
-
 from sb3_incrl.envs.grid_maze import (
     ACTION_NAMES,
     Cell,
@@ -58,8 +57,7 @@ _PALETTE_FIXED = [
 ]
 _ROBOT_COLOURS = [(220, 30, 30), (60, 110, 230), (230, 140, 0), (150, 60, 200), (0, 160, 160), (200, 0, 120)]
 _PALETTE = np.array(
-    _PALETTE_FIXED
-    + [c for rgb in _ROBOT_COLOURS for c in (rgb, tuple((np.array(rgb) + 2 * 235) // 3))],
+    _PALETTE_FIXED + [c for rgb in _ROBOT_COLOURS for c in (rgb, tuple((np.array(rgb) + 2 * 235) // 3))],
     dtype=np.uint8,
 )
 
@@ -93,8 +91,9 @@ def parse_warehouse(text: str, source: str) -> tuple[np.ndarray, list[Task]]:
         if line.startswith("robot"):
             task_lines.append((number, line))
             lines[number - 1] = "# task"  # a comment for parse_grid: line numbers stay right
-    grid, line_numbers = parse_grid("\n".join(lines), source, WALL + FLOOR + POD + CLOSED + CONGESTED + STATIONS,
-                                    _LEGEND)
+    grid, line_numbers = parse_grid(
+        "\n".join(lines), source, WALL + FLOOR + POD + CLOSED + CONGESTED + STATIONS, _LEGEND
+    )
     rows, cols = grid.shape
 
     def where(cell: Cell) -> str:
@@ -113,7 +112,8 @@ def parse_warehouse(text: str, source: str) -> tuple[np.ndarray, list[Task]]:
         if len(cells) > 1:
             raise ValueError(
                 f"{source}: station {letter!r} appears {len(cells)} times (at "
-                + ", ".join(where(cell) for cell in cells) + "); each letter names one station"
+                + ", ".join(where(cell) for cell in cells)
+                + "); each letter names one station"
             )
     tasks: list[Task] = []
     for number, line in task_lines:
@@ -122,23 +122,30 @@ def parse_warehouse(text: str, source: str) -> tuple[np.ndarray, list[Task]]:
             raise ValueError(f"{source}: line {number}: {line.rstrip()!r} is not a task line {_TASK_FORM}")
         robot, row, col, letter = int(match[1]), int(match[2]), int(match[3]), match[4]
         if robot != len(tasks):
-            raise ValueError(f"{source}: line {number}: robot {robot} should be robot {len(tasks)} "
-                             "(robots are numbered 0, 1, ... in order)")
+            raise ValueError(
+                f"{source}: line {number}: robot {robot} should be robot {len(tasks)} "
+                "(robots are numbered 0, 1, ... in order)"
+            )
         if not (row < rows and col < cols):
-            raise ValueError(f"{source}: line {number}: robot {robot}'s pod ({row}, {col}) is outside "
-                             f"the grid; rows 0..{rows - 1}, cols 0..{cols - 1}")
+            raise ValueError(
+                f"{source}: line {number}: robot {robot}'s pod ({row}, {col}) is outside "
+                f"the grid; rows 0..{rows - 1}, cols 0..{cols - 1}"
+            )
         if grid[row, col] != POD:
             raise ValueError(
                 f"{source}: line {number}: robot {robot}'s pod ({row}, {col}) is not in storage: "
                 f"{where((row, col))} is {str(grid[row, col])!r}, not a pod 'P'"
             )
         if letter not in stations:
-            raise ValueError(f"{source}: line {number}: robot {robot}'s station {letter!r} is not in the "
-                             f"layout; stations: {sorted(stations)}")
+            raise ValueError(
+                f"{source}: line {number}: robot {robot}'s station {letter!r} is not in the "
+                f"layout; stations: {sorted(stations)}"
+            )
         for other, task in enumerate(tasks):
             if task.pod == (row, col):
-                raise ValueError(f"{source}: line {number}: robot {robot}'s pod ({row}, {col}) is already "
-                                 f"robot {other}'s")
+                raise ValueError(
+                    f"{source}: line {number}: robot {robot}'s pod ({row}, {col}) is already robot {other}'s"
+                )
         tasks.append(Task((row, col), letter))
     if not tasks:
         raise ValueError(f"{source}: no robot: add task lines {_TASK_FORM}")
@@ -162,8 +169,9 @@ def robot_walls(grid: np.ndarray, task: Task) -> np.ndarray:
     return walls
 
 
-def robot_table(grid: np.ndarray, task: Task, goal_reward: float, wall_reward: float, step_reward: float,
-                congestion_reward: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def robot_table(
+    grid: np.ndarray, task: Task, goal_reward: float, wall_reward: float, step_reward: float, congestion_reward: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(next_state, reward, terminal) of one robot: grid_table plus the congestion cost.
 
     Entering a congested cell costs ``congestion_reward`` instead of ``step_reward``.
@@ -189,8 +197,16 @@ class Warehouse(gymnasium.Env):
     """
 
     metadata = {"render_modes": ["ansi", "rgb_array"], "render_fps": 8}
-    drift_kinds = ("add_obstacle", "remove_obstacle", "move_goal", "set_layout",
-                   "leave_pod", "close_aisle", "move_station", "add_congestion")
+    drift_kinds = (
+        "add_obstacle",
+        "remove_obstacle",
+        "move_goal",
+        "set_layout",
+        "leave_pod",
+        "close_aisle",
+        "move_station",
+        "add_congestion",
+    )
 
     def __init__(
         self,
@@ -205,8 +221,9 @@ class Warehouse(gymnasium.Env):
         render_mode: str | None = None,
     ) -> None:
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode {render_mode!r} is not supported; "
-                             f"allowed: {self.metadata['render_modes']} or None")
+            raise ValueError(
+                f"render_mode {render_mode!r} is not supported; allowed: {self.metadata['render_modes']} or None"
+            )
         self.render_mode = render_mode
         self.goal_reward = float(goal_reward)
         self.wall_reward = float(wall_reward)
@@ -216,12 +233,17 @@ class Warehouse(gymnasium.Env):
         self.rows, self.cols = (int(n) for n in grid.shape)
         self.n_robots = len(tasks)
         if robot is None and not task_in_state:
-            raise ValueError("robot=None (cycle through the robots) needs task_in_state=True: "
-                             "otherwise the robots' tasks would share states")
-        if robot is not None and not (isinstance(robot, (int, np.integer)) and not isinstance(robot, bool)
-                                      and 0 <= robot < self.n_robots):
-            raise ValueError(f"robot {robot!r} is not a robot of this layout; allowed: 0..{self.n_robots - 1}"
-                             + (" or None" if task_in_state else ""))
+            raise ValueError(
+                "robot=None (cycle through the robots) needs task_in_state=True: "
+                "otherwise the robots' tasks would share states"
+            )
+        if robot is not None and not (
+            isinstance(robot, (int, np.integer)) and not isinstance(robot, bool) and 0 <= robot < self.n_robots
+        ):
+            raise ValueError(
+                f"robot {robot!r} is not a robot of this layout; allowed: 0..{self.n_robots - 1}"
+                + (" or None" if task_in_state else "")
+            )
         self.cycle = robot is None
         self.task_in_state = bool(task_in_state)
         self.robot = 0 if robot is None else int(robot)
@@ -278,8 +300,9 @@ class Warehouse(gymnasium.Env):
     def layout(self) -> str:
         """Current layout as text (grid and task lines), accepted by ``Warehouse(layout=...)``."""
         rows = "".join("".join(row) + "\n" for row in self._grid)
-        return rows + "".join(f"robot {k}: pod ({t.pod[0]}, {t.pod[1]}) -> station {t.station}\n"
-                              for k, t in enumerate(self._tasks))
+        return rows + "".join(
+            f"robot {k}: pod ({t.pod[0]}, {t.pod[1]}) -> station {t.station}\n" for k, t in enumerate(self._tasks)
+        )
 
     @property
     def agent_blocked(self) -> bool:
@@ -339,8 +362,9 @@ class Warehouse(gymnasium.Env):
         for item in cells:
             cell = self._cell(item, what)
             if grid[cell] not in allowed:
-                raise ValueError(f"{what}: cell {cell} is {str(grid[cell])!r}; allowed: "
-                                 + ", ".join(repr(c) for c in allowed))
+                raise ValueError(
+                    f"{what}: cell {cell} is {str(grid[cell])!r}; allowed: " + ", ".join(repr(c) for c in allowed)
+                )
             grid[cell] = char
         return grid
 
@@ -364,8 +388,10 @@ class Warehouse(gymnasium.Env):
         """Free a pod (not a robot's), a closed cell, a congested cell or an inner wall."""
         cell = self._cell(cell, "remove_obstacle")
         if _on_edge(cell, self.rows, self.cols):
-            raise ValueError(f"remove_obstacle: cell {cell} is on the outer edge of the grid; only cells with "
-                             f"rows 1..{self.rows - 2} and cols 1..{self.cols - 2} can be freed")
+            raise ValueError(
+                f"remove_obstacle: cell {cell} is on the outer edge of the grid; only cells with "
+                f"rows 1..{self.rows - 2} and cols 1..{self.cols - 2} can be freed"
+            )
         for k, task in enumerate(self._tasks):
             if task.pod == cell:
                 raise ValueError(f"remove_obstacle: cell {cell} is robot {k}'s pod; pick another cell")
@@ -376,10 +402,15 @@ class Warehouse(gymnasium.Env):
         of the outer edge (not a corner); the robots it served now serve it there."""
         old = self.station_cell(station)
         cell = self._cell(cell, "move_station")
-        if self._grid[cell] != WALL or not _on_edge(cell, self.rows, self.cols) or _is_corner(cell, self.rows,
-                                                                                            self.cols):
-            raise ValueError(f"move_station: cell {cell} is {str(self._grid[cell])!r}; a station opens in a wall "
-                             "cell '#' of the outer edge, not in a corner")
+        if (
+            self._grid[cell] != WALL
+            or not _on_edge(cell, self.rows, self.cols)
+            or _is_corner(cell, self.rows, self.cols)
+        ):
+            raise ValueError(
+                f"move_station: cell {cell} is {str(self._grid[cell])!r}; a station opens in a wall "
+                "cell '#' of the outer edge, not in a corner"
+            )
         grid = self._grid.copy()
         grid[old] = WALL
         grid[cell] = station
@@ -438,8 +469,9 @@ class Warehouse(gymnasium.Env):
             codes[agent] = _robot_code(self.robot)
         return paint_cells(codes, _PALETTE, 12)
 
-    def render_image(self, routes: dict[int, Sequence[Sequence[int] | int]] | None = None,
-                     cell_px: int = 12) -> np.ndarray:
+    def render_image(
+        self, routes: dict[int, Sequence[Sequence[int] | int]] | None = None, cell_px: int = 12
+    ) -> np.ndarray:
         """RGB uint8 picture of the layout: pods, stations, each robot on its pod and, for the
         robots in ``routes`` (robot -> cells or states, e.g. from ``greedy_path``), its route."""
         if not (isinstance(cell_px, (int, np.integer)) and cell_px >= 1):
@@ -453,8 +485,11 @@ class Warehouse(gymnasium.Env):
             if k not in range(self.n_robots):
                 raise ValueError(f"render_image routes: robot {k!r} is not in 0..{self.n_robots - 1}")
             for item in route:
-                cell = (self.state_to_cell(item) if isinstance(item, (int, np.integer))
-                        else self._cell(item, "render_image routes"))
+                cell = (
+                    self.state_to_cell(item)
+                    if isinstance(item, (int, np.integer))
+                    else self._cell(item, "render_image routes")
+                )
                 if self._grid[cell] in (FLOOR, CONGESTED):
                     codes[cell] = _robot_code(k) + 1
         for k, task in enumerate(self._tasks):

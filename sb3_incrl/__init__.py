@@ -12,7 +12,14 @@ from sb3_incrl.policy import TabularPolicy
 from sb3_incrl.vec_env import TabularVecEnv
 
 __all__ = [
-    "PRQL", "DynaQ", "DynaQPlus", "EnvModel", "IncrementalAdapt", "PrioritizedSweepingQ", "TabularPolicy", "TabularQ",
+    "PRQL",
+    "DynaQ",
+    "DynaQPlus",
+    "EnvModel",
+    "IncrementalAdapt",
+    "PrioritizedSweepingQ",
+    "TabularPolicy",
+    "TabularQ",
     "TabularVecEnv",
 ]
 __version__ = "0.1.0"

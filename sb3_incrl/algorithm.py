@@ -64,8 +64,9 @@ HYPERPARAMETER_RANGES: dict[str, Interval] = {
 
 def checked_hyperparameters(values: Mapping[str, Any]) -> dict[str, Any]:
     """The hyperparameters as floats (and the exploration name), each checked against its range."""
-    checked: dict[str, Any] = {name: check_number(name, values[name], HYPERPARAMETER_RANGES[name])
-                               for name in HYPERPARAMETER_RANGES}
+    checked: dict[str, Any] = {
+        name: check_number(name, values[name], HYPERPARAMETER_RANGES[name]) for name in HYPERPARAMETER_RANGES
+    }
     checked["exploration"] = check_choice("exploration", values["exploration"], EXPLORATIONS)
     return checked
 
@@ -306,8 +307,15 @@ class TabularQ(BaseAlgorithm):
             self.env_model.grow()
             start += stopped
             more, stopped = learn_batch(
-                self.q_table, self.env_model.arrays, obs[start:], actions[start:], rewards[start:],
-                next_obs[start:], terminals[start:], alpha, self.gamma,
+                self.q_table,
+                self.env_model.arrays,
+                obs[start:],
+                actions[start:],
+                rewards[start:],
+                next_obs[start:],
+                terminals[start:],
+                alpha,
+                self.gamma,
             )
             abs_td += more
         if not math.isfinite(abs_td):  # finite rewards so large that Q overflowed (e.g. 1e308)
@@ -320,8 +328,15 @@ class TabularQ(BaseAlgorithm):
         """The behaviour policy's actions for one VecEnv step (a hook: policy reuse chooses otherwise)."""
         return act_batch(self.q_table, obs, code, self.exploration_rate, self._rng)
 
-    def _after_update(self, obs: np.ndarray, actions: np.ndarray, rewards: np.ndarray, next_obs: np.ndarray,
-                      terminals: np.ndarray, dones: np.ndarray) -> None:
+    def _after_update(
+        self,
+        obs: np.ndarray,
+        actions: np.ndarray,
+        rewards: np.ndarray,
+        next_obs: np.ndarray,
+        terminals: np.ndarray,
+        dones: np.ndarray,
+    ) -> None:
         """Called after each step's record and update with the true transitions (a hook for planning methods)."""
 
     def true_successors(
@@ -376,7 +391,9 @@ class TabularQ(BaseAlgorithm):
         if deterministic:
             return self.policy.predict(observation, state, episode_start, deterministic=True)
         states = self.policy.state_indices(observation)
-        actions = act_batch(self.q_table, states.reshape(-1), self._exploration_code(), self.exploration_rate, self._rng)
+        actions = act_batch(
+            self.q_table, states.reshape(-1), self._exploration_code(), self.exploration_rate, self._rng
+        )
         return self.policy.env_actions(actions, states.shape), state
 
     def dump_logs(self) -> None:

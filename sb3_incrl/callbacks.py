@@ -14,12 +14,12 @@ import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_incrl.algorithm import TabularQ
+from sb3_incrl.core.change_test import DEFAULT_FALSE_ALARM_RATE, ChangeMonitor
 from sb3_incrl.core.detection import DetectionResult, detect_drift, merge_detections
 from sb3_incrl.core.local_detection import detect_local, detect_online
-from sb3_incrl.core.route_search import detect_route
-from sb3_incrl.core.change_test import DEFAULT_FALSE_ALARM_RATE, ChangeMonitor
 from sb3_incrl.core.model import DEPARTS, VARIES, drift_test, empty_model, with_more_slots, worst_verdict
 from sb3_incrl.core.rng import make_rng
+from sb3_incrl.core.route_search import detect_route
 from sb3_incrl.core.scheme import CHANGE_TESTS, DETECTORS, SCHEME_DEFAULTS, Adaptation, adapt_q_table
 from sb3_incrl.jsonio import write_json_atomic
 from sb3_incrl.validation import (
@@ -157,13 +157,17 @@ class IncrementalAdapt(BaseCallback):
         self.change_test = check_choice("change_test", change_test, CHANGE_TESTS)
         if false_alarm_rate is not None and change_test == "exact":
             raise ValueError(
-                f"false_alarm_rate={false_alarm_rate!r} applies to a statistical change_test, not to 'exact'")
+                f"false_alarm_rate={false_alarm_rate!r} applies to a statistical change_test, not to 'exact'"
+            )
         self.false_alarm_rate = false_alarm_rate
         if not isinstance(remeasure, bool) or (remeasure and change_test != "statistical"):
             raise ValueError(f"remeasure={remeasure!r} must be a bool, and True only with change_test='statistical'")
         self.remeasure = remeasure
-        self._monitor = (ChangeMonitor(false_alarm_rate or DEFAULT_FALSE_ALARM_RATE, remeasure)
-                         if change_test == "statistical" else None)
+        self._monitor = (
+            ChangeMonitor(false_alarm_rate or DEFAULT_FALSE_ALARM_RATE, remeasure)
+            if change_test == "statistical"
+            else None
+        )
         self.detector = check_choice("detector", detector, DETECTORS)
         self.local_radius = check_count("local_radius", local_radius, minimum=0)
         if notice_key is not None and not isinstance(notice_key, str):
@@ -172,9 +176,7 @@ class IncrementalAdapt(BaseCallback):
         self.check_every = check_count("check_every", check_every, allow_none=True)
         self.check_budget = check_count("check_budget", check_budget)
         if detector_env is not None and not (isinstance(detector_env, gym.Env) or callable(detector_env)):
-            raise TypeError(
-                f"detector_env={detector_env!r} must be a gymnasium.Env, a callable returning one, or None"
-            )
+            raise TypeError(f"detector_env={detector_env!r} must be a gymnasium.Env, a callable returning one, or None")
         self.detector_env = detector_env
         self.history_path = history_path
         self.history: list[dict[str, Any]] = []
@@ -226,14 +228,16 @@ class IncrementalAdapt(BaseCallback):
         if drift is not None:
             started = time.perf_counter()
             detection = DetectionResult(drift, empty_model(*drift.shape, 1), 0, 0, 0, 0, 1.0, True)
-            adaptation = adapt_q_table(self.model.q_table, arrays, detection, self.m, self.model.gamma, self.theta,
-                                       self.max_sweeps)
+            adaptation = adapt_q_table(
+                self.model.q_table, arrays, detection, self.m, self.model.gamma, self.theta, self.max_sweeps
+            )
             self._install(adaptation, detection)
             record = self._history_record([], detection, adaptation, time.perf_counter() - started)
             record.update(cause=self._monitor.cause)  # "change", or "remeasure": a re-plan while re-measuring
             self._publish(record)
         self.model.env_model.arrays = self._monitor.observe(
-            self.model.env_model.arrays, *step, grow=lambda m: with_more_slots(m, 2 * m.successor.shape[2]))
+            self.model.env_model.arrays, *step, grow=lambda m: with_more_slots(m, 2 * m.successor.shape[2])
+        )
         return True
 
     def _noticed(self) -> bool:
@@ -253,8 +257,14 @@ class IncrementalAdapt(BaseCallback):
         if self._warned_varies:
             return
         self._warned_varies = True
-        where = next((f" (state {int(s)}, action {int(a)})" for s, a, r, s2, t in zip(*step)
-                      if drift_test(self.model.env_model.arrays, s, a, r, s2, t, self.reward_tolerance) == VARIES), "")
+        where = next(
+            (
+                f" (state {int(s)}, action {int(a)})"
+                for s, a, r, s2, t in zip(*step)
+                if drift_test(self.model.env_model.arrays, s, a, r, s2, t, self.reward_tolerance) == VARIES
+            ),
+            "",
+        )
         warnings.warn(
             f"IncrementalAdapt: a pair{where} shows several successors or rewards, so the environment is "
             "stochastic or its rewards are noisy there; the exact drift test does not judge such pairs and "
@@ -282,8 +292,15 @@ class IncrementalAdapt(BaseCallback):
             cap = getattr(spec, "max_episode_steps", None) or DEFAULT_DETECTOR_EPISODE_STEPS
         return int(cap)
 
-    def adapt(self, obs: np.ndarray, actions: np.ndarray, rewards: np.ndarray, next_obs: np.ndarray,
-              terminals: np.ndarray, cause: str = "surprise") -> dict[str, Any] | None:
+    def adapt(
+        self,
+        obs: np.ndarray,
+        actions: np.ndarray,
+        rewards: np.ndarray,
+        next_obs: np.ndarray,
+        terminals: np.ndarray,
+        cause: str = "surprise",
+    ) -> dict[str, Any] | None:
         """Detection, neighbourhood, sweeping and fusion now, for this step; return the history record.
 
         ``cause`` is what started it (``"surprise"``, ``"notice"`` or ``"check"``); a periodic
@@ -297,8 +314,15 @@ class IncrementalAdapt(BaseCallback):
             self.model.detector_timesteps += detection.steps
             self.logger.record("incremental/check_steps", detection.steps)
             return None
-        adaptation = adapt_q_table(self.model.q_table, self.model.env_model.arrays, detection, self.m,
-                                   self.model.gamma, self.theta, self.max_sweeps)
+        adaptation = adapt_q_table(
+            self.model.q_table,
+            self.model.env_model.arrays,
+            detection,
+            self.m,
+            self.model.gamma,
+            self.theta,
+            self.max_sweeps,
+        )
         self._install(adaptation, detection)
         record = self._history_record(trigger, detection, adaptation, time.perf_counter() - started)
         record.update(cause=cause, detector=self.detector)
@@ -316,27 +340,47 @@ class IncrementalAdapt(BaseCallback):
             return surprises
         if surprises is not None and self.detector in ("local", "local-route"):
             states = np.flatnonzero(surprises.drift.any(axis=1))
-            surprises = merge_detections(surprises, self._run_detector(
-                lambda env, arrays, seed: detect_local(env, arrays, states, self.local_radius, self.max_detector_steps,
-                                                       self.reward_tolerance, seed)))
+            surprises = merge_detections(
+                surprises,
+                self._run_detector(
+                    lambda env, arrays, seed: detect_local(
+                        env, arrays, states, self.local_radius, self.max_detector_steps, self.reward_tolerance, seed
+                    )
+                ),
+            )
         if surprises is not None and self.detector in ("route", "local-route"):
             known = surprises
-            return self._run_detector(lambda env, arrays, seed: detect_route(
-                env, arrays, known, self.max_detector_steps, self.reward_tolerance, seed))
+            return self._run_detector(
+                lambda env, arrays, seed: detect_route(
+                    env, arrays, known, self.max_detector_steps, self.reward_tolerance, seed
+                )
+            )
         if surprises is not None and self.detector == "local":
             return surprises
         budget = self.check_budget if cause == "check" else self.max_detector_steps
-        return merge_detections(surprises, self._run_detector(
-            lambda env, arrays, seed: detect_drift(env, arrays, self.rho, budget, self._episode_cap(),
-                                                   self.reward_tolerance, self._rng, seed)))
+        return merge_detections(
+            surprises,
+            self._run_detector(
+                lambda env, arrays, seed: detect_drift(
+                    env, arrays, self.rho, budget, self._episode_cap(), self.reward_tolerance, self._rng, seed
+                )
+            ),
+        )
 
     def _trigger(self, step: Step) -> list[dict[str, Any]]:
         """What the learner saw on each departing pair, beside what the model had recorded."""
         arrays = self.model.env_model.arrays
         return [
-            {"state": int(s), "action": int(a), "reward": float(r), "recorded": float(arrays.reward_last[s, a]),
-             "next_state": int(s2), "recorded_next_state": int(arrays.successor[s, a, 0]),
-             "terminal": bool(t), "recorded_terminal": bool(arrays.successor_terminal[s, a, 0])}
+            {
+                "state": int(s),
+                "action": int(a),
+                "reward": float(r),
+                "recorded": float(arrays.reward_last[s, a]),
+                "next_state": int(s2),
+                "recorded_next_state": int(arrays.successor[s, a, 0]),
+                "terminal": bool(t),
+                "recorded_terminal": bool(arrays.successor_terminal[s, a, 0]),
+            }
             for s, a, r, s2, t in zip(*step)
             if drift_test(arrays, s, a, r, s2, t, self.reward_tolerance) == DEPARTS
         ]
@@ -373,8 +417,9 @@ class IncrementalAdapt(BaseCallback):
                 stacklevel=3,
             )
 
-    def _history_record(self, trigger: list[dict[str, Any]], detection: DetectionResult, adaptation: Adaptation,
-                        seconds: float) -> dict[str, Any]:
+    def _history_record(
+        self, trigger: list[dict[str, Any]], detection: DetectionResult, adaptation: Adaptation, seconds: float
+    ) -> dict[str, Any]:
         drift_states, drift_actions = np.nonzero(detection.drift)
         return {
             "drift": len(self.history) + 1,
@@ -406,8 +451,16 @@ class IncrementalAdapt(BaseCallback):
 
     def _log(self, record: dict[str, Any]) -> None:
         """Write the drift's numbers at this timestep, so TensorBoard shows them where it happened."""
-        for key in ("drift_pairs", "neighbourhood_pairs", "detector_steps", "detector_coverage",
-                    "sweeps", "sweep_backups", "sweep_delta_max", "adapt_seconds"):
+        for key in (
+            "drift_pairs",
+            "neighbourhood_pairs",
+            "detector_steps",
+            "detector_coverage",
+            "sweeps",
+            "sweep_backups",
+            "sweep_delta_max",
+            "adapt_seconds",
+        ):
             self.logger.record(f"incremental/{key}", record[key])
         self.logger.record("incremental/drifts", record["drift"])
         self.logger.record("incremental/detector_steps_total", self.model.detector_timesteps)

@@ -36,8 +36,14 @@ from sb3_incrl.validation import UNIT_OPEN_LOW, is_integer, is_number
 ALGO_NAME = "tabular_q"
 
 #: TabularQ arguments that come from the command line, never from the file
-CLI_ONLY = {"env": "--env", "tensorboard_log": "--tensorboard-log", "seed": "--seed",
-            "verbose": "--verbose", "device": "(always cpu)", "_init_setup_model": "(internal)"}
+CLI_ONLY = {
+    "env": "--env",
+    "tensorboard_log": "--tensorboard-log",
+    "seed": "--seed",
+    "verbose": "--verbose",
+    "device": "(always cpu)",
+    "_init_setup_model": "(internal)",
+}
 
 #: keys rl-zoo3 consumes itself before building the model (with what each must be)
 RUN_KEYS = {
@@ -211,7 +217,9 @@ def _object_specs(value: Any, where: str, kind: type) -> list[ObjectSpec]:
     for item in items:
         if isinstance(item, Mapping):
             if len(item) != 1:
-                raise ConfigError(f"{where}: {dict(item)!r} must have exactly one key, the dotted path (check the indentation)")
+                raise ConfigError(
+                    f"{where}: {dict(item)!r} must have exactly one key, the dotted path (check the indentation)"
+                )
             path, kwargs = next(iter(item.items()))
             kwargs = {} if kwargs is None else kwargs
             if not isinstance(kwargs, Mapping):
@@ -228,7 +236,7 @@ def _object_specs(value: Any, where: str, kind: type) -> list[ObjectSpec]:
 def linear_schedule(value: str, where: str) -> LinearSchedule:
     """rl-zoo3's ``lin_X``: X at the start, 0 at the end (progress_remaining * X)."""
     try:
-        initial = float(value[len(LINEAR_PREFIX):])
+        initial = float(value[len(LINEAR_PREFIX) :])
     except ValueError:
         raise ConfigError(f"{where}: {value!r} is not lin_X with X a number (e.g. lin_0.1)") from None
     if not UNIT_OPEN_LOW.contains(initial):
@@ -264,7 +272,9 @@ def _mapping(key: str, value: Any, where: str) -> dict[str, Any]:
         return {}
     if not isinstance(value, Mapping):
         extra = " (strings are not evaluated as Python)" if isinstance(value, str) else ""
-        raise ConfigError(f"{where}: {key}={value!r} must be a mapping{extra}; allowed: {RUN_KEYS.get(key, 'a mapping')}")
+        raise ConfigError(
+            f"{where}: {key}={value!r} must be a mapping{extra}; allowed: {RUN_KEYS.get(key, 'a mapping')}"
+        )
     return dict(value)
 
 
@@ -276,7 +286,9 @@ def _policy(value: Any, where: str) -> Any:
         if isinstance(target, type) and issubclass(target, BasePolicy):
             return target
         raise ConfigError(f"{where}: policy {value!r} is not a stable_baselines3 BasePolicy subclass")
-    raise ConfigError(f"{where}: policy={value!r}; allowed: {sorted(TabularQ.policy_aliases)} or a dotted path to a policy class")
+    raise ConfigError(
+        f"{where}: policy={value!r}; allowed: {sorted(TabularQ.policy_aliases)} or a dotted path to a policy class"
+    )
 
 
 def validate_section(
@@ -293,7 +305,9 @@ def validate_section(
 
     for key, value in section.items():
         if key in CLI_ONLY:
-            raise ConfigError(f"{where(key)}: key {key!r} is set by the command line {CLI_ONLY[key]}, not in the config")
+            raise ConfigError(
+                f"{where(key)}: key {key!r} is set by the command line {CLI_ONLY[key]}, not in the config"
+            )
         if key not in RUN_KEYS and key not in ALGORITHM_DEFAULTS:
             close = difflib.get_close_matches(str(key), ALLOWED_KEYS, n=1)
             hint = f" (did you mean {close[0]!r}?)" if close else ""
@@ -336,20 +350,22 @@ def validate_section(
         env_kwargs=_mapping("env_kwargs", section.get("env_kwargs"), where("env_kwargs")),
         monitor_kwargs=_mapping("monitor_kwargs", section.get("monitor_kwargs"), where("monitor_kwargs")),
         env_wrappers=_object_specs(section["env_wrapper"], f"{where('env_wrapper')}: env_wrapper", gym.Wrapper)
-        if section.get("env_wrapper") is not None else [],
+        if section.get("env_wrapper") is not None
+        else [],
         vec_env_wrappers=_object_specs(
             section["vec_env_wrapper"], f"{where('vec_env_wrapper')}: vec_env_wrapper", VecEnvWrapper
-        ) if section.get("vec_env_wrapper") is not None else [],
+        )
+        if section.get("vec_env_wrapper") is not None
+        else [],
         callbacks=_object_specs(section["callback"], f"{where('callback')}: callback", BaseCallback)
-        if section.get("callback") is not None else [],
+        if section.get("callback") is not None
+        else [],
         algorithm_kwargs=algorithm_kwargs,
         overridden=overridden,
     )
 
 
-def load_config(
-    path: str | os.PathLike, env_id: str, overrides: Mapping[str, Any] | None = None
-) -> RunConfig:
+def load_config(path: str | os.PathLike, env_id: str, overrides: Mapping[str, Any] | None = None) -> RunConfig:
     """Read ``path``, take the section of ``env_id``, apply ``-params`` overrides, validate."""
     section = select_section(load_yaml(path), env_id, path)
     section.update(overrides or {})

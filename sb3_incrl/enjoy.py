@@ -55,11 +55,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     which.add_argument("--load-last-checkpoint", action="store_true", help="load the last checkpoint")
     parser.add_argument("-n", "--n-timesteps", type=int, default=1000, help="longest path walked")
     parser.add_argument("--seed", type=int, default=0, help="seed of the env reset")
-    parser.add_argument("--env-kwargs", nargs="+", metavar="KEY:VALUE", help="replace the run's env_kwargs (YAML values)")
+    parser.add_argument(
+        "--env-kwargs", nargs="+", metavar="KEY:VALUE", help="replace the run's env_kwargs (YAML values)"
+    )
     parser.add_argument("--no-drifts", action="store_true", help="show the original layout, before any drift")
     parser.add_argument("--output", default=None, help="save the path as FILE.png or FILE.gif instead of printing it")
-    parser.add_argument("--trust", action="store_true",
-                        help="allow a model file whose data needs unpickling (runs code from the file: trusted files only)")
+    parser.add_argument(
+        "--trust",
+        action="store_true",
+        help="allow a model file whose data needs unpickling (runs code from the file: trusted files only)",
+    )
 
 
 @dataclass
@@ -82,7 +87,9 @@ def model_path(args: argparse.Namespace, env_name: str) -> tuple[str, str | None
     exp_id = args.exp_id or latest_run_id(algo_dir, env_name)
     run_dir = os.path.join(algo_dir, f"{env_name}_{exp_id}")
     if exp_id <= 0 or not os.path.isdir(run_dir):
-        raise ConfigError(f"no run folder {run_dir!r} (runs are LOGDIR/{args.algo}/{env_name}_k; check -f, --env and --exp-id)")
+        raise ConfigError(
+            f"no run folder {run_dir!r} (runs are LOGDIR/{args.algo}/{env_name}_k; check -f, --env and --exp-id)"
+        )
     if args.load_best:
         path = os.path.join(run_dir, "best_model.zip")
     elif args.load_checkpoint is not None:
@@ -112,7 +119,9 @@ def run_section(run_dir: str | None, env_name: str) -> tuple[dict[str, Any], str
 
 def drifts_now(spec: ObjectSpec) -> ObjectSpec:
     """The DriftSchedule spec with every drift due at the first reset: the final layout."""
-    drifts = [{**{k: v for k, v in d.items() if k not in TRIGGERS}, "at_episode": 0} for d in spec.kwargs.get("drifts", [])]
+    drifts = [
+        {**{k: v for k, v in d.items() if k not in TRIGGERS}, "at_episode": 0} for d in spec.kwargs.get("drifts", [])
+    ]
     return ObjectSpec(spec.path, {**spec.kwargs, "drifts": drifts}, spec.target)
 
 

@@ -19,9 +19,7 @@ class EnvModel:
 
     def __init__(self, n_states: int, n_actions: int, slots: int = 2) -> None:
         if n_states < 1 or n_actions < 1 or slots < 1:
-            raise ValueError(
-                f"EnvModel needs n_states, n_actions and slots >= 1, got {n_states}, {n_actions}, {slots}"
-            )
+            raise ValueError(f"EnvModel needs n_states, n_actions and slots >= 1, got {n_states}, {n_actions}, {slots}")
         self.arrays = empty_model(n_states, n_actions, slots)
 
     @property

@@ -59,8 +59,12 @@ def schedule_parameters(schedule: Any) -> dict[str, Any] | None:
     if isinstance(schedule, ConstantSchedule):
         return {"kind": "constant", "value": float(schedule.val)}
     if isinstance(schedule, LinearSchedule):
-        return {"kind": "linear", "start": float(schedule.start), "end": float(schedule.end),
-                "end_fraction": float(schedule.end_fraction)}
+        return {
+            "kind": "linear",
+            "start": float(schedule.start),
+            "end": float(schedule.end),
+            "end_fraction": float(schedule.end_fraction),
+        }
     if type(schedule).__name__ == "SimpleLinearSchedule" and hasattr(schedule, "initial_value"):  # rl-zoo3's lin_X
         return {"kind": "linear", "start": float(schedule.initial_value), "end": 0.0, "end_fraction": 1.0}
     return None
@@ -199,7 +203,9 @@ def _read_tensors(archive: zipfile.ZipFile, where: str) -> dict[str, dict[str, t
             with archive.open(entry) as handle:
                 state = th.load(handle, map_location="cpu", weights_only=True)
         except Exception as err:  # torch raises many kinds (UnpicklingError, RuntimeError, EOFError ...)
-            raise ModelFileError(f"{where}: '{entry}' is not a readable tensor file ({type(err).__name__}: {err})") from None
+            raise ModelFileError(
+                f"{where}: '{entry}' is not a readable tensor file ({type(err).__name__}: {err})"
+            ) from None
         if not isinstance(state, dict) or not all(isinstance(t, th.Tensor) for t in state.values()):
             raise ModelFileError(f"{where}: '{entry}' does not hold a state dict of tensors")
         params[name] = state

@@ -59,8 +59,12 @@ def sample_params(trial: Any) -> dict[str, Any]:
     if params["exploration"] == "epsilon_greedy":
         params["exploration_final_eps"] = trial.suggest_float("exploration_final_eps", 0.0, 0.2)
     else:
-        params["exploration_initial_temperature"] = trial.suggest_float("exploration_initial_temperature", 1.0, 100.0, log=True)
-        params["exploration_final_temperature"] = trial.suggest_float("exploration_final_temperature", 0.05, 1.0, log=True)
+        params["exploration_initial_temperature"] = trial.suggest_float(
+            "exploration_initial_temperature", 1.0, 100.0, log=True
+        )
+        params["exploration_final_temperature"] = trial.suggest_float(
+            "exploration_final_temperature", 0.05, 1.0, log=True
+        )
     params["m"] = trial.suggest_int("m", 0, 20)
     params["rho"] = trial.suggest_float("rho", 0.7, 0.99)
     params["theta"] = trial.suggest_float("theta", 1e-4, 1.0, log=True)

@@ -19,12 +19,19 @@ import numpy as np
 
 from sb3_incrl.algorithm import TabularQ
 from sb3_incrl.core.planning import (
-    BACKUPS, EVALUATIONS, PLAN_METHODS, Planner, index_predecessors, new_planner, plan_batch,
+    BACKUPS,
+    EVALUATIONS,
+    PLAN_METHODS,
+    Planner,
+    index_predecessors,
+    new_planner,
+    plan_batch,
 )
 from sb3_incrl.core.prql import Reuse, new_reuse, reuse_actions, reuse_after_step
 
-_PLANNER_ARRAYS = tuple(name for name in Planner._fields
-                        if name not in ("method", "steps", "kappa", "theta", "tolerance"))
+_PLANNER_ARRAYS = tuple(
+    name for name in Planner._fields if name not in ("method", "steps", "kappa", "theta", "tolerance")
+)
 _REUSE_ARRAYS = tuple(name for name in Reuse._fields if name not in ("nu", "upsilon", "delta_tau"))
 
 
@@ -53,8 +60,16 @@ class _Planning(TabularQ):
 
     plan_method: ClassVar[str]
 
-    def __init__(self, policy: Any, env: Any, planning_steps: int = 50, reward_tolerance: float = 0.0,
-                 kappa: float = 0.0, theta: float = 0.0, **kwargs: Any) -> None:
+    def __init__(
+        self,
+        policy: Any,
+        env: Any,
+        planning_steps: int = 50,
+        reward_tolerance: float = 0.0,
+        kappa: float = 0.0,
+        theta: float = 0.0,
+        **kwargs: Any,
+    ) -> None:
         self.planning_steps = _count("planning_steps", planning_steps, 0)
         self.reward_tolerance = _real("reward_tolerance", reward_tolerance, 0.0)
         self.kappa = _real("kappa", kappa, 0.0)
@@ -70,8 +85,9 @@ class _Planning(TabularQ):
     def reset_planner(self) -> None:
         """Plan from the current model (every recorded pair known, the queue empty); ``learn`` calls it
         when there is no planner yet, e.g. after ``env_model.arrays`` was set to a pre-trained model."""
-        planner = new_planner(self.env_model.arrays, self.plan_method, self.planning_steps, self.kappa, self.theta,
-                              self.reward_tolerance)
+        planner = new_planner(
+            self.env_model.arrays, self.plan_method, self.planning_steps, self.kappa, self.theta, self.reward_tolerance
+        )
         for name in _PLANNER_ARRAYS:
             setattr(self, f"planner_{name}", getattr(planner, name))
 
@@ -85,8 +101,14 @@ class _Planning(TabularQ):
         """The planner's state as the compiled code takes it (views of the saved attributes)."""
         if self.planner_known is None:
             self.reset_planner()
-        planner = Planner(PLAN_METHODS[self.plan_method], self.planning_steps, self.kappa, self.theta,
-                          self.reward_tolerance, *(getattr(self, f"planner_{name}") for name in _PLANNER_ARRAYS))
+        planner = Planner(
+            PLAN_METHODS[self.plan_method],
+            self.planning_steps,
+            self.kappa,
+            self.theta,
+            self.reward_tolerance,
+            *(getattr(self, f"planner_{name}") for name in _PLANNER_ARRAYS),
+        )
         arrays = self.env_model.arrays
         if planner.predecessors.shape[0] < arrays.successor.size:  # the model grew more slots: room for them
             self.planner_predecessors = np.zeros(arrays.successor.size, np.int64)
@@ -104,10 +126,27 @@ class _Planning(TabularQ):
         """Backups computed only to rank pairs in the queue (prioritized sweeping)."""
         return 0 if self.planner_counters is None else int(self.planner_counters[EVALUATIONS])
 
-    def _after_update(self, obs: np.ndarray, actions: np.ndarray, rewards: np.ndarray, next_obs: np.ndarray,
-                      terminals: np.ndarray, dones: np.ndarray) -> None:
-        plan_batch(self.q_table, self.env_model.arrays, self.planner, obs, actions,
-                   np.asarray(rewards, np.float64), next_obs, np.asarray(terminals, np.bool_), self.gamma, self._rng)
+    def _after_update(
+        self,
+        obs: np.ndarray,
+        actions: np.ndarray,
+        rewards: np.ndarray,
+        next_obs: np.ndarray,
+        terminals: np.ndarray,
+        dones: np.ndarray,
+    ) -> None:
+        plan_batch(
+            self.q_table,
+            self.env_model.arrays,
+            self.planner,
+            obs,
+            actions,
+            np.asarray(rewards, np.float64),
+            next_obs,
+            np.asarray(terminals, np.bool_),
+            self.gamma,
+            self._rng,
+        )
 
 
 class DynaQ(_Planning):
@@ -121,8 +160,9 @@ class DynaQ(_Planning):
 
     plan_method = "dyna_q"
 
-    def __init__(self, policy: Any, env: Any, planning_steps: int = 50, reward_tolerance: float = 0.0,
-                 **kwargs: Any) -> None:
+    def __init__(
+        self, policy: Any, env: Any, planning_steps: int = 50, reward_tolerance: float = 0.0, **kwargs: Any
+    ) -> None:
         super().__init__(policy, env, planning_steps, reward_tolerance, **kwargs)
 
 
@@ -136,8 +176,15 @@ class DynaQPlus(_Planning):
 
     plan_method = "dyna_q_plus"
 
-    def __init__(self, policy: Any, env: Any, planning_steps: int = 50, kappa: float = 1e-3,
-                 reward_tolerance: float = 0.0, **kwargs: Any) -> None:
+    def __init__(
+        self,
+        policy: Any,
+        env: Any,
+        planning_steps: int = 50,
+        kappa: float = 1e-3,
+        reward_tolerance: float = 0.0,
+        **kwargs: Any,
+    ) -> None:
         super().__init__(policy, env, planning_steps, reward_tolerance, kappa=kappa, **kwargs)
 
 
@@ -150,8 +197,15 @@ class PrioritizedSweepingQ(_Planning):
 
     plan_method = "prioritized_sweeping"
 
-    def __init__(self, policy: Any, env: Any, planning_steps: int = 50, theta: float = 1e-3,
-                 reward_tolerance: float = 0.0, **kwargs: Any) -> None:
+    def __init__(
+        self,
+        policy: Any,
+        env: Any,
+        planning_steps: int = 50,
+        theta: float = 1e-3,
+        reward_tolerance: float = 0.0,
+        **kwargs: Any,
+    ) -> None:
         super().__init__(policy, env, planning_steps, reward_tolerance, theta=theta, **kwargs)
 
 
@@ -168,8 +222,17 @@ class PRQL(TabularQ):
         ``TabularQ``'s ``q_table``); the new Q starts at ``q_init`` as usual.
     """
 
-    def __init__(self, policy: Any, env: Any, old_q_table: np.ndarray | None = None, psi: float = 1.0,
-                 nu: float = 0.99, upsilon: float = 0.95, delta_tau: float = 0.05, **kwargs: Any) -> None:
+    def __init__(
+        self,
+        policy: Any,
+        env: Any,
+        old_q_table: np.ndarray | None = None,
+        psi: float = 1.0,
+        nu: float = 0.99,
+        upsilon: float = 0.95,
+        delta_tau: float = 0.05,
+        **kwargs: Any,
+    ) -> None:
         self.psi = _real("psi", psi, 0.0, 1.0)
         self.nu = _real("nu", nu, 0.0, 1.0)
         self.upsilon = _real("upsilon", upsilon, 0.0, 1.0)
@@ -209,8 +272,9 @@ class PRQL(TabularQ):
     def _excluded_save_params(self) -> list[str]:
         return [*super()._excluded_save_params(), "_old_q_table"]
 
-    def _setup_learn(self, total_timesteps: int, callback: Any = None, reset_num_timesteps: bool = True,
-                     *args: Any, **kwargs: Any) -> Any:
+    def _setup_learn(
+        self, total_timesteps: int, callback: Any = None, reset_num_timesteps: bool = True, *args: Any, **kwargs: Any
+    ) -> Any:
         resets = reset_num_timesteps or self._last_obs is None  # SB3 resets the envs then: new episodes
         result = super()._setup_learn(total_timesteps, callback, reset_num_timesteps, *args, **kwargs)
         if resets:
@@ -220,6 +284,13 @@ class PRQL(TabularQ):
     def _select_actions(self, obs: np.ndarray, code: int) -> np.ndarray:
         return reuse_actions(self.q_table, self.reuse, obs, code, self.exploration_rate, self._rng)
 
-    def _after_update(self, obs: np.ndarray, actions: np.ndarray, rewards: np.ndarray, next_obs: np.ndarray,
-                      terminals: np.ndarray, dones: np.ndarray) -> None:
+    def _after_update(
+        self,
+        obs: np.ndarray,
+        actions: np.ndarray,
+        rewards: np.ndarray,
+        next_obs: np.ndarray,
+        terminals: np.ndarray,
+        dones: np.ndarray,
+    ) -> None:
         reuse_after_step(self.reuse, np.asarray(rewards, np.float64), np.asarray(dones, np.bool_), self.gamma)

@@ -34,8 +34,6 @@ from stable_baselines3.common.vec_env import SubprocVecEnv, VecEnv
 import sb3_incrl  # noqa: F401  (registers the environments)
 from sb3_incrl.algorithm import TabularQ
 from sb3_incrl.callbacks import IncrementalAdapt
-from sb3_incrl.vec_env import TabularVecEnv
-from sb3_incrl.envs.drift import DriftSchedule, apply_drift
 from sb3_incrl.config import (
     ALGO_NAME,
     ConfigError,
@@ -49,6 +47,8 @@ from sb3_incrl.config import (
     select_section,
     wrapper_function,
 )
+from sb3_incrl.envs.drift import DriftSchedule, apply_drift
+from sb3_incrl.vec_env import TabularVecEnv
 
 #: the shipped config (zoo_configs/ is installed as sb3_incrl.zoo_configs, editable or not)
 DEFAULT_CONFIG = str(importlib.resources.files("sb3_incrl.zoo_configs").joinpath("tabular_q.yml"))
@@ -72,9 +72,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--vec-env", default="dummy", choices=sorted(VEC_ENVS), help="VecEnv type")
     parser.add_argument("--log-interval", type=int, default=-1, help="episodes between logs (-1: algorithm default)")
     parser.add_argument("--verbose", type=int, default=1, help="0: quiet, 1: training info")
-    parser.add_argument("--env-kwargs", nargs="+", metavar="KEY:VALUE", help="replace the config's env_kwargs (YAML values)")
-    parser.add_argument("--eval-env-kwargs", nargs="+", metavar="KEY:VALUE", help="env kwargs of the eval env (default: env_kwargs)")
-    parser.add_argument("-params", "--hyperparams", nargs="+", metavar="KEY:VALUE", help="override hyperparameters (YAML values)")
+    parser.add_argument(
+        "--env-kwargs", nargs="+", metavar="KEY:VALUE", help="replace the config's env_kwargs (YAML values)"
+    )
+    parser.add_argument(
+        "--eval-env-kwargs", nargs="+", metavar="KEY:VALUE", help="env kwargs of the eval env (default: env_kwargs)"
+    )
+    parser.add_argument(
+        "-params", "--hyperparams", nargs="+", metavar="KEY:VALUE", help="override hyperparameters (YAML values)"
+    )
     parser.add_argument("-P", "--progress", action="store_true", help="show a progress bar (tqdm and rich)")
     add_optimize_arguments(parser)
 
@@ -83,14 +89,22 @@ def add_optimize_arguments(parser: argparse.ArgumentParser) -> None:
     """rl-zoo3's Optuna flags: ``-optimize`` runs rl-zoo3's search (extra: zoo); ``--storage`` +
     ``--study-name`` [+ ``--trial-id``] without ``-optimize`` train with a stored trial's parameters."""
     group = parser.add_argument_group("hyperparameter search (rl-zoo3 + Optuna, see docs/configs.md)")
-    group.add_argument("-optimize", "--optimize-hyperparameters", action="store_true", help="run rl-zoo3's Optuna search")
+    group.add_argument(
+        "-optimize", "--optimize-hyperparameters", action="store_true", help="run rl-zoo3's Optuna search"
+    )
     group.add_argument("--n-trials", type=int, default=10, help="trials of the search")
     group.add_argument("--n-jobs", type=int, default=1, help="parallel trials")
     group.add_argument("--sampler", default="tpe", choices=["random", "tpe"], help="Optuna sampler")
     group.add_argument("--pruner", default="median", choices=["halving", "median", "none"], help="Optuna pruner")
     group.add_argument("--n-startup-trials", type=int, default=10, help="random trials before the sampler's own")
-    group.add_argument("--n-evaluations", type=int, default=None, help="evaluations per trial (default: one per 100k steps)")
-    group.add_argument("--storage", default=None, help="Optuna storage: URL or journal FILE.log (-optimize default: LOGDIR/tabular_q/ENV_study.log)")
+    group.add_argument(
+        "--n-evaluations", type=int, default=None, help="evaluations per trial (default: one per 100k steps)"
+    )
+    group.add_argument(
+        "--storage",
+        default=None,
+        help="Optuna storage: URL or journal FILE.log (-optimize default: LOGDIR/tabular_q/ENV_study.log)",
+    )
     group.add_argument("--study-name", default=None, help="study name (-optimize default: tabular_q_ENV)")
     group.add_argument("--trial-id", type=int, default=None, help="trial to load (default: the best one)")
 
@@ -115,14 +129,23 @@ def prepare(args: argparse.Namespace) -> tuple[RunConfig, dict[str, Any]]:
     for flag in ("n_eval_envs", "eval_episodes"):
         if getattr(args, flag) < 1:
             raise ConfigError(f"--{flag.replace('_', '-')}={getattr(args, flag)} must be >= 1")
-    eval_kwargs = config.env_kwargs if args.eval_env_kwargs is None else parse_key_values(args.eval_env_kwargs, "--eval-env-kwargs")
+    eval_kwargs = (
+        config.env_kwargs
+        if args.eval_env_kwargs is None
+        else parse_key_values(args.eval_env_kwargs, "--eval-env-kwargs")
+    )
     check_buildable(config, eval_kwargs)
     return config, eval_kwargs
 
 
 def make_envs(
-    config: RunConfig, n_envs: int, seed: int | None, env_kwargs: dict[str, Any],
-    monitor_dir: str | None = None, vec_env_cls: type[VecEnv] = TabularVecEnv, follow_drifts: bool = False,
+    config: RunConfig,
+    n_envs: int,
+    seed: int | None,
+    env_kwargs: dict[str, Any],
+    monitor_dir: str | None = None,
+    vec_env_cls: type[VecEnv] = TabularVecEnv,
+    follow_drifts: bool = False,
 ) -> VecEnv:
     """The VecEnv rl-zoo3's ExperimentManager.create_envs would build (Monitor, then wrappers).
 
@@ -133,9 +156,14 @@ def make_envs(
     wrappers = [spec for spec in config.env_wrappers if not (follow_drifts and issubclass(spec.target, DriftSchedule))]
     try:
         env = make_vec_env(
-            config.env_id, n_envs=n_envs, seed=seed, env_kwargs=env_kwargs, monitor_dir=monitor_dir,
+            config.env_id,
+            n_envs=n_envs,
+            seed=seed,
+            env_kwargs=env_kwargs,
+            monitor_dir=monitor_dir,
             wrapper_class=wrapper_function(wrappers, f"{where}: env_wrapper"),
-            vec_env_cls=vec_env_cls, monitor_kwargs=config.monitor_kwargs,
+            vec_env_cls=vec_env_cls,
+            monitor_kwargs=config.monitor_kwargs,
         )
     except ConfigError:
         raise
@@ -169,7 +197,7 @@ class DriftAwareEval(EvalCallback):
         applied = len(self.training_env.get_attr("applied", [0])[0])
         if applied > self.followed:
             drifts = self.training_env.get_attr("drifts", [0])[0]
-            for drift in drifts[self.followed:applied]:
+            for drift in drifts[self.followed : applied]:
                 for env in self.eval_env.get_attr("unwrapped"):
                     apply_drift(env, drift)
             self.followed = applied
@@ -207,7 +235,7 @@ def latest_run_id(algo_dir: str, env_name: str) -> int:
     """Largest k of the ``ENV_k`` folders (rl-zoo3's get_latest_run_id), 0 if none."""
     if not os.path.isdir(algo_dir):
         return 0
-    ids = [entry[len(env_name) + 1:] for entry in os.listdir(algo_dir) if entry.startswith(env_name + "_")]
+    ids = [entry[len(env_name) + 1 :] for entry in os.listdir(algo_dir) if entry.startswith(env_name + "_")]
     return max((int(k) for k in ids if k.isdigit()), default=0)
 
 
@@ -237,7 +265,9 @@ def save_run_files(params_dir: str, config: RunConfig, args: argparse.Namespace)
         handle.write(" ".join(getattr(sys, "orig_argv", sys.argv)))
 
 
-def run_callbacks(config: RunConfig, args: argparse.Namespace, run_dir: str, eval_env_kwargs: dict[str, Any]) -> list[BaseCallback]:
+def run_callbacks(
+    config: RunConfig, args: argparse.Namespace, run_dir: str, eval_env_kwargs: dict[str, Any]
+) -> list[BaseCallback]:
     """The config's callbacks, then checkpoints and evaluation, in rl-zoo3's order."""
     callbacks = make_callbacks(config, run_dir)
     if args.save_freq > 0:
@@ -245,10 +275,18 @@ def run_callbacks(config: RunConfig, args: argparse.Namespace, run_dir: str, eva
     if args.eval_freq > 0:
         eval_env = make_envs(config, args.n_eval_envs, args.seed, eval_env_kwargs, follow_drifts=True)
         follow = any(issubclass(spec.target, DriftSchedule) for spec in config.env_wrappers)
-        callbacks.append(DriftAwareEval(
-            eval_env, follow, n_eval_episodes=args.eval_episodes, eval_freq=max(args.eval_freq // config.n_envs, 1),
-            log_path=run_dir, best_model_save_path=run_dir, deterministic=True, verbose=args.verbose,
-        ))
+        callbacks.append(
+            DriftAwareEval(
+                eval_env,
+                follow,
+                n_eval_episodes=args.eval_episodes,
+                eval_freq=max(args.eval_freq // config.n_envs, 1),
+                log_path=run_dir,
+                best_model_save_path=run_dir,
+                deterministic=True,
+                verbose=args.verbose,
+            )
+        )
     return callbacks
 
 
@@ -271,7 +309,9 @@ def run(args: argparse.Namespace) -> int:
     tensorboard_log = os.path.join(args.tensorboard_log, env_name) if args.tensorboard_log else None
     model = make_model(config, env, args.seed, tensorboard_log, args.verbose)
     callbacks = run_callbacks(config, args, run_dir, eval_env_kwargs)
-    learn_kwargs: dict[str, Any] = {} if args.log_interval == -1 else {"log_interval": args.log_interval if args.log_interval > 0 else None}
+    learn_kwargs: dict[str, Any] = (
+        {} if args.log_interval == -1 else {"log_interval": args.log_interval if args.log_interval > 0 else None}
+    )
     if args.verbose:
         print(f"Training {ALGO_NAME} on {config.env_id} for {config.n_timesteps} steps (seed {args.seed}) in {run_dir}")
     try:

@@ -105,7 +105,9 @@ def check_integer_observation(obs: Any) -> None:
     """One env observation of a Discrete space: an integer (Python, numpy, or a one-element integer array)."""
     if is_integer(obs) or (isinstance(obs, np.ndarray) and obs.dtype.kind in "iu" and obs.size == 1):
         return
-    raise WrongType(f"observation {obs!r} ({type(obs).__name__}) is not an integer: TabularQ needs Discrete state indices")
+    raise WrongType(
+        f"observation {obs!r} ({type(obs).__name__}) is not an integer: TabularQ needs Discrete state indices"
+    )
 
 
 @nb.njit(cache=True, _nrt=False)
@@ -166,8 +168,9 @@ def check_finite_rewards(rewards: np.ndarray, states: np.ndarray, actions: np.nd
         )
 
 
-def check_detector_spaces(env: Any, model_observation_space: spaces.Discrete,
-                          model_action_space: spaces.Discrete) -> None:
+def check_detector_spaces(
+    env: Any, model_observation_space: spaces.Discrete, model_action_space: spaces.Discrete
+) -> None:
     """The detector env must index the model's table as the training env does.
 
     The detector steps it with 0-based table indices and records what it sees straight into
@@ -175,8 +178,10 @@ def check_detector_spaces(env: Any, model_observation_space: spaces.Discrete,
     model) would make the compiled detector write outside them, and a ``start`` offset would
     shift every state.
     """
-    for name, space, model_space in (("observation", env.observation_space, model_observation_space),
-                                     ("action", env.action_space, model_action_space)):
+    for name, space, model_space in (
+        ("observation", env.observation_space, model_observation_space),
+        ("action", env.action_space, model_action_space),
+    ):
         if not isinstance(space, spaces.Discrete) or space.n != model_space.n:
             raise ValueError(
                 f"detector_env {env} has the {name} space {space}, but the model's table is built for "

@@ -45,7 +45,13 @@ import sb3_incrl  # noqa: F401  (registers the environments)
 from sb3_incrl import optimize
 from sb3_incrl.algorithm import TabularQ
 from sb3_incrl.config import (
-    ALGO_NAME, ConfigError, env_folder_name, load_config, parse_key_values, require_env, split_env_id,
+    ALGO_NAME,
+    ConfigError,
+    env_folder_name,
+    load_config,
+    parse_key_values,
+    require_env,
+    split_env_id,
 )
 from sb3_incrl.envs.drift import DriftSchedule
 from sb3_incrl.train import DEFAULT_CONFIG, DriftAwareEval, check_buildable
@@ -146,7 +152,9 @@ def zoo_arguments(argv: Sequence[str]) -> list[str]:
     known, rest = _known_options().parse_known_args(list(argv))
     args = ["--algo", known.algo, *rest]
     if known.algo != ALGO_NAME:
-        raise ConfigError(f"--algo {known.algo!r}: this launcher trains {ALGO_NAME!r}; use rl_zoo3 itself for the others")
+        raise ConfigError(
+            f"--algo {known.algo!r}: this launcher trains {ALGO_NAME!r}; use rl_zoo3 itself for the others"
+        )
     module, _ = split_env_id(known.env)
     env_id = require_env(known.env)
     conf = known.conf_file or DEFAULT_CONFIG
@@ -163,8 +171,11 @@ def zoo_arguments(argv: Sequence[str]) -> list[str]:
         args += ["-optimize", "--no-optim-plots"]
     packages = [*known.gym_packages, "sb3_incrl", *([module] if module else [])]
     args += ["--env", env_id, "-conf", conf, "--gym-packages", *dict.fromkeys(packages)]
-    for flag, values in (("--env-kwargs", known.env_kwargs), ("--eval-env-kwargs", known.eval_env_kwargs),
-                         ("-params", known.hyperparams)):
+    for flag, values in (
+        ("--env-kwargs", known.env_kwargs),
+        ("--eval-env-kwargs", known.eval_env_kwargs),
+        ("-params", known.hyperparams),
+    ):
         if values:
             args += [flag, *values]
     if known.env_kwargs is None and known.eval_env_kwargs is None and config.env_kwargs:
@@ -176,8 +187,12 @@ def check_objective_sees_drift(config: Any, known: argparse.Namespace) -> None:
     """``-optimize``: an evaluation must come after the config's first drift (see sb3_incrl.optimize)."""
     n_timesteps = known.n_timesteps if known.n_timesteps > 0 else config.n_timesteps
     n_evaluations = known.n_evaluations or max(1, n_timesteps // 100_000)  # rl-zoo3's default
-    drifts = [drift for spec in config.env_wrappers if issubclass(spec.target, DriftSchedule)
-              for drift in spec.kwargs.get("drifts", [])]
+    drifts = [
+        drift
+        for spec in config.env_wrappers
+        if issubclass(spec.target, DriftSchedule)
+        for drift in spec.kwargs.get("drifts", [])
+    ]
     optimize.check_drift_is_seen(drifts, n_timesteps, n_evaluations)
 
 
@@ -196,17 +211,50 @@ def optimize_from_train_args(args: argparse.Namespace) -> int:
     env_name = env_folder_name(args.env)
     storage = args.storage or os.path.join(args.log_folder, ALGO_NAME, f"{env_name}_study.log")
     study_name = args.study_name or f"{ALGO_NAME}_{env_name}"
-    argv = ["--algo", ALGO_NAME, "--env", args.env, "-conf", args.conf_file, "-optimize", "-f", args.log_folder,
-            "--seed", str(args.seed), "--eval-episodes", str(args.eval_episodes), "--n-eval-envs", str(args.n_eval_envs),
-            "--vec-env", args.vec_env, "--verbose", str(args.verbose), "--n-trials", str(args.n_trials),
-            "--n-jobs", str(args.n_jobs), "--sampler", args.sampler, "--pruner", args.pruner,
-            "--n-startup-trials", str(args.n_startup_trials), "--storage", storage, "--study-name", study_name]
+    argv = [
+        "--algo",
+        ALGO_NAME,
+        "--env",
+        args.env,
+        "-conf",
+        args.conf_file,
+        "-optimize",
+        "-f",
+        args.log_folder,
+        "--seed",
+        str(args.seed),
+        "--eval-episodes",
+        str(args.eval_episodes),
+        "--n-eval-envs",
+        str(args.n_eval_envs),
+        "--vec-env",
+        args.vec_env,
+        "--verbose",
+        str(args.verbose),
+        "--n-trials",
+        str(args.n_trials),
+        "--n-jobs",
+        str(args.n_jobs),
+        "--sampler",
+        args.sampler,
+        "--pruner",
+        args.pruner,
+        "--n-startup-trials",
+        str(args.n_startup_trials),
+        "--storage",
+        storage,
+        "--study-name",
+        study_name,
+    ]
     if args.n_timesteps > 0:
         argv += ["-n", str(args.n_timesteps)]
     if args.n_evaluations is not None:
         argv += ["--n-evaluations", str(args.n_evaluations)]
-    for flag, items in (("--env-kwargs", args.env_kwargs), ("--eval-env-kwargs", args.eval_env_kwargs),
-                        ("-params", args.hyperparams)):
+    for flag, items in (
+        ("--env-kwargs", args.env_kwargs),
+        ("--eval-env-kwargs", args.eval_env_kwargs),
+        ("-params", args.hyperparams),
+    ):
         if items:
             try:
                 argv += [flag, *key_value_literals(items, flag)]
@@ -215,8 +263,10 @@ def optimize_from_train_args(args: argparse.Namespace) -> int:
                 return 2
     status = main(["train", *argv])
     if status == 0:
-        print(f"Train with the best trial: sb3-incrl train --env {args.env} -conf {args.conf_file} "
-              f"--storage {storage} --study-name {study_name}")
+        print(
+            f"Train with the best trial: sb3-incrl train --env {args.env} -conf {args.conf_file} "
+            f"--storage {storage} --study-name {study_name}"
+        )
     return status
 
 

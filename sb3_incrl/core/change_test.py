@@ -96,12 +96,21 @@ def empty_stats(n_states: int, n_actions: int, slots: int) -> ChangeStats:
     pair, slot = (n_states, n_actions), (n_states, n_actions, slots)
     value = (*slot, REWARD_VALUES)
     return ChangeStats(
-        successor_cusum=np.zeros(pair), cycle_total=np.zeros(pair, np.int64), cycle_count=np.zeros(slot, np.int64),
-        reward_n=np.zeros(slot, np.int64), reward_mean=np.zeros(slot), reward_m2=np.zeros(slot),
-        reward_values=np.zeros(value), reward_value_n=np.zeros(value, np.int64),
-        reward_varied=np.zeros(slot, np.bool_), reward_cusum=np.zeros(slot),
-        cycle_rewards=np.zeros(slot, np.int64), cycle_value_n=np.zeros(value, np.int64),
-        cycle_reward_sum=np.zeros(slot), cycle_reward_sq=np.zeros(slot), cycle_residual_sum=np.zeros(slot),
+        successor_cusum=np.zeros(pair),
+        cycle_total=np.zeros(pair, np.int64),
+        cycle_count=np.zeros(slot, np.int64),
+        reward_n=np.zeros(slot, np.int64),
+        reward_mean=np.zeros(slot),
+        reward_m2=np.zeros(slot),
+        reward_values=np.zeros(value),
+        reward_value_n=np.zeros(value, np.int64),
+        reward_varied=np.zeros(slot, np.bool_),
+        reward_cusum=np.zeros(slot),
+        cycle_rewards=np.zeros(slot, np.int64),
+        cycle_value_n=np.zeros(value, np.int64),
+        cycle_reward_sum=np.zeros(slot),
+        cycle_reward_sq=np.zeros(slot),
+        cycle_residual_sum=np.zeros(slot),
     )
 
 
@@ -334,8 +343,9 @@ def _restart_reward_stream(stats: ChangeStats, s: int, a: int, k: int) -> None:
 
 
 @nb.njit(cache=True, _nrt=False)
-def replace_record(model: ModelArrays, stats: ChangeStats, s: int, a: int, verdict: int, s_next: int,
-                   terminal: bool) -> None:
+def replace_record(
+    model: ModelArrays, stats: ChangeStats, s: int, a: int, verdict: int, s_next: int, terminal: bool
+) -> None:
     """Replace the record of a changed pair by its cycle's outcomes (the step that alarmed included).
 
     A successor change: the slot counts become the cycle's; a reward change: the slot's
@@ -393,9 +403,17 @@ DEFAULT_FALSE_ALARM_RATE = 1e-8
 
 
 @nb.njit(cache=True)
-def change_test_batch(model: ModelArrays, stats: ChangeStats, obs: np.ndarray, actions: np.ndarray,
-                      rewards: np.ndarray, next_obs: np.ndarray, terminals: np.ndarray, h: float,
-                      verdicts: np.ndarray) -> int:
+def change_test_batch(
+    model: ModelArrays,
+    stats: ChangeStats,
+    obs: np.ndarray,
+    actions: np.ndarray,
+    rewards: np.ndarray,
+    next_obs: np.ndarray,
+    terminals: np.ndarray,
+    h: float,
+    verdicts: np.ndarray,
+) -> int:
     """``change_test`` for each environment of a vectorised step (before the model records it).
 
     Writes the verdicts; returns -1, or the index of the first environment whose new successor
@@ -448,8 +466,16 @@ class ChangeMonitor:
         self._last_pairs = None
         return drift if drift.any() else None
 
-    def observe(self, model: ModelArrays, obs: np.ndarray, actions: np.ndarray, rewards: np.ndarray,
-                next_obs: np.ndarray, terminals: np.ndarray, grow) -> ModelArrays:
+    def observe(
+        self,
+        model: ModelArrays,
+        obs: np.ndarray,
+        actions: np.ndarray,
+        rewards: np.ndarray,
+        next_obs: np.ndarray,
+        terminals: np.ndarray,
+        grow,
+    ) -> ModelArrays:
         """Test one vectorised step; ``grow(model) -> model`` makes room for new successors. Returns the model."""
         obs, actions = np.asarray(obs, np.int64), np.asarray(actions, np.int64)
         rewards, next_obs = np.asarray(rewards, np.float64), np.asarray(next_obs, np.int64)
@@ -457,8 +483,17 @@ class ChangeMonitor:
         verdicts = np.zeros(obs.shape[0], np.int64)
         start = 0
         while True:
-            full = change_test_batch(model, self._fit(model), obs[start:], actions[start:], rewards[start:],
-                                     next_obs[start:], terminals[start:], self.h, verdicts[start:])
+            full = change_test_batch(
+                model,
+                self._fit(model),
+                obs[start:],
+                actions[start:],
+                rewards[start:],
+                next_obs[start:],
+                terminals[start:],
+                self.h,
+                verdicts[start:],
+            )
             if full < 0:
                 break
             start += full

@@ -18,7 +18,6 @@ table cannot: it gives each pair one successor, and the table driver's model has
 from __future__ import annotations
 
 import math
-
 from typing import NamedTuple
 
 import gymnasium as gym
@@ -26,7 +25,14 @@ import numba as nb
 import numpy as np
 
 from sb3_incrl.core.model import (
-    DEPARTS, REWARD_RTOL, SLOTS_FULL, ModelArrays, drift_test, empty_model, newest_model, record_transition,
+    DEPARTS,
+    REWARD_RTOL,
+    SLOTS_FULL,
+    ModelArrays,
+    drift_test,
+    empty_model,
+    newest_model,
+    record_transition,
     with_more_slots,
 )
 from sb3_incrl.core.qlearning import uniform_action
@@ -95,7 +101,9 @@ def observe_detector_step(
 
 def varying_pairs(original: ModelArrays, observed: ModelArrays) -> int:
     """Pairs the detector took whose record varies (several successors or rewards): the exact test cannot judge them."""
-    several = original.successor[:, :, 1] >= 0 if original.successor.shape[2] > 1 else np.zeros(original.count.shape, bool)
+    several = (
+        original.successor[:, :, 1] >= 0 if original.successor.shape[2] > 1 else np.zeros(original.count.shape, bool)
+    )
     with np.errstate(invalid="ignore", divide="ignore"):
         mean = original.reward_sum / original.count
     last = original.reward_last
@@ -124,8 +132,11 @@ def episode_ends(done: bool, episode_steps: int, max_episode_steps: int, steps: 
 def _start(original: ModelArrays, slots: int) -> tuple[ModelArrays, np.ndarray, int]:
     """The detector's empty model, its drift marks (none yet) and N_sum."""
     n_states, n_actions = original.count.shape
-    return empty_model(n_states, n_actions, slots), np.zeros((n_states, n_actions), np.bool_), int(
-        np.count_nonzero(original.count))
+    return (
+        empty_model(n_states, n_actions, slots),
+        np.zeros((n_states, n_actions), np.bool_),
+        int(np.count_nonzero(original.count)),
+    )
 
 
 def _result(original, drift, observed, steps, episodes, covered, n_sum, rho) -> DetectionResult:
@@ -202,8 +213,16 @@ def detect_drift(
 
 @nb.njit(cache=True)
 def _detect_on_table(
-    table: TransitionTable, original: ModelArrays, observed: ModelArrays, drift: np.ndarray, n_sum: int,
-    rho: float, max_steps: int, max_episode_steps: int, reward_tolerance: float, rng: np.ndarray,
+    table: TransitionTable,
+    original: ModelArrays,
+    observed: ModelArrays,
+    drift: np.ndarray,
+    n_sum: int,
+    rho: float,
+    max_steps: int,
+    max_episode_steps: int,
+    reward_tolerance: float,
+    rng: np.ndarray,
 ) -> tuple[int, int, int]:
     n_actions = table.next_state.shape[1]
     covered = 0
@@ -218,7 +237,8 @@ def _detect_on_table(
             s_next = table.next_state[s, a]
             done = table.terminal[s, a]
             covered += observe_detector_step(
-                original, observed, drift, s, a, table.reward[s, a], s_next, done, reward_tolerance)
+                original, observed, drift, s, a, table.reward[s, a], s_next, done, reward_tolerance
+            )
             steps += 1
             episode_steps += 1
             s = s_next
@@ -240,11 +260,11 @@ def detect_drift_on_table(
     if not isinstance(table, TransitionTable):
         raise TypeError(f"table must be a sb3_incrl.core.table.TransitionTable, got {type(table).__name__}")
     if table.next_state.shape != original.count.shape:
-        raise ValueError(
-            f"the table has {table.next_state.shape} (states, actions), the model {original.count.shape}")
+        raise ValueError(f"the table has {table.next_state.shape} (states, actions), the model {original.count.shape}")
     observed, drift, n_sum = _start(original, max(1, original.successor.shape[2]))
     steps, episodes, covered = _detect_on_table(
-        table, original, observed, drift, n_sum, rho, max_steps, max_episode_steps, reward_tolerance, rng)
+        table, original, observed, drift, n_sum, rho, max_steps, max_episode_steps, reward_tolerance, rng
+    )
     return _result(original, drift, observed, steps, episodes, covered, n_sum, rho)
 
 

@@ -211,8 +211,17 @@ def plan_route(
 
 @nb.njit(cache=True)
 def observe_local_step(
-    original: ModelArrays, observed: ModelArrays, drift: np.ndarray, search: LocalSearch,
-    s: int, a: int, r: float, s_next: int, terminal: bool, radius: int, reward_tolerance: float,
+    original: ModelArrays,
+    observed: ModelArrays,
+    drift: np.ndarray,
+    search: LocalSearch,
+    s: int,
+    a: int,
+    r: float,
+    s_next: int,
+    terminal: bool,
+    radius: int,
+    reward_tolerance: float,
 ) -> int:
     """One real step of the local detector: the paper's per-step rule, then grow the neighbourhood around a new drift pair.
 
@@ -238,9 +247,19 @@ def observe_local_step(
 
 
 @nb.njit(cache=True)
-def walk_route_on_table(table: TransitionTable, original: ModelArrays, observed: ModelArrays, drift: np.ndarray,
-                        search: LocalSearch, current: int, length: int, radius: int, steps: int, max_steps: int,
-                        reward_tolerance: float) -> tuple[int, int, bool]:
+def walk_route_on_table(
+    table: TransitionTable,
+    original: ModelArrays,
+    observed: ModelArrays,
+    drift: np.ndarray,
+    search: LocalSearch,
+    current: int,
+    length: int,
+    radius: int,
+    steps: int,
+    max_steps: int,
+    reward_tolerance: float,
+) -> tuple[int, int, bool]:
     """Take the planned actions ``search.route[:length + 1]`` on the table, each step observed, until the route
     is done, a step departs from the prediction, an episode ends (then on from ``table.start``) or ``steps``
     reaches ``max_steps``. Returns (steps, current state, whether an episode ended)."""
@@ -248,8 +267,22 @@ def walk_route_on_table(table: TransitionTable, original: ModelArrays, observed:
         a = search.route[i]
         expected, _ = predicted_step(original, observed, current, a)
         s_next, done = table.next_state[current, a], table.terminal[current, a]
-        if observe_local_step(original, observed, drift, search, current, a, table.reward[current, a], s_next, done,
-                              radius, reward_tolerance) == SLOTS_FULL:
+        if (
+            observe_local_step(
+                original,
+                observed,
+                drift,
+                search,
+                current,
+                a,
+                table.reward[current, a],
+                s_next,
+                done,
+                radius,
+                reward_tolerance,
+            )
+            == SLOTS_FULL
+        ):
             raise ValueError("the detector's model has too few successor slots for this table")
         steps += 1
         current = table.start if done else s_next
@@ -258,17 +291,31 @@ def walk_route_on_table(table: TransitionTable, original: ModelArrays, observed:
     return steps, current, False
 
 
-def walk_route_in_env(env: gym.Env, original: ModelArrays, observed: ModelArrays, drift: np.ndarray,
-                      search: LocalSearch, current: int, actions: list[int], radius: int, steps: int, max_steps: int,
-                      reward_tolerance: float) -> tuple[int, int, bool]:
+def walk_route_in_env(
+    env: gym.Env,
+    original: ModelArrays,
+    observed: ModelArrays,
+    drift: np.ndarray,
+    search: LocalSearch,
+    current: int,
+    actions: list[int],
+    radius: int,
+    steps: int,
+    max_steps: int,
+    reward_tolerance: float,
+) -> tuple[int, int, bool]:
     """:func:`walk_route_on_table` in a gymnasium environment: ``actions`` taken through ``checked_step``; an
     episode that ends (terminated or truncated) goes on from ``env.reset``."""
     n_states = original.count.shape[0]
     for a in actions:
         expected, _ = predicted_step(original, observed, current, a)
         s_next, r, terminated, truncated = checked_step(env, a, n_states)
-        if observe_local_step(original, observed, drift, search, current, a, r, s_next, terminated, radius,
-                              reward_tolerance) == SLOTS_FULL:
+        if (
+            observe_local_step(
+                original, observed, drift, search, current, a, r, s_next, terminated, radius, reward_tolerance
+            )
+            == SLOTS_FULL
+        ):
             raise ValueError("the detector's model has too few successor slots for this environment")
         steps += 1
         current = s_next
@@ -291,8 +338,9 @@ def _local_on_table(table, original, observed, drift, search, current, radius, m
         if length == NO_ROUTE:
             return steps, episodes, True
         search.route[length] = final
-        steps, current, ended = walk_route_on_table(table, original, observed, drift, search, current, length, radius,
-                                                    steps, max_steps, reward_tolerance)
+        steps, current, ended = walk_route_on_table(
+            table, original, observed, drift, search, current, length, radius, steps, max_steps, reward_tolerance
+        )
         if ended:  # from the start, the way back to the neighbourhood can be long
             episodes += 1
             limit = n_states
@@ -329,9 +377,16 @@ def _local_result(original, observed, drift, search, steps, episodes, finished) 
     covered = int(np.count_nonzero(recorded & (observed.count[region] > 0)))
     n_sum = int(np.count_nonzero(recorded))
     return DetectionResult(
-        drift=drift, observed=observed, steps=int(steps), episodes=int(episodes), covered=covered, n_sum=n_sum,
-        coverage=covered / n_sum if n_sum else 1.0, reached=bool(finished),
-        taken=search.taken[: search.size[1]].copy(), region=region.copy(),
+        drift=drift,
+        observed=observed,
+        steps=int(steps),
+        episodes=int(episodes),
+        covered=covered,
+        n_sum=n_sum,
+        coverage=covered / n_sum if n_sum else 1.0,
+        reached=bool(finished),
+        taken=search.taken[: search.size[1]].copy(),
+        region=region.copy(),
     )
 
 
@@ -363,7 +418,15 @@ def detect_local_on_table(
     observed = empty_model(n_states, n_actions, original.successor.shape[2])
     drift = np.zeros((n_states, n_actions), np.bool_)
     steps, episodes, finished = _local_on_table(
-        table, original, observed, drift, search, current, int(radius), int(max_steps), int(max_route),
+        table,
+        original,
+        observed,
+        drift,
+        search,
+        current,
+        int(radius),
+        int(max_steps),
+        int(max_route),
         float(reward_tolerance),
     )
     return _local_result(original, observed, drift, search, steps, episodes, finished)
@@ -399,9 +462,19 @@ def detect_local(
         if length == NO_ROUTE:
             finished = True
             break
-        steps, current, ended = walk_route_in_env(env, original, observed, drift, search, current,
-                                                  [*search.route[:length].tolist(), final], int(radius), steps,
-                                                  max_steps, float(reward_tolerance))
+        steps, current, ended = walk_route_in_env(
+            env,
+            original,
+            observed,
+            drift,
+            search,
+            current,
+            [*search.route[:length].tolist(), final],
+            int(radius),
+            steps,
+            max_steps,
+            float(reward_tolerance),
+        )
         if ended:
             episodes += 1
             limit = n_states
@@ -424,10 +497,19 @@ def detect_online(
     observed = empty_model(n_states, n_actions, original.successor.shape[2])
     drift = np.zeros((n_states, n_actions), np.bool_)
     s, a, s_next = int(s), int(a), int(s_next)
-    covered = observe_detector_step(original, observed, drift, s, a, float(r), s_next, bool(terminal),
-                                    float(reward_tolerance))
+    covered = observe_detector_step(
+        original, observed, drift, s, a, float(r), s_next, bool(terminal), float(reward_tolerance)
+    )
     n_sum = int(original.count[s, a] > 0)
     return DetectionResult(
-        drift=drift, observed=observed, steps=0, episodes=0, covered=int(covered == NEW_PAIR), n_sum=n_sum,
-        coverage=1.0, reached=True, taken=np.array([s * n_actions + a], np.int64), region=np.array([s], np.int64),
+        drift=drift,
+        observed=observed,
+        steps=0,
+        episodes=0,
+        covered=int(covered == NEW_PAIR),
+        n_sum=n_sum,
+        coverage=1.0,
+        reached=True,
+        taken=np.array([s * n_actions + a], np.int64),
+        region=np.array([s], np.int64),
     )

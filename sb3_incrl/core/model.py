@@ -62,9 +62,7 @@ def with_more_slots(model: ModelArrays, slots: int) -> ModelArrays:
 
 
 @nb.njit(cache=True, _nrt=False)  # no allocation; see sb3_incrl.core.qlearning on _nrt
-def record_transition(
-    model: ModelArrays, s: int, a: int, r: float, s_next: int, terminal: bool
-) -> int:
+def record_transition(model: ModelArrays, s: int, a: int, r: float, s_next: int, terminal: bool) -> int:
     """Add one observed transition to the model; return its slot, or ``SLOTS_FULL``.
 
     On ``SLOTS_FULL`` nothing is written, so the caller can grow the model and record again.
@@ -112,9 +110,7 @@ def mean_reward(model: ModelArrays, s: int, a: int) -> float:
 
 
 @nb.njit(cache=True)
-def drift_test(
-    model: ModelArrays, s: int, a: int, r: float, s_next: int, terminal: bool, tolerance: float
-) -> int:
+def drift_test(model: ModelArrays, s: int, a: int, r: float, s_next: int, terminal: bool, tolerance: float) -> int:
     """The drift test of one observed step against the model's record of (s, a): SAME, VARIES or DEPARTS.
 
     The one test the callback's online check and every detector call. For a deterministic
@@ -141,8 +137,13 @@ def drift_test(
 
 @nb.njit(cache=True)
 def worst_verdict(
-    model: ModelArrays, obs: np.ndarray, actions: np.ndarray, rewards: np.ndarray, next_obs: np.ndarray,
-    terminals: np.ndarray, tolerance: float,
+    model: ModelArrays,
+    obs: np.ndarray,
+    actions: np.ndarray,
+    rewards: np.ndarray,
+    next_obs: np.ndarray,
+    terminals: np.ndarray,
+    tolerance: float,
 ) -> int:
     """The largest ``drift_test`` verdict over one vectorised step (one entry per environment)."""
     worst = SAME
@@ -206,7 +207,10 @@ def _add_records(into: ModelArrays, detector: ModelArrays, replaced: np.ndarray,
                 if into.successor[s, a, k] == -1:
                     into.successor[s, a, k] = x
                     into.successor_terminal[s, a, k] = detector.successor_terminal[s, a, j]
-                if into.successor[s, a, k] == x and into.successor_terminal[s, a, k] == detector.successor_terminal[s, a, j]:
+                if (
+                    into.successor[s, a, k] == x
+                    and into.successor_terminal[s, a, k] == detector.successor_terminal[s, a, j]
+                ):
                     into.successor_count[s, a, k] += detector.successor_count[s, a, j]
                     break
 
@@ -226,8 +230,9 @@ def newest_model(original: ModelArrays, detector: ModelArrays, changed: np.ndarr
     return grown
 
 
-def update_newest_model(model: ModelArrays, detector: ModelArrays, pairs: np.ndarray, changed: np.ndarray
-                        ) -> ModelArrays:
+def update_newest_model(
+    model: ModelArrays, detector: ModelArrays, pairs: np.ndarray, changed: np.ndarray
+) -> ModelArrays:
     """:func:`newest_model` in O(len(pairs)), written into ``model`` itself: ``pairs`` are the flat indices
     s * A + a of the pairs the detector took, ``changed`` the (S, A) mask of drift pairs.
 

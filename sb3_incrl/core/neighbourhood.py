@@ -164,7 +164,7 @@ def _search(model, index, changed, drift_pairs, m):
                     n_next += 1
         if n_reached + n_next > reached_states.size:
             reached_states = np.concatenate((reached_states, np.empty(n_reached + n_next, np.int64)))
-        reached_states[n_reached:n_reached + n_next] = following[:n_next]
+        reached_states[n_reached : n_reached + n_next] = following[:n_next]
         n_reached += n_next
         frontier = following
         size = n_next
@@ -178,7 +178,10 @@ def _search(model, index, changed, drift_pairs, m):
 
 
 def neighbourhood(
-    model: ModelArrays, drift_pairs: np.ndarray, m: int, index: GraphIndex | None = None,
+    model: ModelArrays,
+    drift_pairs: np.ndarray,
+    m: int,
+    index: GraphIndex | None = None,
     changed: np.ndarray | None = None,
 ) -> Neighbourhood:
     """E_dn^m of the flat ``drift_pairs`` in the newest ``model``, found by touching only its pairs.

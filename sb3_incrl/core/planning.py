@@ -80,20 +80,28 @@ class Planner(NamedTuple):
     predecessors: np.ndarray
 
 
-def new_planner(model: ModelArrays, method: str, steps: int, kappa: float = 0.0, theta: float = 0.0,
-                tolerance: float = 0.0) -> Planner:
+def new_planner(
+    model: ModelArrays, method: str, steps: int, kappa: float = 0.0, theta: float = 0.0, tolerance: float = 0.0
+) -> Planner:
     """A ``method`` planner over ``model`` (e.g. the pre-trained one): every recorded pair is known (for
     Dyna-Q+ every action of a visited state, not only those tried), the queue empty."""
     n_states, n_actions, slots = model.successor.shape
     n_pairs = n_states * n_actions
     planner = Planner(
-        method=PLAN_METHODS[method], steps=int(steps), kappa=float(kappa), theta=float(theta),
+        method=PLAN_METHODS[method],
+        steps=int(steps),
+        kappa=float(kappa),
+        theta=float(theta),
         tolerance=float(tolerance),
-        known=np.zeros(n_pairs, np.int64), position=np.full(n_pairs, -1, np.int64),
-        counters=np.zeros(5, np.int64), last_tried=np.zeros((n_states, n_actions), np.int64),
-        heap_pair=np.zeros(n_pairs, np.int64), heap_priority=np.zeros(n_pairs, np.float64),
+        known=np.zeros(n_pairs, np.int64),
+        position=np.full(n_pairs, -1, np.int64),
+        counters=np.zeros(5, np.int64),
+        last_tried=np.zeros((n_states, n_actions), np.int64),
+        heap_pair=np.zeros(n_pairs, np.int64),
+        heap_priority=np.zeros(n_pairs, np.float64),
         heap_where=np.full(n_pairs, -1, np.int64),
-        indptr=np.zeros(n_states + 1, np.int64), predecessors=np.zeros(n_pairs * slots, np.int64),
+        indptr=np.zeros(n_states + 1, np.int64),
+        predecessors=np.zeros(n_pairs * slots, np.int64),
     )
     visited = model.count > 0
     if method == "dyna_q_plus":
@@ -120,7 +128,7 @@ def index_predecessors(planner: Planner, model: ModelArrays) -> None:
     if pairs.shape[0] > planner.predecessors.shape[0]:
         raise ValueError("the model has more successor slots than the planner was made for: make a new planner")
     planner.indptr[:] = indptr
-    planner.predecessors[:pairs.shape[0]] = pairs
+    planner.predecessors[: pairs.shape[0]] = pairs
 
 
 @nb.njit(cache=True)
@@ -132,8 +140,10 @@ def keep_newest(model: ModelArrays, s: int, a: int, r: float, s_next: int, termi
     for j in range(slots):
         if model.successor[s, a, j] == s_next and model.successor_terminal[s, a, j] == terminal:
             k = j
-    contradicted = (model.successor_count[s, a, k] != model.count[s, a]
-                    or abs(model.reward_sum[s, a] / model.count[s, a] - r) > tolerance)
+    contradicted = (
+        model.successor_count[s, a, k] != model.count[s, a]
+        or abs(model.reward_sum[s, a] / model.count[s, a] - r) > tolerance
+    )
     if contradicted:
         for j in range(slots):
             model.successor[s, a, j] = -1
@@ -164,20 +174,23 @@ def bonus_backup(q: np.ndarray, model: ModelArrays, s: int, a: int, gamma: float
 
 
 @nb.njit(cache=True)
-def dyna_q_step(q: np.ndarray, model: ModelArrays, planner: Planner, s: int, a: int, new_edge: bool, gamma: float,
-                rng: np.ndarray) -> None:
+def dyna_q_step(
+    q: np.ndarray, model: ModelArrays, planner: Planner, s: int, a: int, new_edge: bool, gamma: float, rng: np.ndarray
+) -> None:
     """Dyna-Q's planning after the real step (s, a): ``steps`` full backups of uniformly drawn tried pairs."""
     know_pair(planner, s * q.shape[1] + a)
     for _ in range(planner.steps):
         pair = random_known_pair(planner, rng)
-        q[pair // q.shape[1], pair % q.shape[1]] = expected_backup(q, model, pair // q.shape[1], pair % q.shape[1],
-                                                                    gamma)
+        q[pair // q.shape[1], pair % q.shape[1]] = expected_backup(
+            q, model, pair // q.shape[1], pair % q.shape[1], gamma
+        )
     planner.counters[BACKUPS] += planner.steps
 
 
 @nb.njit(cache=True)
-def dyna_q_plus_step(q: np.ndarray, model: ModelArrays, planner: Planner, s: int, a: int, new_edge: bool, gamma: float,
-                     rng: np.ndarray) -> None:
+def dyna_q_plus_step(
+    q: np.ndarray, model: ModelArrays, planner: Planner, s: int, a: int, new_edge: bool, gamma: float, rng: np.ndarray
+) -> None:
     """Dyna-Q+'s planning after the real step (s, a): as Dyna-Q over every action of the visited states,
     each backup with the bonus ``kappa * sqrt(tau)``, tau = real steps since the pair was last tried."""
     n_actions = q.shape[1]
@@ -250,8 +263,9 @@ def queue_if_urgent(q: np.ndarray, model: ModelArrays, planner: Planner, s: int,
 
 
 @nb.njit(cache=True)
-def sweeping_step(q: np.ndarray, model: ModelArrays, planner: Planner, s: int, a: int, new_edge: bool, gamma: float,
-                  rng: np.ndarray) -> None:
+def sweeping_step(
+    q: np.ndarray, model: ModelArrays, planner: Planner, s: int, a: int, new_edge: bool, gamma: float, rng: np.ndarray
+) -> None:
     """Prioritized sweeping after the real step (s, a): queue it, then back up the top pair ``steps`` times,
     queueing the predecessors of each backed-up state (S&B Figure 8.4, full backups)."""
     n_actions = q.shape[1]
@@ -271,8 +285,9 @@ def sweeping_step(q: np.ndarray, model: ModelArrays, planner: Planner, s: int, a
 
 
 @nb.njit(cache=True)
-def plan_step(q: np.ndarray, model: ModelArrays, planner: Planner, s: int, a: int, new_edge: bool, gamma: float,
-              rng: np.ndarray) -> None:
+def plan_step(
+    q: np.ndarray, model: ModelArrays, planner: Planner, s: int, a: int, new_edge: bool, gamma: float, rng: np.ndarray
+) -> None:
     """The planner's method after the real step (s, a). A code, not a function argument: numba's cache cannot
     key a compiled function on a function argument across processes."""
     if planner.method == DYNA_Q:
@@ -284,8 +299,18 @@ def plan_step(q: np.ndarray, model: ModelArrays, planner: Planner, s: int, a: in
 
 
 @nb.njit(cache=True)
-def after_real_step(q: np.ndarray, model: ModelArrays, planner: Planner, s: int, a: int, r: float, s_next: int,
-                    terminal: bool, gamma: float, rng: np.ndarray) -> None:
+def after_real_step(
+    q: np.ndarray,
+    model: ModelArrays,
+    planner: Planner,
+    s: int,
+    a: int,
+    r: float,
+    s_next: int,
+    terminal: bool,
+    gamma: float,
+    rng: np.ndarray,
+) -> None:
     """What every planning method does after the recorded, learned real step: the model keeps the newest
     observation, the real-step clock ticks, then the method's step (told whether the edge is new)."""
     new_edge = keep_newest(model, s, a, r, s_next, terminal, planner.tolerance)
@@ -294,17 +319,36 @@ def after_real_step(q: np.ndarray, model: ModelArrays, planner: Planner, s: int,
 
 
 @nb.njit(cache=True)
-def plan_batch(q: np.ndarray, model: ModelArrays, planner: Planner, obs: np.ndarray, actions: np.ndarray,
-               rewards: np.ndarray, next_obs: np.ndarray, terminals: np.ndarray, gamma: float, rng: np.ndarray
-               ) -> None:
+def plan_batch(
+    q: np.ndarray,
+    model: ModelArrays,
+    planner: Planner,
+    obs: np.ndarray,
+    actions: np.ndarray,
+    rewards: np.ndarray,
+    next_obs: np.ndarray,
+    terminals: np.ndarray,
+    gamma: float,
+    rng: np.ndarray,
+) -> None:
     """``after_real_step`` for each environment of a VecEnv step (after ``learn_batch`` recorded and learned it)."""
     for i in range(obs.shape[0]):
         after_real_step(q, model, planner, obs[i], actions[i], rewards[i], next_obs[i], terminals[i], gamma, rng)
 
 
 @nb.njit(cache=True)
-def planned_episode(q: np.ndarray, model: ModelArrays, table: TransitionTable, exploration: int, param: float,
-                    alpha: float, gamma: float, max_episode_steps: int, rng: np.ndarray, planner: Planner) -> int:
+def planned_episode(
+    q: np.ndarray,
+    model: ModelArrays,
+    table: TransitionTable,
+    exploration: int,
+    param: float,
+    alpha: float,
+    gamma: float,
+    max_episode_steps: int,
+    rng: np.ndarray,
+    planner: Planner,
+) -> int:
     """One episode of Q-learning over ``table`` with the planner's step after each real one; returns its steps.
 
     The step is ``TabularQ``'s (``select_action``, then ``table_step``: record, ``q_update``) then

@@ -62,14 +62,29 @@ class Reuse(NamedTuple):
     starting: np.ndarray
 
 
-def new_reuse(q_old: np.ndarray, n_envs: int = 1, psi: float = 1.0, nu: float = 0.99, upsilon: float = 0.95,
-              tau: float = 0.0, delta_tau: float = 0.05) -> Reuse:
+def new_reuse(
+    q_old: np.ndarray,
+    n_envs: int = 1,
+    psi: float = 1.0,
+    nu: float = 0.99,
+    upsilon: float = 0.95,
+    tau: float = 0.0,
+    delta_tau: float = 0.05,
+) -> Reuse:
     """A fresh PRQ-learning state: no episode yet, both gains 0."""
     return Reuse(
-        q_old=np.ascontiguousarray(q_old, dtype=np.float64), nu=float(nu), upsilon=float(upsilon),
-        delta_tau=float(delta_tau), gains=np.zeros(2), uses=np.zeros(2, np.int64),
-        schedule=np.array([float(psi), float(tau)]), reusing=np.zeros(n_envs, np.bool_), psi=np.zeros(n_envs),
-        gain=np.zeros(n_envs), discount=np.ones(n_envs), starting=np.ones(n_envs, np.bool_),
+        q_old=np.ascontiguousarray(q_old, dtype=np.float64),
+        nu=float(nu),
+        upsilon=float(upsilon),
+        delta_tau=float(delta_tau),
+        gains=np.zeros(2),
+        uses=np.zeros(2, np.int64),
+        schedule=np.array([float(psi), float(tau)]),
+        reusing=np.zeros(n_envs, np.bool_),
+        psi=np.zeros(n_envs),
+        gain=np.zeros(n_envs),
+        discount=np.ones(n_envs),
+        starting=np.ones(n_envs, np.bool_),
     )
 
 
@@ -94,8 +109,7 @@ def start_episode(reuse: Reuse, i: int, rng: np.ndarray) -> None:
 
 
 @nb.njit(cache=True)
-def reuse_action(q: np.ndarray, reuse: Reuse, i: int, s: int, exploration: int, param: float,
-                 rng: np.ndarray) -> int:
+def reuse_action(q: np.ndarray, reuse: Reuse, i: int, s: int, exploration: int, param: float, rng: np.ndarray) -> int:
     """The step's action: in a pi-reuse episode the old greedy one with probability psi (then psi *= upsilon),
     else the new policy's exploration on the new Q."""
     if reuse.reusing[i]:
@@ -125,8 +139,9 @@ def end_episode(reuse: Reuse, i: int) -> None:
 
 
 @nb.njit(cache=True)
-def reuse_actions(q: np.ndarray, reuse: Reuse, obs: np.ndarray, exploration: int, param: float,
-                  rng: np.ndarray) -> np.ndarray:
+def reuse_actions(
+    q: np.ndarray, reuse: Reuse, obs: np.ndarray, exploration: int, param: float, rng: np.ndarray
+) -> np.ndarray:
     """``reuse_action`` for each environment of a VecEnv step, starting the episodes that begin."""
     actions = np.empty(obs.shape[0], np.int64)
     for i in range(obs.shape[0]):
@@ -146,8 +161,18 @@ def reuse_after_step(reuse: Reuse, rewards: np.ndarray, dones: np.ndarray, gamma
 
 
 @nb.njit(cache=True)
-def prql_episode(q: np.ndarray, model: ModelArrays, table: TransitionTable, exploration: int, param: float,
-                 alpha: float, gamma: float, max_episode_steps: int, rng: np.ndarray, reuse: Reuse) -> int:
+def prql_episode(
+    q: np.ndarray,
+    model: ModelArrays,
+    table: TransitionTable,
+    exploration: int,
+    param: float,
+    alpha: float,
+    gamma: float,
+    max_episode_steps: int,
+    rng: np.ndarray,
+    reuse: Reuse,
+) -> int:
     """One PRQ-learning episode over ``table`` (environment slot 0); returns its steps.
 
     The step is ``TabularQ``'s (``table_step``: record, ``q_update``) with ``reuse_action`` choosing.

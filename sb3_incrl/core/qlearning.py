@@ -87,9 +87,7 @@ def softmax_action(q_row: np.ndarray, temperature: float, rng: np.ndarray) -> in
 
 
 @nb.njit(cache=True, _nrt=False, inline="always")
-def select_action(
-    q: np.ndarray, s: int, exploration: int, param: float, rng: np.ndarray
-) -> int:
+def select_action(q: np.ndarray, s: int, exploration: int, param: float, rng: np.ndarray) -> int:
     """The behaviour policy: epsilon-greedy (``param`` = epsilon) or softmax (``param`` = temperature)."""
     if exploration == EPSILON_GREEDY:
         if random_uniform(rng) < param:
@@ -108,9 +106,7 @@ def row_max(q: np.ndarray, s: int) -> float:
 
 
 @nb.njit(cache=True, _nrt=False, inline="always")
-def q_update(
-    q: np.ndarray, s: int, a: int, r: float, s_next: int, terminal: bool, alpha: float, gamma: float
-) -> float:
+def q_update(q: np.ndarray, s: int, a: int, r: float, s_next: int, terminal: bool, alpha: float, gamma: float) -> float:
     """Q(s,a) += alpha (r + gamma max Q(s',.) - Q(s,a)), no bootstrap past a terminal s'; returns the TD error."""
     target = r if terminal else r + gamma * row_max(q, s_next)
     td = target - q[s, a]
@@ -128,9 +124,7 @@ def actions_into(
 
 
 @nb.njit(cache=True)
-def act_batch(
-    q: np.ndarray, obs: np.ndarray, exploration: int, param: float, rng: np.ndarray
-) -> np.ndarray:
+def act_batch(q: np.ndarray, obs: np.ndarray, exploration: int, param: float, rng: np.ndarray) -> np.ndarray:
     """``select_action`` for each environment of a VecEnv step."""
     actions = np.empty(obs.shape[0], np.int64)
     actions_into(actions, q, obs, exploration, param, rng)
@@ -206,10 +200,17 @@ def episodes_into(
         raise ValueError("start must be a state of the Q-table (0 <= start < number of states)")
     pairs = q.shape
     with_slots = (pairs[0], pairs[1], model.successor.shape[2])
-    if not (next_state.shape == pairs and reward.shape == pairs and terminal.shape == pairs
-            and model.count.shape == pairs and model.reward_sum.shape == pairs
-            and model.reward_last.shape == pairs and model.successor.shape == with_slots
-            and model.successor_count.shape == with_slots and model.successor_terminal.shape == with_slots):
+    if not (
+        next_state.shape == pairs
+        and reward.shape == pairs
+        and terminal.shape == pairs
+        and model.count.shape == pairs
+        and model.reward_sum.shape == pairs
+        and model.reward_last.shape == pairs
+        and model.successor.shape == with_slots
+        and model.successor_count.shape == with_slots
+        and model.successor_terminal.shape == with_slots
+    ):
         raise ValueError("the tables and the model must have the (states, actions) shape of the Q-table")
     for e in range(params.shape[0]):
         s = np.uint64(start)

@@ -29,8 +29,16 @@ import numpy as np
 
 from sb3_incrl.core.detection import DetectionResult, checked_state
 from sb3_incrl.core.local_detection import (
-    NO_GROWTH, NO_ROUTE, LocalSearch, begin_search, enqueue_successors, local_search, predicted_step, trace_route,
-    walk_route_in_env, walk_route_on_table,
+    NO_GROWTH,
+    NO_ROUTE,
+    LocalSearch,
+    begin_search,
+    enqueue_successors,
+    local_search,
+    predicted_step,
+    trace_route,
+    walk_route_in_env,
+    walk_route_on_table,
 )
 from sb3_incrl.core.model import ModelArrays, with_more_slots
 from sb3_incrl.core.table import TransitionTable
@@ -68,8 +76,9 @@ GOAL_TRANSITION, CANDIDATE = 0, 1
 
 
 @nb.njit(cache=True)
-def is_target(original: ModelArrays, observed: ModelArrays, x: int, a: int, target: int, goal: float,
-              tolerance: float) -> bool:
+def is_target(
+    original: ModelArrays, observed: ModelArrays, x: int, a: int, target: int, goal: float, tolerance: float
+) -> bool:
     """Whether (x, a) is a ``target`` pair: a terminal transition paying >= ``goal`` by the newest knowledge
     (GOAL_TRANSITION), or a pair to re-verify (CANDIDATE, :func:`is_candidate`)."""
     if target == CANDIDATE:
@@ -79,8 +88,15 @@ def is_target(original: ModelArrays, observed: ModelArrays, x: int, a: int, targ
 
 
 @nb.njit(cache=True)
-def nearest_pair(original: ModelArrays, observed: ModelArrays, search: LocalSearch, start: int, target: int,
-                 goal: float, tolerance: float) -> tuple[int, int]:
+def nearest_pair(
+    original: ModelArrays,
+    observed: ModelArrays,
+    search: LocalSearch,
+    start: int,
+    target: int,
+    goal: float,
+    tolerance: float,
+) -> tuple[int, int]:
     """Breadth-first on the newest knowledge from ``start`` to the nearest state with a ``target`` pair:
     ``(state, action)``, the search tree left in ``search`` for :func:`trace_route`; ``(-1, -1)`` if none."""
     mark = begin_search(search, start)
@@ -96,15 +112,17 @@ def nearest_pair(original: ModelArrays, observed: ModelArrays, search: LocalSear
 
 
 @nb.njit(cache=True)
-def knows_goal_route(original: ModelArrays, observed: ModelArrays, search: LocalSearch, start: int, goal: float,
-                     tolerance: float) -> bool:
+def knows_goal_route(
+    original: ModelArrays, observed: ModelArrays, search: LocalSearch, start: int, goal: float, tolerance: float
+) -> bool:
     """Whether the newest knowledge has a route from ``start`` to a terminal transition paying >= ``goal``."""
     return nearest_pair(original, observed, search, start, GOAL_TRANSITION, goal, tolerance)[0] >= 0
 
 
 @nb.njit(cache=True)
-def plan_to_candidate(original: ModelArrays, observed: ModelArrays, search: LocalSearch, current: int
-                      ) -> tuple[int, int]:
+def plan_to_candidate(
+    original: ModelArrays, observed: ModelArrays, search: LocalSearch, current: int
+) -> tuple[int, int]:
     """Breadth-first on the newest knowledge from ``current`` to the nearest state with a candidate pair.
 
     Returns ``(route length, candidate action)``, the route in ``search.route[:length]``;
@@ -126,24 +144,30 @@ def _route_on_table(table, original, observed, drift, search, current, goal, max
         if length == NO_ROUTE:
             return steps, episodes, False
         search.route[length] = final
-        steps, current, ended = walk_route_on_table(table, original, observed, drift, search, current, length,
-                                                    NO_GROWTH, steps, max_steps, reward_tolerance)
+        steps, current, ended = walk_route_on_table(
+            table, original, observed, drift, search, current, length, NO_GROWTH, steps, max_steps, reward_tolerance
+        )
         episodes += ended
     return steps, episodes, knows_goal_route(original, observed, search, table.start, goal, reward_tolerance)
 
 
-def _start_route_search(original: ModelArrays, surprise: DetectionResult, max_steps: int
-                        ) -> tuple[ModelArrays, np.ndarray, LocalSearch]:
+def _start_route_search(
+    original: ModelArrays, surprise: DetectionResult, max_steps: int
+) -> tuple[ModelArrays, np.ndarray, LocalSearch]:
     """The detector's knowledge seeded with the surprise (its observation, drift marks and taken pairs)."""
     if isinstance(max_steps, bool) or not isinstance(max_steps, (int, np.integer)) or max_steps < 1:
         raise ValueError(f"max_steps={max_steps!r} must be an integer >= 1")
     if surprise.observed.count.shape != original.count.shape:
-        raise ValueError(f"the surprise's model is {surprise.observed.count.shape} (states, actions), "
-                         f"the recorded model {original.count.shape}")
-    observed = with_more_slots(surprise.observed, max(surprise.observed.successor.shape[2], original.successor.shape[2]))
+        raise ValueError(
+            f"the surprise's model is {surprise.observed.count.shape} (states, actions), "
+            f"the recorded model {original.count.shape}"
+        )
+    observed = with_more_slots(
+        surprise.observed, max(surprise.observed.successor.shape[2], original.successor.shape[2])
+    )
     search = local_search(*original.count.shape)
     taken = np.flatnonzero(observed.count) if surprise.taken is None else np.asarray(surprise.taken, np.int64)
-    search.taken[:taken.size] = taken
+    search.taken[: taken.size] = taken
     search.size[1] = taken.size
     return observed, surprise.drift.copy(), search
 
@@ -151,13 +175,27 @@ def _start_route_search(original: ModelArrays, surprise: DetectionResult, max_st
 def _route_result(surprise: DetectionResult, observed, drift, search, steps, episodes, found) -> DetectionResult:
     """The surprise's detection with the route detector's steps and observations added (``reached``: a route is known)."""
     taken = search.taken[: search.size[1]].copy()
-    return surprise._replace(drift=drift, observed=observed, steps=surprise.steps + int(steps),
-                             episodes=surprise.episodes + int(episodes), reached=bool(found), taken=taken,
-                             covered=int(taken.size), n_sum=int(taken.size), coverage=1.0)
+    return surprise._replace(
+        drift=drift,
+        observed=observed,
+        steps=surprise.steps + int(steps),
+        episodes=surprise.episodes + int(episodes),
+        reached=bool(found),
+        taken=taken,
+        covered=int(taken.size),
+        n_sum=int(taken.size),
+        coverage=1.0,
+    )
 
 
-def detect_route_on_table(table: TransitionTable, original: ModelArrays, surprise: DetectionResult, start_state: int,
-                          max_steps: int = 10_000, reward_tolerance: float = 0.0) -> DetectionResult:
+def detect_route_on_table(
+    table: TransitionTable,
+    original: ModelArrays,
+    surprise: DetectionResult,
+    start_state: int,
+    max_steps: int = 10_000,
+    reward_tolerance: float = 0.0,
+) -> DetectionResult:
     """The route detector on a deterministic table, from ``start_state`` (where the learner is after the surprise).
 
     ``surprise`` is the learner's own detection (``detect_online``); the result is it plus what
@@ -173,13 +211,20 @@ def detect_route_on_table(table: TransitionTable, original: ModelArrays, surpris
     goal = goal_reward(original)
     if goal == -np.inf:
         return _route_result(surprise, observed, drift, search, 0, 0, False)
-    steps, episodes, found = _route_on_table(table, original, observed, drift, search, int(start_state), goal,
-                                             int(max_steps), float(reward_tolerance))
+    steps, episodes, found = _route_on_table(
+        table, original, observed, drift, search, int(start_state), goal, int(max_steps), float(reward_tolerance)
+    )
     return _route_result(surprise, observed, drift, search, steps, episodes if steps else 0, found)
 
 
-def detect_route(env: gym.Env, original: ModelArrays, surprise: DetectionResult, max_steps: int = 10_000,
-                 reward_tolerance: float = 0.0, seed: int | None = None) -> DetectionResult:
+def detect_route(
+    env: gym.Env,
+    original: ModelArrays,
+    surprise: DetectionResult,
+    max_steps: int = 10_000,
+    reward_tolerance: float = 0.0,
+    seed: int | None = None,
+) -> DetectionResult:
     """The route detector in a gymnasium environment (Discrete spaces), started where ``env.reset`` puts it.
 
     The same rule as :func:`detect_route_on_table`; the route is judged from the reset state
@@ -196,9 +241,19 @@ def detect_route(env: gym.Env, original: ModelArrays, surprise: DetectionResult,
         length, final = plan_to_candidate(original, observed, search, current)
         if length == NO_ROUTE:
             break
-        steps, current, ended = walk_route_in_env(env, original, observed, drift, search, current,
-                                                  [*search.route[:length].tolist(), final], NO_GROWTH, steps,
-                                                  max_steps, tolerance)
+        steps, current, ended = walk_route_in_env(
+            env,
+            original,
+            observed,
+            drift,
+            search,
+            current,
+            [*search.route[:length].tolist(), final],
+            NO_GROWTH,
+            steps,
+            max_steps,
+            tolerance,
+        )
         episodes += ended
     found = knows_goal_route(original, observed, search, start, goal, tolerance)
     return _route_result(surprise, observed, drift, search, steps, episodes if steps else 0, found)

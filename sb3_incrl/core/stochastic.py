@@ -20,7 +20,13 @@ import numba as nb
 import numpy as np
 
 from sb3_incrl.core.change_test import (
-    NO_CHANGE, REMEASURED, ChangeStats, change_test, evidence_doubled, forget_records, replace_record,
+    NO_CHANGE,
+    REMEASURED,
+    ChangeStats,
+    change_test,
+    evidence_doubled,
+    forget_records,
+    replace_record,
 )
 from sb3_incrl.core.detection import DetectionResult
 from sb3_incrl.core.model import SLOTS_FULL, ModelArrays, empty_model, record_transition
@@ -42,8 +48,9 @@ class StochasticTable(NamedTuple):
     reward_sd: float
 
 
-def stochastic_table(next_state: Any, probability: Any, terminal: Any, reward: Any, start: int,
-                     reward_sd: float = 0.0) -> StochasticTable:
+def stochastic_table(
+    next_state: Any, probability: Any, terminal: Any, reward: Any, start: int, reward_sd: float = 0.0
+) -> StochasticTable:
     """Check shapes, ranges and that each pair's probabilities sum to 1, once, before any kernel."""
     next_state = np.ascontiguousarray(next_state, dtype=np.int64)
     probability = np.ascontiguousarray(probability, dtype=np.float64)
@@ -56,11 +63,15 @@ def stochastic_table(next_state: Any, probability: Any, terminal: Any, reward: A
         )
     n_states = next_state.shape[0]
     if next_state.min() < 0 or next_state.max() >= n_states:
-        raise ValueError(f"next_state holds states outside [0, {n_states}): min {next_state.min()}, max {next_state.max()}")
+        raise ValueError(
+            f"next_state holds states outside [0, {n_states}): min {next_state.min()}, max {next_state.max()}"
+        )
     if probability.min() < 0.0 or not np.allclose(probability.sum(axis=2), 1.0, atol=1e-9):
         bad = np.argwhere(~np.isclose(probability.sum(axis=2), 1.0, atol=1e-9) | (probability < 0).any(axis=2))[0]
-        raise ValueError(f"the outcome probabilities of pair {tuple(int(x) for x in bad)} must be >= 0 and sum to 1, "
-                         f"got {probability[tuple(bad)].tolist()}")
+        raise ValueError(
+            f"the outcome probabilities of pair {tuple(int(x) for x in bad)} must be >= 0 and sum to 1, "
+            f"got {probability[tuple(bad)].tolist()}"
+        )
     if not np.all(np.isfinite(reward)):
         raise ValueError(f"reward holds non-finite values at {np.argwhere(~np.isfinite(reward))[0].tolist()}")
     if not (math.isfinite(reward_sd) and reward_sd >= 0.0):
@@ -71,12 +82,19 @@ def stochastic_table(next_state: Any, probability: Any, terminal: Any, reward: A
     return StochasticTable(next_state, probability, terminal, reward, start, float(reward_sd))
 
 
-def from_deterministic(next_state: np.ndarray, reward: np.ndarray, terminal: np.ndarray, start: int,
-                       reward_sd: float = 0.0) -> StochasticTable:
+def from_deterministic(
+    next_state: np.ndarray, reward: np.ndarray, terminal: np.ndarray, start: int, reward_sd: float = 0.0
+) -> StochasticTable:
     """A deterministic ``(S, A)`` table (``transition_table()`` of the project's envs) as K = 1 outcomes."""
     next_state = np.asarray(next_state)
-    return stochastic_table(next_state[..., None], np.ones(next_state.shape + (1,)), np.asarray(terminal)[..., None],
-                            np.asarray(reward)[..., None], start, reward_sd)
+    return stochastic_table(
+        next_state[..., None],
+        np.ones(next_state.shape + (1,)),
+        np.asarray(terminal)[..., None],
+        np.asarray(reward)[..., None],
+        start,
+        reward_sd,
+    )
 
 
 def table_from_p(p: Mapping[int, Mapping[int, list]], start: int, reward_sd: float = 0.0) -> StochasticTable:
@@ -116,7 +134,9 @@ def table_from_env(env: Any, reward_sd: float = 0.0) -> StochasticTable:
     while not hasattr(inner, "P") and hasattr(inner, "env"):  # a wrapper that is its own unwrapped (ToyTextDrifts)
         inner = inner.env.unwrapped
     if not hasattr(inner, "P"):
-        raise ValueError(f"{type(inner).__name__} has no toy-text transition dict P; give a FrozenLake or CliffWalking env")
+        raise ValueError(
+            f"{type(inner).__name__} has no toy-text transition dict P; give a FrozenLake or CliffWalking env"
+        )
     if hasattr(inner, "start_state_index"):
         start = int(inner.start_state_index)
     else:
@@ -227,8 +247,9 @@ def _backup(table: StochasticTable, v: np.ndarray, gamma: float) -> np.ndarray:
     return (table.probability * (table.reward + continuation * v[table.next_state])).sum(axis=2)
 
 
-def optimal_values(table: StochasticTable, gamma: float, theta: float = 1e-10,
-                   max_iterations: int = 1_000_000) -> tuple[np.ndarray, np.ndarray]:
+def optimal_values(
+    table: StochasticTable, gamma: float, theta: float = 1e-10, max_iterations: int = 1_000_000
+) -> tuple[np.ndarray, np.ndarray]:
     """(Q*[S, A], V*[S]) by value iteration on the true table (expected rewards: the noise averages out)."""
     v = np.zeros(table.next_state.shape[0])
     for _ in range(max_iterations):
@@ -256,8 +277,9 @@ def greedy_policy(q: np.ndarray) -> np.ndarray:
     return np.asarray(q).argmax(axis=1)
 
 
-def adapt_after_change(q: np.ndarray, model: ModelArrays, s: int, a: int, m: int, gamma: float, theta: float,
-                       max_sweeps: int) -> Adaptation:
+def adapt_after_change(
+    q: np.ndarray, model: ModelArrays, s: int, a: int, m: int, gamma: float, theta: float, max_sweeps: int
+) -> Adaptation:
     """The scheme after the change test flagged (s, a): its record is already the new one, so the
     pair is the drift pair, found from the learner's own steps (no detector-agent); its m-degree
     neighbourhood is swept on the model and fused into Q."""
@@ -267,8 +289,18 @@ def adapt_after_change(q: np.ndarray, model: ModelArrays, s: int, a: int, m: int
     return adapt_q_table(q, model, found, m, gamma, theta, max_sweeps)
 
 
-def remeasure_after_change(q: np.ndarray, model: ModelArrays, stats: ChangeStats, verdict: int, s: int, a: int,
-                           m: int, gamma: float, theta: float, max_sweeps: int) -> Adaptation:
+def remeasure_after_change(
+    q: np.ndarray,
+    model: ModelArrays,
+    stats: ChangeStats,
+    verdict: int,
+    s: int,
+    a: int,
+    m: int,
+    gamma: float,
+    theta: float,
+    max_sweeps: int,
+) -> Adaptation:
     """:func:`adapt_after_change` that re-measures: after a change found at (s, a) (not a
     ``REMEASURED`` re-plan) every other pair's record is forgotten first (``forget_records``),
     so the sweep backs up only records of the new world; learn on with ``learn_steps(...,

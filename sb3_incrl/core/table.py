@@ -35,7 +35,9 @@ def transition_table(next_state: np.ndarray, reward: np.ndarray, terminal: np.nd
         )
     n_states = next_state.shape[0]
     if next_state.size and (next_state.min() < 0 or next_state.max() >= n_states):
-        raise ValueError(f"next_state holds states outside [0, {n_states}): min {next_state.min()}, max {next_state.max()}")
+        raise ValueError(
+            f"next_state holds states outside [0, {n_states}): min {next_state.min()}, max {next_state.max()}"
+        )
     if not np.all(np.isfinite(reward)):
         bad = np.argwhere(~np.isfinite(reward))[0]
         raise ValueError(f"reward[{bad[0]}, {bad[1]}] = {reward[tuple(bad)]} is not finite")

@@ -60,8 +60,10 @@ def reward_scale(model: ModelArrays) -> float:
 
 def planner_record(planner: Planner) -> dict[str, Any]:
     """The compute a planner did."""
-    return {"planning_backups": int(planner.counters[BACKUPS]),
-            "priority_evaluations": int(planner.counters[EVALUATIONS])}
+    return {
+        "planning_backups": int(planner.counters[BACKUPS]),
+        "priority_evaluations": int(planner.counters[EVALUATIONS]),
+    }
 
 
 def planning_learner(plan: str, options: Baselines = DEFAULTS, scaled_kappa: bool = False):
@@ -71,10 +73,26 @@ def planning_learner(plan: str, options: Baselines = DEFAULTS, scaled_kappa: boo
 
     def learn(name: str, start: Start, ctx: AfterDrift) -> dict[str, Any]:
         kappa = options.kappa * (reward_scale(ctx.model_old) if scaled_kappa else 1.0)
-        planner = new_planner(start.model, plan, options.planning_steps, kappa=kappa, theta=options.theta,
-                              tolerance=ctx.protocol.reward_tolerance)
-        record = learn_stage(start.q, start.model, ctx.tables, ctx.protocol, ctx.exploration, _schedule(ctx),
-                             ctx.rng(name), False, planned_episode, planner)
+        planner = new_planner(
+            start.model,
+            plan,
+            options.planning_steps,
+            kappa=kappa,
+            theta=options.theta,
+            tolerance=ctx.protocol.reward_tolerance,
+        )
+        record = learn_stage(
+            start.q,
+            start.model,
+            ctx.tables,
+            ctx.protocol,
+            ctx.exploration,
+            _schedule(ctx),
+            ctx.rng(name),
+            False,
+            planned_episode,
+            planner,
+        )
         return {**record, **planner_record(planner)}
 
     return learn
@@ -91,8 +109,18 @@ def prql_learner(options: Baselines = DEFAULTS):
 
     def learn(name: str, start: Start, ctx: AfterDrift) -> dict[str, Any]:
         reuse = new_reuse(ctx.q_old, 1, options.psi, options.nu, options.upsilon, 0.0, options.delta_tau)
-        record = learn_stage(start.q, start.model, ctx.tables, ctx.protocol, ctx.exploration, _schedule(ctx),
-                             ctx.rng(name), False, prql_episode, reuse)
+        record = learn_stage(
+            start.q,
+            start.model,
+            ctx.tables,
+            ctx.protocol,
+            ctx.exploration,
+            _schedule(ctx),
+            ctx.rng(name),
+            False,
+            prql_episode,
+            reuse,
+        )
         return {**record, "reuse_episodes": int(reuse.uses[0])}
 
     return learn
@@ -101,23 +129,63 @@ def prql_learner(options: Baselines = DEFAULTS):
 def start_replanned(ctx: AfterDrift) -> Start:
     """The scheme with m = infinity: the paper's detector (the same stream as ``incremental``), then in-place
     sweeps to theta over every pair that can reach a drift pair, on the newest model."""
-    q, model, record = adapt(ctx.q_old, ctx.model_old, ctx.tables, ctx.protocol, ctx.rng("detector"),
-                             m=ctx.q_old.shape[0])
+    q, model, record = adapt(
+        ctx.q_old, ctx.model_old, ctx.tables, ctx.protocol, ctx.rng("detector"), m=ctx.q_old.shape[0]
+    )
     return Start(q, model, {**record, "planning_backups": record["sweep_backups"]})
 
 
-register_method(Method("dyna-q", "Dyna-Q", start_from_old, planning_learner("dyna_q"),
-                       "Dyna-Q from the old Q and model: 50 full backups of uniformly drawn tried pairs per step"))
-register_method(Method("dyna-q+", "Dyna-Q+", start_from_old, planning_learner("dyna_q_plus"),
-                       "Dyna-Q with the bonus kappa sqrt(tau) on pairs untried for tau steps (kappa = 1e-3)"))
-register_method(Method("dyna-q+-scaled", "Dyna-Q+ (kappa x reward scale)", start_from_old,
-                       planning_learner("dyna_q_plus", scaled_kappa=True),
-                       "Dyna-Q+ with the book's kappa in the problem's reward units: 1e-3 x the largest |reward| "
-                       "(0.1 on the +-100 problems)"))
-register_method(Method("prioritized-sweeping", "prioritized sweeping", start_from_old,
-                       planning_learner("prioritized_sweeping"),
-                       "prioritized sweeping from the old Q and model: at most 50 queue pops per step, theta 1e-3"))
-register_method(Method("prql", "PRQ-learning", start_new_task, prql_learner(),
-                       "policy reuse of the old greedy policy while learning a new Q from 0"))
-register_method(Method("replan", "replan (m = infinity)", start_replanned,
-                       description="the paper's detector at the drift, then sweeps over every pair that can reach it"))
+register_method(
+    Method(
+        "dyna-q",
+        "Dyna-Q",
+        start_from_old,
+        planning_learner("dyna_q"),
+        "Dyna-Q from the old Q and model: 50 full backups of uniformly drawn tried pairs per step",
+    )
+)
+register_method(
+    Method(
+        "dyna-q+",
+        "Dyna-Q+",
+        start_from_old,
+        planning_learner("dyna_q_plus"),
+        "Dyna-Q with the bonus kappa sqrt(tau) on pairs untried for tau steps (kappa = 1e-3)",
+    )
+)
+register_method(
+    Method(
+        "dyna-q+-scaled",
+        "Dyna-Q+ (kappa x reward scale)",
+        start_from_old,
+        planning_learner("dyna_q_plus", scaled_kappa=True),
+        "Dyna-Q+ with the book's kappa in the problem's reward units: 1e-3 x the largest |reward| "
+        "(0.1 on the +-100 problems)",
+    )
+)
+register_method(
+    Method(
+        "prioritized-sweeping",
+        "prioritized sweeping",
+        start_from_old,
+        planning_learner("prioritized_sweeping"),
+        "prioritized sweeping from the old Q and model: at most 50 queue pops per step, theta 1e-3",
+    )
+)
+register_method(
+    Method(
+        "prql",
+        "PRQ-learning",
+        start_new_task,
+        prql_learner(),
+        "policy reuse of the old greedy policy while learning a new Q from 0",
+    )
+)
+register_method(
+    Method(
+        "replan",
+        "replan (m = infinity)",
+        start_replanned,
+        description="the paper's detector at the drift, then sweeps over every pair that can reach it",
+    )
+)

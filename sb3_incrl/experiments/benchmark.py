@@ -44,7 +44,11 @@ from sb3_incrl.experiments.methods import METHODS, run_one
 from sb3_incrl.experiments.problems import PROBLEMS, STOCHASTIC_PROBLEMS, Problem, StochasticProblem
 from sb3_incrl.experiments.run_folder import check_resumable, finished, jobs, out_dir, positive_int
 from sb3_incrl.experiments.stochastic_methods import (
-    STOCHASTIC_EXPLORATIONS, STOCHASTIC_METHODS, StochasticProtocol, check_exploration, check_stochastic_methods,
+    STOCHASTIC_EXPLORATIONS,
+    STOCHASTIC_METHODS,
+    StochasticProtocol,
+    check_exploration,
+    check_stochastic_methods,
     run_one_stochastic,
 )
 from sb3_incrl.jsonio import atomic_path, jsonable, write_json_atomic
@@ -78,11 +82,18 @@ def _any_exploration(exploration: str) -> None:
     """The deterministic protocol runs every exploration (``--exploration`` already refused unknown ones)."""
 
 
-DETERMINISTIC = Kind("deterministic", METHODS, tuple(EXPLORATIONS), run_one, _check_deterministic_methods,
-                     _any_exploration)
+DETERMINISTIC = Kind(
+    "deterministic", METHODS, tuple(EXPLORATIONS), run_one, _check_deterministic_methods, _any_exploration
+)
 #: NS-Gym's slip changes: (S, A, K) tables, the methods of ``stochastic_methods``, epsilon-greedy only
-STOCHASTIC = Kind("stochastic", STOCHASTIC_METHODS, STOCHASTIC_EXPLORATIONS, run_one_stochastic,
-                  check_stochastic_methods, check_exploration)
+STOCHASTIC = Kind(
+    "stochastic",
+    STOCHASTIC_METHODS,
+    STOCHASTIC_EXPLORATIONS,
+    run_one_stochastic,
+    check_stochastic_methods,
+    check_exploration,
+)
 #: every problem of the benchmark, deterministic and stochastic
 ALL_PROBLEMS: dict[str, Problem | StochasticProblem] = {**PROBLEMS, **STOCHASTIC_PROBLEMS}
 
@@ -91,8 +102,14 @@ def kind_of(problem: Problem | StochasticProblem) -> Kind:
     return STOCHASTIC if isinstance(problem, StochasticProblem) else DETERMINISTIC
 
 
-def run_problem(problem: Problem | StochasticProblem, protocol: Protocol | StochasticProtocol, exploration: str,
-                seed: int, run_index: int, methods: Sequence[str]) -> dict[str, Any]:
+def run_problem(
+    problem: Problem | StochasticProblem,
+    protocol: Protocol | StochasticProtocol,
+    exploration: str,
+    seed: int,
+    run_index: int,
+    methods: Sequence[str],
+) -> dict[str, Any]:
     """One run of any problem (a task of ``run_tasks``): its kind's ``run_one``."""
     return kind_of(problem).run_one(problem, protocol, exploration, seed, run_index, methods)
 
@@ -108,8 +125,12 @@ class Plan(NamedTuple):
         return self.protocols[kind_of(problem).name]
 
 
-def plan(problems: Sequence[Problem | StochasticProblem], methods: Sequence[str] | None, exploration: str,
-         episodes: int | None) -> Plan:
+def plan(
+    problems: Sequence[Problem | StochasticProblem],
+    methods: Sequence[str] | None,
+    exploration: str,
+    episodes: int | None,
+) -> Plan:
     """Per problem its methods (``None``: every method of its kind) and explorations (``both``: every one of
     its kind); ValueError naming a method or exploration a problem's kind cannot run."""
     per_method, per_exploration = {}, {}
@@ -126,16 +147,22 @@ def plan(problems: Sequence[Problem | StochasticProblem], methods: Sequence[str]
     episodes_kw = {} if episodes is None else {"episodes": episodes}
     kinds = {kind_of(p).name for p in problems}
     if STOCHASTIC.name in kinds and importlib.util.find_spec("ns_gym") is None:
-        raise ValueError(f"the stochastic problems ({', '.join(p.name for p in problems if kind_of(p) is STOCHASTIC)}) "
-                         "need NS-Gym: pip install -e '.[nsgym]'")
-    protocols = {name: cls(**episodes_kw) for name, cls in (("deterministic", Protocol), ("stochastic", StochasticProtocol))
-                 if name in kinds}
+        raise ValueError(
+            f"the stochastic problems ({', '.join(p.name for p in problems if kind_of(p) is STOCHASTIC)}) "
+            "need NS-Gym: pip install -e '.[nsgym]'"
+        )
+    protocols = {
+        name: cls(**episodes_kw)
+        for name, cls in (("deterministic", Protocol), ("stochastic", StochasticProtocol))
+        if name in kinds
+    }
     return Plan(per_method, per_exploration, protocols)
 
 
 def _names(allowed: Sequence[str], what: str, all_means_each_kinds: bool = False):
     """An argparse type: a comma-separated list of names from ``allowed`` (or ``all``; with
     ``all_means_each_kinds``, ``all`` is None: every name each problem's kind has)."""
+
     def parse(text: str) -> list[str] | None:
         if text == "all" and all_means_each_kinds:
             return None
@@ -145,43 +172,75 @@ def _names(allowed: Sequence[str], what: str, all_means_each_kinds: bool = False
             why = f"unknown {what} {unknown[0]!r}" if unknown else f"no {what} given"
             raise argparse.ArgumentTypeError(f"{why}; allowed: all, or a comma-separated list of {', '.join(allowed)}")
         return list(dict.fromkeys(names))
+
     return parse
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--problems", type=_names(list(ALL_PROBLEMS), "problem"), default=list(DEFAULT_PROBLEMS),
-                        help=f"comma-separated problems, or all (default {','.join(DEFAULT_PROBLEMS)}; stochastic: "
-                             f"{','.join(STOCHASTIC_PROBLEMS)})")
-    parser.add_argument("--methods", type=_names(list(METHODS), "method", all_means_each_kinds=True), default=None,
-                        help=f"comma-separated methods, or all (default all: every method of a problem's kind; "
-                             f"deterministic: {','.join(METHODS)}; stochastic: {','.join(STOCHASTIC_METHODS)})")
-    parser.add_argument("--exploration", choices=[*EXPLORATIONS, "both"], default="both",
-                        help="exploration of every stage (default both; stochastic problems: epsilon_greedy only)")
+    parser.add_argument(
+        "--problems",
+        type=_names(list(ALL_PROBLEMS), "problem"),
+        default=list(DEFAULT_PROBLEMS),
+        help=f"comma-separated problems, or all (default {','.join(DEFAULT_PROBLEMS)}; stochastic: "
+        f"{','.join(STOCHASTIC_PROBLEMS)})",
+    )
+    parser.add_argument(
+        "--methods",
+        type=_names(list(METHODS), "method", all_means_each_kinds=True),
+        default=None,
+        help=f"comma-separated methods, or all (default all: every method of a problem's kind; "
+        f"deterministic: {','.join(METHODS)}; stochastic: {','.join(STOCHASTIC_METHODS)})",
+    )
+    parser.add_argument(
+        "--exploration",
+        choices=[*EXPLORATIONS, "both"],
+        default="both",
+        help="exploration of every stage (default both; stochastic problems: epsilon_greedy only)",
+    )
     parser.add_argument("--runs", type=positive_int, default=10, help="independent runs per cell (default 10)")
-    parser.add_argument("--episodes", type=positive_int, default=None,
-                        help=f"episodes after the drift (default {Protocol.episodes}; stochastic problems: "
-                             f"{StochasticProtocol.episodes})")
+    parser.add_argument(
+        "--episodes",
+        type=positive_int,
+        default=None,
+        help=f"episodes after the drift (default {Protocol.episodes}; stochastic problems: "
+        f"{StochasticProtocol.episodes})",
+    )
     parser.add_argument("--jobs", type=jobs, default=-1, help="worker processes (default -1: all cores)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the benchmark (default 0)")
-    parser.add_argument("--out", type=out_dir, default=Path("results") / "benchmark",
-                        help="output folder (default results/benchmark)")
-    parser.add_argument("--backend", choices=BACKENDS, default="loky",
-                        help="loky: local processes; ray: a Ray cluster (pip install 'sb3-incrl[ray]')")
-    parser.add_argument("--resume", action="store_true",
-                        help="also recompute run files that do not read back (finished runs are always kept)")
+    parser.add_argument(
+        "--out", type=out_dir, default=Path("results") / "benchmark", help="output folder (default results/benchmark)"
+    )
+    parser.add_argument(
+        "--backend",
+        choices=BACKENDS,
+        default="loky",
+        help="loky: local processes; ray: a Ray cluster (pip install 'sb3-incrl[ray]')",
+    )
+    parser.add_argument(
+        "--resume",
+        action="store_true",
+        help="also recompute run files that do not read back (finished runs are always kept)",
+    )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
-def limit_record(problem: Problem | StochasticProblem, protocol: Protocol | StochasticProtocol,
-                 exploration: str) -> dict[str, Any]:
+def limit_record(
+    problem: Problem | StochasticProblem, protocol: Protocol | StochasticProtocol, exploration: str
+) -> dict[str, Any]:
     """The physical limit of one problem and exploration (random ties; first-index ties for epsilon-greedy)."""
     if isinstance(problem, StochasticProblem):
         tables, protocol = problem.tables(True), protocol.for_problem(problem)
     else:
         tables = problem.tables(True, protocol.gamma)
     limit = physical_limit(tables, protocol, exploration)
-    record = {"problem": problem.name, "exploration": exploration, "total": limit.total,
-              "per_episode": limit.per_episode, "cap_bound": limit.cap_bound, "optimal_steps": limit.optimal_steps}
+    record = {
+        "problem": problem.name,
+        "exploration": exploration,
+        "total": limit.total,
+        "per_episode": limit.per_episode,
+        "cap_bound": limit.cap_bound,
+        "optimal_steps": limit.optimal_steps,
+    }
     if exploration == "epsilon_greedy":
         record["total_first_index_ties"] = physical_limit(tables, protocol, exploration, ties="first").total
     return record
@@ -196,8 +255,9 @@ def _load(path: Path) -> dict[str, Any]:
         return json.load(handle)
 
 
-def cell_summary(records: Sequence[Mapping[str, Any]], method: str, limit: Mapping[str, Any],
-                 label: str) -> dict[str, Any]:
+def cell_summary(
+    records: Sequence[Mapping[str, Any]], method: str, limit: Mapping[str, Any], label: str
+) -> dict[str, Any]:
     """One cell of the matrix: means over runs (standard error of the total), ratios to the limit.
 
     ``steps_to_optimal``: the steps of the episodes before the greedy policy was first optimal (over
@@ -208,8 +268,11 @@ def cell_summary(records: Sequence[Mapping[str, Any]], method: str, limit: Mappi
     items = [r["methods"][method] for r in records]
     total = np.array([m["total_steps"] for m in items], float)
     reached = [m["episodes_to_optimal"] for m in items if m["episodes_to_optimal"] >= 0]
-    before = [int(np.sum(m["steps"][:m["episodes_to_optimal"]])) + m["detector_steps"] for m in items
-              if m["episodes_to_optimal"] >= 0]
+    before = [
+        int(np.sum(m["steps"][: m["episodes_to_optimal"]])) + m["detector_steps"]
+        for m in items
+        if m["episodes_to_optimal"] >= 0
+    ]
     early = min(results.EARLY_EPISODES, len(items[0]["steps"]))
     cell = {
         "method": method,
@@ -243,14 +306,34 @@ def write_runs_csv(path: Path, records: Sequence[Mapping[str, Any]]) -> None:
         writer.writerow(["problem", "exploration", "run", "method", *RUN_KEYS])
         for r in records:
             for method in r["methods"]:
-                writer.writerow([r["problem"], r["exploration"], r["run"], method,
-                                 *(r["methods"][method][k] for k in RUN_KEYS)])
+                writer.writerow(
+                    [r["problem"], r["exploration"], r["run"], method, *(r["methods"][method][k] for k in RUN_KEYS)]
+                )
 
 
-_MATRIX_COLUMNS = ("problem", "exploration", "kind", "method", "runs", "total_steps", "total_steps_se", "limit",
-                   "ratio_to_limit", "ratio_to_first_index_limit", "mean_steps_early", "episodes_to_optimal",
-                   "steps_to_optimal", "steps_to_optimal_se", "runs_never_optimal", "changes_found", "final_value_gap",
-                   "learning_steps", "detector_steps", "planning_backups", "seconds")
+_MATRIX_COLUMNS = (
+    "problem",
+    "exploration",
+    "kind",
+    "method",
+    "runs",
+    "total_steps",
+    "total_steps_se",
+    "limit",
+    "ratio_to_limit",
+    "ratio_to_first_index_limit",
+    "mean_steps_early",
+    "episodes_to_optimal",
+    "steps_to_optimal",
+    "steps_to_optimal_se",
+    "runs_never_optimal",
+    "changes_found",
+    "final_value_gap",
+    "learning_steps",
+    "detector_steps",
+    "planning_backups",
+    "seconds",
+)
 
 
 def write_matrix_csv(path: Path, cells: Sequence[Mapping[str, Any]]) -> None:
@@ -266,45 +349,57 @@ def _fmt(value: float | None, digits: int = 0) -> str:
 
 def matrix_table(cells: Sequence[Mapping[str, Any]]) -> str:
     """The matrix as Markdown (printed, pasted in docs/benchmark.md)."""
-    lines = ["| problem | exploration | method | steps/episode, first 100 | total interaction | / limit "
-             "| episodes to optimal | detector steps | planning backups | seconds |",
-             "|---|---|---|---:|---:|---:|---:|---:|---:|---:|"]
+    lines = [
+        "| problem | exploration | method | steps/episode, first 100 | total interaction | / limit "
+        "| episodes to optimal | detector steps | planning backups | seconds |",
+        "|---|---|---|---:|---:|---:|---:|---:|---:|---:|",
+    ]
     for c in cells:
         reach = _fmt(c["episodes_to_optimal"], 1)
         if c["runs_never_optimal"]:
             reach += f" ({c['runs_never_optimal']}/{c['runs']} never)"
-        lines.append(f"| {c['problem']} | {c['exploration']} | {c['method']} | {_fmt(c['mean_steps_early'], 1)} "
-                     f"| {_fmt(c['total_steps'])} "
-                     f"+- {_fmt(c['total_steps_se'])} | {c['ratio_to_limit']:.3f} | {reach} "
-                     f"| {_fmt(c['detector_steps'])} | {_fmt(c['planning_backups'])} | {c['seconds']:.3f} |")
+        lines.append(
+            f"| {c['problem']} | {c['exploration']} | {c['method']} | {_fmt(c['mean_steps_early'], 1)} "
+            f"| {_fmt(c['total_steps'])} "
+            f"+- {_fmt(c['total_steps_se'])} | {c['ratio_to_limit']:.3f} | {reach} "
+            f"| {_fmt(c['detector_steps'])} | {_fmt(c['planning_backups'])} | {c['seconds']:.3f} |"
+        )
     return "\n".join(lines)
 
 
 def limits_table(limits: Mapping[tuple[str, str], Mapping[str, Any]]) -> str:
     """The physical limits as Markdown: per problem and exploration, random and first-index ties
     (a stochastic problem's "optimal route" is the greedy Q* policy's expected episode length)."""
-    lines = ["| problem | exploration | optimal route | limit (random ties) | limit (first-index ties) |",
-             "|---|---|---:|---:|---:|"]
+    lines = [
+        "| problem | exploration | optimal route | limit (random ties) | limit (first-index ties) |",
+        "|---|---|---:|---:|---:|",
+    ]
     for (problem, exploration), lim in limits.items():
         first, route = lim.get("total_first_index_ties"), lim["optimal_steps"]
-        lines.append(f"| {problem} | {exploration} | {route if isinstance(route, int) else f'{route:.1f}'} "
-                     f"| {lim['total']:,.1f} | {'-' if first is None else f'{first:,.1f}'} |")
+        lines.append(
+            f"| {problem} | {exploration} | {route if isinstance(route, int) else f'{route:.1f}'} "
+            f"| {lim['total']:,.1f} | {'-' if first is None else f'{first:,.1f}'} |"
+        )
     return "\n".join(lines)
 
 
 def stochastic_table(cells: Sequence[Mapping[str, Any]]) -> str:
     """The stochastic problems' cells as Markdown: steps until the greedy policy is within 5 % of V*(start) first."""
-    lines = ["| problem | method | episodes to optimal | steps to optimal | steps/episode, first 100 | total interaction "
-             "| / limit | last greedy policy's gap to V* | changes found | planning backups | seconds |",
-             "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    lines = [
+        "| problem | method | episodes to optimal | steps to optimal | steps/episode, first 100 | total interaction "
+        "| / limit | last greedy policy's gap to V* | changes found | planning backups | seconds |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+    ]
     for c in cells:
         never = f" ({c['runs_never_optimal']}/{c['runs']} never)" if c["runs_never_optimal"] else ""
         reached_se = "" if c["steps_to_optimal"] is None else f" +- {_fmt(c['steps_to_optimal_se'])}"
-        lines.append(f"| {c['problem']} | {c['method']} | {_fmt(c['episodes_to_optimal'], 1)}{never} "
-                     f"| {_fmt(c['steps_to_optimal'])}{reached_se} "
-                     f"| {_fmt(c['mean_steps_early'], 1)} | {_fmt(c['total_steps'])} +- {_fmt(c['total_steps_se'])} "
-                     f"| {c['ratio_to_limit']:.3f} | {100 * c['final_value_gap']:.1f} % | {c['changes_found']:.1f} "
-                     f"| {_fmt(c['planning_backups'])} | {c['seconds']:.3f} |")
+        lines.append(
+            f"| {c['problem']} | {c['method']} | {_fmt(c['episodes_to_optimal'], 1)}{never} "
+            f"| {_fmt(c['steps_to_optimal'])}{reached_se} "
+            f"| {_fmt(c['mean_steps_early'], 1)} | {_fmt(c['total_steps'])} +- {_fmt(c['total_steps_se'])} "
+            f"| {c['ratio_to_limit']:.3f} | {100 * c['final_value_gap']:.1f} % | {c['changes_found']:.1f} "
+            f"| {_fmt(c['planning_backups'])} | {c['seconds']:.3f} |"
+        )
     return "\n".join(lines)
 
 
@@ -315,8 +410,13 @@ def _union(per_problem: Mapping[str, list[str]], problems: Sequence[str]) -> lis
 
 def _config(args: argparse.Namespace, the_plan: Plan) -> dict[str, Any]:
     """What resume compares: the chosen problems, their methods and explorations (as lists), the protocols."""
-    config = {"format": FORMAT, "seed": args.seed, "problems": args.problems,
-              "methods": _union(the_plan.methods, args.problems), "explorations": _union(the_plan.explorations, args.problems)}
+    config = {
+        "format": FORMAT,
+        "seed": args.seed,
+        "problems": args.problems,
+        "methods": _union(the_plan.methods, args.problems),
+        "explorations": _union(the_plan.explorations, args.problems),
+    }
     if "deterministic" in the_plan.protocols:
         config["protocol"] = the_plan.protocols["deterministic"].to_dict()
     if "stochastic" in the_plan.protocols:
@@ -354,10 +454,19 @@ def run(args: argparse.Namespace) -> int:
         write_json_atomic(path, jsonable(record), indent=None)
 
     everything = [(p, e, i) for p, e in cases for i in range(args.runs)]
-    todo = [(p, the_plan.protocol(p), e, args.seed, i, the_plan.methods[p.name]) for p, e, i in everything
-            if not finished(out, e, i, p.name, args.resume)]
-    bar = tqdm(total=len(everything), initial=len(everything) - len(todo), unit="run", desc="benchmark",
-               disable=args.no_progress, file=sys.stderr)
+    todo = [
+        (p, the_plan.protocol(p), e, args.seed, i, the_plan.methods[p.name])
+        for p, e, i in everything
+        if not finished(out, e, i, p.name, args.resume)
+    ]
+    bar = tqdm(
+        total=len(everything),
+        initial=len(everything) - len(todo),
+        unit="run",
+        desc="benchmark",
+        disable=args.no_progress,
+        file=sys.stderr,
+    )
     with bar:
         for record in run_tasks(run_problem, todo, args.jobs, args.backend):
             results.save_run(out, record, nested=True)
@@ -369,16 +478,32 @@ def run(args: argparse.Namespace) -> int:
         records = {(p.name, e): [results.load_run(out, e, i, p.name) for i in range(args.runs)] for p, e in cases}
     except results.DamagedRunFile as err:
         return _error(f"{err}; run again with --resume to recompute it")
-    cells = [{"problem": p.name, "exploration": e, "kind": kind_of(p).name,
-              **cell_summary(records[p.name, e], m, limits[p.name, e], kind_of(p).methods[m].label)}
-             for p, e in cases for m in the_plan.methods[p.name]]
+    cells = [
+        {
+            "problem": p.name,
+            "exploration": e,
+            "kind": kind_of(p).name,
+            **cell_summary(records[p.name, e], m, limits[p.name, e], kind_of(p).methods[m].label),
+        }
+        for p, e in cases
+        for m in the_plan.methods[p.name]
+    ]
     write_matrix_csv(out / "matrix.csv", cells)
     write_runs_csv(out / "runs.csv", [r for recs in records.values() for r in recs])
-    write_json_atomic(out / "summary.json", {
-        "config": config, "runs": args.runs, "computed_runs": len(todo), "resumed_runs": len(everything) - len(todo),
-        "seconds": elapsed, "cells": cells,
-        "limits": {f"{p}/{e}": {k: v for k, v in lim.items() if k != "per_episode"} for (p, e), lim in limits.items()},
-    })
+    write_json_atomic(
+        out / "summary.json",
+        {
+            "config": config,
+            "runs": args.runs,
+            "computed_runs": len(todo),
+            "resumed_runs": len(everything) - len(todo),
+            "seconds": elapsed,
+            "cells": cells,
+            "limits": {
+                f"{p}/{e}": {k: v for k, v in lim.items() if k != "per_episode"} for (p, e), lim in limits.items()
+            },
+        },
+    )
     _figures(problems, the_plan, records, limits, cells, args.runs, out)
     print(limits_table(limits))
     print()
@@ -391,18 +516,32 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _figures(problems: list[Problem | StochasticProblem], the_plan: Plan,
-             records: Mapping[tuple[str, str], list[dict[str, Any]]], limits: Mapping[tuple[str, str], Mapping[str, Any]],
-             cells: list[dict[str, Any]], runs: int, out: Path) -> None:
+def _figures(
+    problems: list[Problem | StochasticProblem],
+    the_plan: Plan,
+    records: Mapping[tuple[str, str], list[dict[str, Any]]],
+    limits: Mapping[tuple[str, str], Mapping[str, Any]],
+    cells: list[dict[str, Any]],
+    runs: int,
+    out: Path,
+) -> None:
     """Per exploration the ratios to the limit (problem x method), per problem the learning curves."""
     for e in dict.fromkeys(c["exploration"] for c in cells):
         ratios = {(c["problem"], c["method"]): c["ratio_to_limit"] for c in cells if c["exploration"] == e}
-        plot_ratios(ratios, f"total interaction / physical limit, {e.replace('_', '-')}, {runs} runs",
-                    out / f"ratio_{e}.png")
+        plot_ratios(
+            ratios, f"total interaction / physical limit, {e.replace('_', '-')}, {runs} runs", out / f"ratio_{e}.png"
+        )
     for p in problems:
         optimum = records[p.name, the_plan.explorations[p.name][0]][0]["optimal_steps"]["drifted"]
-        label = (f"greedy Q* policy (expected {optimum:.1f} steps)" if kind_of(p) is STOCHASTIC else None)
-        panels = [Panel({m: results.steps_matrix(records[p.name, e], m) for m in the_plan.methods[p.name]}, optimum,
-                        f"{p.name} after the drift, {e.replace('_', '-')}, {runs} runs",
-                        np.array(limits[p.name, e]["per_episode"]), label) for e in the_plan.explorations[p.name]]
+        label = f"greedy Q* policy (expected {optimum:.1f} steps)" if kind_of(p) is STOCHASTIC else None
+        panels = [
+            Panel(
+                {m: results.steps_matrix(records[p.name, e], m) for m in the_plan.methods[p.name]},
+                optimum,
+                f"{p.name} after the drift, {e.replace('_', '-')}, {runs} runs",
+                np.array(limits[p.name, e]["per_episode"]),
+                label,
+            )
+            for e in the_plan.explorations[p.name]
+        ]
         plot_panels(panels, out / f"{p.name}.png")

@@ -23,16 +23,16 @@ def _ray_backend() -> None:
         from ray.util.joblib import register_ray
     except ImportError as err:
         raise RuntimeError(
-            "--backend ray needs Ray: pip install 'sb3-incrl[ray]' (or 'ray[default]'); "
-            f"importing it failed: {err}"
+            f"--backend ray needs Ray: pip install 'sb3-incrl[ray]' (or 'ray[default]'); importing it failed: {err}"
         ) from err
     if not ray.is_initialized():
         ray.init()  # the cluster of RAY_ADDRESS if set, else a local instance
     register_ray()
 
 
-def run_tasks(fn: Callable[..., Any], tasks: Sequence[tuple[Any, ...]], jobs: int, backend: str = "loky"
-              ) -> Iterator[Any]:
+def run_tasks(
+    fn: Callable[..., Any], tasks: Sequence[tuple[Any, ...]], jobs: int, backend: str = "loky"
+) -> Iterator[Any]:
     """``fn(*task)`` for every task, yielded in completion order.
 
     ``jobs`` = 1 with the default backend runs in this process (no start-up cost, easy to
@@ -60,4 +60,4 @@ def _parallel(fn: Callable[..., Any], tasks: Sequence[tuple[Any, ...]], jobs: in
         chunk = 4 * effective_n_jobs()
         parallel = Parallel()
         for begin in range(0, len(tasks), chunk):
-            yield from parallel(delayed(fn)(*task) for task in tasks[begin:begin + chunk])
+            yield from parallel(delayed(fn)(*task) for task in tasks[begin : begin + chunk])

@@ -33,6 +33,7 @@ from sb3_incrl.validation import NON_NEGATIVE, POSITIVE, UNIT, UNIT_OPEN_LOW, ch
 #: (the paper's methods keep these codes; any other stage name, e.g. a newer method's, is hashed)
 STAGES = ("pretrain", "without", "with", "incremental", "detector")
 
+
 @dataclass(frozen=True)
 class Schedule:
     """An exploration parameter per episode: linear from ``start`` to ``end`` over ``episodes``, then ``end``."""
@@ -79,8 +80,13 @@ class Protocol:
             check_count(name, getattr(self, name))
         check_count("pretrain_episodes", self.pretrain_episodes, minimum=0)
         check_count("m", self.m, minimum=0)
-        for name, allowed in (("alpha", UNIT_OPEN_LOW), ("gamma", UNIT), ("rho", UNIT_OPEN_LOW), ("theta", POSITIVE),
-                              ("reward_tolerance", NON_NEGATIVE)):
+        for name, allowed in (
+            ("alpha", UNIT_OPEN_LOW),
+            ("gamma", UNIT),
+            ("rho", UNIT_OPEN_LOW),
+            ("theta", POSITIVE),
+            ("reward_tolerance", NON_NEGATIVE),
+        ):
             check_number(name, getattr(self, name), allowed)
         if not self.pretrain_episodes <= self.pretrain_max_episodes:
             raise ValueError(
@@ -118,8 +124,9 @@ RETURN_RTOL = 1e-6
 
 
 @nb.njit(cache=True, _nrt=False)  # no allocation; see sb3_incrl.core.qlearning on _nrt
-def greedy_route_return(q: np.ndarray, next_state: np.ndarray, reward: np.ndarray, terminal: np.ndarray, start: int,
-                        gamma: float) -> float:
+def greedy_route_return(
+    q: np.ndarray, next_state: np.ndarray, reward: np.ndarray, terminal: np.ndarray, start: int, gamma: float
+) -> float:
     """Discounted return of the greedy route (first-index argmax) from ``start``, -inf if it never ends.
 
     A deterministic route longer than the number of states has visited a state twice, so it loops.
@@ -141,8 +148,15 @@ def greedy_route_return(q: np.ndarray, next_state: np.ndarray, reward: np.ndarra
 
 
 @nb.njit(cache=True, _nrt=False)
-def greedy_route_is_optimal(q: np.ndarray, next_state: np.ndarray, reward: np.ndarray, terminal: np.ndarray,
-                            start: int, gamma: float, optimal_return: float) -> bool:
+def greedy_route_is_optimal(
+    q: np.ndarray,
+    next_state: np.ndarray,
+    reward: np.ndarray,
+    terminal: np.ndarray,
+    start: int,
+    gamma: float,
+    optimal_return: float,
+) -> bool:
     """Whether the greedy route's return is V*(start): judged by value, not length (a congestion
     zone keeps the shortest route as short, but makes it worse)."""
     value = greedy_route_return(q, next_state, reward, terminal, start, gamma)
@@ -192,25 +206,46 @@ def learn_tracked(
     if optimal and stop_when_optimal:
         return steps[:0], first, last_bad
     for e in range(n):
-        steps[e] = episode(q, model, table, exploration, float(params[e]), alpha, gamma, max_episode_steps, rng,
-                           learner)
+        steps[e] = episode(
+            q, model, table, exploration, float(params[e]), alpha, gamma, max_episode_steps, rng, learner
+        )
         if greedy_route_is_optimal(q, next_state, reward, terminal, start, gamma, optimal_return):
             if first < 0:
                 first = e + 1
                 if stop_when_optimal:
-                    return steps[:e + 1], first, last_bad
+                    return steps[: e + 1], first, last_bad
         else:
             last_bad = e + 1
     return steps, first, last_bad
 
 
-def learn_stage(q: np.ndarray, model: ModelArrays, tables: Tables, protocol: Protocol, exploration: str,
-                params: np.ndarray, rng: np.ndarray, stop_when_optimal: bool, episode=q_learning_episode,
-                learner=None) -> dict[str, Any]:
+def learn_stage(
+    q: np.ndarray,
+    model: ModelArrays,
+    tables: Tables,
+    protocol: Protocol,
+    exploration: str,
+    params: np.ndarray,
+    rng: np.ndarray,
+    stop_when_optimal: bool,
+    episode=q_learning_episode,
+    learner=None,
+) -> dict[str, Any]:
     """One stage of learning (in place on ``q`` and ``model``) with a method's ``episode``, and what it records."""
     steps, first, last_bad = learn_tracked(
-        q, model, tables.table, EXPLORATIONS[exploration], params, protocol.alpha, protocol.gamma,
-        protocol.max_episode_steps, rng, tables.optimal_return, stop_when_optimal, episode, learner,
+        q,
+        model,
+        tables.table,
+        EXPLORATIONS[exploration],
+        params,
+        protocol.alpha,
+        protocol.gamma,
+        protocol.max_episode_steps,
+        rng,
+        tables.optimal_return,
+        stop_when_optimal,
+        episode,
+        learner,
     )
     return stage_record(steps, first, last_bad)
 
@@ -229,7 +264,9 @@ def stage_record(steps: np.ndarray, first: int, last_bad: int) -> dict[str, Any]
     }
 
 
-def pretrain(tables: Tables, protocol: Protocol, exploration: str, rng: np.ndarray) -> tuple[np.ndarray, ModelArrays, dict[str, Any]]:
+def pretrain(
+    tables: Tables, protocol: Protocol, exploration: str, rng: np.ndarray
+) -> tuple[np.ndarray, ModelArrays, dict[str, Any]]:
     """Q-learning from Q = 0 in the original layout: ``pretrain_episodes``, then on until the greedy path is optimal."""
     n_states, n_actions = tables.next_state.shape
     q = np.zeros((n_states, n_actions))
@@ -245,26 +282,42 @@ def pretrain(tables: Tables, protocol: Protocol, exploration: str, rng: np.ndarr
         "steps": steps,
         "episodes": int(steps.size),
         "learning_steps": int(steps.sum()),
-        "optimal": bool(greedy_route_is_optimal(q, tables.next_state, tables.reward, tables.terminal, tables.start,
-                                                protocol.gamma, tables.optimal_return)),
+        "optimal": bool(
+            greedy_route_is_optimal(
+                q,
+                tables.next_state,
+                tables.reward,
+                tables.terminal,
+                tables.start,
+                protocol.gamma,
+                tables.optimal_return,
+            )
+        ),
         "route": greedy_route(q, tables),
     }
     return q, model, record
 
 
-def adapt(q_old: np.ndarray, model: ModelArrays, tables: Tables, protocol: Protocol, rng: np.ndarray,
-          m: int | None = None) -> tuple[np.ndarray, ModelArrays, dict[str, Any]]:
+def adapt(
+    q_old: np.ndarray, model: ModelArrays, tables: Tables, protocol: Protocol, rng: np.ndarray, m: int | None = None
+) -> tuple[np.ndarray, ModelArrays, dict[str, Any]]:
     """The scheme on the new layout: detector-agent, neighbourhood, sweeping, fusion -> (Q_n, newest model, record).
 
     ``m`` overrides ``protocol.m`` (the number of states: every pair that can reach a drift, i.e. replanning).
     """
     table = tables.table
     detection = detect_drift_on_table(
-        table, model, protocol.rho, protocol.max_detector_steps, protocol.max_episode_steps,
-        protocol.reward_tolerance, rng,
+        table,
+        model,
+        protocol.rho,
+        protocol.max_detector_steps,
+        protocol.max_episode_steps,
+        protocol.reward_tolerance,
+        rng,
     )
-    adaptation = adapt_q_table(q_old, model, detection, protocol.m if m is None else m, protocol.gamma, protocol.theta,
-                               protocol.max_sweeps)
+    adaptation = adapt_q_table(
+        q_old, model, detection, protocol.m if m is None else m, protocol.gamma, protocol.theta, protocol.max_sweeps
+    )
     record = {
         "detector_steps": detection.steps,
         "detector_episodes": detection.episodes,
@@ -284,8 +337,16 @@ def copy_model(model: ModelArrays) -> ModelArrays:
     return ModelArrays(*(a.copy() for a in model))
 
 
-def run_record(problem: Problem, exploration: str, seed: int, run_index: int, original: Tables, drifted: Tables,
-               pretrained: dict[str, Any], methods: dict[str, dict[str, Any]]) -> dict[str, Any]:
+def run_record(
+    problem: Problem,
+    exploration: str,
+    seed: int,
+    run_index: int,
+    original: Tables,
+    drifted: Tables,
+    pretrained: dict[str, Any],
+    methods: dict[str, dict[str, Any]],
+) -> dict[str, Any]:
     """The record of one run, the same for the batch engine and the SB3 path."""
     return {
         "problem": problem.name,

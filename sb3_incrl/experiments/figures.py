@@ -45,9 +45,11 @@ def _draw_panel(ax: plt.Axes, panel: Panel) -> None:
         x, y = binned_means(steps)
         color, style = _STYLES.get(method, (None, "-."))  # other methods: matplotlib's next colour
         ax.plot(x, y, style, color=color, label=METHOD_LABELS[method], linewidth=1.6)
-    label = panel.optimal_label or (f"optimal path ({panel.optimal_steps:g} steps)"
-                                    if float(panel.optimal_steps).is_integer()
-                                    else f"optimal path (mean over robots: {panel.optimal_steps:.1f} steps)")
+    label = panel.optimal_label or (
+        f"optimal path ({panel.optimal_steps:g} steps)"
+        if float(panel.optimal_steps).is_integer()
+        else f"optimal path (mean over robots: {panel.optimal_steps:.1f} steps)"
+    )
     ax.axhline(panel.optimal_steps, color="grey", linestyle=":", linewidth=1, label=label)
     if panel.limit is not None:
         x, y = binned_means(panel.limit[None, :])
@@ -68,8 +70,9 @@ def _save(fig: plt.Figure, path: Path) -> None:
     plt.close(fig)
 
 
-def plot_learning_steps(steps_by_method: Mapping[str, np.ndarray], optimal_steps: float, title: str,
-                        path: Path) -> None:
+def plot_learning_steps(
+    steps_by_method: Mapping[str, np.ndarray], optimal_steps: float, title: str, path: Path
+) -> None:
     """One panel of learning curves (the maze's figure per exploration)."""
     plot_panels([Panel(steps_by_method, optimal_steps, title)], path)
 
@@ -85,8 +88,7 @@ def plot_panels(panels: Sequence[Panel], path: Path) -> None:
 def plot_pictures(rows: Sequence[Sequence[tuple[str, np.ndarray]]], title: str, path: Path) -> None:
     """A grid of RGB pictures (e.g. a layout with routes before and after the drift), each with its caption."""
     n_cols = max(len(row) for row in rows)
-    fig, axes = plt.subplots(len(rows), n_cols, figsize=(2.6 * n_cols, 2.2 * len(rows) + 0.4), dpi=100,
-                             squeeze=False)
+    fig, axes = plt.subplots(len(rows), n_cols, figsize=(2.6 * n_cols, 2.2 * len(rows) + 0.4), dpi=100, squeeze=False)
     for ax_row, row in zip(axes, rows):
         for ax in ax_row:
             ax.axis("off")
@@ -105,8 +107,13 @@ def plot_ratios(ratios: Mapping[tuple[str, str], float], title: str, path: Path)
     fig, ax = plt.subplots(figsize=(max(6.4, 1.4 * len(problems) * max(1, len(methods) / 3)), 4.0), dpi=100)
     for k, method in enumerate(methods):
         x = np.arange(len(problems)) + (k - (len(methods) - 1) / 2) * width
-        ax.bar(x, [ratios.get((p, method), np.nan) for p in problems], width, label=METHOD_LABELS[method],
-               color=_STYLES.get(method, (None,))[0])
+        ax.bar(
+            x,
+            [ratios.get((p, method), np.nan) for p in problems],
+            width,
+            label=METHOD_LABELS[method],
+            color=_STYLES.get(method, (None,))[0],
+        )
     ax.axhline(1.0, color="grey", linestyle=":", linewidth=1, label="physical limit")
     ax.set_yscale("log")
     ax.set_xticks(np.arange(len(problems)), problems, rotation=20, fontsize=8)

@@ -120,8 +120,9 @@ class EpisodeExpectation(NamedTuple):
     exact_cap: bool
 
 
-def expected_episode_length(tables: Tables | StochasticTable, pi: np.ndarray, max_episode_steps: int,
-                            states: np.ndarray | None = None) -> EpisodeExpectation:
+def expected_episode_length(
+    tables: Tables | StochasticTable, pi: np.ndarray, max_episode_steps: int, states: np.ndarray | None = None
+) -> EpisodeExpectation:
     """E[min(T, H)] of the chain of ``pi`` from the start; ValueError if an episode could go on forever.
 
     ``states``: ``reachable_under(..., pi, ...)`` if known (it depends only on where pi > 0).
@@ -175,14 +176,18 @@ def optimal_q(tables: Tables | StochasticTable, gamma: float) -> np.ndarray:
     return value_iteration(tables.next_state, tables.reward, tables.terminal, gamma)[0]
 
 
-def greedy_expected_steps(tables: Tables | StochasticTable, q_star: np.ndarray, max_episode_steps: int,
-                          ties: str = "random") -> float:
+def greedy_expected_steps(
+    tables: Tables | StochasticTable, q_star: np.ndarray, max_episode_steps: int, ties: str = "random"
+) -> float:
     """Expected (capped) episode length of the greedy policy on ``q_star``: a stochastic world's "optimal route"."""
-    return expected_episode_length(tables, behaviour_policy(q_star, "epsilon_greedy", 0.0, ties), max_episode_steps).steps
+    return expected_episode_length(
+        tables, behaviour_policy(q_star, "epsilon_greedy", 0.0, ties), max_episode_steps
+    ).steps
 
 
-def physical_limit(tables: Tables | StochasticTable, protocol: Protocol, exploration: str,
-                   ties: str = "random") -> Limit:
+def physical_limit(
+    tables: Tables | StochasticTable, protocol: Protocol, exploration: str, ties: str = "random"
+) -> Limit:
     """The expected interaction of Q* of ``tables`` under the protocol's post-drift schedule, summed over its episodes.
 
     ``protocol``: anything with ``gamma``, ``episodes``, ``max_episode_steps`` and ``schedule()``

@@ -27,7 +27,14 @@ import numpy as np
 
 from sb3_incrl.core.model import ModelArrays, empty_model
 from sb3_incrl.experiments.engine import (
-    Protocol, adapt, copy_model, greedy_route, learn_stage, pretrain, run_record, stage_rng,
+    Protocol,
+    adapt,
+    copy_model,
+    greedy_route,
+    learn_stage,
+    pretrain,
+    run_record,
+    stage_rng,
 )
 from sb3_incrl.experiments.problems import Problem, Tables
 
@@ -64,8 +71,9 @@ LearnFn = Callable[[str, Start, AfterDrift], dict[str, Any]]
 def q_learning(name: str, start: Start, ctx: AfterDrift) -> dict[str, Any]:
     """Plain Q-learning for the protocol's episodes, from ``start`` (in place), on the method's own stream."""
     params = ctx.protocol.schedule(ctx.exploration, pretrain=False).values(ctx.protocol.episodes)
-    return learn_stage(start.q, start.model, ctx.tables, ctx.protocol, ctx.exploration, params, ctx.rng(name),
-                       stop_when_optimal=False)
+    return learn_stage(
+        start.q, start.model, ctx.tables, ctx.protocol, ctx.exploration, params, ctx.rng(name), stop_when_optimal=False
+    )
 
 
 @dataclass(frozen=True)
@@ -103,18 +111,27 @@ def start_adapted(ctx: AfterDrift) -> Start:
     return Start(q, model, {**record, "planning_backups": record["sweep_backups"]})
 
 
-register_method(Method("without", "RL without pi*_old", start_from_scratch,
-                       description="Q-learning from Q = 0 in the new world"))
-register_method(Method("with", "RL with pi*_old", start_from_old,
-                       description="Q-learning from the old Q, as if nothing had changed"))
-register_method(Method("incremental", "incremental learning", start_adapted,
-                       description="the paper's scheme (uniform detector at the drift), then Q-learning"))
+register_method(
+    Method("without", "RL without pi*_old", start_from_scratch, description="Q-learning from Q = 0 in the new world")
+)
+register_method(
+    Method(
+        "with", "RL with pi*_old", start_from_old, description="Q-learning from the old Q, as if nothing had changed"
+    )
+)
+register_method(
+    Method(
+        "incremental",
+        "incremental learning",
+        start_adapted,
+        description="the paper's scheme (uniform detector at the drift), then Q-learning",
+    )
+)
 
 # The baselines register themselves (Dyna-Q, Dyna-Q+, prioritized sweeping, PRQL, replan), here: they
 # build on the entries above, and the labels below include them.
-from sb3_incrl.experiments import baselines  # noqa: E402, F401
 # The methods that learn with an agent's timing (the scheme started by a surprise) register themselves.
-from sb3_incrl.experiments import surprise  # noqa: E402, F401
+from sb3_incrl.experiments import baselines, surprise  # noqa: E402, F401
 
 #: the paper's three methods, what ``sb3-incrl reproduce`` runs
 PAPER_METHODS = ("without", "with", "incremental")
@@ -133,8 +150,16 @@ def check_methods(names: Sequence[str]) -> None:
             raise ValueError(f"method {name!r} is unknown; allowed: {list(METHODS)}")
 
 
-def after_drift(method: str, q_old: np.ndarray, model_old: ModelArrays, drifted: Tables, protocol: Protocol,
-                exploration: str, seed: int, run_index: int) -> dict[str, Any]:
+def after_drift(
+    method: str,
+    q_old: np.ndarray,
+    model_old: ModelArrays,
+    drifted: Tables,
+    protocol: Protocol,
+    exploration: str,
+    seed: int,
+    run_index: int,
+) -> dict[str, Any]:
     """One method's learning in the new layout, from the pre-trained ``q_old`` / ``model_old`` (left untouched)."""
     check_methods([method])
     entry = METHODS[method]
@@ -152,12 +177,22 @@ def after_drift(method: str, q_old: np.ndarray, model_old: ModelArrays, drifted:
     return record
 
 
-def run_one(problem: Problem, protocol: Protocol, exploration: str, seed: int, run_index: int,
-            methods: Sequence[str] = PAPER_METHODS) -> dict[str, Any]:
+def run_one(
+    problem: Problem,
+    protocol: Protocol,
+    exploration: str,
+    seed: int,
+    run_index: int,
+    methods: Sequence[str] = PAPER_METHODS,
+) -> dict[str, Any]:
     """One run of the protocol (pre-training, drift, each method); JSON-able except the step arrays."""
     check_methods(methods)
     original, drifted = problem.tables(False, protocol.gamma), problem.tables(True, protocol.gamma)
-    q_old, model_old, pre = pretrain(original, protocol, exploration, stage_rng(seed, run_index, exploration, "pretrain"))
-    records = {method: after_drift(method, q_old, model_old, drifted, protocol, exploration, seed, run_index)
-               for method in methods}
+    q_old, model_old, pre = pretrain(
+        original, protocol, exploration, stage_rng(seed, run_index, exploration, "pretrain")
+    )
+    records = {
+        method: after_drift(method, q_old, model_old, drifted, protocol, exploration, seed, run_index)
+        for method in methods
+    }
     return run_record(problem, exploration, seed, run_index, original, drifted, pre, records)

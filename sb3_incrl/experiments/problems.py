@@ -52,8 +52,9 @@ class Tables(NamedTuple):
         return TransitionTable(self.next_state, self.reward, self.terminal, self.start)
 
 
-def optimal_route(next_state: np.ndarray, reward: np.ndarray, terminal: np.ndarray, start: int, gamma: float
-                  ) -> tuple[int, float]:
+def optimal_route(
+    next_state: np.ndarray, reward: np.ndarray, terminal: np.ndarray, start: int, gamma: float
+) -> tuple[int, float]:
     """(steps of the value-optimal route from ``start``, V*(start)); ValueError if that route never ends."""
     q_star, v_star = value_iteration(next_state, reward, terminal, gamma)
     path = greedy_path(next_state, terminal, q_star, start, next_state.shape[0])
@@ -149,40 +150,52 @@ def register_experiment(experiment: Experiment) -> None:
     EXPERIMENTS[experiment.name] = experiment
 
 
-register_problem(Problem(
-    name="maze",
-    env_id="sb3_incrl/Maze-v0",
-    drifts=({"kind": "add_obstacle", "cell": [13, 10]},),
-    description="22x22 maze of the paper; cell (13, 10) (the paper's 1-based (14, 11)) becomes an obstacle",
-))
-register_problem(Problem(
-    name="simple-maze",
-    env_id="sb3_incrl/SimpleMaze-v0",
-    drifts=({"kind": "add_obstacle", "cell": [7, 4]}, {"kind": "add_obstacle", "cell": [8, 4]}),
-    description="12x12 maze of the journal version; cells (7, 4) and (8, 4) become obstacles",
-))
-register_problem(Problem(
-    name="maze-hole",
-    env_id="sb3_incrl/Maze-v0",
-    drifts=({"kind": "add_hole", "cell": [13, 10]},),
-    description="22x22 maze of the paper; cell (13, 10) becomes a hole: entering it ends the episode with reward 0, "
-                "the reward of a free cell, so only the transition changes (issue 11)",
-))
+register_problem(
+    Problem(
+        name="maze",
+        env_id="sb3_incrl/Maze-v0",
+        drifts=({"kind": "add_obstacle", "cell": [13, 10]},),
+        description="22x22 maze of the paper; cell (13, 10) (the paper's 1-based (14, 11)) becomes an obstacle",
+    )
+)
+register_problem(
+    Problem(
+        name="simple-maze",
+        env_id="sb3_incrl/SimpleMaze-v0",
+        drifts=({"kind": "add_obstacle", "cell": [7, 4]}, {"kind": "add_obstacle", "cell": [8, 4]}),
+        description="12x12 maze of the journal version; cells (7, 4) and (8, 4) become obstacles",
+    )
+)
+register_problem(
+    Problem(
+        name="maze-hole",
+        env_id="sb3_incrl/Maze-v0",
+        drifts=({"kind": "add_hole", "cell": [13, 10]},),
+        description="22x22 maze of the paper; cell (13, 10) becomes a hole: entering it ends the episode with reward 0, "
+        "the reward of a free cell, so only the transition changes (issue 11)",
+    )
+)
 #: Sutton & Barto's mazes with the paper's reward scale (what the protocol's temperatures are
 #: set for, and a bump that costs something), and with the book's rewards (+1 goal, 0 else: the
 #: drift changes only where a move leads)
 _PAPER_REWARDS = {"goal_reward": 100.0, "wall_reward": -100.0, "step_reward": 0.0}
-for _maze, _what in (("blocking", "the right gap closes, a longer route opens on the left"),
-                     ("shortcut", "a shortcut opens on the right; the old route stays open")):
-    for _suffix, _rewards, _which in (("", _PAPER_REWARDS, "the paper's rewards +-100"),
-                                      ("-book", sutton_barto.BOOK_REWARDS, "the book's rewards +1 goal, 0 else")):
-        register_problem(Problem(
-            name=f"{_maze}-maze{_suffix}",
-            env_id=f"sb3_incrl/{_maze.capitalize()}Maze-v0",
-            drifts=tuple(sutton_barto.DRIFTS[_maze]),
-            description=f"Sutton & Barto's {_maze} maze (6x9, {_which}): {_what}",
-            env_kwargs=_rewards,
-        ))
+for _maze, _what in (
+    ("blocking", "the right gap closes, a longer route opens on the left"),
+    ("shortcut", "a shortcut opens on the right; the old route stays open"),
+):
+    for _suffix, _rewards, _which in (
+        ("", _PAPER_REWARDS, "the paper's rewards +-100"),
+        ("-book", sutton_barto.BOOK_REWARDS, "the book's rewards +1 goal, 0 else"),
+    ):
+        register_problem(
+            Problem(
+                name=f"{_maze}-maze{_suffix}",
+                env_id=f"sb3_incrl/{_maze.capitalize()}Maze-v0",
+                drifts=tuple(sutton_barto.DRIFTS[_maze]),
+                description=f"Sutton & Barto's {_maze} maze (6x9, {_which}): {_what}",
+                env_kwargs=_rewards,
+            )
+        )
 
 #: the warehouse experiment's drift of each type (docs/warehouse.md): (drift, robots whose optimal return it changes)
 WAREHOUSE_DRIFTS: dict[str, tuple[dict[str, Any], tuple[int, ...]]] = {
@@ -191,18 +204,26 @@ WAREHOUSE_DRIFTS: dict[str, tuple[dict[str, Any], tuple[int, ...]]] = {
     "station": ({"kind": "move_station", "station": "C", "cell": [12, 16]}, (0, 1)),
     "congestion": ({"kind": "add_congestion", "cells": [[r, c] for r in (10, 11) for c in (10, 11, 12)]}, (0, 1, 3)),
 }
-register_experiment(Experiment(
-    name="warehouse",
-    parts={
-        part: tuple(Problem(name=f"warehouse-{part}-r{robot}", env_id="sb3_incrl/Warehouse-v0", drifts=(drift,),
-                            env_kwargs={"robot": robot},
-                            description=f"Warehouse-v0, robot {robot}: {drift['kind']}")
-                    for robot in robots)
-        for part, (drift, robots) in WAREHOUSE_DRIFTS.items()
-    },
-    description="Kiva-like warehouse (docs/warehouse.md): one drift of each type, over the robots it affects",
-    route_pictures=True,
-))
+register_experiment(
+    Experiment(
+        name="warehouse",
+        parts={
+            part: tuple(
+                Problem(
+                    name=f"warehouse-{part}-r{robot}",
+                    env_id="sb3_incrl/Warehouse-v0",
+                    drifts=(drift,),
+                    env_kwargs={"robot": robot},
+                    description=f"Warehouse-v0, robot {robot}: {drift['kind']}",
+                )
+                for robot in robots
+            )
+            for part, (drift, robots) in WAREHOUSE_DRIFTS.items()
+        },
+        description="Kiva-like warehouse (docs/warehouse.md): one drift of each type, over the robots it affects",
+        route_pictures=True,
+    )
+)
 
 #: stochastic problems (issue 11) for the batch engine's stochastic loop (``sb3_incrl.core.stochastic``):
 #: name -> (NS-Gym world, slip before, slip after); ``sb3_incrl.envs.nsgym.slip_change_tables(*entry)`` gives
@@ -254,8 +275,14 @@ def register_stochastic_problem(problem: StochasticProblem) -> None:
 
 
 for _name, (_world, _old, _new) in SLIP_CHANGES.items():
-    register_stochastic_problem(StochasticProblem(
-        name=_name, world=_world, slip_before=_old, slip_after=_new, max_episode_steps=EPISODE_CAPS[_world],
-        description=f"NS-Gym's {_world.replace('_', ' ')}: the slip distribution "
-                    f"{'/'.join(f'{p:.2g}' for p in _old)} becomes {'/'.join(f'{p:.2g}' for p in _new)}",
-    ))
+    register_stochastic_problem(
+        StochasticProblem(
+            name=_name,
+            world=_world,
+            slip_before=_old,
+            slip_after=_new,
+            max_episode_steps=EPISODE_CAPS[_world],
+            description=f"NS-Gym's {_world.replace('_', ' ')}: the slip distribution "
+            f"{'/'.join(f'{p:.2g}' for p in _old)} becomes {'/'.join(f'{p:.2g}' for p in _new)}",
+        )
+    )

@@ -25,8 +25,8 @@ from sb3_incrl.core.qlearning import EXPLORATIONS
 from sb3_incrl.experiments import results
 from sb3_incrl.experiments.dispatch import BACKENDS, run_tasks
 from sb3_incrl.experiments.engine import Protocol
-from sb3_incrl.experiments.methods import METHOD_LABELS, PAPER_METHODS, run_one
 from sb3_incrl.experiments.figures import Panel, plot_learning_steps, plot_panels, plot_pictures
+from sb3_incrl.experiments.methods import METHOD_LABELS, PAPER_METHODS, run_one
 from sb3_incrl.experiments.problems import EXPERIMENTS, Experiment, Problem
 from sb3_incrl.experiments.run_folder import check_resumable, finished, jobs, out_dir, positive_int
 
@@ -39,21 +39,40 @@ FORMAT = 2  # 2: greedy routes judged by return and recorded
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("problem", choices=sorted(EXPERIMENTS), help="which experiment")
     parser.add_argument("--runs", type=positive_int, default=100, help="independent runs per exploration (default 100)")
-    parser.add_argument("--episodes", type=positive_int, default=Protocol.episodes,
-                        help=f"episodes after the drift (default {Protocol.episodes})")
-    parser.add_argument("--exploration", choices=[*EXPLORATIONS, "both"], default="both",
-                        help="exploration of every stage (default both, one figure each)")
+    parser.add_argument(
+        "--episodes",
+        type=positive_int,
+        default=Protocol.episodes,
+        help=f"episodes after the drift (default {Protocol.episodes})",
+    )
+    parser.add_argument(
+        "--exploration",
+        choices=[*EXPLORATIONS, "both"],
+        default="both",
+        help="exploration of every stage (default both, one figure each)",
+    )
     parser.add_argument("--jobs", type=jobs, default=-1, help="worker processes (default -1: all cores)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the experiment (default 0)")
     parser.add_argument("--out", type=out_dir, default=None, help="output folder (default results/<problem>)")
-    parser.add_argument("--engine", choices=ENGINES, default="batch",
-                        help="batch: compiled engine (fast); sb3: TabularQ + IncrementalAdapt via model.learn (slow)")
-    parser.add_argument("--backend", choices=BACKENDS, default="loky",
-                        help="loky: local processes; ray: a Ray cluster (pip install 'sb3-incrl[ray]')")
+    parser.add_argument(
+        "--engine",
+        choices=ENGINES,
+        default="batch",
+        help="batch: compiled engine (fast); sb3: TabularQ + IncrementalAdapt via model.learn (slow)",
+    )
+    parser.add_argument(
+        "--backend",
+        choices=BACKENDS,
+        default="loky",
+        help="loky: local processes; ray: a Ray cluster (pip install 'sb3-incrl[ray]')",
+    )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
-    parser.add_argument("--resume", action="store_true",
-                        help="check every run file already in --out and recompute the damaged ones (finished runs "
-                             "are always kept and resumed)")
+    parser.add_argument(
+        "--resume",
+        action="store_true",
+        help="check every run file already in --out and recompute the damaged ones (finished runs "
+        "are always kept and resumed)",
+    )
 
 
 def _runner(engine: str):
@@ -65,8 +84,13 @@ def _runner(engine: str):
 
 
 def _config(args: argparse.Namespace, protocol: Protocol) -> dict[str, Any]:
-    return {"format": FORMAT, "problem": args.problem, "engine": args.engine, "seed": args.seed,
-            "protocol": protocol.to_dict()}
+    return {
+        "format": FORMAT,
+        "problem": args.problem,
+        "engine": args.engine,
+        "seed": args.seed,
+        "protocol": protocol.to_dict(),
+    }
 
 
 Records = dict[str, dict[str, list[dict[str, Any]]]]  # problem -> exploration -> runs
@@ -94,8 +118,14 @@ def run(args: argparse.Namespace) -> int:
     done = len(everything) - len(todo)
     started = time.perf_counter()
     tasks = [(p, protocol, e, args.seed, i) for p, e, i in todo]
-    bar = tqdm(total=len(everything), initial=done, unit="run", desc=f"reproduce {args.problem}",
-               disable=args.no_progress, file=sys.stderr)
+    bar = tqdm(
+        total=len(everything),
+        initial=done,
+        unit="run",
+        desc=f"reproduce {args.problem}",
+        disable=args.no_progress,
+        file=sys.stderr,
+    )
     with bar:
         for record in run_tasks(_runner(args.engine), tasks, args.jobs, args.backend):
             results.save_run(out, record, nested)
@@ -103,15 +133,22 @@ def run(args: argparse.Namespace) -> int:
     elapsed = time.perf_counter() - started
 
     try:
-        records: Records = {p.name: {e: [results.load_run(out, e, i, folder[p.name]) for i in range(args.runs)]
-                                     for e in explorations} for p in experiment.problems}
+        records: Records = {
+            p.name: {e: [results.load_run(out, e, i, folder[p.name]) for i in range(args.runs)] for e in explorations}
+            for p in experiment.problems
+        }
     except results.DamagedRunFile as err:
         print(f"sb3-incrl reproduce: error: {err}; run again with --resume to recompute it", file=sys.stderr)
         return 2
     pooled = {part: _pool(records, problems) for part, problems in experiment.parts.items()}
     results.write_steps_csv(out / "steps.csv", _pool(records, experiment.problems), with_problem=nested)
-    report: dict[str, Any] = {"config": config, "runs": args.runs, "computed_runs": len(todo), "resumed_runs": done,
-                              "seconds": elapsed}
+    report: dict[str, Any] = {
+        "config": config,
+        "runs": args.runs,
+        "computed_runs": len(todo),
+        "resumed_runs": done,
+        "seconds": elapsed,
+    }
     if nested:
         summaries = {part: results.summarize(recs) for part, recs in pooled.items()}
         report["summary"] = summaries
@@ -133,14 +170,23 @@ def _pool(records: Records, problems: tuple[Problem, ...]) -> dict[str, list[dic
     return {e: [r for p in problems for r in records[p.name][e]] for e in explorations}
 
 
-def _figures(experiment: Experiment, pooled: dict[str, dict[str, list[dict[str, Any]]]], records: Records,
-             args: argparse.Namespace, out: Path) -> None:
+def _figures(
+    experiment: Experiment,
+    pooled: dict[str, dict[str, list[dict[str, Any]]]],
+    records: Records,
+    args: argparse.Namespace,
+    out: Path,
+) -> None:
     """The learning curves (one figure per exploration for one problem, else one per part) and the route pictures."""
+
     def panel(recs: list[dict[str, Any]], exploration: str, title: str, sep: str = ", ") -> Panel:
         steps = {m: results.steps_matrix(recs, m) for m in PAPER_METHODS}
         runs = f"{args.runs} runs" + (f" x {len(recs) // args.runs} robots" if len(recs) > args.runs else "")
-        return Panel(steps, results.optimal_steps(recs)["drifted"],
-                     f"{title}{sep}{exploration.replace('_', '-')}, {runs} ({args.engine} engine)")
+        return Panel(
+            steps,
+            results.optimal_steps(recs)["drifted"],
+            f"{title}{sep}{exploration.replace('_', '-')}, {runs} ({args.engine} engine)",
+        )
 
     if experiment.single:
         problem = experiment.problems[0]
@@ -150,12 +196,16 @@ def _figures(experiment: Experiment, pooled: dict[str, dict[str, list[dict[str, 
         return
     for part, by_exploration in pooled.items():
         drift = experiment.parts[part][0].drifts[0]["kind"]
-        plot_panels([panel(recs, e, f"{args.problem}: {part} ({drift})", "\n") for e, recs in by_exploration.items()],
-                    out / f"{args.problem}_{part}.png")
+        plot_panels(
+            [panel(recs, e, f"{args.problem}: {part} ({drift})", "\n") for e, recs in by_exploration.items()],
+            out / f"{args.problem}_{part}.png",
+        )
         if experiment.route_pictures:
-            plot_pictures(route_pictures(experiment.parts[part], records),
-                          f"{args.problem}, {part} ({drift}): greedy routes of run 0 before and after the drift",
-                          out / f"{args.problem}_{part}_routes.png")
+            plot_pictures(
+                route_pictures(experiment.parts[part], records),
+                f"{args.problem}, {part} ({drift}): greedy routes of run 0 before and after the drift",
+                out / f"{args.problem}_{part}_routes.png",
+            )
 
 
 def route_pictures(problems: tuple[Problem, ...], records: Records) -> list[list[tuple[str, Any]]]:

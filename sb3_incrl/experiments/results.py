@@ -27,8 +27,8 @@ from typing import Any
 
 import numpy as np
 
-from sb3_incrl.jsonio import atomic_path, jsonable, write_json_atomic
 from sb3_incrl.experiments.methods import METHOD_LABELS, PAPER_METHODS
+from sb3_incrl.jsonio import atomic_path, jsonable, write_json_atomic
 
 #: episodes after the drift averaged in the summary's first column (the paper's early phase)
 EARLY_EPISODES = 100
@@ -84,8 +84,9 @@ def steps_matrix(records: Sequence[Mapping[str, Any]], method: str) -> np.ndarra
     return np.array([r["methods"][method]["steps"] for r in records], dtype=np.int64)
 
 
-def write_steps_csv(path: Path, records_by_exploration: Mapping[str, Sequence[Mapping[str, Any]]],
-                    with_problem: bool = False) -> None:
+def write_steps_csv(
+    path: Path, records_by_exploration: Mapping[str, Sequence[Mapping[str, Any]]], with_problem: bool = False
+) -> None:
     """One row per ([problem,] exploration, method, run): the steps of episodes 1..N after the drift."""
     first = ["problem"] if with_problem else []
     with atomic_path(path) as tmp, open(tmp, "w", newline="") as handle:
@@ -120,7 +121,7 @@ def summarize_method(records: Sequence[Mapping[str, Any]], method: str) -> dict[
         "early_episodes": early,
         "mean_steps_early": float(steps[:, :early].mean()),
         "mean_steps_first_episode": float(steps[:, 0].mean()),
-        "mean_steps_last_100": float(steps[:, -min(100, steps.shape[1]):].mean()),
+        "mean_steps_last_100": float(steps[:, -min(100, steps.shape[1]) :].mean()),
         "episodes_to_optimal": _mean(reached),
         "runs_never_optimal": len(items) - len(reached),
         "episodes_to_stable_optimal": _mean(stable),
@@ -173,7 +174,7 @@ def _table_rows(summary: Mapping[str, Any]) -> list[str]:
     """The rows of one summary (per exploration and method), without the leading ``| ``."""
     rows = []
     for exploration, part in summary.items():
-        for method, m in part["methods"].items():
+        for m in part["methods"].values():
             reach = _fmt(m["episodes_to_optimal"], 1)
             if m["runs_never_optimal"]:
                 reach += f" ({m['runs_never_optimal']}/{m['runs']} never)"
@@ -184,8 +185,10 @@ def _table_rows(summary: Mapping[str, Any]) -> list[str]:
     return rows
 
 
-_HEADER = ("exploration | method | mean steps/episode, first 100 | episodes to optimal path "
-           "| learning steps | detector steps | total steps |")
+_HEADER = (
+    "exploration | method | mean steps/episode, first 100 | episodes to optimal path "
+    "| learning steps | detector steps | total steps |"
+)
 
 
 def summary_table(summary: Mapping[str, Any]) -> str:
@@ -197,5 +200,6 @@ def summary_table(summary: Mapping[str, Any]) -> str:
 def parts_table(summaries: Mapping[str, Mapping[str, Any]], part_name: str = "drift") -> str:
     """The summaries of several parts (e.g. the warehouse's drift types) as one Markdown table."""
     lines = [f"| {part_name} | {_HEADER}", "|---|---|---|---:|---:|---:|---:|---:|"]
-    return "\n".join(lines + [f"| {part} | {row}" for part, summary in summaries.items()
-                              for row in _table_rows(summary)])
+    return "\n".join(
+        lines + [f"| {part} | {row}" for part, summary in summaries.items() for row in _table_rows(summary)]
+    )

@@ -32,7 +32,9 @@ def jobs(text: str) -> int:
     except ValueError:
         raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
     if value == 0 or value < -1:
-        raise argparse.ArgumentTypeError(f"{value} is not allowed: give a number of processes >= 1, or -1 for all cores")
+        raise argparse.ArgumentTypeError(
+            f"{value} is not allowed: give a number of processes >= 1, or -1 for all cores"
+        )
     return value
 
 
@@ -51,8 +53,10 @@ def check_resumable(out: Path, config: dict[str, Any], command: str) -> str | No
     if not path.is_file():
         present = sorted(out.iterdir()) if out.is_dir() else []
         if present:
-            return (f"{out} is not empty (it holds {present[0].name}) and has no config.json of {command}: "
-                    "its files were not written by this project and would be overwritten; use another --out")
+            return (
+                f"{out} is not empty (it holds {present[0].name}) and has no config.json of {command}: "
+                "its files were not written by this project and would be overwritten; use another --out"
+            )
         return None
     try:
         with open(path) as handle:
@@ -63,8 +67,10 @@ def check_resumable(out: Path, config: dict[str, Any], command: str) -> str | No
         return f"{path} was not written by {command} (no 'format' key); use another --out"
     if saved != config:
         changed = sorted(k for k in config if saved.get(k) != config[k])
-        return (f"{out} holds a different experiment (differs in: {', '.join(changed)}); "
-                "run with the same arguments to resume, or use another --out")
+        return (
+            f"{out} holds a different experiment (differs in: {', '.join(changed)}); "
+            "run with the same arguments to resume, or use another --out"
+        )
     return None
 
 

@@ -18,9 +18,16 @@ from stable_baselines3.common.callbacks import BaseCallback
 from sb3_incrl.algorithm import TabularQ
 from sb3_incrl.callbacks import IncrementalAdapt
 from sb3_incrl.core.model import ModelArrays
-from sb3_incrl.experiments.baselines import DEFAULTS as BASELINES, reward_scale
+from sb3_incrl.experiments.baselines import DEFAULTS as BASELINES
+from sb3_incrl.experiments.baselines import reward_scale
 from sb3_incrl.experiments.engine import (
-    Protocol, copy_model, greedy_route, greedy_route_is_optimal, run_record, stage_record, stage_seed,
+    Protocol,
+    copy_model,
+    greedy_route,
+    greedy_route_is_optimal,
+    run_record,
+    stage_record,
+    stage_seed,
 )
 from sb3_incrl.experiments.methods import PAPER_METHODS
 from sb3_incrl.experiments.problems import Problem, Tables
@@ -37,8 +44,15 @@ class EpisodeTracker(BaseCallback):
     path when ``stop_when_optimal``, and after ``max_episodes`` in any case.
     """
 
-    def __init__(self, tables: Tables, gamma: float, params: np.ndarray, min_episodes: int, max_episodes: int,
-                 stop_when_optimal: bool) -> None:
+    def __init__(
+        self,
+        tables: Tables,
+        gamma: float,
+        params: np.ndarray,
+        min_episodes: int,
+        max_episodes: int,
+        stop_when_optimal: bool,
+    ) -> None:
         super().__init__()
         self.tables = tables
         self.gamma = gamma
@@ -54,8 +68,11 @@ class EpisodeTracker(BaseCallback):
 
     def optimal(self) -> bool:
         t = self.tables
-        return bool(greedy_route_is_optimal(self.model.q_table, t.next_state, t.reward, t.terminal, t.start, self.gamma,
-                                            t.optimal_return))
+        return bool(
+            greedy_route_is_optimal(
+                self.model.q_table, t.next_state, t.reward, t.terminal, t.start, self.gamma, t.optimal_return
+            )
+        )
 
     def _exploration(self, _progress_remaining: float) -> float:
         return float(self.params[min(len(self.steps), len(self.params) - 1)])
@@ -98,28 +115,54 @@ class EpisodeTracker(BaseCallback):
         return record
 
 
-def _model(problem: Problem, protocol: Protocol, exploration: str, drifted: bool, seed: np.random.SeedSequence,
-           cls: type[TabularQ] = TabularQ, **kwargs: Any) -> TabularQ:
+def _model(
+    problem: Problem,
+    protocol: Protocol,
+    exploration: str,
+    drifted: bool,
+    seed: np.random.SeedSequence,
+    cls: type[TabularQ] = TabularQ,
+    **kwargs: Any,
+) -> TabularQ:
     env = problem.make_env(drifted, max_episode_steps=protocol.max_episode_steps)
-    return cls("TabularPolicy", env, learning_rate=protocol.alpha, gamma=protocol.gamma, exploration=exploration,
-               seed=int(seed.generate_state(1)[0]), **kwargs)
+    return cls(
+        "TabularPolicy",
+        env,
+        learning_rate=protocol.alpha,
+        gamma=protocol.gamma,
+        exploration=exploration,
+        seed=int(seed.generate_state(1)[0]),
+        **kwargs,
+    )
 
 
 def _learn(model: TabularQ, tracker: EpisodeTracker, protocol: Protocol, extra: list[BaseCallback]) -> None:
     model.learn(tracker.max_episodes * protocol.max_episode_steps + 1, callback=[tracker, *extra])
 
 
-def pretrain_sb3(problem: Problem, protocol: Protocol, exploration: str, seed: int, run_index: int
-                 ) -> tuple[np.ndarray, ModelArrays, dict[str, Any]]:
+def pretrain_sb3(
+    problem: Problem, protocol: Protocol, exploration: str, seed: int, run_index: int
+) -> tuple[np.ndarray, ModelArrays, dict[str, Any]]:
     """The engine's ``pretrain`` through ``model.learn``: (old Q, old model, record)."""
     model = _model(problem, protocol, exploration, False, stage_seed(seed, run_index, exploration, "pretrain"))
     params = protocol.schedule(exploration, pretrain=True).values(protocol.pretrain_max_episodes)
-    tracker = EpisodeTracker(problem.tables(False, protocol.gamma), protocol.gamma, params, protocol.pretrain_episodes,
-                             protocol.pretrain_max_episodes, stop_when_optimal=True)
+    tracker = EpisodeTracker(
+        problem.tables(False, protocol.gamma),
+        protocol.gamma,
+        params,
+        protocol.pretrain_episodes,
+        protocol.pretrain_max_episodes,
+        stop_when_optimal=True,
+    )
     _learn(model, tracker, protocol, [])
     record = tracker.record()
-    pre = {"steps": record["steps"], "episodes": record["episodes"], "learning_steps": record["learning_steps"],
-           "optimal": tracker.optimal(), "route": record["route"]}
+    pre = {
+        "steps": record["steps"],
+        "episodes": record["episodes"],
+        "learning_steps": record["learning_steps"],
+        "optimal": tracker.optimal(),
+        "route": record["route"],
+    }
     return model.q_table.copy(), copy_model(model.env_model.arrays), pre
 
 
@@ -136,8 +179,12 @@ SCHEME_METHODS: dict[str, dict[str, Any]] = {
     "incremental-local-route": {"detector": "local-route", "local_radius": VERIFY_RADIUS},
 }
 #: the engine's planning baselines as the SB3 classes a user passes to ``model.learn``
-PLANNERS: dict[str, type[TabularQ]] = {"dyna-q": DynaQ, "dyna-q+": DynaQPlus, "dyna-q+-scaled": DynaQPlus,
-                                       "prioritized-sweeping": PrioritizedSweepingQ}
+PLANNERS: dict[str, type[TabularQ]] = {
+    "dyna-q": DynaQ,
+    "dyna-q+": DynaQPlus,
+    "dyna-q+-scaled": DynaQPlus,
+    "prioritized-sweeping": PrioritizedSweepingQ,
+}
 #: every method ``after_drift_sb3`` runs
 SB3_METHODS = (*PAPER_METHODS, *(m for m in SCHEME_METHODS if m not in PAPER_METHODS), *PLANNERS, "prql")
 
@@ -157,9 +204,14 @@ def _planner_options(method: str, protocol: Protocol, model_old: ModelArrays) ->
 def _scheme(protocol: Protocol, n_states: int, options: dict[str, Any]) -> IncrementalAdapt:
     m = options.get("m", protocol.m)
     return IncrementalAdapt(
-        rho=protocol.rho, m=n_states if m is None else m, theta=protocol.theta, max_sweeps=protocol.max_sweeps,
-        max_detector_steps=protocol.max_detector_steps, max_detector_episode_steps=protocol.max_episode_steps,
-        reward_tolerance=protocol.reward_tolerance, detector=options.get("detector", "uniform"),
+        rho=protocol.rho,
+        m=n_states if m is None else m,
+        theta=protocol.theta,
+        max_sweeps=protocol.max_sweeps,
+        max_detector_steps=protocol.max_detector_steps,
+        max_detector_episode_steps=protocol.max_episode_steps,
+        reward_tolerance=protocol.reward_tolerance,
+        detector=options.get("detector", "uniform"),
         local_radius=options.get("local_radius", LOCAL_RADIUS),
     )
 
@@ -182,19 +234,45 @@ def _scheme_record(history: list[dict[str, Any]]) -> dict[str, Any]:
     }
 
 
-def after_drift_sb3(method: str, q_old: np.ndarray, model_old: ModelArrays, problem: Problem, protocol: Protocol,
-                    exploration: str, seed: int, run_index: int) -> dict[str, Any]:
+def after_drift_sb3(
+    method: str,
+    q_old: np.ndarray,
+    model_old: ModelArrays,
+    problem: Problem,
+    protocol: Protocol,
+    exploration: str,
+    seed: int,
+    run_index: int,
+) -> dict[str, Any]:
     """The engine's ``after_drift`` through ``model.learn``: ``TabularQ`` (with ``IncrementalAdapt`` for the
     scheme's methods), a planner class, or ``PRQL``; the same record keys as the engine's."""
     if method not in SB3_METHODS:
         raise ValueError(f"method {method!r} has no SB3 path; allowed: {list(SB3_METHODS)}")
     stage = stage_seed(seed, run_index, exploration, method)
     if method in PLANNERS:
-        model = _model(problem, protocol, exploration, True, stage, PLANNERS[method],
-                       **_planner_options(method, protocol, model_old))
+        model = _model(
+            problem,
+            protocol,
+            exploration,
+            True,
+            stage,
+            PLANNERS[method],
+            **_planner_options(method, protocol, model_old),
+        )
     elif method == "prql":
-        model = _model(problem, protocol, exploration, True, stage, PRQL, old_q_table=q_old, psi=BASELINES.psi,
-                       nu=BASELINES.nu, upsilon=BASELINES.upsilon, delta_tau=BASELINES.delta_tau)
+        model = _model(
+            problem,
+            protocol,
+            exploration,
+            True,
+            stage,
+            PRQL,
+            old_q_table=q_old,
+            psi=BASELINES.psi,
+            nu=BASELINES.nu,
+            upsilon=BASELINES.upsilon,
+            delta_tau=BASELINES.delta_tau,
+        )
     else:
         model = _model(problem, protocol, exploration, True, stage)
     if method not in ("without", "prql"):  # PRQL learns a new Q, reusing the old one as a policy
@@ -204,8 +282,14 @@ def after_drift_sb3(method: str, q_old: np.ndarray, model_old: ModelArrays, prob
     if method in SCHEME_METHODS:
         extra.append(_scheme(protocol, q_old.shape[0], SCHEME_METHODS[method]))
     params = protocol.schedule(exploration, pretrain=False).values(protocol.episodes)
-    tracker = EpisodeTracker(problem.tables(True, protocol.gamma), protocol.gamma, params, protocol.episodes,
-                             protocol.episodes, stop_when_optimal=False)
+    tracker = EpisodeTracker(
+        problem.tables(True, protocol.gamma),
+        protocol.gamma,
+        params,
+        protocol.episodes,
+        protocol.episodes,
+        stop_when_optimal=False,
+    )
     _learn(model, tracker, protocol, extra)
     record = tracker.record()
     record["detector_steps"] = int(model.detector_timesteps)
@@ -220,7 +304,17 @@ def after_drift_sb3(method: str, q_old: np.ndarray, model_old: ModelArrays, prob
 def run_one_sb3(problem: Problem, protocol: Protocol, exploration: str, seed: int, run_index: int) -> dict[str, Any]:
     """One run of the protocol through SB3; the same record as ``methods.run_one``."""
     q_old, model_old, pre = pretrain_sb3(problem, protocol, exploration, seed, run_index)
-    methods = {method: after_drift_sb3(method, q_old, model_old, problem, protocol, exploration, seed, run_index)
-               for method in PAPER_METHODS}
-    return run_record(problem, exploration, seed, run_index, problem.tables(False, protocol.gamma),
-                      problem.tables(True, protocol.gamma), pre, methods)
+    methods = {
+        method: after_drift_sb3(method, q_old, model_old, problem, protocol, exploration, seed, run_index)
+        for method in PAPER_METHODS
+    }
+    return run_record(
+        problem,
+        exploration,
+        seed,
+        run_index,
+        problem.tables(False, protocol.gamma),
+        problem.tables(True, protocol.gamma),
+        pre,
+        methods,
+    )

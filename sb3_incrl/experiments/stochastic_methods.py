@@ -31,14 +31,27 @@ from typing import Any
 import numpy as np
 
 from sb3_incrl.core.change_test import (
-    DEFAULT_FALSE_ALARM_RATE, REMEASURED, ChangeStats, empty_stats, estimator_window, threshold,
+    DEFAULT_FALSE_ALARM_RATE,
+    REMEASURED,
+    ChangeStats,
+    empty_stats,
+    estimator_window,
+    threshold,
 )
 from sb3_incrl.core.model import ModelArrays, empty_model
 from sb3_incrl.core.qlearning import EXPLORATIONS
 from sb3_incrl.core.scheme import SCHEME_DEFAULTS
 from sb3_incrl.core.stochastic import (
-    EPISODES, STEPS, StochasticTable, adapt_after_change, greedy_policy, learn_steps, new_cursor, optimal_values,
-    policy_values, remeasure_after_change,
+    EPISODES,
+    STEPS,
+    StochasticTable,
+    adapt_after_change,
+    greedy_policy,
+    learn_steps,
+    new_cursor,
+    optimal_values,
+    policy_values,
+    remeasure_after_change,
 )
 from sb3_incrl.experiments.engine import Schedule, copy_model, stage_record, stage_rng
 from sb3_incrl.experiments.limits import greedy_expected_steps
@@ -79,14 +92,21 @@ class StochasticProtocol:
         check_count("m", self.m, minimum=0)
         if self.max_episode_steps is not None:
             check_count("max_episode_steps", self.max_episode_steps)
-        for name, allowed in (("epsilon", UNIT), ("alpha", UNIT_OPEN_LOW), ("gamma", UNIT_OPEN_LOW),
-                              ("false_alarm_rate", UNIT_OPEN_LOW), ("theta", POSITIVE), ("optimal_rtol", UNIT)):
+        for name, allowed in (
+            ("epsilon", UNIT),
+            ("alpha", UNIT_OPEN_LOW),
+            ("gamma", UNIT_OPEN_LOW),
+            ("false_alarm_rate", UNIT_OPEN_LOW),
+            ("theta", POSITIVE),
+            ("optimal_rtol", UNIT),
+        ):
             check_number(name, getattr(self, name), allowed)
         if self.gamma >= 1.0:
             raise ValueError(f"gamma={self.gamma!r} must be < 1 (the greedy policy is judged by its discounted value)")
         if not self.pretrain_steps <= self.pretrain_max_steps:
-            raise ValueError(f"pretrain_steps={self.pretrain_steps!r} must be in [0, pretrain_max_steps="
-                             f"{self.pretrain_max_steps}]")
+            raise ValueError(
+                f"pretrain_steps={self.pretrain_steps!r} must be in [0, pretrain_max_steps={self.pretrain_max_steps}]"
+            )
 
     def schedule(self, exploration: str, pretrain: bool = False) -> Schedule:
         """The exploration per episode: epsilon, constant (the same in both stages)."""
@@ -106,8 +126,10 @@ class StochasticProtocol:
 def check_exploration(exploration: str) -> None:
     """ValueError unless the stochastic protocol runs ``exploration``."""
     if exploration not in STOCHASTIC_EXPLORATIONS:
-        raise ValueError(f"exploration {exploration!r} is not run on stochastic problems; allowed: "
-                         f"{list(STOCHASTIC_EXPLORATIONS)} (a softmax temperature depends on each world's reward scale)")
+        raise ValueError(
+            f"exploration {exploration!r} is not run on stochastic problems; allowed: "
+            f"{list(STOCHASTIC_EXPLORATIONS)} (a softmax temperature depends on each world's reward scale)"
+        )
 
 
 @dataclass
@@ -142,26 +164,58 @@ def on_alarm(learner: Learner, verdict: int, s: int, a: int, protocol: Stochasti
     if learner.m is None:
         return
     if learner.remeasure:
-        adaptation = remeasure_after_change(learner.q, learner.model, learner.stats, verdict, s, a, learner.m,
-                                            protocol.gamma, protocol.theta, protocol.max_sweeps)
+        adaptation = remeasure_after_change(
+            learner.q,
+            learner.model,
+            learner.stats,
+            verdict,
+            s,
+            a,
+            learner.m,
+            protocol.gamma,
+            protocol.theta,
+            protocol.max_sweeps,
+        )
         learner.measuring = True
     else:
-        adaptation = adapt_after_change(learner.q, learner.model, s, a, learner.m, protocol.gamma, protocol.theta,
-                                        protocol.max_sweeps)
+        adaptation = adapt_after_change(
+            learner.q, learner.model, s, a, learner.m, protocol.gamma, protocol.theta, protocol.max_sweeps
+        )
     learner.q[:] = adaptation.q
     learner.model = adaptation.model
     learner.backups += adaptation.sweep.backups
 
 
-def learn_episode(learner: Learner, table: StochasticTable, protocol: StochasticProtocol, exploration: str,
-                  param: float, cursor: np.ndarray, rng: np.ndarray) -> int:
+def learn_episode(
+    learner: Learner,
+    table: StochasticTable,
+    protocol: StochasticProtocol,
+    exploration: str,
+    param: float,
+    cursor: np.ndarray,
+    rng: np.ndarray,
+) -> int:
     """One whole episode from ``cursor`` (at the start), the change test and the scheme at each alarm; its steps."""
     episodes, steps = cursor[EPISODES], cursor[STEPS]
     while cursor[EPISODES] == episodes:
         until = estimator_window(learner.h) if learner.measuring else 0
-        verdict, s, a = learn_steps(learner.q, learner.model, learner.stats, table, EXPLORATIONS[exploration], param,
-                                    protocol.alpha, protocol.gamma, protocol.max_episode_steps, learner.h,
-                                    protocol.max_episode_steps, cursor, rng, True, until)
+        verdict, s, a = learn_steps(
+            learner.q,
+            learner.model,
+            learner.stats,
+            table,
+            EXPLORATIONS[exploration],
+            param,
+            protocol.alpha,
+            protocol.gamma,
+            protocol.max_episode_steps,
+            learner.h,
+            protocol.max_episode_steps,
+            cursor,
+            rng,
+            True,
+            until,
+        )
         if verdict:
             on_alarm(learner, verdict, s, a, protocol)
     return int(cursor[STEPS] - steps)
@@ -188,8 +242,15 @@ class GreedyCheck:
         return self.value >= self.target
 
 
-def learn_episodes(learner: Learner, table: StochasticTable, protocol: StochasticProtocol, exploration: str,
-                   params: np.ndarray, rng: np.ndarray, optimal: GreedyCheck) -> tuple[np.ndarray, int, int]:
+def learn_episodes(
+    learner: Learner,
+    table: StochasticTable,
+    protocol: StochasticProtocol,
+    exploration: str,
+    params: np.ndarray,
+    rng: np.ndarray,
+    optimal: GreedyCheck,
+) -> tuple[np.ndarray, int, int]:
     """``learn_episode`` for each of ``params``, the greedy policy checked after each: (steps of each
     episode, first k with an optimal greedy policy after k episodes, last k without; -1: none), as
     ``engine.learn_tracked``."""
@@ -213,27 +274,41 @@ class Pretrained:
         self.q, self.model, self.stats, self.record = learner.q, learner.model, learner.stats, record
 
     def copy(self, h: float, m: int | None, remeasure: bool = False) -> Learner:
-        return Learner(self.q.copy(), copy_model(self.model), ChangeStats(*(x.copy() for x in self.stats)), h, m,
-                       remeasure)
+        return Learner(
+            self.q.copy(), copy_model(self.model), ChangeStats(*(x.copy() for x in self.stats)), h, m, remeasure
+        )
 
 
-def pretrain(table: StochasticTable, protocol: StochasticProtocol, exploration: str, rng: np.ndarray,
-             slots: int) -> Pretrained:
+def pretrain(
+    table: StochasticTable, protocol: StochasticProtocol, exploration: str, rng: np.ndarray, slots: int
+) -> Pretrained:
     """From Q = 0 in the original world: ``pretrain_steps``, then until the greedy policy is optimal (within
     ``optimal_rtol``) or ``pretrain_max_steps``, whole episodes, with the change test and the scheme on."""
     n_states, n_actions, _ = table.next_state.shape
-    learner = Learner(np.zeros((n_states, n_actions)), empty_model(n_states, n_actions, slots),
-                      empty_stats(n_states, n_actions, slots), threshold(protocol.false_alarm_rate), protocol.m)
-    optimal = GreedyCheck(table, protocol.gamma, float(optimal_values(table, protocol.gamma)[1][table.start]),
-                          protocol.optimal_rtol)
+    learner = Learner(
+        np.zeros((n_states, n_actions)),
+        empty_model(n_states, n_actions, slots),
+        empty_stats(n_states, n_actions, slots),
+        threshold(protocol.false_alarm_rate),
+        protocol.m,
+    )
+    optimal = GreedyCheck(
+        table, protocol.gamma, float(optimal_values(table, protocol.gamma)[1][table.start]), protocol.optimal_rtol
+    )
     param = float(protocol.schedule(exploration, pretrain=True).start)
     cursor = new_cursor(table)
     while cursor[STEPS] < protocol.pretrain_max_steps:
         learn_episode(learner, table, protocol, exploration, param, cursor, rng)
         if cursor[STEPS] >= protocol.pretrain_steps and optimal(learner.q):
             break
-    record = {"episodes": int(cursor[EPISODES]), "learning_steps": int(cursor[STEPS]), "optimal": optimal(learner.q),
-              "value": optimal.value, "false_changes": learner.alarms, "planning_backups": learner.backups}
+    record = {
+        "episodes": int(cursor[EPISODES]),
+        "learning_steps": int(cursor[STEPS]),
+        "optimal": optimal(learner.q),
+        "value": optimal.value,
+        "false_changes": learner.alarms,
+        "planning_backups": learner.backups,
+    }
     return Pretrained(learner, record)
 
 
@@ -258,8 +333,13 @@ def register_stochastic_method(method: StochasticMethod) -> None:
 
 def start_from_scratch(pre: Pretrained, protocol: StochasticProtocol, slots: int) -> Learner:
     n_states, n_actions = pre.q.shape
-    return Learner(np.zeros_like(pre.q), empty_model(n_states, n_actions, slots),
-                   empty_stats(n_states, n_actions, slots), np.inf, None)
+    return Learner(
+        np.zeros_like(pre.q),
+        empty_model(n_states, n_actions, slots),
+        empty_stats(n_states, n_actions, slots),
+        np.inf,
+        None,
+    )
 
 
 def start_from_old(pre: Pretrained, protocol: StochasticProtocol, slots: int) -> Learner:
@@ -278,20 +358,37 @@ def start_replanning(pre: Pretrained, protocol: StochasticProtocol, slots: int) 
     return pre.copy(threshold(protocol.false_alarm_rate), pre.q.shape[0])
 
 
-register_stochastic_method(StochasticMethod(
-    "without", "RL without pi*_old", start_from_scratch, "Q-learning from Q = 0 in the new world"))
-register_stochastic_method(StochasticMethod(
-    "with", "RL with pi*_old", start_from_old, "Q-learning from the old Q and model, no change test"))
-register_stochastic_method(StochasticMethod(
-    "incremental", "incremental learning", start_adapting,
-    "the old Q; the change test on every step, each flagged pair's m-neighbourhood swept (adapt_after_change)"))
-register_stochastic_method(StochasticMethod(
-    "incremental-remeasure", "incremental learning, re-measured", start_remeasuring,
-    "as incremental, but at a change every other record is forgotten and re-measured, re-planning each time a "
-    "pair's new evidence doubles (remeasure_after_change)"))
-register_stochastic_method(StochasticMethod(
-    "replan", "replan after each change", start_replanning,
-    "as incremental with m = the number of states: every pair that can reach the flagged one is swept"))
+register_stochastic_method(
+    StochasticMethod("without", "RL without pi*_old", start_from_scratch, "Q-learning from Q = 0 in the new world")
+)
+register_stochastic_method(
+    StochasticMethod("with", "RL with pi*_old", start_from_old, "Q-learning from the old Q and model, no change test")
+)
+register_stochastic_method(
+    StochasticMethod(
+        "incremental",
+        "incremental learning",
+        start_adapting,
+        "the old Q; the change test on every step, each flagged pair's m-neighbourhood swept (adapt_after_change)",
+    )
+)
+register_stochastic_method(
+    StochasticMethod(
+        "incremental-remeasure",
+        "incremental learning, re-measured",
+        start_remeasuring,
+        "as incremental, but at a change every other record is forgotten and re-measured, re-planning each time a "
+        "pair's new evidence doubles (remeasure_after_change)",
+    )
+)
+register_stochastic_method(
+    StochasticMethod(
+        "replan",
+        "replan after each change",
+        start_replanning,
+        "as incremental with m = the number of states: every pair that can reach the flagged one is swept",
+    )
+)
 
 
 def check_stochastic_methods(methods: Sequence[str], problem: str = "a stochastic problem") -> None:
@@ -301,27 +398,52 @@ def check_stochastic_methods(methods: Sequence[str], problem: str = "a stochasti
             raise ValueError(
                 f"method {name!r} cannot run on {problem} (a stochastic problem: successor distributions, "
                 f"while {name!r} steps a deterministic table); methods for stochastic problems: "
-                f"{', '.join(STOCHASTIC_METHODS)}")
+                f"{', '.join(STOCHASTIC_METHODS)}"
+            )
 
 
-def after_change(method: str, pre: Pretrained, table: StochasticTable, protocol: StochasticProtocol,
-                 exploration: str, seed: int, run_index: int, slots: int, optimal_return: float) -> dict[str, Any]:
+def after_change(
+    method: str,
+    pre: Pretrained,
+    table: StochasticTable,
+    protocol: StochasticProtocol,
+    exploration: str,
+    seed: int,
+    run_index: int,
+    slots: int,
+    optimal_return: float,
+) -> dict[str, Any]:
     """One method's ``episodes`` in the changed world from the pre-trained learner (left untouched)."""
     began = time.perf_counter()
     learner = STOCHASTIC_METHODS[method].start(pre, protocol, slots)
     optimal = GreedyCheck(table, protocol.gamma, optimal_return, protocol.optimal_rtol)
     params = protocol.schedule(exploration).values(protocol.episodes)
-    steps, first, last_bad = learn_episodes(learner, table, protocol, exploration, params,
-                                            stage_rng(seed, run_index, exploration, method), optimal)
+    steps, first, last_bad = learn_episodes(
+        learner, table, protocol, exploration, params, stage_rng(seed, run_index, exploration, method), optimal
+    )
     record = stage_record(steps, first, last_bad)
-    record.update({"detector_steps": 0, "total_steps": record["learning_steps"], "planning_backups": learner.backups,
-                   "changes_found": learner.alarms, "replans": learner.replans, "value": optimal.value,
-                   "seconds": time.perf_counter() - began})
+    record.update(
+        {
+            "detector_steps": 0,
+            "total_steps": record["learning_steps"],
+            "planning_backups": learner.backups,
+            "changes_found": learner.alarms,
+            "replans": learner.replans,
+            "value": optimal.value,
+            "seconds": time.perf_counter() - began,
+        }
+    )
     return record
 
 
-def run_one_stochastic(problem: StochasticProblem, protocol: StochasticProtocol, exploration: str, seed: int,
-                       run_index: int, methods: Sequence[str] = ("without", "with", "incremental")) -> dict[str, Any]:
+def run_one_stochastic(
+    problem: StochasticProblem,
+    protocol: StochasticProtocol,
+    exploration: str,
+    seed: int,
+    run_index: int,
+    methods: Sequence[str] = ("without", "with", "incremental"),
+) -> dict[str, Any]:
     """One run: pre-training, NS-Gym's slip change, each method; the record ``sb3-incrl benchmark`` saves."""
     check_stochastic_methods(methods, repr(problem.name))
     check_exploration(exploration)
@@ -332,15 +454,18 @@ def run_one_stochastic(problem: StochasticProblem, protocol: StochasticProtocol,
     worlds = {"original": original, "drifted": changed}
     q_star = {k: optimal_values(t, protocol.gamma) for k, t in worlds.items()}
     v_star = {k: float(q_star[k][1][t.start]) for k, t in worlds.items()}
-    records = {m: after_change(m, pre, changed, protocol, exploration, seed, run_index, slots, v_star["drifted"])
-               for m in methods}
+    records = {
+        m: after_change(m, pre, changed, protocol, exploration, seed, run_index, slots, v_star["drifted"])
+        for m in methods
+    }
     return {
         "problem": problem.name,
         "exploration": exploration,
         "seed": int(seed),
         "run": int(run_index),
-        "optimal_steps": {k: greedy_expected_steps(t, q_star[k][0], protocol.max_episode_steps)
-                          for k, t in worlds.items()},
+        "optimal_steps": {
+            k: greedy_expected_steps(t, q_star[k][0], protocol.max_episode_steps) for k, t in worlds.items()
+        },
         "optimal_return": v_star,
         "pretrain": pre.record,
         "methods": records,
