@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import gymnasium
-from sb3_incrl.envs import sutton_barto
+from sb3_incrl.envs import loca, sutton_barto
 from sb3_incrl.envs.drift import DriftSchedule
 from sb3_incrl.envs.grid_maze import GridMaze
 from sb3_incrl.envs.tables import (
@@ -35,7 +35,7 @@ _LARGE = {"sb3_incrl/LargeGrid-v0": "sb3_incrl.envs.large:LargeGrid"}
 
 
 def register_envs() -> None:
-    """Register the mazes (the paper's, Sutton & Barto's) and the warehouse; ids already registered are left alone."""
+    """Register the project's envs (mazes, warehouse, LoCA); ids already registered are left alone."""
     entries = [(env_id, layout, _ENTRY_POINT) for env_id, layout in _MAZES.items()]
     entries += [(env_id, layout, "sb3_incrl.envs.warehouse:Warehouse") for env_id, layout in _WAREHOUSES.items()]
     for env_id, entry_point in _LARGE.items():
@@ -50,6 +50,7 @@ def register_envs() -> None:
                 max_episode_steps=10_000,
             )
     sutton_barto.register()
+    loca.register()
 
 
 register_envs()
