@@ -1,6 +1,6 @@
 """Steps per second of TabularQ.learn next to a plain loop and a naive torch SB3-style loop.
 
-Issue 2's targets: ``TabularQ.learn`` >= 2x the naive torch implementation and >= 0.6x the
+The project's targets: ``TabularQ.learn`` >= 2x the naive torch implementation and >= 0.6x the
 plain gymnasium loop. The three learners run the same Q-learning (constant epsilon, same
 alpha and gamma) on the same environment, side by side in one process, their repeats
 interleaved, each timed in CPU seconds of this (single-threaded) process: so the ratios

@@ -138,7 +138,7 @@ class DriftSchedule(gymnasium.Wrapper, gymnasium.utils.RecordConstructorArgs):
 
 
 class RewardNoise(gymnasium.Wrapper):
-    """Add Gaussian noise of standard deviation ``sd`` to every reward (noisy rewards, issue 11).
+    """Add Gaussian noise of standard deviation ``sd`` to every reward (noisy rewards: docs/drift_tests.md).
 
     The noise is drawn from the wrapper's own generator, seeded by ``reset(seed=...)``, so the
     same seed gives the same rewards; ``unwrapped`` (what drifts change) is the inner env's.

@@ -2,8 +2,8 @@
 
 ``DummyVecEnv`` deep-copies its observation buffer and its info dicts on every step so that
 an environment mutating its own arrays cannot change what the algorithm already holds. With
-Discrete observations (one integer per env) that costs more than the whole tabular update:
-measured on Maze-v0, two thirds of ``TabularQ.learn``'s time went to ``copy.deepcopy``.
+Discrete observations (one integer per env) that costs more than the whole tabular update
+(docs/design.md).
 Here the observation buffer is copied as an array and each info dict shallowly (so a key
 added later by a wrapper does not leak into an earlier step's dict); nested values are shared,
 which is safe for envs that build a new info dict per step, as gymnasium's envs and ours do.

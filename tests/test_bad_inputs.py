@@ -2,7 +2,7 @@
 
 Every row is something a user can do by mistake (or a crafted file can do on purpose) that
 used to crash the interpreter, poison the Q-table silently, run code on load or overwrite a
-user's file (issue 9).
+user's file.
 """
 
 from __future__ import annotations

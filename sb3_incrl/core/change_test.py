@@ -1,4 +1,7 @@
-"""The statistical change test of each pair's recent outcomes against its record (issue 11).
+"""The statistical change test of each pair's recent outcomes against its record.
+
+An extension beyond the paper, whose Algorithm 1 compares one reward with the record: why and how
+it is tested, docs/drift_tests.md.
 
 Stochastic pairs (slippery grids) and noisy rewards cannot be judged by comparing one step
 with the record. Each pair instead runs two adaptive CUSUM tests (Page 1954, with the

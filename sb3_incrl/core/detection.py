@@ -1,4 +1,4 @@
-"""Drift detection, Algorithm 1 of the paper (SPEC step 2).
+"""Drift detection, Algorithm 1 of the paper.
 
 A detector-agent explores the new environment with uniformly random actions, episode after
 episode. Each pair of the original model E that it takes for the first time counts once

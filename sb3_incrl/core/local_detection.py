@@ -1,4 +1,6 @@
-"""Drift detectors whose cost follows the drift, not the world: online and local (issues 10 and 12).
+"""Drift detectors whose cost follows the drift, not the world: online and local.
+
+An extension beyond the paper (its detector is Algorithm 1); measured in docs/scale.md and docs/benchmark.md.
 
 The paper's detector (:mod:`sb3_incrl.core.detection`) walks at random until it has retaken
 a fraction rho of *all* recorded pairs, so its cost is a random walk's cover time of the whole

@@ -1,4 +1,4 @@
-"""The recorded environment model E(S, A, R, P) as plain arrays (SPEC step 1).
+"""The recorded environment model E(S, A, R, P) as plain arrays (lines 1-11 of the paper's Algorithm 3).
 
 The model is a tuple of arrays so that the very same compiled functions serve the SB3
 adapter (one call per environment step) and the batch engine (whole episodes in one call).
@@ -216,7 +216,7 @@ def _add_records(into: ModelArrays, detector: ModelArrays, replaced: np.ndarray,
 
 
 def newest_model(original: ModelArrays, detector: ModelArrays, changed: np.ndarray | None = None) -> ModelArrays:
-    """The newest model of every pair (SPEC step 4), a new model; ``original`` is left as it is.
+    """The newest model of every pair (what Algorithm 2 sweeps with), a new model; ``original`` is left as it is.
 
     A changed pair (``changed``, the drift pairs; default: every pair the detector took) gets the
     detector's record instead of the old one, never a mix of old and new dynamics; a pair the

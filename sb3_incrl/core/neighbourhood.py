@@ -1,4 +1,4 @@
-"""The m-degree neighbouring environment E_dn^m, Eq. 6 of the paper (SPEC step 3).
+"""The m-degree neighbouring environment E_dn^m, Eq. 6 of the paper.
 
 NEI between a pair (s, a) and a drift pair (s_d, a_d) is the least number of steps from s
 to s_d with a first action a: 0 for the drift pair itself, else 1 + the state distance

@@ -1,4 +1,5 @@
-"""One-step Q-learning with epsilon-greedy or softmax exploration (SPEC step 1), compiled.
+"""One-step Q-learning with epsilon-greedy or softmax exploration (the paper's Eq. 4 and
+lines 1-11 of its Algorithm 3), compiled.
 
 Every function here works on numpy arrays and a random stream of :mod:`sb3_incrl.core.rng`
 (its state is an array, updated in place, so one seeded stream drives both the SB3 adapter
@@ -8,11 +9,9 @@ same ``select_action``, ``q_update`` and ``record_transition``.
 
 The per-step leaf functions are compiled with ``_nrt=False``: they never allocate, and with
 numba's reference counting on, every call that passes an array costs a pair of atomic
-incref/decref that numba cannot prune across branches (measured: ~25 ns a call, 5x the
-whole step; numba issue #2350). The leaves of a step are also inlined by numba itself
-(``inline="always"``): LLVM declines to inline them into ``run_episodes``' long loop, and a
-call passing ~20 array fields and returning an error status costs ~15% of a random-walk
-step there (measured).
+incref/decref that numba cannot prune across branches (numba issue #2350). The leaves of a
+step are also inlined by numba itself (``inline="always"``): LLVM declines to inline them into
+``run_episodes``' long loop. What each choice costs: docs/reproduce.md (Speed) and docs/design.md.
 """
 
 from __future__ import annotations
@@ -190,10 +189,8 @@ def episodes_into(
     costs no reference counting. States and actions travel as ``uint64``: numba wraps every
     signed index around (a compare and an add per dimension of every access), never an
     unsigned one. The shape check up front also lets LLVM share one ``s * A`` among all the
-    arrays instead of one multiply each. Measured on the random walk, next to the C loop of
-    ``benchmarks/bench_engine.py``: 0.52x as one reference-counted function, 0.60x compiled
-    apart with ``select_action`` inlined, 0.80x with unsigned indices, ~0.87x with the shape
-    check and the other leaves inlined.
+    arrays instead of one multiply each (the speed of each step, against ``benchmarks/bench_engine.py``'s
+    C loop: docs/reproduce.md, Speed).
     """
     next_state, reward, terminal, start = table
     if not 0 <= start < q.shape[0]:

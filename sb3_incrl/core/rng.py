@@ -1,7 +1,7 @@
 """A small seeded random stream that compiled code reads at no call cost.
 
-numpy's ``Generator`` works inside numba, but boxing it costs ~11 us per call from Python
-(measured), more than a whole environment step. The stream is therefore SplitMix64 over a
+numpy's ``Generator`` works inside numba, but boxing it at each call from Python costs more
+than a whole environment step (docs/design.md). The stream is therefore SplitMix64 over a
 one-element ``uint64`` array: the state travels as a plain array, and numpy's
 ``SeedSequence`` turns any seed (or none) into that state, so seeding keeps numpy's rules.
 """

@@ -1,4 +1,6 @@
-"""Re-verifying what blocks when a drift leaves no known route to the goal (issue 10).
+"""Re-verifying what blocks when a drift leaves no known route to the goal.
+
+An extension beyond the paper (whose Algorithm 1 compares rewards only): docs/benchmark.md measures it.
 
 A drift can close the route *and* open another one (Sutton & Barto's blocking maze: the right
 gap closes, one opens on the left). The learner's own surprise shows the closed pair, but its

@@ -1,4 +1,4 @@
-"""Prioritized sweeping of the drift environment, Algorithm 2 of the paper (SPEC step 4)."""
+"""Prioritized sweeping of the drift environment, Algorithm 2 of the paper."""
 
 from __future__ import annotations
 

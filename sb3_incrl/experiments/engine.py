@@ -193,9 +193,8 @@ def learn_tracked(
     With ``stop_when_optimal`` it stops at the first optimal greedy path (pre-training).
 
     A Python loop over compiled episodes: numba's cache cannot key a function on a function argument
-    across processes, and compiling the loop per process and method takes seconds, while the loop
-    costs ~5-15 us an episode (measured: 0.08-0.13 s instead of 0.05 s for the 5000 pre-training episodes
-    on Maze-v0).
+    across processes, and compiling the loop per process and method takes seconds, more than the
+    loop's per-episode overhead costs (docs/design.md).
     """
     n = params.shape[0]
     steps = np.zeros(n, np.int64)

@@ -10,8 +10,7 @@ exactly, not sampled:
   uniformly at random, as the learner's ``greedy_action`` does, or by the first maximal action
   with ``ties="first"``; Q* values within ``TIE_RTOL`` of the row's maximum are ties, since
   value iteration leaves equally good actions equal up to rounding), or Boltzmann over
-  Q* / temperature_e (softmax). On Maze-v0 the tie rule matters by 0.3 %: 45,308 steps over the
-  protocol with random ties, 45,165 with first-index ties;
+  Q* / temperature_e (softmax). The tie rule changes the limit slightly (docs/benchmark.md);
 - **the chain** of that policy over the states reachable from the start, with the
   terminal outcomes absorbing: P[s, s'] = sum_a pi(a | s) P(s' | s, a) over the non-terminal
   outcomes (a deterministic table is one outcome per pair, K = 1; a stochastic one,

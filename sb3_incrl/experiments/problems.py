@@ -86,8 +86,8 @@ class Problem:
     def tables(self, drifted: bool, gamma: float = GAMMA) -> Tables:
         """The layout's transition table, start state and optimal route (for discount ``gamma``).
 
-        Cached per process (building the env and value iteration cost ~20 ms, a maze run
-        ~150 ms); callers only read the arrays.
+        Cached per process (building the env and solving it is a noticeable share of a maze
+        run); callers only read the arrays.
         """
         key = (repr(self), drifted, float(gamma))
         if key not in _TABLES:
@@ -225,7 +225,7 @@ register_experiment(
     )
 )
 
-#: stochastic problems (issue 11) for the batch engine's stochastic loop (``sb3_incrl.core.stochastic``):
+#: stochastic problems for the batch engine's stochastic loop (``sb3_incrl.core.stochastic``):
 #: name -> (NS-Gym world, slip before, slip after); ``sb3_incrl.envs.nsgym.slip_change_tables(*entry)`` gives
 #: the (S, A, K) tables before and after NS-Gym makes the change (needs the ``nsgym`` extra)
 SLIP_CHANGES: dict[str, tuple[str, tuple[float, ...], tuple[float, ...]]] = {
