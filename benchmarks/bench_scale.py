@@ -1,4 +1,4 @@
-"""What one local drift's adaptation costs as the world grows from 10^4 to 10^6 states (issue 12).
+"""What one local drift's adaptation costs as the world grows from 10^4 to 10^6 states.
 
     python benchmarks/bench_scale.py                    # sizes 100, 300, 1000 (~2-3 min on 2 cores)
     python benchmarks/bench_scale.py --sizes 100 300    # a quicker look
@@ -185,18 +185,21 @@ def run_world(size: int, drift: str) -> dict:
             "bytes_per_pair": bytes_per_pair(size) if drift == DRIFTS[0] else None}
 
 
-def table_lines(results: list[dict]) -> list[str]:
-    lines = ["| states | drift | detector | detector steps | drift pairs | neighbourhood pairs | sweep backups "
-             "| adapt ms | route optimal after | peak RSS MiB |", "|" + "---|" * 10]
+TABLE_HEADER = ["states", "drift", "detector", "detector steps", "drift pairs", "neighbourhood pairs", "sweep backups",
+                "adapt ms", "detect s", "route optimal after", "peak RSS MiB"]
+
+
+def table_rows(results: list[dict]) -> list[list[str]]:
+    """The published table (docs/results/scale.csv, via scripts/tables.py) from ``scale.json``'s results."""
+    rows = [TABLE_HEADER]
     for result in results:
         for r in result["rows"]:
-            steps = f"{r['detector_steps']:,}" + ("" if r["detector_reached"] else " (budget, rho not reached)")
-            lines.append(
-                f"| {r['states']:,} | {r['drift']} | {r['detector']} | {steps} | {r['drift_pairs']} "
-                f"| {r['neighbourhood_pairs']:,} | {r['sweep_backups']:,} | {1000 * r['adapt_seconds']:.2f} "
-                f"| {'yes' if r['route_optimal'] else 'NO'} | {result['peak_rss_mib']:.0f} |"
-            )
-    return lines
+            steps = f"{r['detector_steps']:,}" + ("" if r["detector_reached"] else " (budget; rho not reached)")
+            rows.append([f"{r['states']:,}", r["drift"], r["detector"], steps, str(r["drift_pairs"]),
+                         f"{r['neighbourhood_pairs']:,}", f"{r['sweep_backups']:,}", f"{1000 * r['adapt_seconds']:.2f}",
+                         f"{r['detect_seconds']:.3f}", "yes" if r["route_optimal"] else "no",
+                         f"{result['peak_rss_mib']:.0f}"])
+    return rows
 
 
 def figure(results: list[dict], path: Path) -> None:
@@ -246,11 +249,11 @@ def main() -> None:
                   f"(after imports and warm-up {results[-1]['baseline_rss_mib']:.0f} MiB)"
                   + (f", bytes per pair {results[-1]['bytes_per_pair']}" if results[-1]["bytes_per_pair"] else ""),
                   flush=True)
-    print("\n".join(table_lines(results)))
+    print("\n".join(" | ".join(row) for row in table_rows(results)))
     args.out.mkdir(parents=True, exist_ok=True)
     write_json_atomic(args.out / "scale.json", results)
     figure(results, args.out / "scale.png")
-    print(f"wrote {args.out / 'scale.json'} and {args.out / 'scale.png'}")
+    print(f"wrote {args.out / 'scale.json'} and {args.out / 'scale.png'}; python scripts/tables.py publishes the table")
 
 
 if __name__ == "__main__":

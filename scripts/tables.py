@@ -1,0 +1,178 @@
+"""Every published table from its committed results file: one source for every number.
+
+A table is a CSV ``docs/results/<name>.csv``: its header row is the table's header, its cells the
+text to show. In a Markdown page (``README.md``, ``docs/**/*.md``) the table stands between the
+lines ``<!-- table: <name> -->`` and ``<!-- /table -->``; this script rewrites every such block
+from its CSV. A column is right-aligned when most of its cells read as numbers.
+
+Some CSVs are themselves written from raw results by a function: :data:`SOURCES` names, per
+table, the raw results file and the function (``path/to/module.py:function``) that turns its JSON
+into the table's rows. Those CSVs are rewritten first. A CSV without an entry there is the
+committed results file itself (written by the benchmark that measured it).
+
+    python scripts/tables.py            # rewrite the CSVs from their sources, then every block
+    python scripts/tables.py --check    # exit 1, naming each table that differs, changing nothing
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import importlib
+import importlib.util
+import io
+import json
+import re
+import sys
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+
+#: table name -> (raw results file, ``module file:function`` turning its JSON into rows), paths from the root
+SOURCES: dict[str, tuple[str, str]] = {
+    "scale": ("docs/figures/scale.json", "benchmarks/bench_scale.py:table_rows"),
+}
+
+BLOCK = re.compile(r"^<!-- table: (?P<name>[A-Za-z0-9_.-]+) -->\n(?P<body>.*?)^<!-- /table -->$", re.M | re.S)
+NUMBER = re.compile(r"^[*~<>+-]*\s*[0-9.]")
+
+Rows = list[list[str]]
+
+
+def read_rows(path: Path) -> Rows:
+    """A CSV's rows (header first); a missing or empty file is an error naming it."""
+    if not path.is_file():
+        raise FileNotFoundError(f"no results file {path} for the table '{path.stem}'")
+    with open(path, newline="", encoding="utf-8") as handle:
+        rows = [row for row in csv.reader(handle)]
+    if not rows:
+        raise ValueError(f"{path} is empty: a table needs at least its header row")
+    widths = {len(row) for row in rows}
+    if len(widths) != 1:
+        raise ValueError(f"{path}: rows of different lengths {sorted(widths)}")
+    return rows
+
+
+def csv_text(rows: Rows) -> str:
+    """Rows as CSV text (the one spelling every writer uses: ``\\n`` line ends, minimal quoting)."""
+    buffer = io.StringIO()
+    csv.writer(buffer, lineterminator="\n").writerows(rows)
+    return buffer.getvalue()
+
+
+def is_numeric(cell: str) -> bool:
+    return bool(NUMBER.match(cell.strip()))
+
+
+def right_aligned(cells: Sequence[str]) -> bool:
+    """Whether a column is numbers: most of its cells that say something ("-" and "" do not) read as one."""
+    said = [cell for cell in cells if cell.strip() not in ("", "-")]
+    return bool(said) and 2 * sum(map(is_numeric, said)) > len(said)
+
+
+def markdown_table(rows: Rows) -> str:
+    """The Markdown table of rows: header, alignment (right for a column of numbers), body."""
+    header, body = rows[0], rows[1:]
+    rules = ["---:" if right_aligned([row[j] for row in body]) else "---" for j in range(len(header))]
+    cells = ["| " + " | ".join(cell.replace("|", "\\|") for cell in line) + " |\n" for line in (header, *body)]
+    return cells[0] + "|" + "|".join(rules) + "|\n" + "".join(cells[1:])
+
+
+def render_page(text: str, tables: Callable[[str], Rows]) -> str:
+    """The page with every table block rewritten from ``tables(name)``'s rows."""
+
+    def block(match: re.Match[str]) -> str:
+        name = match["name"]
+        return f"<!-- table: {name} -->\n{markdown_table(tables(name))}<!-- /table -->"
+
+    return BLOCK.sub(block, text)
+
+
+def pages(root: Path) -> list[Path]:
+    """The Markdown pages whose tables are published: the README and every page under docs/."""
+    found = [root / "README.md"] if (root / "README.md").is_file() else []
+    return found + sorted((root / "docs").rglob("*.md"))
+
+
+def load_function(root: Path, spec: str) -> Callable[[object], Rows]:
+    """``package.module:function`` imported, or ``path/to/script.py:function`` loaded from its file."""
+    where, name = spec.split(":")
+    if not where.endswith(".py"):
+        return getattr(importlib.import_module(where), name)
+    module_spec = importlib.util.spec_from_file_location(f"_tables_{Path(where).stem}", root / where)
+    assert module_spec is not None and module_spec.loader is not None, spec
+    module = importlib.util.module_from_spec(module_spec)
+    module_spec.loader.exec_module(module)
+    return getattr(module, name)
+
+
+def source_rows(root: Path, name: str) -> Rows | None:
+    """The rows a table's raw results give (None when its raw results file is absent)."""
+    raw, spec = SOURCES[name]
+    if not (root / raw).is_file():
+        return None
+    rows = load_function(root, spec)(json.loads((root / raw).read_text(encoding="utf-8")))
+    return [[str(cell) for cell in row] for row in rows]
+
+
+def updates(root: Path) -> tuple[dict[Path, str], list[str]]:
+    """The files out of date with their new text, and a line saying why for each.
+
+    First the CSVs that differ from their raw results (:data:`SOURCES`), then the page blocks
+    that differ from their CSVs as those will be.
+    """
+    results = root / "docs" / "results"
+    new: dict[Path, str] = {}
+    why: list[str] = []
+    for name in SOURCES:
+        rows = source_rows(root, name)
+        path = results / f"{name}.csv"
+        if rows is not None and (not path.is_file() or path.read_text(encoding="utf-8") != csv_text(rows)):
+            new[path] = csv_text(rows)
+            why.append(f"{path.relative_to(root)} differs from what {SOURCES[name][0]} gives")
+
+    def tables(name: str) -> Rows:
+        path = results / f"{name}.csv"
+        return list(csv.reader(io.StringIO(new[path]))) if path in new else read_rows(path)
+
+    for page in pages(root):
+        text = page.read_text(encoding="utf-8")
+        rendered = render_page(text, tables)
+        if rendered != text:
+            new[page] = rendered
+            stale = [
+                old["name"] for old, fresh in zip(BLOCK.finditer(text), BLOCK.finditer(rendered)) if old[0] != fresh[0]
+            ]
+            why.extend(
+                f"{page.relative_to(root)}: table '{name}' differs from docs/results/{name}.csv" for name in stale
+            )
+    return new, why
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--check", action="store_true", help="change nothing; exit 1 if any table is out of date")
+    parser.add_argument("--root", type=Path, default=ROOT, help="the repository (default: this script's)")
+    args = parser.parse_args(argv)
+    root = args.root.resolve()
+    try:
+        new, why = updates(root)
+    except (FileNotFoundError, ValueError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    if args.check:
+        for line in why:
+            print(line, file=sys.stderr)
+        blocks = sum(len(BLOCK.findall(page.read_text(encoding="utf-8"))) for page in pages(root))
+        print(f"{blocks} table blocks checked: " + (f"{len(why)} out of date" if why else "all match their results"))
+        return 1 if why else 0
+    for path, text in new.items():
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(text, encoding="utf-8")
+        print(f"rewrote {path.relative_to(root)}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
