@@ -10,16 +10,23 @@ exclude_docs: |
 
 nav:
   - Home: index.md
-  - Guide:
+  - User guide:
+      - TabularQ and the planners: guide/tabular_q.md
+      - "Adaptation: IncrementalAdapt": guide/adaptation.md
+      - Worlds and drifts: guide/worlds.md
+      - Configs, train, enjoy, rl-zoo3: configs.md
+      - TensorBoard: tensorboard.md
+  - Experiments:
       - Experimental protocol: protocol.md
       - Reproducing the paper: reproduce.md
       - The warehouse: warehouse.md
-      - Configs, train, enjoy, rl-zoo3: configs.md
-      - TensorBoard: tensorboard.md
+      - Which method when the world changes: benchmark.md
       - "Statistical change test (stochastic worlds, noisy rewards)": drift_tests.md
       - NS-Gym worlds: nsgym.md
       - MiniGrid worlds: minigrid.md
       - "Scale: large worlds, local and online detection": scale.md
+      - "Design notes (measurements behind the code)": design.md
+      - Published tables: results.md
   - API reference:
       - sb3_incrl: api/sb3_incrl.md
       - sb3_incrl.core: api/core.md
