@@ -29,9 +29,12 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 
-#: table name -> (raw results file, ``module file:function`` turning its JSON into rows), paths from the root
+#: table name -> (raw results file from the root, ``package.module:function`` or ``script.py:function`` turning
+#: its JSON into the rows). Re-measure, copy the raw file here, run this script: the table changes everywhere.
 SOURCES: dict[str, tuple[str, str]] = {
     "scale": ("docs/figures/scale.json", "benchmarks/bench_scale.py:table_rows"),
+    "reproduce_maze": ("docs/results/reproduce_maze.json", "sb3_incrl.experiments.results:report_rows"),
+    "reproduce_simple_maze": ("docs/results/reproduce_simple_maze.json", "sb3_incrl.experiments.results:report_rows"),
 }
 
 BLOCK = re.compile(r"^<!-- table: (?P<name>[A-Za-z0-9_.-]+) -->\n(?P<body>.*?)^<!-- /table -->$", re.M | re.S)

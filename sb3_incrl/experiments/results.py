@@ -170,8 +170,8 @@ def _fmt(value: float | None, digits: int = 0) -> str:
     return "never" if value is None else f"{value:,.{digits}f}"
 
 
-def _table_rows(summary: Mapping[str, Any]) -> list[str]:
-    """The rows of one summary (per exploration and method), without the leading ``| ``."""
+def _table_cells(summary: Mapping[str, Any]) -> list[list[str]]:
+    """The cells of one summary's rows (per exploration and method)."""
     rows = []
     for exploration, part in summary.items():
         for m in part["methods"].values():
@@ -179,16 +179,38 @@ def _table_rows(summary: Mapping[str, Any]) -> list[str]:
             if m["runs_never_optimal"]:
                 reach += f" ({m['runs_never_optimal']}/{m['runs']} never)"
             rows.append(
-                f"{exploration} | {m['label']} | {_fmt(m['mean_steps_early'], 1)} | {reach} "
-                f"| {_fmt(m['learning_steps'])} | {_fmt(m['detector_steps'])} | {_fmt(m['total_steps'])} |"
+                [
+                    exploration,
+                    m["label"],
+                    _fmt(m["mean_steps_early"], 1),
+                    reach,
+                    _fmt(m["learning_steps"]),
+                    _fmt(m["detector_steps"]),
+                    _fmt(m["total_steps"]),
+                ]
             )
     return rows
+
+
+def _table_rows(summary: Mapping[str, Any]) -> list[str]:
+    """The rows of one summary (per exploration and method), without the leading ``| ``."""
+    return [" | ".join(cells) + " |" for cells in _table_cells(summary)]
 
 
 _HEADER = (
     "exploration | method | mean steps/episode, first 100 | episodes to optimal path "
     "| learning steps | detector steps | total steps |"
 )
+
+
+def report_rows(report: Mapping[str, Any], part_name: str = "drift") -> list[list[str]]:
+    """The printed table of a ``summary.json`` as rows of cells, header first (what ``scripts/tables.py``
+    publishes): one row per exploration and method, and per part when the experiment has parts."""
+    header = [cell.strip() for cell in _HEADER.rstrip(" |").split("|")]
+    if "problems" not in report:
+        return [header, *_table_cells(report["summary"])]
+    parts = report["summary"].items()
+    return [[part_name, *header], *([part, *cells] for part, summary in parts for cells in _table_cells(summary))]
 
 
 def summary_table(summary: Mapping[str, Any]) -> str:
