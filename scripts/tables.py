@@ -123,7 +123,8 @@ def updates(root: Path) -> tuple[dict[Path, str], list[str]]:
     """The files out of date with their new text, and a line saying why for each.
 
     First the CSVs that differ from their raw results (:data:`SOURCES`), then the page blocks
-    that differ from their CSVs as those will be.
+    that differ from their CSVs as those will be; a CSV that no page shows is reported too
+    (delete it, or show it).
     """
     results = root / "docs" / "results"
     new: dict[Path, str] = {}
@@ -150,6 +151,12 @@ def updates(root: Path) -> tuple[dict[Path, str], list[str]]:
             why.extend(
                 f"{page.relative_to(root)}: table '{name}' differs from docs/results/{name}.csv" for name in stale
             )
+    shown = {match["name"] for page in pages(root) for match in BLOCK.finditer(page.read_text(encoding="utf-8"))}
+    why.extend(
+        f"{path.relative_to(root)} is shown in no page"
+        for path in sorted(results.glob("*.csv"))
+        if path.stem not in shown
+    )
     return new, why
 
 
