@@ -217,7 +217,7 @@ class LoCA(gymnasium.Env):
     def step(self, action: int) -> tuple[int, SupportsFloat, bool, bool, dict[str, Any]]:
         if self._state is None:
             raise gymnasium.error.ResetNeeded("call reset() before step()")
-        if not self.action_space.contains(action):
+        if not (isinstance(action, (int, np.integer)) and 0 <= action < 4):  # spaces.Discrete.contains costs more
             raise ValueError(f"action {action!r} is not in 0..3 ({', '.join(ACTION_NAMES)})")
         if self.stochasticity > 0.0 and self.np_random.random() < self.stochasticity:
             action = int(self.np_random.integers(4))

@@ -30,6 +30,8 @@ from sb3_incrl.experiments.methods import METHOD_LABELS, PAPER_METHODS, run_one
 from sb3_incrl.experiments.problems import EXPERIMENTS, Experiment, Problem
 from sb3_incrl.experiments.run_folder import check_resumable, finished, jobs, out_dir, positive_int
 
+#: the LoCA benchmarks (``experiments/loca_report.py``)
+LOCA_EXPERIMENTS = ("loca", "loca2")
 #: ``--engine`` choices: both give the same record per run (see ``_runner``)
 ENGINES = ("batch", "sb3")
 #: bumped when the run files change meaning, so that an old folder is not resumed by mistake
@@ -37,8 +39,10 @@ FORMAT = 2  # 2: greedy routes judged by return and recorded
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("problem", choices=sorted(EXPERIMENTS), help="which experiment")
-    parser.add_argument("--runs", type=positive_int, default=100, help="independent runs per exploration (default 100)")
+    parser.add_argument("problem", choices=sorted([*EXPERIMENTS, *LOCA_EXPERIMENTS]), help="which experiment")
+    parser.add_argument(
+        "--runs", type=positive_int, default=None, help="independent runs per exploration (default 100; loca: 10)"
+    )
     parser.add_argument(
         "--episodes",
         type=positive_int,
@@ -67,6 +71,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="loky: local processes; ray: a Ray cluster (pip install 'sb3-incrl[ray]')",
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--methods", default=None, help="loca, loca2: comma-separated methods (default: all)")
+    parser.add_argument(
+        "--phase-steps", type=positive_int, nargs=3, default=None, help="loca, loca2: steps of phases 1, 2, 3"
+    )
     parser.add_argument(
         "--resume",
         action="store_true",
@@ -97,6 +105,12 @@ Records = dict[str, dict[str, list[dict[str, Any]]]]  # problem -> exploration -
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.problem in LOCA_EXPERIMENTS:
+        from sb3_incrl.experiments.loca_report import run as run_loca
+
+        return run_loca(args)
+    if args.runs is None:
+        args.runs = 100
     experiment = EXPERIMENTS[args.problem]
     protocol = Protocol(episodes=args.episodes)
     out = args.out if args.out is not None else Path("results") / args.problem

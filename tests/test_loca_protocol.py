@@ -1,0 +1,111 @@
+"""The LoCA protocol through model.learn: its evaluation schedule, the regret, the greedy evaluation, the command."""
+
+from __future__ import annotations
+
+import csv
+import json
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from sb3_incrl.algorithm import TabularQ
+from sb3_incrl.cli import main
+from sb3_incrl.core.rng import make_rng
+from sb3_incrl.envs import value_iteration
+from sb3_incrl.experiments.loca import (
+    LOCA,
+    LOCA2,
+    LoCAEvaluation,
+    evaluate,
+    learn_phase,
+    loca_regret,
+    optimal_return,
+    run_loca,
+)
+from sb3_incrl.experiments.loca_report import METHODS, reference_hyperparameters
+from stable_baselines3.common.callbacks import CallbackList
+
+SMALL = replace(LOCA, steps=(4000, 1000, 2000))
+
+
+def test_evaluation_schedules_are_the_references() -> None:
+    assert LOCA.evaluation_points("test") == tuple(range(500, 100_001, 500))  # 200, after each window
+    assert LOCA.evaluation_points("train") == ()
+    for phase, steps in zip(("train", "transition", "test"), LOCA2.steps):
+        assert LOCA2.evaluation_points(phase) == tuple(range(0, steps, 500))  # LoCA2: from before the first step
+
+
+def test_regret_sums_the_missed_fractions() -> None:
+    assert loca_regret([1.0, 1.0, 0.5, 0.0], 500) == 750.0
+    assert loca_regret(np.ones(200), 500) == 0.0
+
+
+def _optimal_q(task: str, settings=LOCA) -> np.ndarray:
+    table = settings.env().unwrapped.table(task)
+    return value_iteration(table.next_state, table.reward, table.terminal, settings.gamma)[0]
+
+
+def test_greedy_evaluation_scores_the_better_terminal() -> None:
+    env = LOCA.env()
+    env.unwrapped.set_phase("eval")
+    rng = make_rng(0)
+    assert evaluate(_optimal_q("B"), env, LOCA, rng) == 1.0  # task B's optimum goes left from columns 10-14
+    assert evaluate(_optimal_q("A"), env, LOCA, rng) == 0.0  # task A's goes right: the worse terminal of B
+    assert optimal_return(LOCA, "test") == 1.0
+
+
+def test_stochastic_evaluation_matches_the_exact_optimal_return() -> None:
+    many = replace(LOCA2, eval_episodes=20_000)
+    env = many.env()
+    env.unwrapped.set_phase("test")
+    exact = optimal_return(many, "test")
+    # the reference's own optimal policy (domain.act_optimal) scored 1.293 here over 100,000 episodes
+    assert exact == pytest.approx(1.2951, abs=1e-4)
+    q = _optimal_q("B", many)  # deterministic optimum: under slips 0.25 it is still optimal here
+    assert abs(evaluate(q, env, many, make_rng(1)) - exact) < 4 * 0.6 / np.sqrt(20_000)
+
+
+def test_phases_run_through_learn_with_one_model_and_callback() -> None:
+    env = SMALL.env()
+    model = TabularQ("TabularPolicy", env, seed=0, **reference_hyperparameters(SMALL))
+    evaluation = LoCAEvaluation(SMALL, SMALL.env(), 0)
+    callbacks = CallbackList([evaluation])
+    for phase in ("train", "transition", "test"):
+        learn_phase(model, callbacks, phase, SMALL)
+        assert model.get_env().get_attr("phase") == [phase]
+    assert model.num_timesteps == sum(SMALL.steps)  # reset_num_timesteps=False across the phases
+    assert len(evaluation.scores["test"]) == 4 and not evaluation.scores["train"]
+    assert model.q_table[24, 1] < 4.0  # phase 2 met task B's right terminal (1 instead of 4)
+
+
+def test_same_seed_same_runs_and_runs_do_not_leak() -> None:
+    make = METHODS["tabular-q"].make
+    two = run_loca(make, SMALL, runs=2, seed=5)
+    again = run_loca(make, SMALL, runs=2, seed=5)
+    one = run_loca(make, SMALL, runs=1, seed=5)
+    assert two["runs"] == again["runs"]
+    assert one["runs"][0] == two["runs"][0]  # run 1 starts from its own copy of phase 1
+    assert two["regret"] == np.mean([r["regret"] for r in two["runs"]])
+
+
+def test_planning_adapts_where_q_learning_does_not() -> None:
+    tabular = run_loca(METHODS["tabular-q"].make, SMALL, runs=1, seed=0)
+    dyna = run_loca(METHODS["dyna-q"].make, SMALL, runs=1, seed=0)
+    assert tabular["regret"] == 2000.0  # 4 evaluations, none from the better terminal
+    assert dyna["regret"] < tabular["regret"]
+
+
+def test_reproduce_loca_writes_json_csv_and_figure(tmp_path) -> None:
+    args = ["reproduce", "loca", "--runs", "1", "--phase-steps", "2000", "500", "1000", "--jobs", "1"]
+    assert main([*args, "--methods", "tabular-q", "--out", str(tmp_path)]) == 0
+    with open(tmp_path / "loca.csv") as handle:
+        header, *rows = list(csv.reader(handle))
+    assert header[:3] == ["Method", "Code", "LoCA regret (± s.e.)"] and len(rows) == 1
+    report = json.loads((tmp_path / "loca.json").read_text())
+    assert report["methods"][0]["regret"] == float(rows[0][2].split(" ")[0].replace(",", ""))
+    assert (tmp_path / "loca.png").stat().st_size > 0
+
+
+def test_unknown_method_is_refused(tmp_path, capsys) -> None:
+    assert main(["reproduce", "loca", "--methods", "sarsa", "--out", str(tmp_path)]) == 2
+    assert "unknown methods ['sarsa']" in capsys.readouterr().err
