@@ -77,7 +77,7 @@ def graph_index(model: ModelArrays) -> GraphIndex:
 
 
 @nb.njit(cache=True)
-def _leads_to(model: ModelArrays, s: int, a: int, x: int) -> bool:
+def leads_to(model: ModelArrays, s: int, a: int, x: int) -> bool:
     for k in range(model.successor.shape[2]):
         if model.successor[s, a, k] == x:
             return True
@@ -85,7 +85,7 @@ def _leads_to(model: ModelArrays, s: int, a: int, x: int) -> bool:
 
 
 @nb.njit(cache=True)
-def _changed_edges(model: ModelArrays, changed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def changed_edges(model: ModelArrays, changed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(successor, pair) of every edge of the changed pairs in ``model``, sorted by successor."""
     n_actions, slots = model.count.shape[1], model.successor.shape[2]
     to = np.empty(changed.size * slots, np.int64)
@@ -106,7 +106,7 @@ def _changed_edges(model: ModelArrays, changed: np.ndarray) -> tuple[np.ndarray,
 def _visit(model, index, nei_of, found, n_found, p, x, level):
     """List pair p (a predecessor of x by the index or the changed edges) at NEI ``level`` if it still leads to x."""
     n_actions = model.count.shape[1]
-    if not index.listed[p] and _leads_to(model, p // n_actions, p % n_actions, x):
+    if not index.listed[p] and leads_to(model, p // n_actions, p % n_actions, x):
         index.listed[p] = True
         found[n_found] = p
         nei_of[n_found] = level
@@ -117,7 +117,7 @@ def _visit(model, index, nei_of, found, n_found, p, x, level):
 @nb.njit(cache=True)
 def _search(model, index, changed, drift_pairs, m):
     n_actions = model.count.shape[1]
-    to, via = _changed_edges(model, changed)
+    to, via = changed_edges(model, changed)
     capacity = drift_pairs.size + 16
     found = np.empty(capacity, np.int64)
     nei_of = np.empty(capacity, np.int64)

@@ -11,13 +11,19 @@ from sb3_incrl.core.model import ModelArrays
 
 
 class SweepResult(NamedTuple):
-    """``q`` is Q_dn on the swept pairs and the old Q elsewhere; ``converged`` is Delta_max < theta."""
+    """``q`` is Q_dn on the swept pairs and the old Q elsewhere; ``converged`` is Delta_max < theta.
+
+    ``backups`` counts the pairs written; ``backups_computed`` every expected backup computed, written
+    or only checked (:func:`~sb3_incrl.core.propagation.propagate_changes` checks predecessors it
+    does not write; a sweep computes what it writes).
+    """
 
     q: np.ndarray
     sweeps: int
     backups: int
     delta_max: float
     converged: bool
+    backups_computed: int = 0
 
 
 @nb.njit(cache=True)
@@ -60,9 +66,10 @@ def sweep_in_place(
     ``max_sweeps`` bounds the work; the result says whether theta was met.
     """
     if order.size == 0:
-        return SweepResult(q, 0, 0, 0.0, True)
+        return SweepResult(q, 0, 0, 0.0, True, 0)
     sweeps, delta_max = _sweep(q, model, order, gamma, theta, max_sweeps)
-    return SweepResult(q, int(sweeps), int(sweeps * order.size), float(delta_max), bool(delta_max < theta))
+    backups = int(sweeps * order.size)
+    return SweepResult(q, int(sweeps), backups, float(delta_max), bool(delta_max < theta), backups)
 
 
 def prioritized_sweeping(

@@ -1,0 +1,204 @@
+"""Propagating a change as far as values move: prioritized sweeping from the changed pairs (issue 17, item 2).
+
+The paper sweeps a fixed m-degree neighbourhood of the drift pairs
+(:mod:`sb3_incrl.core.neighbourhood`, :func:`~sb3_incrl.core.sweeping.sweep_in_place`); a detour
+longer than m leaves stale values just outside it, and a far reward change needs an m as large
+as the distance to the agent. Here there is no radius: Moore & Atkeson's prioritized sweeping
+over the newest model, started from the pairs whose record changed.
+
+1. Seed: each changed pair whose expected backup differs from its Q by >= theta is queued,
+   its priority that difference.
+2. Back up the top pair (:func:`~sb3_incrl.core.sweeping.expected_backup`), written in place.
+3. If that moved V(s) = max_a Q(s, a), each predecessor pair of s (from a kept
+   :class:`~sb3_incrl.core.neighbourhood.GraphIndex`) is checked: its backup is computed and, if
+   it would move by >= theta, it is queued with that change as priority.
+4. Until the queue is empty (every pair's Bellman residual < theta: Q is within theta / (1 - gamma)
+   of the newest model's optimum, given an old Q that was a fixed point elsewhere) or
+   ``max_backups`` pairs were written (``converged = False``).
+
+The cost is the pairs written and their predecessors: a pair whose value does not move is never
+written, a state whose value does not move queues nothing, and nothing is allocated or touched in
+proportion to |S| x |A| (the queue's marks are the index's ``listed`` marks, cleared entry by
+entry, and a popped pair's value is recomputed, so a stale entry costs one backup).
+"""
+
+from __future__ import annotations
+
+import numba as nb
+import numpy as np
+
+from sb3_incrl.core.model import ModelArrays
+from sb3_incrl.core.neighbourhood import GraphIndex, changed_edges, graph_index, leads_to
+from sb3_incrl.core.sweeping import SweepResult, expected_backup
+
+
+@nb.njit(cache=True)
+def heap_push(priority: np.ndarray, pair: np.ndarray, size: int, p: float, x: int) -> tuple[np.ndarray, np.ndarray]:
+    """Push ``x`` with priority ``p`` onto the max-heap ``priority[:size]`` / ``pair[:size]`` (grown if full);
+    returns the arrays (the caller's size grows by one)."""
+    if size == priority.size:
+        priority = np.concatenate((priority, np.empty(priority.size, np.float64)))
+        pair = np.concatenate((pair, np.empty(pair.size, np.int64)))
+    i = size
+    while i > 0:
+        parent = (i - 1) // 2
+        if priority[parent] >= p:
+            break
+        priority[i] = priority[parent]
+        pair[i] = pair[parent]
+        i = parent
+    priority[i] = p
+    pair[i] = x
+    return priority, pair
+
+
+@nb.njit(cache=True)
+def heap_pop(priority: np.ndarray, pair: np.ndarray, size: int) -> int:
+    """Remove the top of the max-heap ``priority[:size]`` and return its pair (the caller's size shrinks by one)."""
+    top = pair[0]
+    size -= 1
+    p, x = priority[size], pair[size]
+    i = 0
+    while True:
+        child = 2 * i + 1
+        if child >= size:
+            break
+        if child + 1 < size and priority[child + 1] > priority[child]:
+            child += 1
+        if priority[child] <= p:
+            break
+        priority[i] = priority[child]
+        pair[i] = pair[child]
+        i = child
+    if size > 0:
+        priority[i] = p
+        pair[i] = x
+    return top
+
+
+@nb.njit(cache=True)
+def residual(q: np.ndarray, model: ModelArrays, x: int, gamma: float) -> tuple[float, float]:
+    """(expected backup of flat pair x, |backup - Q(x)|); (Q(x), 0) for a pair the model never recorded."""
+    n_actions = q.shape[1]
+    s, a = x // n_actions, x % n_actions
+    if model.count[s, a] == 0:
+        return q[s, a], 0.0
+    value = expected_backup(q, model, s, a, gamma)
+    return value, abs(value - q[s, a])
+
+
+@nb.njit(cache=True)
+def check_and_queue(q, model, index, priority, pair, size, x, gamma, theta):
+    """Compute the backup of flat pair x; queue x (marked in ``index.listed``) if it would move by >= theta.
+
+    Returns (priority, pair, heap size, the change left behind: 0 if queued).
+    """
+    _, change = residual(q, model, x, gamma)
+    if change < theta:
+        return priority, pair, size, change
+    index.listed[x] = True
+    priority, pair = heap_push(priority, pair, size, change, x)
+    return priority, pair, size + 1, 0.0
+
+
+@nb.njit(cache=True)
+def _propagate(q, model, index, seeds, to, via, gamma, theta, max_backups):
+    """The queue loop; returns (pairs written, backups computed, largest residual left, converged)."""
+    n_actions = q.shape[1]
+    priority = np.empty(max(16, 2 * seeds.size), np.float64)
+    pair = np.empty(priority.size, np.int64)
+    size = computed = written = 0
+    left = 0.0  # the largest residual below theta seen by a check (what is left behind)
+    for x in seeds:
+        if not index.listed[x]:
+            priority, pair, size, change = check_and_queue(q, model, index, priority, pair, size, x, gamma, theta)
+            computed += 1
+            left = max(left, change)
+    while size > 0 and written < max_backups:
+        x = heap_pop(priority, pair, size)
+        size -= 1
+        if not index.listed[x]:  # a stale duplicate of a pair already backed up
+            continue
+        index.listed[x] = False
+        value, change = residual(q, model, x, gamma)
+        computed += 1
+        if change < theta:
+            left = max(left, change)
+            continue
+        s = x // n_actions
+        before = q[s].max()
+        q[s, x % n_actions] = value
+        written += 1
+        if q[s].max() == before:
+            continue  # V(s) did not move: no predecessor's backup changed
+        lo = np.searchsorted(to, s)
+        hi = np.searchsorted(to, s, side="right")
+        for j in range(index.indptr[s], index.indptr[s + 1] + hi - lo):
+            p = index.pairs[j] if j < index.indptr[s + 1] else via[lo + j - index.indptr[s + 1]]
+            if not index.listed[p] and leads_to(model, p // n_actions, p % n_actions, s):
+                priority, pair, size, change = check_and_queue(q, model, index, priority, pair, size, p, gamma, theta)
+                computed += 1
+                left = max(left, change)
+    converged = True
+    for i in range(size):  # what the budget left queued; every marked pair is in the heap
+        if index.listed[pair[i]]:
+            converged = False
+            left = max(left, priority[i])
+            index.listed[pair[i]] = False  # leave the marks clean for the next search
+    return written, computed, left, converged
+
+
+def _check_arguments(q: np.ndarray, model: ModelArrays, changed: np.ndarray, gamma, theta, max_backups) -> np.ndarray:
+    """Refuse, before compiled code, what would write out of bounds or never stop."""
+    if not isinstance(q, np.ndarray) or q.dtype != np.float64 or q.ndim != 2 or not q.flags.c_contiguous:
+        raise TypeError(f"q must be a C-contiguous float64 (states, actions) array, got {type(q).__name__}")
+    if q.shape != model.count.shape:
+        raise ValueError(f"q is {q.shape} (states, actions), the model {model.count.shape}")
+    changed = np.asarray(changed).reshape(-1)
+    if changed.size and not np.issubdtype(changed.dtype, np.integer):
+        raise TypeError(f"changed must hold flat pair indices (integers s * A + a), got dtype {changed.dtype}")
+    changed = changed.astype(np.int64, copy=False)
+    if changed.size and (changed.min() < 0 or changed.max() >= q.size):
+        raise ValueError(f"changed holds pairs outside [0, {q.size}): min {changed.min()}, max {changed.max()}")
+    if not 0.0 <= gamma <= 1.0:
+        raise ValueError(f"gamma={gamma!r} must be in [0, 1]")
+    if not theta > 0.0:
+        raise ValueError(f"theta={theta!r} must be > 0 (the queue takes only changes >= theta)")
+    if isinstance(max_backups, bool) or not isinstance(max_backups, (int, np.integer)) or max_backups < 1:
+        raise ValueError(f"max_backups={max_backups!r} must be an integer >= 1")
+    return changed
+
+
+def propagate_changes(
+    q: np.ndarray,
+    model: ModelArrays,
+    changed: np.ndarray,
+    gamma: float,
+    theta: float,
+    max_backups: int,
+    index: GraphIndex | None = None,
+    since_index: np.ndarray | None = None,
+) -> SweepResult:
+    """Back up, in place on ``q``, every pair whose value the change of the ``changed`` pairs moves by >= ``theta``.
+
+    ``changed``: flat pair indices s * A + a whose record changed in the newest ``model`` (the drift
+    pairs, the pairs the detector replaced). ``index``: the predecessor index of this model or of
+    an earlier one, kept across drifts; then ``since_index`` must hold every pair whose successors
+    differ from that earlier model (default ``changed``). Without an index, one is built
+    (O(|S| x |A|) once). ``max_backups`` bounds the pairs written (``converged = False`` when hit).
+
+    Returns a :class:`~sb3_incrl.core.sweeping.SweepResult`: ``sweeps`` = 1 (one run of the queue,
+    0 if nothing was written), ``backups`` the pairs written, ``backups_computed`` every expected
+    backup computed (written or checked), ``delta_max`` the largest residual left behind.
+    """
+    changed = _check_arguments(q, model, changed, float(gamma), float(theta), max_backups)
+    if index is None:
+        index, since_index = graph_index(model), None
+    if index.listed.size != q.size or index.indptr.size != q.shape[0] + 1:
+        raise ValueError(f"the index is of a model with {index.indptr.size - 1} states, not {q.shape[0]}")
+    edges = changed if since_index is None else _check_arguments(q, model, since_index, 0.0, 1.0, 1)
+    to, via = changed_edges(model, edges)
+    written, computed, left, converged = _propagate(
+        q, model, index, changed, to, via, float(gamma), float(theta), int(max_backups)
+    )
+    return SweepResult(q, int(written > 0), int(written), float(left), bool(converged), int(computed))

@@ -1,0 +1,233 @@
+"""propagate_changes: prioritized sweeping from the changed pairs as far as values move (issue 17, item 2).
+
+Worlds start well-learned with a complete model (``model_of_table``, Q* of the old table), so the
+exact answer after a change is known: Q* of the new table by value iteration.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from sb3_incrl.core.model import ModelArrays, empty_model, record_transition
+from sb3_incrl.core.neighbourhood import graph_index, neighbourhood
+from sb3_incrl.core.propagation import heap_pop, heap_push, propagate_changes
+from sb3_incrl.core.sweeping import sweep_in_place
+from sb3_incrl.core.table import TransitionTable
+from sb3_incrl.envs import greedy_path
+from sb3_incrl.envs.detour import corridor_with_detour, two_terminals
+from sb3_incrl.envs.large import LargeGrid, detour_cell, model_of_table, solve_table
+
+from conftest import drifted_env, table_of
+
+GAMMA, THETA = 0.95, 1e-6
+
+
+def changed_pairs(old: ModelArrays, new: ModelArrays) -> np.ndarray:
+    """Flat pairs whose record differs between two one-slot models (the drift pairs of a complete model)."""
+    differs = (old.count != new.count) | (old.reward_sum != new.reward_sum)
+    differs |= (old.successor != new.successor).any(axis=2) | (old.successor_terminal != new.successor_terminal).any(
+        axis=2
+    )
+    return np.flatnonzero(differs & (new.count > 0))
+
+
+class Change:
+    """A change of a deterministic world: the old Q*, the newest (complete) model, its changed pairs, the new Q*."""
+
+    def __init__(self, before: TransitionTable, after: TransitionTable, gamma: float = GAMMA) -> None:
+        self.before, self.after, self.gamma = before, after, gamma
+        self.old_model, self.model = model_of_table(before), model_of_table(after)
+        self.changed = changed_pairs(self.old_model, self.model)
+        self.q_old = solve_table(before, gamma)[0]
+        self.q_star, self.v_star = solve_table(after, gamma)
+        self.recorded = self.model.count > 0
+
+    def error(self, q: np.ndarray) -> float:
+        """The largest |Q - Q*_new| over the pairs the new model records."""
+        return float(np.abs(q - self.q_star)[self.recorded].max())
+
+    def greedy_steps(self, q: np.ndarray, before: bool = False) -> int | None:
+        """Steps of the first-index greedy route from the start in the new world (the old one if ``before``),
+        None if it does not reach a terminal pair."""
+        t = self.before if before else self.after
+        path = greedy_path(t.next_state, t.terminal, q, t.start, t.next_state.shape[0])
+        return len(path) - 1 if t.terminal[path[-2], q[path[-2]].argmax()] else None
+
+    def optimal_steps(self) -> int:
+        steps = self.greedy_steps(self.q_star)
+        assert steps is not None
+        return steps
+
+    def propagate(self, theta: float = THETA, max_backups: int = 10**7, kept_index: bool = True):
+        q = self.q_old.copy()
+        index = graph_index(self.old_model) if kept_index else None
+        result = propagate_changes(q, self.model, self.changed, self.gamma, theta, max_backups, index)
+        return q, result
+
+    def neighbourhood_sweep(self, m: int, theta: float = THETA):
+        q = self.q_old.copy()
+        found = neighbourhood(self.model, self.changed, m)
+        return q, sweep_in_place(q, self.model, found.pairs, self.gamma, theta, 100_000)
+
+
+@pytest.fixture(scope="module")
+def corridor() -> Change:
+    return Change(corridor_with_detour(), corridor_with_detour(closed=True))
+
+
+@pytest.fixture(scope="module")
+def far_reward() -> Change:
+    return Change(two_terminals(), two_terminals(t1_reward=1.0), gamma=0.97)
+
+
+def test_heap_pops_in_decreasing_priority() -> None:
+    rng = np.random.default_rng(0)
+    values = rng.random(200)
+    priority, pair = np.empty(4), np.empty(4, np.int64)
+    for i, p in enumerate(values):
+        priority, pair = heap_push(priority, pair, i, p, i)
+    popped = [heap_pop(priority, pair, 200 - k) for k in range(200)]
+    assert popped == list(np.argsort(-values, kind="stable"))
+
+
+def test_closed_corridor_is_fixed_where_m_12_leaves_stale_values(corridor: Change) -> None:
+    """30 -> 56 steps: m = 12 leaves the corridor's far end pointing at the closed cell (the greedy route loops);
+    propagation gives Q* of the new table, and so does m = |S| at the cost of every pair."""
+    assert corridor.greedy_steps(corridor.q_old, before=True) == 30 and corridor.optimal_steps() == 56
+    bound = THETA / (1 - GAMMA)
+    q12, sweep12 = corridor.neighbourhood_sweep(12)
+    assert sweep12.converged and corridor.greedy_steps(q12) is None
+    stale12 = int(np.count_nonzero(np.abs(q12 - corridor.q_star)[corridor.recorded] > bound))
+    assert stale12 > 0
+    q, result = corridor.propagate()
+    assert result.converged and result.delta_max < THETA
+    assert corridor.error(q) <= bound
+    assert corridor.greedy_steps(q) == 56
+    q_all, sweep_all = corridor.neighbourhood_sweep(corridor.q_old.shape[0])
+    assert corridor.greedy_steps(q_all) == 56
+    assert result.backups_computed < sweep_all.backups_computed / 2
+
+
+def test_compute_follows_the_pairs_whose_values_move() -> None:
+    """A 101 x 101 maze with loops, an obstacle on its route's bottleneck: a few hundred pairs move out of 40,804;
+    propagation computes a handful of backups per moved pair, with the index kept from before the drift."""
+    env = LargeGrid(size=101, seed=0, kind="maze")
+    before = env.table()
+    env.add_obstacle(detour_cell(env))
+    change = Change(before, env.table(), gamma=0.99)
+    q, result = change.propagate(theta=1e-12)
+    moved = int(np.count_nonzero(q != change.q_old))
+    assert result.converged and change.error(q) <= 1e-12 / (1 - 0.99)
+    assert 0 < moved < q.size / 20
+    assert result.backups_computed <= 5 * moved
+
+
+def test_far_reward_change_is_fixed_where_m_12_leaves_stale_values(far_reward: Change) -> None:
+    """LoCA-style: T1 pays 1 instead of 4, so the states between the terminals now prefer T2; the start is 29
+    steps from T1, beyond m = 12, and keeps heading for it."""
+    t = far_reward.after
+    assert far_reward.greedy_steps(far_reward.q_old, before=True) == 33  # to T1 (4 rows up, 29 columns right)
+    assert far_reward.optimal_steps() == 14  # to T2
+    q12, _ = far_reward.neighbourhood_sweep(12)
+    assert far_reward.greedy_steps(q12) != 14
+    q, result = far_reward.propagate()
+    assert result.converged and far_reward.error(q) <= THETA / (1 - far_reward.gamma)
+    assert far_reward.greedy_steps(q) == 14
+    assert t.terminal[0 * 40 + 1, 2] and t.reward[0 * 40 + 1, 2] == 2.0  # T2 is entered leftwards from (0, 1)
+
+
+def test_pairs_whose_value_does_not_move_are_never_written(corridor: Change, far_reward: Change) -> None:
+    for change in (corridor, far_reward):
+        q, result = change.propagate()
+        still = np.abs(change.q_star - change.q_old) == 0.0
+        assert np.array_equal(q[still], change.q_old[still])
+        written = int(np.count_nonzero(q != change.q_old))
+        assert 0 < written <= result.backups
+        assert np.count_nonzero(still & change.recorded) > 0
+
+
+def test_a_kept_index_and_a_fresh_one_give_the_same_q(corridor: Change) -> None:
+    q_kept, kept = corridor.propagate(kept_index=True)
+    q_fresh, fresh = corridor.propagate(kept_index=False)
+    assert np.array_equal(q_kept, q_fresh) and kept.backups == fresh.backups
+
+
+def test_the_index_marks_are_left_clean(corridor: Change) -> None:
+    index = graph_index(corridor.old_model)
+    propagate_changes(corridor.q_old.copy(), corridor.model, corridor.changed, GAMMA, THETA, 50, index)
+    assert not index.listed.any() and not index.reached.any()
+
+
+def test_the_budget_stops_it_unconverged(corridor: Change) -> None:
+    q, result = corridor.propagate(max_backups=25)
+    assert result.backups == 25 and not result.converged and result.delta_max >= THETA
+    assert np.count_nonzero(q != corridor.q_old) <= 25
+
+
+def test_maze_paper_drift_gives_value_iteration_q() -> None:
+    before, after = table_of(drifted_env("sb3_incrl/Maze-v0", cells=[])), table_of(drifted_env("sb3_incrl/Maze-v0"))
+    change = Change(TransitionTable(*before), TransitionTable(*after))
+    q, result = change.propagate()
+    assert result.converged and change.error(q) <= THETA / (1 - GAMMA)
+    assert change.greedy_steps(q) == change.optimal_steps() == 43
+
+
+def test_stochastic_records_reach_the_fixed_point_of_a_full_sweep() -> None:
+    """Random two-successor records; some pairs' rewards change: propagating equals sweeping every pair."""
+    rng = np.random.default_rng(3)
+    n_states, n_actions = 60, 3
+    model = empty_model(n_states, n_actions, 2)
+    for s in range(n_states):
+        for a in range(n_actions):
+            for _ in range(int(rng.integers(1, 5))):
+                s2 = int(rng.integers(0, n_states)) if rng.random() < 0.5 else (s + a + 1) % n_states
+                record_transition(model, s, a, float(rng.normal()), s2, bool(rng.random() < 0.05))
+    everything = np.arange(n_states * n_actions)
+    q_old = np.zeros((n_states, n_actions))
+    sweep_in_place(q_old, model, everything, 0.9, 1e-12, 100_000)
+    index = graph_index(model)
+    changed = rng.choice(everything, 5, replace=False)
+    for p in changed:
+        model.reward_sum[p // n_actions, p % n_actions] += 3.0
+    q_full = q_old.copy()
+    sweep_in_place(q_full, model, everything, 0.9, 1e-12, 100_000)
+    q = q_old.copy()
+    result = propagate_changes(q, model, changed, 0.9, 1e-9, 10**6, index)
+    assert result.converged
+    assert np.abs(q - q_full).max() <= 1e-9 / (1 - 0.9)
+    assert np.abs(q_full - q_old).max() > 1.0
+
+
+def test_bad_input_is_refused_before_compiled_code(corridor: Change) -> None:
+    q, model, changed = corridor.q_old.copy(), corridor.model, corridor.changed
+    with pytest.raises(ValueError, match="outside"):
+        propagate_changes(q, model, np.array([q.size]), GAMMA, THETA, 10)
+    with pytest.raises(TypeError, match="flat pair indices"):
+        propagate_changes(q, model, np.array([0.5]), GAMMA, THETA, 10)
+    with pytest.raises(ValueError, match="theta"):
+        propagate_changes(q, model, changed, GAMMA, 0.0, 10)
+    with pytest.raises(ValueError, match="gamma"):
+        propagate_changes(q, model, changed, 1.5, THETA, 10)
+    with pytest.raises(ValueError, match="max_backups"):
+        propagate_changes(q, model, changed, GAMMA, THETA, 0)
+    with pytest.raises(ValueError, match="states"):
+        propagate_changes(q[:-1].copy(), model, changed, GAMMA, THETA, 10)
+    with pytest.raises(TypeError, match="float64"):
+        propagate_changes(q.astype(np.float32), model, changed, GAMMA, THETA, 10)
+    with pytest.raises(ValueError, match="index"):
+        propagate_changes(q, model, changed, GAMMA, THETA, 10, graph_index(model_of_table(two_terminals())))
+    assert np.array_equal(q, corridor.q_old)
+
+
+def test_same_input_same_numbers(far_reward: Change) -> None:
+    (q1, r1), (q2, r2) = far_reward.propagate(), far_reward.propagate()
+    assert np.array_equal(q1, q2) and r1[1:] == r2[1:]
+
+
+def test_pairs_the_model_never_recorded_are_skipped(corridor: Change) -> None:
+    """A wall cell's pairs (count 0: no backup defined) among the changed pairs write nothing, never a NaN."""
+    unrecorded = np.flatnonzero(corridor.model.count == 0)[:8]
+    q = corridor.q_old.copy()
+    result = propagate_changes(q, corridor.model, unrecorded, GAMMA, THETA, 100)
+    assert result.converged and result.backups == 0 and np.array_equal(q, corridor.q_old)
