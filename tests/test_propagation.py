@@ -15,8 +15,9 @@ from sb3_incrl.core.propagation import heap_pop, heap_push, propagate_changes
 from sb3_incrl.core.sweeping import sweep_in_place
 from sb3_incrl.core.table import TransitionTable
 from sb3_incrl.envs import greedy_path
-from sb3_incrl.envs.detour import corridor_with_detour, two_terminals
+from sb3_incrl.envs.detour import corridor_with_detour
 from sb3_incrl.envs.large import LargeGrid, detour_cell, model_of_table, solve_table
+from sb3_incrl.envs.loca import EVAL_COLUMNS, TASK_REWARDS, loca_table
 
 from conftest import drifted_env, table_of
 
@@ -47,11 +48,11 @@ class Change:
         """The largest |Q - Q*_new| over the pairs the new model records."""
         return float(np.abs(q - self.q_star)[self.recorded].max())
 
-    def greedy_steps(self, q: np.ndarray, before: bool = False) -> int | None:
-        """Steps of the first-index greedy route from the start in the new world (the old one if ``before``),
-        None if it does not reach a terminal pair."""
+    def greedy_steps(self, q: np.ndarray, before: bool = False, start: int | None = None) -> int | None:
+        """Steps of the first-index greedy route from ``start`` (default: the table's) in the new world (the old
+        one if ``before``), None if it does not reach a terminal pair."""
         t = self.before if before else self.after
-        path = greedy_path(t.next_state, t.terminal, q, t.start, t.next_state.shape[0])
+        path = greedy_path(t.next_state, t.terminal, q, t.start if start is None else start, t.next_state.shape[0])
         return len(path) - 1 if t.terminal[path[-2], q[path[-2]].argmax()] else None
 
     def optimal_steps(self) -> int:
@@ -76,9 +77,15 @@ def corridor() -> Change:
     return Change(corridor_with_detour(), corridor_with_detour(closed=True))
 
 
+def loca(task: str, width: int = 25, height: int = 4) -> TransitionTable:
+    """LoCA's table under ``task``, started in the first evaluation state (row 0, column 10)."""
+    t = loca_table(width, height, TASK_REWARDS[task])
+    return TransitionTable(t.next_state, t.reward, t.terminal, EVAL_COLUMNS[0])
+
+
 @pytest.fixture(scope="module")
 def far_reward() -> Change:
-    return Change(two_terminals(), two_terminals(t1_reward=1.0), gamma=0.97)
+    return Change(loca("A"), loca("B"), gamma=0.97)
 
 
 def test_heap_pops_in_decreasing_priority() -> None:
@@ -124,17 +131,18 @@ def test_compute_follows_the_pairs_whose_values_move() -> None:
 
 
 def test_far_reward_change_is_fixed_where_m_12_leaves_stale_values(far_reward: Change) -> None:
-    """LoCA-style: T1 pays 1 instead of 4, so the states between the terminals now prefer T2; the start is 29
-    steps from T1, beyond m = 12, and keeps heading for it."""
-    t = far_reward.after
-    assert far_reward.greedy_steps(far_reward.q_old, before=True) == 33  # to T1 (4 rows up, 29 columns right)
-    assert far_reward.optimal_steps() == 14  # to T2
+    """LoCA: the right terminal pays 1 instead of 4, so the evaluation states (columns 10-14) now prefer the left
+    one; m = 12 around the changed pairs (column 24) does not reach columns 10 and 11, which keep heading right."""
+    starts = [row * 25 + col for col in EVAL_COLUMNS for row in range(4)]
+    assert [far_reward.greedy_steps(far_reward.q_old, before=True, start=s) for s in starts[:4]] == [15] * 4
+    assert [far_reward.greedy_steps(far_reward.q_star, start=s) for s in starts[:4]] == [11] * 4  # to the left
     q12, _ = far_reward.neighbourhood_sweep(12)
-    assert far_reward.greedy_steps(q12) != 14
+    wrong = [s for s in starts if far_reward.greedy_steps(q12, start=s) != far_reward.greedy_steps(far_reward.q_star, start=s)]
+    assert {s % 25 for s in wrong} == {10, 11}
     q, result = far_reward.propagate()
     assert result.converged and far_reward.error(q) <= THETA / (1 - far_reward.gamma)
-    assert far_reward.greedy_steps(q) == 14
-    assert t.terminal[0 * 40 + 1, 2] and t.reward[0 * 40 + 1, 2] == 2.0  # T2 is entered leftwards from (0, 1)
+    for s in starts:
+        assert far_reward.greedy_steps(q, start=s) == far_reward.greedy_steps(far_reward.q_star, start=s)
 
 
 def test_pairs_whose_value_does_not_move_are_never_written(corridor: Change, far_reward: Change) -> None:
@@ -216,7 +224,7 @@ def test_bad_input_is_refused_before_compiled_code(corridor: Change) -> None:
     with pytest.raises(TypeError, match="float64"):
         propagate_changes(q.astype(np.float32), model, changed, GAMMA, THETA, 10)
     with pytest.raises(ValueError, match="index"):
-        propagate_changes(q, model, changed, GAMMA, THETA, 10, graph_index(model_of_table(two_terminals())))
+        propagate_changes(q, model, changed, GAMMA, THETA, 10, graph_index(model_of_table(loca("A"))))
     assert np.array_equal(q, corridor.q_old)
 
 
