@@ -132,13 +132,14 @@ def test_compute_follows_the_pairs_whose_values_move() -> None:
 
 def test_far_reward_change_is_fixed_where_m_12_leaves_stale_values(far_reward: Change) -> None:
     """LoCA: the right terminal pays 1 instead of 4, so the evaluation states (columns 10-14) now prefer the left
-    one; m = 12 around the changed pairs (column 24) does not reach columns 10 and 11, which keep heading right."""
+    one; m = 12 around the changed pairs (column 24) does not reach columns 10 and 11, which keep heading right,
+    and columns 12-14 inside it are swept against those stale values: every evaluation state is wrong."""
     starts = [row * 25 + col for col in EVAL_COLUMNS for row in range(4)]
     assert [far_reward.greedy_steps(far_reward.q_old, before=True, start=s) for s in starts[:4]] == [15] * 4
     assert [far_reward.greedy_steps(far_reward.q_star, start=s) for s in starts[:4]] == [11] * 4  # to the left
     q12, _ = far_reward.neighbourhood_sweep(12)
     wrong = [s for s in starts if far_reward.greedy_steps(q12, start=s) != far_reward.greedy_steps(far_reward.q_star, start=s)]
-    assert {s % 25 for s in wrong} == {10, 11}
+    assert wrong == starts
     q, result = far_reward.propagate()
     assert result.converged and far_reward.error(q) <= THETA / (1 - far_reward.gamma)
     for s in starts:
