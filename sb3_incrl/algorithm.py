@@ -247,6 +247,8 @@ class TabularQ(BaseAlgorithm):
         ``callback.on_step()`` runs after each vectorised step, before the update, with the
         loop's locals ``obs``, ``actions``, ``rewards``, ``new_obs``, ``dones`` and ``infos``
         (as in SB3's off-policy loop, so a callback may still change the table the update uses).
+        A callback returning False stops ``learn`` after that step's update, so that
+        ``learn(..., reset_num_timesteps=False)`` resumes from where the env is.
         ``obs``, ``actions`` and ``new_obs`` are table indices (0-based: for a
         ``Discrete(n, start=k)`` space, the env's value minus k; ``env_actions`` is what the
         env was sent). Observations that are not integers of the space and non-finite rewards
@@ -270,21 +272,41 @@ class TabularQ(BaseAlgorithm):
             check_finite_rewards(rewards, obs, actions, self.num_timesteps + 1)
             self.num_timesteps += env.num_envs
             callback.update_locals(locals())
-            if not callback.on_step():
-                break
-            any_done = bool(dones.any())
-            self._train_step(obs, actions, rewards, new_obs, dones, infos, any_done)
-            self._update_current_progress_remaining(self.num_timesteps, self._total_timesteps)
-            if any_done:
-                self._update_info_buffer(infos, dones)
-                for _ in range(int(dones.sum())):
-                    self._episode_num += 1
-                    if log_interval is not None and self._episode_num % log_interval == 0:
-                        self.dump_logs()
+            continue_training = callback.on_step()
+            self._finish_step(obs, actions, rewards, new_obs, dones, infos, log_interval)
             obs = new_obs
             self._last_obs = env_obs
+            if not continue_training:
+                break
         callback.on_training_end()
         return self
+
+    def _finish_step(
+        self,
+        obs: np.ndarray,
+        actions: np.ndarray,
+        rewards: np.ndarray,
+        new_obs: np.ndarray,
+        dones: np.ndarray,
+        infos: list[dict[str, Any]],
+        log_interval: int | None,
+    ) -> None:
+        """Record and learn the step just taken, then count its finished episodes.
+
+        This runs even when a callback stopped training at this step: the env has already moved
+        to ``new_obs``, so a later ``learn(..., reset_num_timesteps=False)`` goes on from there
+        with the step recorded, exactly as an uninterrupted run would (skipping it would leave
+        ``_last_obs`` behind the env and record a transition that never happened).
+        """
+        any_done = bool(dones.any())
+        self._train_step(obs, actions, rewards, new_obs, dones, infos, any_done)
+        self._update_current_progress_remaining(self.num_timesteps, self._total_timesteps)
+        if any_done:
+            self._update_info_buffer(infos, dones)
+            for _ in range(int(dones.sum())):
+                self._episode_num += 1
+                if log_interval is not None and self._episode_num % log_interval == 0:
+                    self.dump_logs()
 
     def _train_step(
         self,
