@@ -330,7 +330,7 @@ def test_a_damaged_run_file_is_named_and_resume_recomputes_it(tmp_path, capsys) 
     damaged.write_text(good[: len(good) // 2])
     capsys.readouterr()
     assert main(argv) == 2
-    assert f"run file {damaged} is damaged (JSONDecodeError" in capsys.readouterr().err
+    assert f"file {damaged} is damaged (JSONDecodeError" in capsys.readouterr().err
     assert main([*argv, "--resume"]) == 0
     again, before = json.loads(damaged.read_text()), json.loads(good)
     assert {m: r["steps"] for m, r in again["methods"].items()} == {m: r["steps"] for m, r in before["methods"].items()}

@@ -20,9 +20,12 @@ ARGS = ["benchmark", "--problems", "simple-maze", "--methods", "with,incremental
 
 
 def _benchmark(out: Path, *extra: str) -> dict:
+    """The summary, with the runs computed and resumed of ``timing.json``."""
     assert main([*ARGS, *extra, "--out", str(out)]) == 0
     with open(out / "summary.json") as handle:
-        return json.load(handle)
+        summary = json.load(handle)
+    timing = json.loads((out / "timing.json").read_text())
+    return {**summary, "computed_runs": timing["computed"]["runs"], "resumed_runs": timing["resumed"]["runs"]}
 
 
 def test_a_tiny_matrix_writes_files_that_load_back_and_resumes(tmp_path: Path, capsys) -> None:

@@ -62,8 +62,9 @@ def test_an_interrupted_reproduction_resumes_without_losing_or_repeating_runs(tm
     assert 2 <= len(kept) < 8, "the interruption came too late to test resuming"
     assert not (tmp_path / "summary.json").exists()
 
-    data = _reproduce(tmp_path, *args[1:-3])
-    assert data["resumed_runs"] == len(kept) and data["computed_runs"] == 8 - len(kept)
+    _reproduce(tmp_path, *args[1:-3])
+    timing = json.loads((tmp_path / "timing.json").read_text())
+    assert timing["resumed"]["runs"] == len(kept) and timing["computed"]["runs"] == 8 - len(kept)
     after = _run_files(tmp_path)
     assert len(after) == 8
     assert all(after[name] == mtime for name, mtime in kept.items())  # finished runs were not redone

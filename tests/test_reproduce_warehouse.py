@@ -137,5 +137,6 @@ def test_outputs_exist_load_back_and_resume(reproduction) -> None:
                  "--no-progress"]) == 0
     with open(out / "summary.json") as handle:
         again = json.load(handle)
-    assert again["computed_runs"] == 0 and again["resumed_runs"] == len(problems) * 2 * RUNS
-    assert again["summary"] == data["summary"] and again["problems"] == data["problems"]
+    timing = json.loads((out / "timing.json").read_text())
+    assert timing["computed"]["runs"] == 0 and timing["resumed"]["runs"] == len(problems) * 2 * RUNS
+    assert again == data

@@ -22,27 +22,23 @@ figure per problem) are written and the matrix is printed.
 from __future__ import annotations
 
 import argparse
-import csv
 import importlib.util
-import json
 import sys
-import time
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, NamedTuple
 
 import numpy as np
-from tqdm import tqdm
 
 from sb3_incrl.core.qlearning import EXPLORATIONS
 from sb3_incrl.experiments import results
-from sb3_incrl.experiments.dispatch import BACKENDS, run_tasks
+from sb3_incrl.experiments.dispatch import BACKENDS
 from sb3_incrl.experiments.engine import Protocol
 from sb3_incrl.experiments.figures import Panel, plot_panels, plot_ratios
 from sb3_incrl.experiments.limits import physical_limit
 from sb3_incrl.experiments.methods import METHODS, run_one
 from sb3_incrl.experiments.problems import PROBLEMS, STOCHASTIC_PROBLEMS, Problem, StochasticProblem
-from sb3_incrl.experiments.run_folder import check_resumable, finished, jobs, out_dir, positive_int
+from sb3_incrl.experiments.run_folder import Done, Options, Stage, Task, drive, jobs, out_dir, positive_int
 from sb3_incrl.experiments.stochastic_methods import (
     STOCHASTIC_EXPLORATIONS,
     STOCHASTIC_METHODS,
@@ -51,7 +47,7 @@ from sb3_incrl.experiments.stochastic_methods import (
     check_stochastic_methods,
     run_one_stochastic,
 )
-from sb3_incrl.jsonio import atomic_path, jsonable, write_json_atomic
+from sb3_incrl.jsonio import write_json_atomic
 
 #: the problems of the matrix when ``--problems`` is not given
 DEFAULT_PROBLEMS = ("maze", "simple-maze", "blocking-maze", "shortcut-maze", "warehouse-pod-r0", "warehouse-aisle-r0")
@@ -250,11 +246,6 @@ def _limit_path(out: Path, problem: str, exploration: str) -> Path:
     return out / "limits" / f"{problem}_{exploration}.json"
 
 
-def _load(path: Path) -> dict[str, Any]:
-    with open(path) as handle:
-        return json.load(handle)
-
-
 def cell_summary(
     records: Sequence[Mapping[str, Any]], method: str, limit: Mapping[str, Any], label: str
 ) -> dict[str, Any]:
@@ -301,14 +292,12 @@ def cell_summary(
 
 def write_runs_csv(path: Path, records: Sequence[Mapping[str, Any]]) -> None:
     """One row per (problem, exploration, run, method of the run): the scalar numbers of ``RUN_KEYS``."""
-    with atomic_path(path) as tmp, open(tmp, "w", newline="") as handle:
-        writer = csv.writer(handle)
-        writer.writerow(["problem", "exploration", "run", "method", *RUN_KEYS])
-        for r in records:
-            for method in r["methods"]:
-                writer.writerow(
-                    [r["problem"], r["exploration"], r["run"], method, *(r["methods"][method][k] for k in RUN_KEYS)]
-                )
+    rows = [
+        [r["problem"], r["exploration"], r["run"], method, *(r["methods"][method][k] for k in RUN_KEYS)]
+        for r in records
+        for method in r["methods"]
+    ]
+    results.write_csv_atomic(path, [["problem", "exploration", "run", "method", *RUN_KEYS], *rows])
 
 
 _MATRIX_COLUMNS = (
@@ -337,10 +326,8 @@ _MATRIX_COLUMNS = (
 
 
 def write_matrix_csv(path: Path, cells: Sequence[Mapping[str, Any]]) -> None:
-    with atomic_path(path) as tmp, open(tmp, "w", newline="") as handle:
-        writer = csv.DictWriter(handle, fieldnames=_MATRIX_COLUMNS, extrasaction="ignore")
-        writer.writeheader()
-        writer.writerows(cells)
+    rows = [[cell.get(column, "") for column in _MATRIX_COLUMNS] for cell in cells]
+    results.write_csv_atomic(path, [list(_MATRIX_COLUMNS), *rows])
 
 
 def _fmt(value: float | None, digits: int = 0) -> str:
@@ -429,6 +416,34 @@ def _error(message: str) -> int:
     return 2
 
 
+#: what every limit record holds
+LIMIT_KEYS = ("problem", "exploration", "total", "per_episode", "cap_bound", "optimal_steps")
+
+
+def stages(
+    problems: Sequence[Problem | StochasticProblem], the_plan: Plan, runs: int, seed: int, out: Path
+) -> list[Stage]:
+    """The benchmark's work: the limit of every (problem, exploration), then every run."""
+    cases = [(p, e) for p in problems for e in the_plan.explorations[p.name]]
+    limits = [
+        Task(_limit_path(out, p.name, e), (p, the_plan.protocol(p), e), {"problem": p.name, "exploration": e})
+        for p, e in cases
+    ]
+    tasks = [
+        Task(
+            results.run_path(out, e, i, p.name),
+            (p, the_plan.protocol(p), e, seed, i, the_plan.methods[p.name]),
+            {"problem": p.name, "exploration": e, "run": i},
+        )
+        for p, e in cases
+        for i in range(runs)
+    ]
+    return [
+        Stage("limits", limit_record, limits, LIMIT_KEYS),
+        Stage("runs", run_problem, tasks, results.RUN_KEYS, "benchmark"),
+    ]
+
+
 def run(args: argparse.Namespace) -> int:
     problems = [ALL_PROBLEMS[name] for name in args.problems]
     try:
@@ -436,48 +451,46 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as err:
         return _error(str(err))
     config = _config(args, the_plan)
-    why = check_resumable(args.out, config, "sb3-incrl benchmark")
-    if args.backend == "ray" and importlib.util.find_spec("ray") is None:
-        why = "--backend ray needs Ray: pip install 'sb3-incrl[ray]'"
-    if why:
-        return _error(why)
     out: Path = args.out
-    out.mkdir(parents=True, exist_ok=True)
-    write_json_atomic(out / "config.json", config)
-    started = time.perf_counter()
     cases = [(p, e) for p in problems for e in the_plan.explorations[p.name]]
 
-    limit_tasks = [(p, the_plan.protocol(p), e) for p, e in cases if not _limit_path(out, p.name, e).is_file()]
-    for record in run_tasks(limit_record, limit_tasks, args.jobs, args.backend):
-        path = _limit_path(out, record["problem"], record["exploration"])
-        path.parent.mkdir(parents=True, exist_ok=True)
-        write_json_atomic(path, jsonable(record), indent=None)
+    def finish(done: Done) -> int:
+        limits = {(p.name, e): lim for (p, e), lim in zip(cases, done.records["limits"])}
+        runs = iter(done.records["runs"])
+        records = {(p.name, e): [next(runs) for _ in range(args.runs)] for p, e in cases}
+        cells = _write_outputs(problems, the_plan, records, limits, config, args.runs, out)
+        print(limits_table(limits))
+        print()
+        print(matrix_table(cells))
+        stochastic = [c for c in cells if c["kind"] == STOCHASTIC.name]
+        if stochastic:
+            print("\nStochastic problems (optimal: the greedy policy's exact value within 5 % of V*(start)):\n")
+            print(stochastic_table(stochastic))
+        print(
+            f"\n{done.computed['runs']} runs computed in {done.seconds:.1f} s ({done.resumed['runs']} resumed); "
+            f"results in {out}/"
+        )
+        return 0
 
-    everything = [(p, e, i) for p, e in cases for i in range(args.runs)]
-    todo = [
-        (p, the_plan.protocol(p), e, args.seed, i, the_plan.methods[p.name])
-        for p, e, i in everything
-        if not finished(out, e, i, p.name, args.resume)
-    ]
-    bar = tqdm(
-        total=len(everything),
-        initial=len(everything) - len(todo),
-        unit="run",
-        desc="benchmark",
-        disable=args.no_progress,
-        file=sys.stderr,
-    )
-    with bar:
-        for record in run_tasks(run_problem, todo, args.jobs, args.backend):
-            results.save_run(out, record, nested=True)
-            bar.update()
-    elapsed = time.perf_counter() - started
+    work = stages(problems, the_plan, args.runs, args.seed, out)
+    return drive("sb3-incrl benchmark", out, config, work, Options.from_args(args), finish)
 
-    limits = {(p.name, e): _load(_limit_path(out, p.name, e)) for p, e in cases}
-    try:
-        records = {(p.name, e): [results.load_run(out, e, i, p.name) for i in range(args.runs)] for p, e in cases}
-    except results.DamagedRunFile as err:
-        return _error(f"{err}; run again with --resume to recompute it")
+
+#: the cells' numbers that are wall-clock measurements: in ``matrix.csv`` and the printed tables, not in
+#: ``summary.json`` (which a resumed benchmark writes byte for byte as an uninterrupted one)
+TIMED = ("seconds",)
+
+
+def _write_outputs(
+    problems: list[Problem | StochasticProblem],
+    the_plan: Plan,
+    records: Mapping[tuple[str, str], list[dict[str, Any]]],
+    limits: Mapping[tuple[str, str], Mapping[str, Any]],
+    config: dict[str, Any],
+    runs: int,
+    out: Path,
+) -> list[dict[str, Any]]:
+    """``matrix.csv``, ``runs.csv``, ``summary.json`` and the figures; returns the matrix's cells."""
     cells = [
         {
             "problem": p.name,
@@ -485,7 +498,8 @@ def run(args: argparse.Namespace) -> int:
             "kind": kind_of(p).name,
             **cell_summary(records[p.name, e], m, limits[p.name, e], kind_of(p).methods[m].label),
         }
-        for p, e in cases
+        for p in problems
+        for e in the_plan.explorations[p.name]
         for m in the_plan.methods[p.name]
     ]
     write_matrix_csv(out / "matrix.csv", cells)
@@ -494,26 +508,15 @@ def run(args: argparse.Namespace) -> int:
         out / "summary.json",
         {
             "config": config,
-            "runs": args.runs,
-            "computed_runs": len(todo),
-            "resumed_runs": len(everything) - len(todo),
-            "seconds": elapsed,
-            "cells": cells,
+            "runs": runs,
+            "cells": [{k: v for k, v in c.items() if k not in TIMED} for c in cells],
             "limits": {
                 f"{p}/{e}": {k: v for k, v in lim.items() if k != "per_episode"} for (p, e), lim in limits.items()
             },
         },
     )
-    _figures(problems, the_plan, records, limits, cells, args.runs, out)
-    print(limits_table(limits))
-    print()
-    print(matrix_table(cells))
-    stochastic = [c for c in cells if c["kind"] == STOCHASTIC.name]
-    if stochastic:
-        print("\nStochastic problems (optimal: the greedy policy's exact value within 5 % of V*(start)):\n")
-        print(stochastic_table(stochastic))
-    print(f"\n{len(todo)} runs computed in {elapsed:.1f} s ({len(everything) - len(todo)} resumed); results in {out}/")
-    return 0
+    _figures(problems, the_plan, records, limits, cells, runs, out)
+    return cells
 
 
 def _figures(

@@ -16,6 +16,24 @@ from joblib import Parallel, delayed, effective_n_jobs, parallel_config
 BACKENDS = ("loky", "ray")
 
 
+class WorkerDied(RuntimeError):
+    """A worker process ended before returning its task (killed, out of memory); the finished tasks stay saved."""
+
+
+def _worker_deaths() -> tuple[type[BaseException], ...]:
+    """The exceptions by which loky and Ray report a worker that died."""
+    from joblib.externals.loky.process_executor import TerminatedWorkerError
+
+    deaths: list[type[BaseException]] = [TerminatedWorkerError]
+    try:
+        from ray.exceptions import RayActorError, WorkerCrashedError
+    except ImportError:
+        pass
+    else:
+        deaths += [RayActorError, WorkerCrashedError]
+    return tuple(deaths)
+
+
 def _ray_backend() -> None:
     """Register joblib's Ray backend (connecting to Ray first if needed), or say how to install it."""
     try:
@@ -51,6 +69,16 @@ def run_tasks(
 
 
 def _parallel(fn: Callable[..., Any], tasks: Sequence[tuple[Any, ...]], jobs: int, backend: str) -> Iterator[Any]:
+    try:
+        yield from _results(fn, tasks, jobs, backend)
+    except _worker_deaths() as err:
+        first_line = str(err).strip().splitlines()[0] if str(err).strip() else ""
+        raise WorkerDied(
+            f"a {backend} worker died before finishing its task ({type(err).__name__}: {first_line})"
+        ) from err
+
+
+def _results(fn: Callable[..., Any], tasks: Sequence[tuple[Any, ...]], jobs: int, backend: str) -> Iterator[Any]:
     with parallel_config(backend=backend, n_jobs=jobs):
         if backend == "loky":
             yield from Parallel(return_as="generator_unordered")(delayed(fn)(*task) for task in tasks)

@@ -13,22 +13,18 @@ robots' greedy routes of run 0 drawn on it.
 from __future__ import annotations
 
 import argparse
-import importlib.util
-import sys
-import time
 from pathlib import Path
 from typing import Any
 
-from tqdm import tqdm
-
 from sb3_incrl.core.qlearning import EXPLORATIONS
 from sb3_incrl.experiments import results
-from sb3_incrl.experiments.dispatch import BACKENDS, run_tasks
+from sb3_incrl.experiments.dispatch import BACKENDS
 from sb3_incrl.experiments.engine import Protocol
 from sb3_incrl.experiments.figures import Panel, plot_learning_steps, plot_panels, plot_pictures
 from sb3_incrl.experiments.methods import METHOD_LABELS, PAPER_METHODS, run_one
 from sb3_incrl.experiments.problems import EXPERIMENTS, Experiment, Problem
-from sb3_incrl.experiments.run_folder import check_resumable, finished, jobs, out_dir, positive_int
+from sb3_incrl.experiments.run_folder import Done, Options, Stage, Task, drive, jobs, out_dir, positive_int
+from sb3_incrl.jsonio import write_json_atomic
 
 #: the LoCA benchmarks (``experiments/loca_report.py``)
 LOCA_EXPERIMENTS = ("loca", "loca2")
@@ -115,54 +111,44 @@ def run(args: argparse.Namespace) -> int:
     protocol = Protocol(episodes=args.episodes)
     out = args.out if args.out is not None else Path("results") / args.problem
     explorations = list(EXPLORATIONS) if args.exploration == "both" else [args.exploration]
-    config = _config(args, protocol)
-    problem_why = check_resumable(out, config, "sb3-incrl reproduce")
-    if args.backend == "ray" and importlib.util.find_spec("ray") is None:
-        problem_why = "--backend ray needs Ray: pip install 'sb3-incrl[ray]'"
-    if problem_why:
-        print(f"sb3-incrl reproduce: error: {problem_why}", file=sys.stderr)
-        return 2
-    out.mkdir(parents=True, exist_ok=True)
-    results.write_json_atomic(out / "config.json", config)
-
     nested = not experiment.single
-    folder = {p.name: (p.name if nested else None) for p in experiment.problems}
-    everything = [(p, e, i) for p in experiment.problems for e in explorations for i in range(args.runs)]
-    todo = [(p, e, i) for p, e, i in everything if not finished(out, e, i, folder[p.name], args.resume)]
-    done = len(everything) - len(todo)
-    started = time.perf_counter()
-    tasks = [(p, protocol, e, args.seed, i) for p, e, i in todo]
-    bar = tqdm(
-        total=len(everything),
-        initial=done,
-        unit="run",
-        desc=f"reproduce {args.problem}",
-        disable=args.no_progress,
-        file=sys.stderr,
-    )
-    with bar:
-        for record in run_tasks(_runner(args.engine), tasks, args.jobs, args.backend):
-            results.save_run(out, record, nested)
-            bar.update()
-    elapsed = time.perf_counter() - started
+    tasks = [
+        Task(
+            results.run_path(out, e, i, p.name if nested else None),
+            (p, protocol, e, args.seed, i),
+            {"problem": p.name, "exploration": e, "run": i},
+        )
+        for p in experiment.problems
+        for e in explorations
+        for i in range(args.runs)
+    ]
+    stage = Stage("runs", _runner(args.engine), tasks, results.RUN_KEYS, f"reproduce {args.problem}")
 
-    try:
+    def finish(done: Done) -> int:
+        runs = iter(done.records["runs"])
         records: Records = {
-            p.name: {e: [results.load_run(out, e, i, folder[p.name]) for i in range(args.runs)] for e in explorations}
-            for p in experiment.problems
+            p.name: {e: [next(runs) for _ in range(args.runs)] for e in explorations} for p in experiment.problems
         }
-    except results.DamagedRunFile as err:
-        print(f"sb3-incrl reproduce: error: {err}; run again with --resume to recompute it", file=sys.stderr)
-        return 2
+        table = _write_outputs(experiment, records, args, out, _config(args, protocol))
+        print(table)
+        print(
+            f"\n{done.computed['runs']} runs computed in {done.seconds:.1f} s ({done.resumed['runs']} resumed); "
+            f"results in {out}/"
+        )
+        return 0
+
+    return drive("sb3-incrl reproduce", out, _config(args, protocol), [stage], Options.from_args(args), finish)
+
+
+def _write_outputs(
+    experiment: Experiment, records: Records, args: argparse.Namespace, out: Path, config: dict[str, Any]
+) -> str:
+    """The steps CSV, the summary JSON (numbers of the records only: the same for a resumed experiment)
+    and the figures; returns the summary table."""
+    nested = not experiment.single
     pooled = {part: _pool(records, problems) for part, problems in experiment.parts.items()}
     results.write_steps_csv(out / "steps.csv", _pool(records, experiment.problems), with_problem=nested)
-    report: dict[str, Any] = {
-        "config": config,
-        "runs": args.runs,
-        "computed_runs": len(todo),
-        "resumed_runs": done,
-        "seconds": elapsed,
-    }
+    report: dict[str, Any] = {"config": config, "runs": args.runs}
     if nested:
         summaries = {part: results.summarize(recs) for part, recs in pooled.items()}
         report["summary"] = summaries
@@ -171,11 +157,9 @@ def run(args: argparse.Namespace) -> int:
     else:
         report["summary"] = results.summarize(next(iter(pooled.values())))
         table = results.summary_table(report["summary"])
-    results.write_json_atomic(out / "summary.json", report)
+    write_json_atomic(out / "summary.json", report)
     _figures(experiment, pooled, records, args, out)
-    print(table)
-    print(f"\n{len(todo)} runs computed in {elapsed:.1f} s ({done} resumed); results in {out}/")
-    return 0
+    return table
 
 
 def _pool(records: Records, problems: tuple[Problem, ...]) -> dict[str, list[dict[str, Any]]]:

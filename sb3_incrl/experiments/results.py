@@ -6,21 +6,23 @@ Layout of an output folder::
     runs/<exploration>/run_0007.json one file per finished run, written atomically
     steps.csv                       steps of every episode after the drift, one row per run and method
     summary.json                    the numbers of the summary table, per exploration and method
+    timing.json                     wall seconds, runs computed and resumed by the last command
     <problem>_<exploration>.png     the figures
 
 An experiment of several problems (the warehouse: drift types x robots) puts each problem's
 runs in ``runs/<problem>/<exploration>/``, adds a ``problem`` column to ``steps.csv``, and
 summarizes per part (drift type, pooling its robots' runs) and per problem.
 
-A run file exists only once its run is complete (written to a temporary name, then renamed),
-so an interrupted reproduction restarted with the same ``--out`` recomputes exactly the
-missing runs.
+A run file exists only once its run is complete (written to a temporary name, flushed, then
+renamed; see :mod:`sb3_incrl.experiments.run_folder`), so an interrupted reproduction restarted
+with the same ``--out`` recomputes exactly the missing runs; ``timing.json`` holds the wall time
+and how many runs were computed and resumed (everything else is the same after a resume).
 """
 
 from __future__ import annotations
 
 import csv
-import json
+import io
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -28,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from sb3_incrl.experiments.methods import METHOD_LABELS, PAPER_METHODS
-from sb3_incrl.jsonio import atomic_path, jsonable, write_json_atomic
+from sb3_incrl.jsonio import write_text_atomic
 
 #: episodes after the drift averaged in the summary's first column (the paper's early phase)
 EARLY_EPISODES = 100
@@ -40,43 +42,8 @@ def run_path(out: Path, exploration: str, run_index: int, problem: str | None = 
     return folder / exploration / f"run_{run_index:04d}.json"
 
 
-def save_run(out: Path, record: Mapping[str, Any], nested: bool = False) -> None:
-    """Save a finished run; ``nested``: in its problem's folder (experiments of several problems)."""
-    path = run_path(out, record["exploration"], record["run"], record["problem"] if nested else None)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    write_json_atomic(path, jsonable(record), indent=None)  # ~6 bytes a number: runs hold every episode
-
-
-class DamagedRunFile(ValueError):
-    """A run file that cannot be read back (edited, truncated by a full disk ...); the message names it."""
-
-
 #: what every run record holds (a file without them is damaged)
 RUN_KEYS = ("exploration", "run", "problem", "methods", "pretrain", "optimal_steps")
-
-
-def load_run(out: Path, exploration: str, run_index: int, problem: str | None = None) -> dict[str, Any] | None:
-    """A finished run's record, or None if it has not been written yet; :class:`DamagedRunFile` if unreadable."""
-    path = run_path(out, exploration, run_index, problem)
-    if not path.is_file():
-        return None
-    try:
-        with open(path) as handle:
-            record = json.load(handle)
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
-        raise DamagedRunFile(f"run file {path} is damaged ({type(err).__name__}: {err})") from None
-    missing = [key for key in RUN_KEYS if not isinstance(record, dict) or key not in record]
-    if missing:
-        raise DamagedRunFile(f"run file {path} is damaged (it lacks {missing})")
-    return record
-
-
-def run_is_readable(out: Path, exploration: str, run_index: int, problem: str | None = None) -> bool:
-    """Whether a finished run's file exists and reads back as a record."""
-    try:
-        return load_run(out, exploration, run_index, problem) is not None
-    except DamagedRunFile:
-        return False
 
 
 def steps_matrix(records: Sequence[Mapping[str, Any]], method: str) -> np.ndarray:
@@ -89,18 +56,23 @@ def write_steps_csv(
 ) -> None:
     """One row per ([problem,] exploration, method, run): the steps of episodes 1..N after the drift."""
     first = ["problem"] if with_problem else []
-    with atomic_path(path) as tmp, open(tmp, "w", newline="") as handle:
-        writer = csv.writer(handle)
-        header_written = False
-        for exploration, records in records_by_exploration.items():
-            for method in PAPER_METHODS:
-                for record in records:
-                    steps = record["methods"][method]["steps"]
-                    if not header_written:
-                        writer.writerow([*first, "exploration", "method", "run", *range(1, len(steps) + 1)])
-                        header_written = True
-                    problem = [record["problem"]] if with_problem else []
-                    writer.writerow([*problem, exploration, method, record["run"], *steps])
+    rows: list[list[Any]] = []
+    for exploration, records in records_by_exploration.items():
+        for method in PAPER_METHODS:
+            for record in records:
+                steps = record["methods"][method]["steps"]
+                if not rows:
+                    rows.append([*first, "exploration", "method", "run", *range(1, len(steps) + 1)])
+                problem = [record["problem"]] if with_problem else []
+                rows.append([*problem, exploration, method, record["run"], *steps])
+    write_csv_atomic(path, rows)
+
+
+def write_csv_atomic(path: Path, rows: Iterable[Sequence[Any]]) -> None:
+    """Write CSV rows atomically (see :func:`sb3_incrl.jsonio.atomic_path`)."""
+    text = io.StringIO(newline="")
+    csv.writer(text).writerows(rows)
+    write_text_atomic(path, text.getvalue())
 
 
 def _mean(values: Iterable[float]) -> float | None:

@@ -1,17 +1,39 @@
-"""What ``sb3-incrl reproduce`` and ``sb3-incrl benchmark`` share: argument types and the results folder.
+"""The run driver of ``sb3-incrl reproduce`` and ``sb3-incrl benchmark``: a results folder that resumes.
 
-Both write one JSON file per finished run under ``--out`` with a ``config.json`` beside them, so
-that the same command resumes and a different one is refused before anything is overwritten.
+A command describes its work as stages of independent tasks, each task computing one record
+saved to its own JSON file under ``--out`` (with a ``config.json`` beside them, so that the
+same command resumes and a different one is refused before anything is overwritten).
+:func:`drive` then
+
+1. refuses a folder holding something else, and one another run is using (:mod:`.folder_lock`);
+2. writes ``config.json``, removes the temporary files of writers killed before their rename;
+3. computes the tasks whose file is missing (with ``--resume``: or does not read back), spread
+   over ``--jobs`` processes or a Ray cluster, saving each record atomically as it comes;
+4. reads every record back, validated (a damaged file is named, never used), and hands them to
+   the command, which writes its summary from them: a resumed run's summary is therefore the
+   same, byte for byte, as an uninterrupted one's. ``timing.json`` holds what differs (the
+   wall time, how many tasks were computed and how many resumed).
+
+Every refusal and fault (a lock held, a damaged file, a full disk, a worker killed) ends the
+command with status 2 and one line naming the folder or file; finished records stay.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
+import sys
+import time
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
-from sb3_incrl.experiments import results
+from tqdm import tqdm
+
+from sb3_incrl.experiments.dispatch import WorkerDied, run_tasks
+from sb3_incrl.experiments.folder_lock import LOCK_NAME, FolderLocked, describe, folder_lock
+from sb3_incrl.jsonio import TEMPORARY_MARK, jsonable, remove_temporaries, write_json_atomic
 
 
 def positive_int(text: str) -> int:
@@ -46,12 +68,17 @@ def out_dir(text: str) -> Path:
     return path
 
 
+def _ours_in_passing(name: str) -> bool:
+    """The lock and the temporary files of a run of ours starting in the folder (not a foreign file)."""
+    return name == LOCK_NAME or (name.startswith(".") and TEMPORARY_MARK in name)
+
+
 def check_resumable(out: Path, config: dict[str, Any], command: str) -> str | None:
     """Why ``out`` cannot hold this run of ``command`` (e.g. ``"sb3-incrl benchmark"``), or None (a new
     folder, or one holding the same configuration: it resumes)."""
     path = out / "config.json"
     if not path.is_file():
-        present = sorted(out.iterdir()) if out.is_dir() else []
+        present = sorted(p for p in out.iterdir() if not _ours_in_passing(p.name)) if out.is_dir() else []
         if present:
             return (
                 f"{out} is not empty (it holds {present[0].name}) and has no config.json of {command}: "
@@ -74,8 +101,176 @@ def check_resumable(out: Path, config: dict[str, Any], command: str) -> str | No
     return None
 
 
-def finished(out: Path, exploration: str, run_index: int, problem: str | None, check: bool) -> bool:
-    """Whether a run is done: its file exists (and, with ``check`` (``--resume``), reads back)."""
-    if check:
-        return results.run_is_readable(out, exploration, run_index, problem)
-    return results.run_path(out, exploration, run_index, problem).is_file()
+class DamagedFile(ValueError):
+    """A record's file that cannot be read back (edited, truncated, another record's); the message names it."""
+
+
+def read_record(path: Path, keys: Sequence[str], expect: Mapping[str, Any]) -> dict[str, Any]:
+    """The record in ``path``: a JSON object holding ``keys``, whose items ``expect`` has are equal to
+    them (the record is the one its name says); :class:`DamagedFile` otherwise."""
+    try:
+        with open(path) as handle:
+            record = json.load(handle)
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise DamagedFile(f"file {path} is damaged ({type(err).__name__}: {err})") from None
+    if not isinstance(record, dict):
+        raise DamagedFile(f"file {path} is damaged (it holds a {type(record).__name__}, not a record)")
+    missing = [key for key in (*keys, *expect) if key not in record]
+    if missing:
+        raise DamagedFile(f"file {path} is damaged (it lacks {missing})")
+    wrong = {key: record[key] for key, value in expect.items() if record[key] != value}
+    if wrong:
+        raise DamagedFile(f"file {path} is damaged (it holds the record of {wrong}, not of {dict(expect)})")
+    return record
+
+
+class Task(NamedTuple):
+    """One record to compute: its file, the arguments of the stage's function, what the record must say."""
+
+    path: Path
+    args: tuple[Any, ...]
+    expect: Mapping[str, Any]
+
+
+class Stage(NamedTuple):
+    """Independent tasks of one function, e.g. every run of a matrix; ``name`` counts them in ``timing.json``."""
+
+    name: str
+    fn: Callable[..., Mapping[str, Any]]
+    tasks: Sequence[Task]
+    keys: Sequence[str]  # what every record holds (a file without them is damaged)
+    progress: str | None = None  # the progress bar's title; None: no bar
+
+
+class Options(NamedTuple):
+    """How to compute: ``--jobs``, ``--backend``, ``--resume`` (re-read every finished file), the progress bar."""
+
+    jobs: int
+    backend: str
+    resume: bool
+    progress: bool
+
+    @classmethod
+    def from_args(cls, args: argparse.Namespace) -> Options:
+        return cls(args.jobs, args.backend, args.resume, not args.no_progress)
+
+
+class Done(NamedTuple):
+    """What :func:`drive` hands to the command: every stage's records (in task order) and the counts."""
+
+    records: dict[str, list[dict[str, Any]]]
+    computed: dict[str, int]
+    resumed: dict[str, int]
+    seconds: float
+
+
+class Refused(RuntimeError):
+    """The folder cannot hold this run (another experiment, foreign files, a missing backend)."""
+
+
+def _is_finished(task: Task, stage: Stage, check: bool) -> bool:
+    """Whether a task's file exists (and, with ``check``, reads back as its record)."""
+    if not task.path.is_file():
+        return False
+    if not check:
+        return True
+    try:
+        read_record(task.path, stage.keys, task.expect)
+    except DamagedFile:
+        return False
+    return True
+
+
+def _keyed(fn: Callable[..., Mapping[str, Any]], path: Path, *args: Any) -> tuple[Path, Mapping[str, Any]]:
+    """``fn(*args)`` with the file it goes to (a task of ``run_tasks``: records come back in any order)."""
+    return path, fn(*args)
+
+
+def compute_stage(stage: Stage, options: Options) -> int:
+    """Compute and save the stage's unfinished tasks; returns how many were computed."""
+    todo = [t for t in stage.tasks if not _is_finished(t, stage, options.resume)]
+    bar = tqdm(
+        total=len(stage.tasks),
+        initial=len(stage.tasks) - len(todo),
+        unit="run",
+        desc=stage.progress,
+        disable=stage.progress is None or not options.progress,
+        file=sys.stderr,
+    )
+    with bar:
+        work = [(stage.fn, t.path, *t.args) for t in todo]
+        for path, record in run_tasks(_keyed, work, options.jobs, options.backend):
+            path.parent.mkdir(parents=True, exist_ok=True)
+            write_json_atomic(path, jsonable(record), indent=None)  # ~6 bytes a number: runs hold every episode
+            bar.update()
+    return len(todo)
+
+
+def _why_refused(out: Path, config: dict[str, Any], command: str, backend: str) -> str | None:
+    if backend == "ray" and importlib.util.find_spec("ray") is None:
+        return "--backend ray needs Ray: pip install 'sb3-incrl[ray]'"
+    return check_resumable(out, config, command)
+
+
+def _drive_locked(
+    command: str,
+    out: Path,
+    config: dict[str, Any],
+    stages: Sequence[Stage],
+    options: Options,
+    finish: Callable[[Done], int],
+) -> int:
+    why = _why_refused(out, config, command, options.backend)
+    if why:
+        raise Refused(why)
+    with folder_lock(out, command) as stale:
+        if stale is not None:
+            print(
+                f"{command}: note: took over the lock of {describe(stale)}, which ended without releasing it",
+                file=sys.stderr,
+            )
+        why = check_resumable(out, config, command)  # again: another run may have begun it meanwhile
+        if why:
+            raise Refused(why)
+        write_json_atomic(out / "config.json", config)
+        remove_temporaries(out)
+        started = time.perf_counter()
+        computed = {stage.name: compute_stage(stage, options) for stage in stages}
+        records = {s.name: [read_record(t.path, s.keys, t.expect) for t in s.tasks] for s in stages}
+        done = Done(
+            records, computed, {s.name: len(s.tasks) - computed[s.name] for s in stages}, time.perf_counter() - started
+        )
+        write_json_atomic(
+            out / "timing.json", {"seconds": done.seconds, "computed": done.computed, "resumed": done.resumed}
+        )
+        return finish(done)
+
+
+def drive(
+    command: str,
+    out: Path,
+    config: dict[str, Any],
+    stages: Sequence[Stage],
+    options: Options,
+    finish: Callable[[Done], int],
+) -> int:
+    """Run ``command``'s stages in ``out`` (see the module's docstring), then ``finish(done)`` (still
+    holding the folder), which writes the command's outputs from the records; returns the exit
+    status: 2 with one line of error on any refusal or fault."""
+    try:
+        return _drive_locked(command, out, config, stages, options, finish)
+    except (Refused, FolderLocked, DamagedFile, WorkerDied, OSError) as err:
+        print(f"{command}: error: {err}{_hint(err)}", file=sys.stderr)
+        return 2
+
+
+#: what to do after a fault (every finished record is complete and kept)
+_HINTS: dict[type, str] = {
+    DamagedFile: "; run again with --resume to recompute it",
+    WorkerDied: "; the finished runs are saved: run the same command again to compute the rest",
+    OSError: "; every file already written is complete: fix the cause and run the same command again to resume",
+}
+
+
+def _hint(err: BaseException) -> str:
+    return next((hint for kind, hint in _HINTS.items() if isinstance(err, kind)), "")
