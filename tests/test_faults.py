@@ -12,6 +12,7 @@ import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -36,10 +37,10 @@ def _run_files(out: Path) -> list[Path]:
     return sorted((out / "runs").rglob("run_*.json")) if (out / "runs").is_dir() else []
 
 
-def _start(command: str, out: Path, *extra: str) -> subprocess.Popen:
+def _start(command: str, out: Path, *extra: str, stderr=subprocess.DEVNULL) -> subprocess.Popen:
     """The command in a new process (session) of its own, so that the test can kill it and its workers."""
     argv = [sys.executable, "-m", "sb3_incrl", *COMMANDS[command], *extra, "--out", str(out), "--no-progress"]
-    return subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    return subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=stderr, start_new_session=True)
 
 
 def _wait_for(condition, what: str, timeout: float = 180) -> None:
@@ -80,6 +81,33 @@ def _end_session(proc: subprocess.Popen) -> None:
     proc.wait(timeout=60)
 
 
+def _kill_when(command: str, out: Path, extra: list[str], ready, victim) -> tuple[int, str]:
+    """Start the command, wait until ``ready(proc)``, ``kill -9`` the process ``victim(proc)`` names; returns
+    the command's exit status and stderr (its session is then killed: workers orphaned by the kill)."""
+    with tempfile.TemporaryFile("w+") as stderr:
+        proc = _start(command, out, *extra, stderr=stderr)
+        try:
+            _wait_for(lambda: ready(proc), "the moment to kill", timeout=400)
+            os.kill(victim(proc), signal.SIGKILL)
+            proc.wait(timeout=400)
+        finally:
+            _end_session(proc)
+        stderr.seek(0)
+        return proc.returncode, stderr.read()
+
+
+def _main_pid(proc: subprocess.Popen) -> int:
+    return proc.pid
+
+
+def _loky_workers(pid: int) -> list[int]:
+    return [p for p in _descendants(pid) if "loky" in _cmdline(p) and "resource_tracker" not in _cmdline(p)]
+
+
+def _ray_workers(pid: int) -> list[int]:
+    return [p for p in _descendants(pid) if _cmdline(p).startswith("ray::PoolActor")]
+
+
 def _finish(command: str, out: Path, capsys, *extra: str) -> str:
     """Run the command to its end in this process (as a user resuming does); returns its stderr."""
     capsys.readouterr()
@@ -114,21 +142,14 @@ TIERED = [pytest.param("reproduce"), pytest.param("benchmark", marks=pytest.mark
 def test_kill_9_of_the_main_process_then_resume_writes_the_uninterrupted_summary(
     command: str, tmp_path: Path, uninterrupted, capsys
 ) -> None:
-    proc = _start(command, tmp_path, "--jobs", "2")
-    try:
-        _wait_for(lambda: len(_run_files(tmp_path)) >= 2, "two finished runs")
-        os.kill(proc.pid, signal.SIGKILL)
-        assert proc.wait(timeout=60) == -signal.SIGKILL
-    finally:
-        _end_session(proc)
+    status, _ = _kill_when(command, tmp_path, ["--jobs", "2"], lambda _: len(_run_files(tmp_path)) >= 2, _main_pid)
+    assert status == -signal.SIGKILL
     kept = _run_files(tmp_path)
     assert 2 <= len(kept) < TOTAL_RUNS[command], "the kill came too late to test resuming"
     assert not (tmp_path / "summary.json").exists()
     owner = json.loads((tmp_path / LOCK_NAME).read_text())  # the killed run could not release its lock
-    assert owner["pid"] == proc.pid
-
     err = _finish(command, tmp_path, capsys, "--resume")
-    assert f"took over the lock of pid {proc.pid} on {socket.gethostname()}" in err
+    assert f"took over the lock of pid {owner['pid']} on {socket.gethostname()}" in err
     timing = json.loads((tmp_path / "timing.json").read_text())
     assert timing["resumed"]["runs"] == len(kept) and timing["computed"]["runs"] == TOTAL_RUNS[command] - len(kept)
     _assert_same_bytes(command, tmp_path, uninterrupted)
@@ -138,16 +159,14 @@ def test_kill_9_of_the_main_process_then_resume_writes_the_uninterrupted_summary
 def test_kill_9_of_a_worker_ends_the_run_with_a_clear_error_and_resume_finishes(
     command: str, tmp_path: Path, uninterrupted, capsys
 ) -> None:
-    proc = _start(command, tmp_path, "--jobs", "2")
-    try:
-        _wait_for(lambda: len(_run_files(tmp_path)) >= 1, "a finished run")
-        workers = [p for p in _descendants(proc.pid) if "loky" in _cmdline(p) and "resource_tracker" not in _cmdline(p)]
-        assert workers, "no loky worker found"
-        os.kill(workers[0], signal.SIGKILL)
-        _, err = proc.communicate(timeout=120)
-    finally:
-        _end_session(proc)
-    assert proc.returncode == 2
+    status, err = _kill_when(
+        command,
+        tmp_path,
+        ["--jobs", "2"],
+        lambda proc: len(_run_files(tmp_path)) >= 1 and _loky_workers(proc.pid),
+        lambda proc: _loky_workers(proc.pid)[0],
+    )
+    assert status == 2
     assert f"sb3-incrl {command}: error: a loky worker died before finishing its task (TerminatedWorkerError" in err
     assert "the finished runs are saved: run the same command again to compute the rest" in err
     kept = _run_files(tmp_path)
@@ -167,7 +186,7 @@ def test_a_temporary_file_of_a_writer_killed_before_its_rename_is_never_read_as_
     (folder / "run_0003.json").unlink()
     half = folder / ".run_0003.tmp99999.json"
     half.write_text(whole[: len(whole) // 2])
-    err = _finish("reproduce", tmp_path, capsys, "--jobs", "1")
+    _finish("reproduce", tmp_path, capsys, "--jobs", "1")
     assert json.loads((tmp_path / "timing.json").read_text())["computed"]["runs"] == 1
     assert not half.exists()
     _assert_same_bytes("reproduce", tmp_path, uninterrupted)
@@ -187,22 +206,14 @@ def test_a_run_file_holding_another_run_is_named_and_recomputed_with_resume(
     _assert_same_bytes("reproduce", tmp_path, uninterrupted)
 
 
-def _ray_workers(pid: int) -> list[int]:
-    return [p for p in _descendants(pid) if _cmdline(p).startswith("ray::PoolActor")]
-
-
 @pytest.mark.slow
 def test_kill_9_of_the_main_process_under_ray_then_resume_writes_the_uninterrupted_summary(
     tmp_path: Path, uninterrupted, capsys
 ) -> None:
     pytest.importorskip("ray", reason="the optional extra 'ray' (pip install 'sb3-incrl[ray]') is not installed")
-    proc = _start("benchmark", tmp_path, "--jobs", "1", "--backend", "ray")  # results come in chunks of 4 runs
-    try:
-        _wait_for(lambda: len(_run_files(tmp_path)) >= 1, "the first chunk of runs", timeout=400)
-        os.kill(proc.pid, signal.SIGKILL)
-        proc.wait(timeout=60)
-    finally:
-        _end_session(proc)  # the local Ray instance the killed driver started
+    # results come back in chunks of 4 runs per worker; the kill also leaves the local Ray instance (ended after)
+    ready = lambda _: len(_run_files(tmp_path)) >= 1  # noqa: E731
+    _kill_when("benchmark", tmp_path, ["--jobs", "1", "--backend", "ray"], ready, _main_pid)
     kept = _run_files(tmp_path)
     assert 1 <= len(kept) < TOTAL_RUNS["benchmark"], "the kill came too late to test resuming"
     _finish("benchmark", tmp_path, capsys, "--jobs", "1")  # the backend is not part of the experiment
@@ -214,18 +225,15 @@ def test_kill_9_of_a_ray_worker_is_recovered_or_named_and_resume_finishes(
     tmp_path: Path, uninterrupted, capsys
 ) -> None:
     pytest.importorskip("ray", reason="the optional extra 'ray' (pip install 'sb3-incrl[ray]') is not installed")
-    proc = _start("benchmark", tmp_path, "--jobs", "2", "--backend", "ray")
-    try:
-        _wait_for(lambda: len(_ray_workers(proc.pid)) == 2, "two Ray workers", timeout=400)
-        time.sleep(1.0)  # in the middle of their tasks (the runs come back in one chunk)
-        assert not _run_files(tmp_path), "the kill came too late"
-        os.kill(_ray_workers(proc.pid)[0], signal.SIGKILL)
-        _, err = proc.communicate(timeout=400)
-    finally:
-        _end_session(proc)
+    def busy_workers(proc: subprocess.Popen) -> bool:  # in the middle of their tasks (one chunk: no file yet)
+        return len(_ray_workers(proc.pid)) == 2 and not time.sleep(1.0) and not _run_files(tmp_path)
+
+    status, err = _kill_when(
+        "benchmark", tmp_path, ["--jobs", "2", "--backend", "ray"], busy_workers, lambda p: _ray_workers(p.pid)[0]
+    )
     # Ray either re-runs the dead actor's task itself (the run ends well) or reports it (measured: both happen)
-    if proc.returncode != 0:
-        assert proc.returncode == 2
+    if status != 0:
+        assert status == 2
         assert "sb3-incrl benchmark: error: a ray worker died before finishing its task (ActorDiedError: " in err
         _finish("benchmark", tmp_path, capsys, "--jobs", "1")
     _assert_same_bytes("benchmark", tmp_path, uninterrupted)

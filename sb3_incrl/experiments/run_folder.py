@@ -25,7 +25,8 @@ import importlib.util
 import json
 import sys
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -212,15 +213,11 @@ def _why_refused(out: Path, config: dict[str, Any], command: str, backend: str) 
     return check_resumable(out, config, command)
 
 
-def _drive_locked(
-    command: str,
-    out: Path,
-    config: dict[str, Any],
-    stages: Sequence[Stage],
-    options: Options,
-    finish: Callable[[Done], int],
-) -> int:
-    why = _why_refused(out, config, command, options.backend)
+@contextmanager
+def _holding(command: str, out: Path, config: dict[str, Any], backend: str) -> Iterator[None]:
+    """Steps 1 and 2: refuse a folder that cannot hold this run, lock it, write ``config.json``, clear
+    the temporary files of killed writers; the folder stays locked while the block runs."""
+    why = _why_refused(out, config, command, backend)
     if why:
         raise Refused(why)
     with folder_lock(out, command) as stale:
@@ -234,16 +231,16 @@ def _drive_locked(
             raise Refused(why)
         write_json_atomic(out / "config.json", config)
         remove_temporaries(out)
-        started = time.perf_counter()
-        computed = {stage.name: compute_stage(stage, options) for stage in stages}
-        records = {s.name: [read_record(t.path, s.keys, t.expect) for t in s.tasks] for s in stages}
-        done = Done(
-            records, computed, {s.name: len(s.tasks) - computed[s.name] for s in stages}, time.perf_counter() - started
-        )
-        write_json_atomic(
-            out / "timing.json", {"seconds": done.seconds, "computed": done.computed, "resumed": done.resumed}
-        )
-        return finish(done)
+        yield
+
+
+def _compute(stages: Sequence[Stage], options: Options) -> Done:
+    """Steps 3 and 4: every stage's missing records computed and saved, then all of them read back."""
+    started = time.perf_counter()
+    computed = {stage.name: compute_stage(stage, options) for stage in stages}
+    records = {s.name: [read_record(t.path, s.keys, t.expect) for t in s.tasks] for s in stages}
+    resumed = {s.name: len(s.tasks) - computed[s.name] for s in stages}
+    return Done(records, computed, resumed, time.perf_counter() - started)
 
 
 def drive(
@@ -258,7 +255,11 @@ def drive(
     holding the folder), which writes the command's outputs from the records; returns the exit
     status: 2 with one line of error on any refusal or fault."""
     try:
-        return _drive_locked(command, out, config, stages, options, finish)
+        with _holding(command, out, config, options.backend):
+            done = _compute(stages, options)
+            timing = {"seconds": done.seconds, "computed": done.computed, "resumed": done.resumed}
+            write_json_atomic(out / "timing.json", timing)
+            return finish(done)
     except (Refused, FolderLocked, DamagedFile, WorkerDied, OSError) as err:
         print(f"{command}: error: {err}{_hint(err)}", file=sys.stderr)
         return 2
