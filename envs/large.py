@@ -377,16 +377,21 @@ def grid_distances(walls: np.ndarray, row: int, col: int) -> np.ndarray:
 
 
 def route_bottlenecks(env: LargeGrid) -> np.ndarray:
-    """States every shortest route from the start to the goal passes (an obstacle there makes the route longer).
+    """States every shortest route from the start to the goal passes (an obstacle there makes the route longer);
+    ordered by distance from the start, the start and goal left out (:func:`bottleneck_states` of its walls)."""
+    return bottleneck_states(np.asarray(env.walls), env.start, env.goal)
+
+
+def bottleneck_states(blocked: np.ndarray, start: Cell, goal: Cell) -> np.ndarray:
+    """States (``row * cols + col``) every shortest route from ``start`` to ``goal`` around the ``blocked`` cells passes.
 
     A cell is on a shortest route when its distances from the start and to the goal add up to
     the optimum; it is a bottleneck when it is the only such cell at its distance from the
     start. Ordered by distance from the start; the start and goal are left out.
     """
-    walls = np.asarray(env.walls)
-    from_start = grid_distances(walls, *env.start)
-    to_goal = grid_distances(walls, *env.goal)
-    best = from_start[env.cell_to_state(env.goal)]
+    from_start = grid_distances(blocked, *start)
+    to_goal = grid_distances(blocked, *goal)
+    best = from_start[goal[0] * blocked.shape[1] + goal[1]]
     on_route = np.flatnonzero((from_start >= 0) & (to_goal >= 0) & (from_start + to_goal == best))
     depth = from_start[on_route]
     unique = np.bincount(depth, minlength=best + 1)[depth] == 1

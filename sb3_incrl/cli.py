@@ -28,15 +28,34 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict[str, argparse.Argument
     return parser, parsers
 
 
+#: ``benchmark --suite NAME`` -> the module that runs that suite (its own arguments)
+SUITES = {"generated": "sb3_incrl.experiments.generated"}
+
+
+def _module_name(command: str, argv: Sequence[str]) -> str:
+    """The subcommand's module; ``benchmark --suite generated`` is the generated-world benchmark's."""
+    if command == "benchmark":
+        for i, arg in enumerate(argv):
+            suite = (
+                arg.split("=", 1)[1]
+                if arg.startswith("--suite=")
+                else argv[i + 1]
+                if arg == "--suite" and i + 1 < len(argv)
+                else None
+            )
+            if suite in SUITES:
+                return SUITES[suite]
+    return SUBCOMMANDS[command][0]
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     parser, parsers = build_parser()
     command = next((a for a in argv if not a.startswith("-")), None)
     if command in SUBCOMMANDS:
-        module = importlib.import_module(SUBCOMMANDS[command][0])
-        module.add_arguments(parsers[command])
+        importlib.import_module(_module_name(command, argv)).add_arguments(parsers[command])
     args = parser.parse_args(argv)
-    module = importlib.import_module(SUBCOMMANDS[args.command][0])
+    module = importlib.import_module(_module_name(args.command, argv))
     return int(module.run(args) or 0)
 
 

@@ -174,6 +174,13 @@ def _names(allowed: Sequence[str], what: str, all_means_each_kinds: bool = False
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
+        "--suite",
+        choices=["matrix", "generated"],
+        default="matrix",
+        help="matrix: the problems below (default); generated: generated worlds, see "
+        "`sb3-incrl benchmark --suite generated --help` (sb3_incrl.experiments.generated)",
+    )
+    parser.add_argument(
         "--problems",
         type=_names(list(ALL_PROBLEMS), "problem"),
         default=list(DEFAULT_PROBLEMS),

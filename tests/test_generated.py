@@ -1,0 +1,185 @@
+"""The generated-world benchmark: instances solvable before and after their drift, the exact limit, and a small
+run through model.learn and the command line whose files load back."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from sb3_incrl.cli import main
+from sb3_incrl.envs import greedy_path, value_iteration
+from sb3_incrl.envs.generated import DRIFTS, FAMILIES, Instance, exact_table, generate, instances, place
+from sb3_incrl.experiments import generated as bench
+
+PAIRS = [(family, drift) for family, f in FAMILIES.items() for drift in f.drifts]
+
+
+@pytest.mark.parametrize(("family", "drift"), PAIRS)
+def test_each_instance_is_solvable_before_and_after_and_its_drift_changes_the_optimum(family: str, drift: str) -> None:
+    (instance,) = instances(family, drift, range(100), 1)
+    assert instance.to_dict()["family"] == family and instance.changes
+    assert bench.changed_pairs(instance).any()
+    if instance.stochastic:
+        return
+    start = instance.start_state()
+    lengths, values = [], []
+    for drifted in (False, True):
+        next_state, reward, terminal = instance.tables(drifted)
+        q, v = value_iteration(next_state, reward, terminal, 0.95)
+        env = instance.make_env(drifted).unwrapped
+        route = greedy_path(next_state, terminal, q, start, len(q))
+        assert route[-1] == env.cell_to_state(env.goal)
+        lengths.append(len(route) - 1)  # the optimal route: holes end episodes too, but pay nothing
+        values.append(v[start])
+    if drift in ("block-short", "block-long", "corridor-closed", "hole-on-route"):
+        assert lengths[1] > lengths[0]
+    if drift == "block-short":
+        assert lengths[1] - lengths[0] <= 6
+    if drift in ("block-long", "corridor-closed"):
+        assert lengths[1] - lengths[0] >= 10
+    if drift == "route-opened":
+        assert lengths[1] <= lengths[0] - 2 and values[1] > values[0]
+
+
+def test_the_same_seed_gives_the_same_world_and_another_seed_another() -> None:
+    for family in FAMILIES:
+        worlds = [w for w in (generate(family, s) for s in range(6)) if w is not None]
+        assert generate(family, worlds[0].seed) == worlds[0]
+        assert len({w.layout + str(w.holes) for w in worlds}) == len(worlds)
+
+
+def test_bad_names_are_refused_with_the_allowed_ones() -> None:
+    with pytest.raises(ValueError, match="family 'moon' is unknown; allowed: loop-maze"):
+        generate("moon", 0)
+    with pytest.raises(ValueError, match="seed=-1"):
+        generate("lake", -1)
+    with pytest.raises(ValueError, match="drift 'flood' is unknown"):
+        place(generate("lake", 0), "flood")
+    with pytest.raises(ValueError, match="not placed on lake"):
+        instances("lake", "route-opened", range(5), 1)
+    with pytest.raises(ValueError, match="set 'train' is unknown"):
+        bench.make_plan("train", 1, None, None, ["well"], ["softmax"], ["dyna-q"])
+
+
+def test_a_greedy_agent_meets_a_blocked_route_exactly_where_the_obstacle_stands() -> None:
+    """With epsilon 0 the limit's chain is the old optimal route: the drift is met at the step into the obstacle."""
+    (instance,) = instances("loop-maze", "block-long", range(100), 1)
+    next_state, reward, terminal = instance.tables(False)
+    q_old = value_iteration(next_state, reward, terminal, 0.95)[0]
+    route = greedy_path(next_state, terminal, q_old, instance.start_state(), len(q_old))
+    env = instance.make_env(False).unwrapped
+    blocked = env.cell_to_state(tuple(instance.changes[0]["cell"]))
+    limit = bench.surprise_limit(instance, q_old, "epsilon_greedy", bench.Settings(epsilon=0.0))
+    assert limit == pytest.approx(route.index(blocked))
+
+
+def test_the_limit_matches_a_simulation_of_the_epsilon_greedy_agent() -> None:
+    (instance,) = instances("rooms", "block-short", range(100), 1)
+    table = exact_table(instance, True)
+    next_state, terminal = table.next_state[..., 0], table.terminal[..., 0]
+    q_old = value_iteration(*instance.tables(False), 0.95)[0]
+    settings = bench.Settings(episode_steps=200)
+    limit = bench.surprise_limit(instance, q_old, "epsilon_greedy", settings)
+    changed = bench.changed_pairs(instance)
+    greedy = q_old.argmax(axis=1)
+    rng = np.random.default_rng(5)
+    samples = []
+    for _ in range(2000):
+        steps, s, t = 0, table.start, 0
+        while True:
+            a = int(rng.integers(4)) if rng.random() < settings.epsilon else int(greedy[s])
+            steps, t = steps + 1, t + 1
+            if changed[s, a]:
+                break
+            if terminal[s, a] or t == settings.episode_steps:
+                s, t = table.start, 0
+            else:
+                s = int(next_state[s, a])
+        samples.append(steps)
+    assert abs(np.mean(samples) - limit) < 4 * np.std(samples) / np.sqrt(len(samples))
+
+
+def test_a_slip_change_has_no_limit_and_every_pair_changes() -> None:
+    (instance,) = instances("lake", "slip-change", range(100), 1)
+    assert instance.stochastic
+    q = np.zeros((64, 4))
+    assert bench.surprise_limit(instance, q, "softmax", bench.Settings()) is None
+
+
+@pytest.fixture(scope="module")
+def small_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("generated")
+    argv = [
+        "benchmark",
+        "--suite",
+        "generated",
+        "--set",
+        "tune",
+        "--instances",
+        "2",
+        "--families",
+        "loop-maze",
+        "--drifts",
+        "block-short",
+        "--levels",
+        "well",
+        "--exploration",
+        "epsilon_greedy",
+        "--methods",
+        "q-learning,dyna-q,incremental-local-route-mS",
+        "--budget",
+        "3000",
+        "--out",
+        str(out / "run"),
+        "--publish",
+        str(out / "results"),
+    ]
+    assert main(argv) == 0
+    return out
+
+
+def test_the_command_writes_a_table_whose_numbers_come_from_its_runs(small_run: Path) -> None:
+    with open(small_run / "results" / "generated_tune.csv") as handle:
+        rows = list(csv.reader(handle))
+    assert rows[0][:6] == ["Family", "Drift", "Level", "Exploration", "n", "Limit"]
+    assert rows[0][6:] == [bench.METHODS[m].label for m in ("q-learning", "dyna-q", "incremental-local-route-mS")]
+    summary = json.loads((small_run / "results" / "generated_tune.json").read_text())
+    (cell,) = summary["cells"]
+    runs = sorted((small_run / "run" / "runs").rglob("*.json"))
+    assert cell["instances"] == len(runs) == 2
+    records = [json.loads(p.read_text()) for p in runs]
+    dyna = [r["methods"]["dyna-q"] for r in records]
+    assert cell["methods"]["dyna-q"]["interaction_mean"] == pytest.approx(np.mean([d["interaction"] for d in dyna]))
+    assert all(d["optimal"] and d["planning_backups"] > 0 and d["interaction"] <= 3000 for d in dyna)
+    limits = [r["limit"] for r in records]
+    assert cell["methods"]["dyna-q"]["ratio_mean"] == pytest.approx(
+        np.mean([d["interaction"] / lim for d, lim in zip(dyna, limits)])
+    )
+    assert rows[1][7] == bench.cell_text(cell["methods"]["dyna-q"])
+    assert (small_run / "figures" / "generated_tune.png").is_file()
+
+
+def test_every_method_starts_from_the_same_saved_model_and_repeats_its_numbers(small_run: Path) -> None:
+    run = small_run / "run"
+    record = json.loads(next((run / "runs").rglob("*.json")).read_text())
+    instance = Instance(
+        generate("loop-maze", record["instance"]["seed"]),
+        "block-short",
+        tuple(record["instance"]["changes"]),
+    )
+    models = run / "models" / "loop-maze" / str(instance.world.seed) / "epsilon_greedy"
+    settings = bench.Settings(budget=3000)
+    again = bench.run_cell_instance(instance, "well", "epsilon_greedy", ["dyna-q"], settings, models)
+    assert {k: v for k, v in again["methods"]["dyna-q"].items() if k != "seconds"} == {
+        k: v for k, v in record["methods"]["dyna-q"].items() if k != "seconds"
+    }
+    assert again["limit"] == pytest.approx(record["limit"])
+    pre = json.loads((models / "pretrain.json").read_text())
+    assert pre["well_optimal"] and not pre["under_optimal"] and pre["under_steps"] < pre["well_steps"]
+
+
+def test_every_drift_kind_is_placed_on_some_family() -> None:
+    assert set(DRIFTS) == {d for f in FAMILIES.values() for d in f.drifts}
