@@ -38,7 +38,7 @@ from sb3_incrl.experiments.figures import Panel, plot_panels, plot_ratios
 from sb3_incrl.experiments.limits import physical_limit
 from sb3_incrl.experiments.methods import METHODS, run_one
 from sb3_incrl.experiments.problems import PROBLEMS, STOCHASTIC_PROBLEMS, Problem, StochasticProblem
-from sb3_incrl.experiments.run_folder import Done, Options, Stage, Task, drive, jobs, out_dir, positive_int
+from sb3_incrl.experiments.run_folder import Done, Options, Stage, Task, drive, jobs, name_list, out_dir, positive_int
 from sb3_incrl.experiments.stochastic_methods import (
     STOCHASTIC_EXPLORATIONS,
     STOCHASTIC_METHODS,
@@ -155,23 +155,6 @@ def plan(
     return Plan(per_method, per_exploration, protocols)
 
 
-def _names(allowed: Sequence[str], what: str, all_means_each_kinds: bool = False):
-    """An argparse type: a comma-separated list of names from ``allowed`` (or ``all``; with
-    ``all_means_each_kinds``, ``all`` is None: every name each problem's kind has)."""
-
-    def parse(text: str) -> list[str] | None:
-        if text == "all" and all_means_each_kinds:
-            return None
-        names = list(allowed) if text == "all" else [n.strip() for n in text.split(",") if n.strip()]
-        unknown = [n for n in names if n not in allowed]
-        if unknown or not names:
-            why = f"unknown {what} {unknown[0]!r}" if unknown else f"no {what} given"
-            raise argparse.ArgumentTypeError(f"{why}; allowed: all, or a comma-separated list of {', '.join(allowed)}")
-        return list(dict.fromkeys(names))
-
-    return parse
-
-
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--suite",
@@ -182,14 +165,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--problems",
-        type=_names(list(ALL_PROBLEMS), "problem"),
+        type=name_list(list(ALL_PROBLEMS), "problem"),
         default=list(DEFAULT_PROBLEMS),
         help=f"comma-separated problems, or all (default {','.join(DEFAULT_PROBLEMS)}; stochastic: "
         f"{','.join(STOCHASTIC_PROBLEMS)})",
     )
     parser.add_argument(
         "--methods",
-        type=_names(list(METHODS), "method", all_means_each_kinds=True),
+        type=name_list(list(METHODS), "method", all_means_each_kinds=True),
         default=None,
         help=f"comma-separated methods, or all (default all: every method of a problem's kind; "
         f"deterministic: {','.join(METHODS)}; stochastic: {','.join(STOCHASTIC_METHODS)})",

@@ -51,7 +51,7 @@ from sb3_incrl.experiments.baselines import reward_scale
 from sb3_incrl.experiments.dispatch import BACKENDS, run_tasks
 from sb3_incrl.experiments.engine import greedy_route_is_optimal
 from sb3_incrl.experiments.limits import behaviour_policy, chain_matrix, outcomes, reachable_under
-from sb3_incrl.experiments.run_folder import jobs, out_dir, positive_int
+from sb3_incrl.experiments.run_folder import jobs, name_list, out_dir, positive_int
 from sb3_incrl.experiments.stochastic_methods import GreedyCheck
 from sb3_incrl.experiments.surprise import LOCAL_RADIUS, VERIFY_RADIUS
 from sb3_incrl.jsonio import jsonable, write_json_atomic
@@ -642,27 +642,15 @@ def plot_ratios(summaries: Sequence[Mapping[str, Any]], methods: Sequence[str], 
 
 
 # ------------------------------------------------------------------------------------------ command line
-def _names(allowed: Sequence[str], what: str) -> Callable[[str], list[str]]:
-    def parse(text: str) -> list[str]:
-        names = list(allowed) if text == "all" else [n.strip() for n in text.split(",") if n.strip()]
-        unknown = [n for n in names if n not in allowed]
-        if unknown or not names:
-            why = f"unknown {what} {unknown[0]!r}" if unknown else f"no {what} given"
-            raise argparse.ArgumentTypeError(f"{why}; allowed: all, or a comma-separated list of {', '.join(allowed)}")
-        return list(dict.fromkeys(names))
-
-    return parse
-
-
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--suite", choices=["matrix", "generated"], default="generated", help="generated worlds")
     parser.add_argument("--set", dest="seed_set", choices=list(SETS), default="held-out", help="seed set")
     parser.add_argument("--instances", type=positive_int, default=20, help="instances per cell (default 20)")
-    parser.add_argument("--families", type=_names(list(FAMILIES), "family"), default=None, help="default: the set's")
-    parser.add_argument("--drifts", type=_names(list(DRIFTS), "drift"), default=None, help="default: every one")
-    parser.add_argument("--levels", type=_names(list(LEVELS), "level"), default=list(LEVELS))
-    parser.add_argument("--exploration", type=_names(list(EXPLORATIONS), "exploration"), default=list(EXPLORATIONS))
-    parser.add_argument("--methods", type=_names(list(METHODS), "method"), default=list(METHODS))
+    parser.add_argument("--families", type=name_list(list(FAMILIES), "family"), default=None, help="default: the set's")
+    parser.add_argument("--drifts", type=name_list(list(DRIFTS), "drift"), default=None, help="default: every one")
+    parser.add_argument("--levels", type=name_list(list(LEVELS), "level"), default=list(LEVELS))
+    parser.add_argument("--exploration", type=name_list(list(EXPLORATIONS), "exploration"), default=list(EXPLORATIONS))
+    parser.add_argument("--methods", type=name_list(list(METHODS), "method"), default=list(METHODS))
     parser.add_argument("--budget", type=positive_int, default=Settings.budget, help="interaction budget")
     parser.add_argument("--jobs", type=jobs, default=1, help="worker processes (default 1; -1: all cores)")
     parser.add_argument("--backend", choices=BACKENDS, default="loky")

@@ -61,6 +61,25 @@ def jobs(text: str) -> int:
     return value
 
 
+def name_list(
+    allowed: Sequence[str], what: str, all_means_each_kinds: bool = False
+) -> Callable[[str], list[str] | None]:
+    """An argparse type: a comma-separated list of names from ``allowed`` (or ``all``; with
+    ``all_means_each_kinds``, ``all`` is None: every name each problem's kind has)."""
+
+    def parse(text: str) -> list[str] | None:
+        if text == "all" and all_means_each_kinds:
+            return None
+        names = list(allowed) if text == "all" else [n.strip() for n in text.split(",") if n.strip()]
+        unknown = [n for n in names if n not in allowed]
+        if unknown or not names:
+            why = f"unknown {what} {unknown[0]!r}" if unknown else f"no {what} given"
+            raise argparse.ArgumentTypeError(f"{why}; allowed: all, or a comma-separated list of {', '.join(allowed)}")
+        return list(dict.fromkeys(names))
+
+    return parse
+
+
 def out_dir(text: str) -> Path:
     """argparse type: a folder that is new or exists (not a file)."""
     path = Path(text)
