@@ -21,6 +21,7 @@ nav:
       - Reproducing the paper: reproduce.md
       - The warehouse: warehouse.md
       - Which method when the world changes: benchmark.md
+      - "Generated worlds: sb3-incrl benchmark --suite generated": generated_benchmark.md
       - "Statistical change test (stochastic worlds, noisy rewards)": drift_tests.md
       - NS-Gym worlds: nsgym.md
       - MiniGrid worlds: minigrid.md

@@ -183,3 +183,15 @@ def test_every_method_starts_from_the_same_saved_model_and_repeats_its_numbers(s
 
 def test_every_drift_kind_is_placed_on_some_family() -> None:
     assert set(DRIFTS) == {d for f in FAMILIES.values() for d in f.drifts}
+
+
+def test_a_method_added_later_runs_alone_and_the_others_are_kept(small_run: Path, tmp_path: Path) -> None:
+    runs = sorted((small_run / "run" / "runs").rglob("*.json"))
+    before = [json.loads(p.read_text())["methods"] for p in runs]
+    argv = ["benchmark", "--suite", "generated", "--set", "tune", "--instances", "2", "--families", "loop-maze"]
+    argv += ["--drifts", "block-short", "--levels", "well", "--exploration", "epsilon_greedy", "--budget", "3000"]
+    assert main([*argv, "--methods", "dyna-q,prioritized-sweeping", "--out", str(small_run / "run")]) == 0
+    after = [json.loads(p.read_text())["methods"] for p in runs]
+    for old, new in zip(before, after):
+        assert set(new) == {*old, "prioritized-sweeping"} and all(new[m] == old[m] for m in old)
+    assert main([*argv, "--budget", "2000", "--methods", "dyna-q", "--out", str(small_run / "run")]) == 2

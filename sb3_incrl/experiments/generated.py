@@ -474,10 +474,19 @@ def _pretrain_task(instance: Instance, exploration: str, settings: Settings, fol
     return folder, record
 
 
+def _missing(path: Path, instance: Instance, methods: Sequence[str]) -> list[str]:
+    """The methods of ``methods`` that this instance runs and its record file does not hold yet."""
+    present = _read(path)["methods"] if path.is_file() else {}
+    return [m for m in methods_for(instance, methods) if m not in present]
+
+
 def _cell_task(
     cell: Cell, instance: Instance, methods: Sequence[str], settings: Settings, models: Path, path: Path
 ) -> Path:
-    record = run_cell_instance(instance, cell.level, cell.exploration, methods_for(instance, methods), settings, models)
+    """Run the instance's missing methods and write its record (merged with the methods already there)."""
+    record = run_cell_instance(instance, cell.level, cell.exploration, methods, settings, models)
+    if path.is_file():
+        record["methods"] = {**_read(path)["methods"], **record["methods"]}
     path.parent.mkdir(parents=True, exist_ok=True)
     write_json_atomic(path, jsonable(record), indent=None)
     return path
@@ -524,15 +533,17 @@ def pretrain_all(plan: Plan, settings: Settings, out: Path, n_jobs: int, backend
 
 
 def execute(plan: Plan, settings: Settings, out: Path, n_jobs: int, backend: str = "loky") -> dict[Cell, list]:
-    """Pre-train what is missing, run every cell's instances that are missing; the records per cell."""
+    """Pre-train what is missing, run every cell's instances (the methods their records do not hold yet); the
+    records per cell. Any set of cells and methods resumes in the same folder (the settings must be the same)."""
     pretrain_all(plan, settings, out, n_jobs, backend)
     chosen = {cell: cell_instances(plan, cell, out) for cell in plan.cells}
-    tasks = [
-        (cell, i, plan.methods, settings, _pretrain_folder(out, i, cell.exploration), _run_path(out, cell, i))
-        for cell in plan.cells
-        for i in chosen[cell]
-        if not _run_path(out, cell, i).is_file()
-    ]
+    tasks = []
+    for cell in plan.cells:
+        for i in chosen[cell]:
+            path = _run_path(out, cell, i)
+            missing = _missing(path, i, plan.methods)
+            if missing:
+                tasks.append((cell, i, missing, settings, _pretrain_folder(out, i, cell.exploration), path))
     for done, path in enumerate(run_tasks(_cell_task, tasks, n_jobs, backend), start=1):
         print(f"[{done}/{len(tasks)}] {path.relative_to(out)}", file=sys.stderr)
     return {cell: [_read(_run_path(out, cell, i)) for i in chosen[cell]] for cell in plan.cells}
@@ -669,19 +680,14 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as err:
         print(f"sb3-incrl benchmark --suite generated: error: {err}", file=sys.stderr)
         return 2
-    config = {
-        "format": FORMAT,
-        "set": args.seed_set,
-        "instances": args.instances,
-        "cells": [c.name for c in plan.cells],
-        "methods": plan.methods,
-        "settings": asdict(settings),
-    }
+    config = {"format": FORMAT, "settings": asdict(settings)}  # what every record of the folder shares
     out: Path = args.out
     config_path = out / "config.json"
     if config_path.is_file() and _read(config_path) != jsonable(config):
         print(
-            f"sb3-incrl benchmark --suite generated: error: {out} holds another run; use another --out", file=sys.stderr
+            f"sb3-incrl benchmark --suite generated: error: {out} holds runs of other settings ({config_path}); "
+            "use another --out",
+            file=sys.stderr,
         )
         return 2
     out.mkdir(parents=True, exist_ok=True)
@@ -692,7 +698,7 @@ def run(args: argparse.Namespace) -> int:
     summaries = [cell_summary(cell, records[cell], plan.methods) for cell in plan.cells]
     rows = table_rows(summaries, plan.methods)
     results = {
-        "config": config,
+        "config": {**config, "set": args.seed_set, "instances": args.instances, "methods": plan.methods},
         "seconds": seconds,
         "jobs": args.jobs,
         "cells": summaries,
