@@ -4,9 +4,9 @@ Worlds come from :mod:`sb3_incrl.envs.generated` (families x drift kinds, from a
 (family, drift, pre-training level, exploration); per instance of a cell:
 
 1. **pre-training** (once per world and exploration, shared by its drifts): ``TabularQ`` learns in
-   the original world until its greedy route is optimal (checked every ``check_every`` steps):
-   that model is *well* trained; the same seed stopped at 20 % of those steps is *under* trained.
-   Both are saved as SB3 zips (``models/``).
+   the original world; if its greedy route (checked every ``check_every`` steps) is first optimal
+   after T steps, the *well*-trained model is the one at the first optimal check after 2 T, the
+   *under*-trained one the same seed stopped after 0.2 T. Both are saved as SB3 zips (``models/``).
 2. **after the drift**: every method loads the same zip into the drifted world
    (``Class.load(zip, env)``, the planners as their own class) and learns with ``model.learn`` at a
    constant exploration until the greedy policy is optimal on the drifted world's exact tables
@@ -589,7 +589,11 @@ def _number(value: float) -> str:
 
 def cell_text(stats: Mapping[str, Any]) -> str:
     """A table cell: the mean ratio to the limit (or the mean interaction), never-optimal runs, mean backups."""
-    head = f"{stats['ratio_mean']:.2f}x" if stats["ratio_mean"] is not None else _number(stats["interaction_mean"])
+    ratio = stats["ratio_mean"]
+    if ratio is None:
+        head = _number(stats["interaction_mean"])
+    else:
+        head = f"{ratio:.0f}x" if ratio >= 100 else f"{ratio:.1f}x" if ratio >= 10 else f"{ratio:.2f}x"
     return f"{head} ({stats['never_optimal']}) {_number(stats['backups_mean'])}b"
 
 
