@@ -104,6 +104,9 @@ def test_reproduce_loca_writes_json_csv_and_figure(tmp_path) -> None:
     report = json.loads((tmp_path / "loca.json").read_text())
     assert report["methods"][0]["regret"] == float(rows[0][2].split(" ")[0].replace(",", ""))
     assert (tmp_path / "loca.png").stat().st_size > 0
+    assert main([*args, "--methods", "tabular-q,dyna-q", "--out", str(tmp_path)]) == 0  # tabular-q is reused
+    report = json.loads((tmp_path / "loca.json").read_text())
+    assert report["computed"] == ["dyna-q"] and [m["method"] for m in report["methods"]] == ["tabular-q", "dyna-q"]
 
 
 def test_unknown_method_is_refused(tmp_path, capsys) -> None:

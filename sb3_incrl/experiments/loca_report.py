@@ -4,7 +4,9 @@ Each method is a small entry of :data:`METHODS` (its model and callback, all wit
 agents' settings: alpha 0.2, epsilon 0.1, gamma 0.97, q_init 4 (LoCA) or 8 (LoCA2)); the
 methods run in parallel processes (``--jobs``). The reference agents' numbers, measured with the
 reference code (``docs/loca.md`` says how), are read from ``--reference`` and shown beside them.
-Writes ``<name>.json`` (every run's scores), ``<name>.csv`` (the table) and ``<name>.png``.
+Writes ``<name>_runs/<method>.json`` as each method finishes (a later call with the same settings,
+runs and seed reuses it: methods can be run apart, e.g. ``--methods tabular-q``, then assembled by
+one call), ``<name>.json`` (every run's scores), ``<name>.csv`` (the table) and ``<name>.png``.
 """
 
 from __future__ import annotations
@@ -183,6 +185,20 @@ def plot_curves(
     plt.close(fig)
 
 
+def _method_path(out: Path, name: str, method: str) -> Path:
+    return out / f"{name}_runs" / f"{method}.json"
+
+
+def _saved_method(out: Path, name: str, method: str, key: dict[str, Any]) -> dict[str, Any] | None:
+    """A method's result saved by an earlier call with the same settings, runs and seed (else None: recompute)."""
+    path = _method_path(out, name, method)
+    try:
+        saved = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    return saved if all(saved.get(k) == v for k, v in key.items()) else None
+
+
 def run(args: argparse.Namespace) -> int:
     """``reproduce loca|loca2``: every method (or ``--methods``) through the protocol, then JSON, CSV, figure."""
     name = args.problem
@@ -196,15 +212,21 @@ def run(args: argparse.Namespace) -> int:
         print(f"sb3-incrl reproduce: error: unknown methods {unknown}; allowed: {list(METHODS)}", file=sys.stderr)
         return 2
     out = args.out if args.out is not None else Path("results") / name
-    out.mkdir(parents=True, exist_ok=True)
+    (out / f"{name}_runs").mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()
-    done = {r["method"]: r for r in run_tasks(run_method, [(m, settings, runs, args.seed) for m in methods], args.jobs)}
+    key = {"settings": jsonable(asdict(settings)), "n": runs, "seed": args.seed}
+    done = {m: saved for m in methods if (saved := _saved_method(out, name, m, key)) is not None}
+    todo = [(m, settings, runs, args.seed) for m in methods if m not in done]
+    for result in run_tasks(run_method, todo, args.jobs):
+        write_json_atomic(_method_path(out, name, result["method"]), jsonable({**key, **result}))
+        done[result["method"]] = result
     results = [done[m] for m in methods]
     report = {
         "settings": asdict(settings),
         "runs": runs,
         "seed": args.seed,
         "jobs": args.jobs,
+        "computed": [task[0] for task in todo],
         "seconds": time.perf_counter() - started,
         "methods": results,
     }
