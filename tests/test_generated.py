@@ -195,3 +195,17 @@ def test_a_method_added_later_runs_alone_and_the_others_are_kept(small_run: Path
     for old, new in zip(before, after):
         assert set(new) == {*old, "prioritized-sweeping"} and all(new[m] == old[m] for m in old)
     assert main([*argv, "--budget", "2000", "--methods", "dyna-q", "--out", str(small_run / "run")]) == 2
+
+
+def test_the_done_when_table_holds_the_candidate_to_the_best_peer() -> None:
+    def stats(mean: float, never: int) -> dict:
+        return {"interaction_mean": mean, "never_optimal": never, "ratio_mean": None, "backups_mean": 0.0}
+
+    cell = {"family": "rooms", "drift": "goal-moved", "level": "well", "exploration": "softmax", "instances": 20}
+    peers = {"dyna-q": stats(1000, 2), "dyna-q+": stats(800, 1), "prioritized-sweeping": stats(900, 0)}
+    cases = [(stats(840, 0), "yes"), (stats(899, 0), "yes"), (stats(901, 0), "no"), (stats(500, 1), "no")]
+    for mine, verdict in cases:
+        (header, row) = bench.done_when_rows([{**cell, "methods": {**peers, "incremental": mine}}], "incremental")
+        assert dict(zip(header, row))["Met"] == verdict
+        assert dict(zip(header, row))["Best peer"] == bench.METHODS["dyna-q+"].label
+        assert dict(zip(header, row))["Fewest never (peers)"] == "0"

@@ -625,10 +625,48 @@ def best_methods(summaries: Sequence[Mapping[str, Any]], methods: Sequence[str])
     return {"per_cell": per_cell, "geometric_mean_relative_to_best": overall}
 
 
+#: the peers issue 17's "Done when" compares the default with
+PEERS = ("dyna-q", "dyna-q+", "dyna-q+-scaled", "prioritized-sweeping")
+
+
+def done_when_rows(summaries: Sequence[Mapping[str, Any]], candidate: str) -> list[list[str]]:
+    """Per cell, ``candidate`` against the peers: its never-optimal runs at most the fewest of any peer, and its
+    mean interaction at most 1.05 x the best peer's mean or within 100 steps of it."""
+    header = ["Family", "Drift", "Level", "Exploration", "n", "Best peer", "Peer mean", "Fewest never (peers)"]
+    rows = [[*header, f"{METHODS[candidate].label} mean", "never", "x best peer", "Met"]]
+    for s in summaries:
+        peers = {m: s["methods"][m] for m in PEERS if m in s["methods"]}
+        if candidate not in s["methods"] or not peers:
+            continue
+        best = min(peers, key=lambda m: peers[m]["interaction_mean"])
+        fewest = min(p["never_optimal"] for p in peers.values())
+        mine, theirs = s["methods"][candidate], peers[best]["interaction_mean"]
+        met = mine["never_optimal"] <= fewest and (
+            mine["interaction_mean"] <= 1.05 * theirs or mine["interaction_mean"] - theirs <= 100
+        )
+        rows.append(
+            [
+                s["family"],
+                s["drift"],
+                s["level"],
+                s["exploration"],
+                str(s["instances"]),
+                METHODS[best].label,
+                _number(theirs),
+                str(fewest),
+                _number(mine["interaction_mean"]),
+                str(mine["never_optimal"]),
+                f"{mine['interaction_mean'] / max(theirs, 1.0):.2f}",
+                "yes" if met else "no",
+            ]
+        )
+    return rows
+
+
 def write_csv(path: Path, rows: Sequence[Sequence[str]]) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     with open(path, "w", newline="") as handle:
-        csv.writer(handle).writerows(rows)
+        csv.writer(handle, lineterminator="\n").writerows(rows)
 
 
 def plot_ratios(summaries: Sequence[Mapping[str, Any]], methods: Sequence[str], path: Path) -> None:
@@ -670,6 +708,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--jobs", type=jobs, default=1, help="worker processes (default 1; -1: all cores)")
     parser.add_argument("--backend", choices=BACKENDS, default="loky")
     parser.add_argument("--out", type=out_dir, default=Path("results") / "generated", help="output folder")
+    parser.add_argument(
+        "--candidate",
+        choices=list(METHODS),
+        default="incremental",
+        help="the method the 'done when' table compares with the peers (default incremental: IncrementalAdapt())",
+    )
     parser.add_argument(
         "--publish", type=Path, default=None, help="also write <dir>/generated.{json,csv} and the figure (docs/results)"
     )
@@ -715,6 +759,8 @@ def run(args: argparse.Namespace) -> int:
         name = "generated" if args.seed_set == "held-out" else f"generated_{args.seed_set}"
         write_json_atomic(args.publish / f"{name}.json", jsonable(results))
         write_csv(args.publish / f"{name}.csv", rows)
+        if args.candidate in plan.methods:
+            write_csv(args.publish / f"{name}_done.csv", done_when_rows(summaries, args.candidate))
         plot_ratios(summaries, plan.methods, args.publish.parent / "figures" / f"{name}.png")
     for row in rows:
         print(" | ".join(row))
