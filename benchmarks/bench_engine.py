@@ -33,6 +33,7 @@ from sb3_incrl.experiments.dispatch import run_tasks
 from sb3_incrl.experiments.engine import Protocol
 from sb3_incrl.experiments.methods import run_one
 from sb3_incrl.experiments.problems import PROBLEMS
+from sb3_incrl.jsonio import publish_table
 
 HERE = Path(__file__).resolve().parent
 #: the C loop's steps/s by epsilon, measured on this project's 2-core machine; used when no C compiler is found
@@ -113,6 +114,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="skip the full reproduction")
     parser.add_argument("--runs", type=int, default=20, help="runs per exploration for the all-cores row")
+    parser.add_argument("--publish", action="store_true", help="write docs/results/engine_speed.csv")
     args = parser.parse_args()
     cores = os.cpu_count() or 1
     rows = []
@@ -145,10 +147,12 @@ def main() -> None:
     steps, speed = many_runs(args.runs, cores)
     rows.append((f"{2 * args.runs} protocol runs (both explorations), {cores} cores", f"{steps:,}",
                  f"{speed / 1e6:.1f}", "-", "-"))
-    print("| workload | steps | engine Msteps/s | C -O3 Msteps/s | engine / C |")
-    print("|---|---:|---:|---:|---:|")
+    rows.insert(0, ("workload", "steps", "engine Msteps/s", "C -O3 Msteps/s", "engine / C"))
     for row in rows:
-        print("| " + " | ".join(row) + " |")
+        print(" | ".join(row))
+    if args.publish:
+        print(f"wrote {publish_table('engine_speed', rows, HERE.parent / 'docs' / 'results')}; "
+              "python scripts/tables.py publishes it")
     if not args.quick:
         cold, warm = full_reproduction(cold=True), full_reproduction(cold=False)
         print(f"\nfull `sb3-incrl reproduce maze` (defaults: 100 runs x 2 explorations x 3 methods, "

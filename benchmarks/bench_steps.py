@@ -6,7 +6,7 @@ alpha and gamma) on the same environment, side by side in one process, their rep
 interleaved, each timed in CPU seconds of this (single-threaded) process: so the ratios
 hold even on a machine shared with other jobs. Each figure is the best of ``--repeats`` runs.
 
-    python benchmarks/bench_steps.py [--steps 100000] [--repeats 3]
+    python benchmarks/bench_steps.py [--steps 100000] [--repeats 3] [--publish]
 """
 
 from __future__ import annotations
@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import time
 from collections.abc import Callable
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -23,6 +24,9 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 
 import sb3_incrl  # noqa: F401  (registers the mazes)
 from sb3_incrl import TabularQ, TabularVecEnv
+from sb3_incrl.jsonio import publish_table
+
+ROOT = Path(__file__).resolve().parent.parent
 
 EPSILON, ALPHA, GAMMA = 0.2, 0.1, 0.95
 ENVS = {
@@ -117,18 +121,21 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=100_000)
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--publish", action="store_true", help="write docs/results/steps_per_second.csv")
     args = parser.parse_args()
     tabular_q("sb3_incrl/Maze-v0", {}, 1000)  # compile (numba cache) outside the timings
     torch.set_num_threads(1)
     print(f"{args.steps} steps, best of {args.repeats}, steps per CPU second, epsilon {EPSILON}, alpha {ALPHA}\n")
-    print(f"| environment | {' | '.join(LEARNERS)} | TabularQ / plain | TabularQ / torch |")
-    print("|---|" + "---:|" * (len(LEARNERS) + 2))
+    rows = [["environment", *LEARNERS, "TabularQ / plain", "TabularQ / torch"]]
     for name, (env_id, env_kwargs) in ENVS.items():
         rates = steps_per_second(env_id, env_kwargs, args.steps, args.repeats)
         ours = rates["TabularQ.learn"]
-        cells = " | ".join(f"{rate:,.0f}/s" for rate in rates.values())
-        print(f"| {name} | {cells} | {ours / rates['plain gymnasium loop (numpy)']:.2f}x "
-              f"| {ours / rates['naive SB3-style (torch)']:.2f}x |")
+        rows.append([name, *(f"{rate:,.0f}/s" for rate in rates.values()),
+                     f"{ours / rates['plain gymnasium loop (numpy)']:.2f}x", f"{ours / rates['naive SB3-style (torch)']:.2f}x"])
+        print(" | ".join(rows[-1]), flush=True)
+    if args.publish:
+        print(f"wrote {publish_table('steps_per_second', rows, ROOT / 'docs' / 'results')}; "
+              "python scripts/tables.py publishes it")
 
 
 if __name__ == "__main__":

@@ -93,3 +93,18 @@ def test_a_block_without_its_csv_is_an_error_naming_the_file(tmp_path: pathlib.P
     with pytest.raises(FileNotFoundError, match="nowhere.csv"):
         tables.updates(tmp_path)
     assert tables.main(["--check", "--root", str(tmp_path)]) == 2
+
+
+def test_a_table_a_benchmark_publishes_reaches_its_page(tmp_path: pathlib.Path) -> None:
+    from sb3_incrl.jsonio import publish_table
+
+    (tmp_path / "docs").mkdir()
+    page = tmp_path / "docs" / "speed.md"
+    page.write_text("# Speed\n\n<!-- table: speed -->\n<!-- /table -->\n\nMeasured.\n")
+    path = publish_table("speed", [("env", "steps/s"), ("Maze-v0", "66,964/s")], tmp_path / "docs" / "results")
+    assert path.read_text() == 'env,steps/s\nMaze-v0,"66,964/s"\n'
+    assert tables.main(["--check", "--root", str(tmp_path)]) == 1
+    assert tables.main(["--root", str(tmp_path)]) == 0
+    assert page.read_text() == (
+        "# Speed\n\n<!-- table: speed -->\n| env | steps/s |\n|---|---:|\n| Maze-v0 | 66,964/s |\n<!-- /table -->\n\nMeasured.\n"
+    )
