@@ -1,4 +1,4 @@
-"""The baselines after a drift, from the same pre-trained Q and model, as a table (the numbers in README.md).
+"""The baselines after a drift, from the same pre-trained Q and model, as a table (docs/guide/tabular_q.md shows it).
 
     python benchmarks/bench_baselines.py --problem maze --runs 6
     python benchmarks/bench_baselines.py --problem shortcut-maze-book --episodes 300 --kappa 1e-3 \

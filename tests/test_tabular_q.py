@@ -24,7 +24,7 @@ from sb3_incrl.envs import GridMaze, value_iteration
 
 from conftest import greedy_steps, table_of
 
-#: Budget documented in README: 300k steps, alpha 0.1, exploration annealed over the first half.
+#: Maze-v0 learned in 300k steps (alpha 0.1, exploration annealed over the first half), as the quickstart does before its drift.
 MAZE_BUDGET = 300_000
 
 

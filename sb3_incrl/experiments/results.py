@@ -186,7 +186,7 @@ def report_rows(report: Mapping[str, Any], part_name: str = "drift") -> list[lis
 
 
 def summary_table(summary: Mapping[str, Any]) -> str:
-    """The summary as a Markdown table (printed, and pasted in the README)."""
+    """The summary as a Markdown table (printed; the pages show it from ``summary.json`` through :func:`report_rows`)."""
     lines = [f"| {_HEADER}", "|---|---|---:|---:|---:|---:|---:|"]
     return "\n".join(lines + [f"| {row}" for row in _table_rows(summary)])
 
