@@ -35,6 +35,7 @@ SOURCES: dict[str, tuple[str, str]] = {
     "scale": ("docs/figures/scale.json", "benchmarks/bench_scale.py:table_rows"),
     "reproduce_maze": ("docs/results/reproduce_maze.json", "sb3_incrl.experiments.results:report_rows"),
     "reproduce_simple_maze": ("docs/results/reproduce_simple_maze.json", "sb3_incrl.experiments.results:report_rows"),
+    "reproduce_warehouse": ("docs/results/reproduce_warehouse.json", "sb3_incrl.experiments.results:report_rows"),
 }
 
 BLOCK = re.compile(r"^<!-- table: (?P<name>[A-Za-z0-9_.-]+) -->\n(?P<body>.*?)^<!-- /table -->$", re.M | re.S)
