@@ -33,7 +33,7 @@ from sb3_incrl.experiments.dispatch import run_tasks
 from sb3_incrl.experiments.engine import Protocol
 from sb3_incrl.experiments.methods import run_one
 from sb3_incrl.experiments.problems import PROBLEMS
-from sb3_incrl.jsonio import publish_table
+from sb3_incrl.experiments.results import publish_table
 
 HERE = Path(__file__).resolve().parent
 #: the C loop's steps/s by epsilon, measured on this project's 2-core machine; used when no C compiler is found

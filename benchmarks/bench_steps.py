@@ -24,7 +24,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 
 import sb3_incrl  # noqa: F401  (registers the mazes)
 from sb3_incrl import TabularQ, TabularVecEnv
-from sb3_incrl.jsonio import publish_table
+from sb3_incrl.experiments.results import publish_table
 
 ROOT = Path(__file__).resolve().parent.parent
 

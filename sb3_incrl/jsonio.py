@@ -2,11 +2,9 @@
 
 from __future__ import annotations
 
-import csv
-import io
 import json
 import os
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
@@ -88,17 +86,3 @@ def remove_temporaries(folder: Path) -> list[Path]:
     for p in stale:
         p.unlink(missing_ok=True)
     return stale
-
-
-def publish_table(name: str, rows: Sequence[Sequence[str]], folder: str | os.PathLike = "docs/results") -> Path:
-    """Write a measured table as ``<folder>/<name>.csv`` (header row first, cells as shown), atomically.
-
-    The published-table contract: the pages show it between ``<!-- table: <name> -->`` and
-    ``<!-- /table -->``, and ``python scripts/tables.py`` rewrites those blocks from this file.
-    """
-    path = Path(folder) / f"{name}.csv"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    buffer = io.StringIO()
-    csv.writer(buffer, lineterminator="\n").writerows(rows)
-    write_text_atomic(path, buffer.getvalue())
-    return path

@@ -96,13 +96,13 @@ def test_a_block_without_its_csv_is_an_error_naming_the_file(tmp_path: pathlib.P
 
 
 def test_a_table_a_benchmark_publishes_reaches_its_page(tmp_path: pathlib.Path) -> None:
-    from sb3_incrl.jsonio import publish_table
+    from sb3_incrl.experiments.results import publish_table
 
     (tmp_path / "docs").mkdir()
     page = tmp_path / "docs" / "speed.md"
     page.write_text("# Speed\n\n<!-- table: speed -->\n<!-- /table -->\n\nMeasured.\n")
     path = publish_table("speed", [("env", "steps/s"), ("Maze-v0", "66,964/s")], tmp_path / "docs" / "results")
-    assert path.read_text() == 'env,steps/s\nMaze-v0,"66,964/s"\n'
+    assert tables.read_rows(path) == [["env", "steps/s"], ["Maze-v0", "66,964/s"]]
     assert tables.main(["--check", "--root", str(tmp_path)]) == 1
     assert tables.main(["--root", str(tmp_path)]) == 0
     assert page.read_text() == (

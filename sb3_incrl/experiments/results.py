@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import csv
 import io
+import os
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -73,6 +74,18 @@ def write_csv_atomic(path: Path, rows: Iterable[Sequence[Any]]) -> None:
     text = io.StringIO(newline="")
     csv.writer(text).writerows(rows)
     write_text_atomic(path, text.getvalue())
+
+
+def publish_table(name: str, rows: Iterable[Sequence[Any]], folder: str | os.PathLike = "docs/results") -> Path:
+    """Write a measured table as ``<folder>/<name>.csv`` (header row first, cells as shown).
+
+    The published-table contract: the pages show it between ``<!-- table: <name> -->`` and
+    ``<!-- /table -->``, and ``python scripts/tables.py`` rewrites those blocks from this file.
+    """
+    path = Path(folder) / f"{name}.csv"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_csv_atomic(path, rows)
+    return path
 
 
 def _mean(values: Iterable[float]) -> float | None:
