@@ -9,11 +9,11 @@ from __future__ import annotations
 
 import io
 import math
-import os
+import pathlib
 import sys
 import time
 from collections.abc import Iterable, Mapping
-from typing import Any, ClassVar, NamedTuple, TypeVar
+from typing import Any, ClassVar, NamedTuple, TypeVar, cast
 
 import numpy as np
 import torch as th
@@ -130,11 +130,22 @@ class TabularQ(BaseAlgorithm):
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"TabularPolicy": TabularPolicy}
     policy: TabularPolicy
+    observation_space: spaces.Discrete
+    action_space: spaces.Discrete
+    # the hyperparameters, set from checked_hyperparameters
+    gamma: float
+    exploration: str
+    exploration_fraction: float
+    exploration_initial_eps: float
+    exploration_final_eps: float
+    exploration_initial_temperature: float
+    exploration_final_temperature: float
+    q_init: float
 
     def __init__(
         self,
         policy: str | type[TabularPolicy],
-        env: GymEnv | str,
+        env: GymEnv | str | None,
         learning_rate: float | Schedule = 0.01,
         gamma: float = 0.95,
         exploration: str = "epsilon_greedy",
@@ -193,6 +204,8 @@ class TabularQ(BaseAlgorithm):
         self.detector_timesteps = 0
         #: one JSON-able record per drift adapted to (written by IncrementalAdapt, saved with the model)
         self.adaptation_history: list[dict[str, Any]] = []
+        #: saves a callback asked for during the current step, written once the step is learned
+        self._saves_after_step: list[tuple[Any, ...]] | None = None
 
     def _setup_model(self) -> None:
         self._setup_lr_schedule()
@@ -224,10 +237,10 @@ class TabularQ(BaseAlgorithm):
     def _wrap_env(env: GymEnv, verbose: int = 0, monitor_wrapper: bool = True) -> VecEnv:
         """As SB3, but a single env goes into a :class:`TabularVecEnv` (no per-step deep copies)."""
         if not isinstance(env, VecEnv) and isinstance(env.observation_space, spaces.Discrete):
-            env = _patch_env(env)
-            if monitor_wrapper and not is_wrapped(env, Monitor):
-                env = Monitor(env)
-            env = TabularVecEnv([lambda: env])
+            single = _patch_env(env)
+            if monitor_wrapper and not is_wrapped(single, Monitor):
+                single = Monitor(single)
+            env = TabularVecEnv([lambda: single])
         return BaseAlgorithm._wrap_env(env, verbose, monitor_wrapper)
 
     def _exploration_code(self) -> int:
@@ -272,10 +285,16 @@ class TabularQ(BaseAlgorithm):
             check_finite_rewards(rewards, obs, actions, self.num_timesteps + 1)
             self.num_timesteps += env.num_envs
             callback.update_locals(locals())
-            continue_training = callback.on_step()
-            self._finish_step(obs, actions, rewards, new_obs, dones, infos, log_interval)
-            obs = new_obs
-            self._last_obs = env_obs
+            self._saves_after_step = []
+            try:
+                continue_training = callback.on_step()
+                self._finish_step(obs, actions, rewards, new_obs, dones, infos, log_interval)
+                obs = new_obs
+                self._last_obs = cast(np.ndarray, env_obs)
+            finally:
+                saves, self._saves_after_step = self._saves_after_step, None
+            for args in saves:
+                self.save(*args)
             if not continue_training:
                 break
         callback.on_training_end()
@@ -401,7 +420,7 @@ class TabularQ(BaseAlgorithm):
 
     def predict(
         self,
-        observation: np.ndarray | int,
+        observation: np.ndarray | dict[str, np.ndarray] | int,
         state: tuple[np.ndarray, ...] | None = None,
         episode_start: np.ndarray | None = None,
         deterministic: bool = False,
@@ -441,22 +460,29 @@ class TabularQ(BaseAlgorithm):
 
     def _excluded_save_params(self) -> list[str]:
         # Rebuilt on load from what is saved (the seed's stream is saved as its state array).
-        return [*super()._excluded_save_params(), "lr_schedule", "exploration_schedule"]
+        return [*super()._excluded_save_params(), "lr_schedule", "exploration_schedule", "_saves_after_step"]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         return ["policy", "env_model"], []
 
     def save(
         self,
-        path: str | os.PathLike | io.BufferedIOBase,
+        path: str | pathlib.Path | io.BufferedIOBase,
         exclude: Iterable[str] | None = None,
         include: Iterable[str] | None = None,
     ) -> None:
         """Save in SB3's zip format, every attribute as plain JSON (nothing pickled; see :meth:`load`).
 
         A space or a known schedule (SB3's and rl-zoo3's linear and constant ones) is written
-        as its parameters; an attribute JSON cannot hold is left out with a warning.
+        as its parameters; an attribute JSON cannot hold is left out with a warning. Called by a
+        callback during ``learn`` (SB3's ``CheckpointCallback``, ``EvalCallback``'s best model), the
+        file is written once that step is recorded and learned: callbacks run before the update,
+        when the env is a step ahead of ``_last_obs``, and a file written then would resume from
+        a state the env has already left.
         """
+        if self._saves_after_step is not None:
+            self._saves_after_step.append((path, exclude, include))
+            return
         excluded = set(exclude or ()) | set(self._excluded_save_params()) | set(self._get_torch_save_params()[0])
         excluded -= set(include or ())
         attributes = {name: value for name, value in self.__dict__.items() if name not in excluded}
@@ -464,9 +490,9 @@ class TabularQ(BaseAlgorithm):
         save_to_zip_file(path, data=data, params=self.get_parameters(), pytorch_variables=None)
 
     @classmethod
-    def load(  # type: ignore[override]
+    def load(
         cls: type[SelfTabularQ],
-        path: str | os.PathLike | io.BufferedIOBase,
+        path: str | pathlib.Path | io.BufferedIOBase,
         env: GymEnv | None = None,
         device: th.device | str = "auto",
         custom_objects: dict[str, Any] | None = None,
