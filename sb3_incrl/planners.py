@@ -28,26 +28,12 @@ from sb3_incrl.core.planning import (
     plan_batch,
 )
 from sb3_incrl.core.prql import Reuse, new_reuse, reuse_actions, reuse_after_step
+from sb3_incrl.validation import NON_NEGATIVE, UNIT, check_count, check_number
 
 _PLANNER_ARRAYS = tuple(
     name for name in Planner._fields if name not in ("method", "steps", "kappa", "theta", "tolerance")
 )
 _REUSE_ARRAYS = tuple(name for name in Reuse._fields if name not in ("nu", "upsilon", "delta_tau"))
-
-
-def _count(name: str, value: Any, low: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
-        raise ValueError(f"{name}={value!r} must be an integer >= {low}")
-    return int(value)
-
-
-def _real(name: str, value: Any, low: float, high: float = np.inf, low_open: bool = False) -> float:
-    ok = isinstance(value, (int, float, np.floating, np.integer)) and not isinstance(value, bool)
-    ok = ok and (low < value if low_open else low <= value) and value <= high
-    if not ok:
-        bracket = "(" if low_open else "["
-        raise ValueError(f"{name}={value!r} must be a number in {bracket}{low}, {high}]")
-    return float(value)
 
 
 class _Planning(TabularQ):
@@ -59,6 +45,17 @@ class _Planning(TabularQ):
     """
 
     plan_method: ClassVar[str]
+    planning_steps: int
+    # the planner's state (Planner's arrays), None until learn starts or a model is loaded
+    planner_known: np.ndarray | None
+    planner_position: np.ndarray | None
+    planner_counters: np.ndarray | None
+    planner_last_tried: np.ndarray | None
+    planner_heap_pair: np.ndarray | None
+    planner_heap_priority: np.ndarray | None
+    planner_heap_where: np.ndarray | None
+    planner_indptr: np.ndarray | None
+    planner_predecessors: np.ndarray | None
 
     def __init__(
         self,
@@ -70,10 +67,10 @@ class _Planning(TabularQ):
         theta: float = 0.0,
         **kwargs: Any,
     ) -> None:
-        self.planning_steps = _count("planning_steps", planning_steps, 0)
-        self.reward_tolerance = _real("reward_tolerance", reward_tolerance, 0.0)
-        self.kappa = _real("kappa", kappa, 0.0)
-        self.theta = _real("theta", theta, 0.0)
+        self.planning_steps = check_count("planning_steps", planning_steps, minimum=0)
+        self.reward_tolerance = check_number("reward_tolerance", reward_tolerance, NON_NEGATIVE)
+        self.kappa = check_number("kappa", kappa, NON_NEGATIVE)
+        self.theta = check_number("theta", theta, NON_NEGATIVE)
         super().__init__(policy, env, **kwargs)
 
     def _setup_model(self) -> None:
@@ -222,6 +219,17 @@ class PRQL(TabularQ):
         ``TabularQ``'s ``q_table``); the new Q starts at ``q_init`` as usual.
     """
 
+    # the reuse state (Reuse's arrays)
+    reuse_q_old: np.ndarray
+    reuse_gains: np.ndarray
+    reuse_uses: np.ndarray
+    reuse_schedule: np.ndarray
+    reuse_reusing: np.ndarray
+    reuse_psi: np.ndarray
+    reuse_gain: np.ndarray
+    reuse_discount: np.ndarray
+    reuse_starting: np.ndarray
+
     def __init__(
         self,
         policy: Any,
@@ -233,10 +241,10 @@ class PRQL(TabularQ):
         delta_tau: float = 0.05,
         **kwargs: Any,
     ) -> None:
-        self.psi = _real("psi", psi, 0.0, 1.0)
-        self.nu = _real("nu", nu, 0.0, 1.0)
-        self.upsilon = _real("upsilon", upsilon, 0.0, 1.0)
-        self.delta_tau = _real("delta_tau", delta_tau, 0.0)
+        self.psi = check_number("psi", psi, UNIT)
+        self.nu = check_number("nu", nu, UNIT)
+        self.upsilon = check_number("upsilon", upsilon, UNIT)
+        self.delta_tau = check_number("delta_tau", delta_tau, NON_NEGATIVE)
         self._old_q_table = old_q_table
         super().__init__(policy, env, **kwargs)
 
