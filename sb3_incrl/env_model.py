@@ -41,7 +41,8 @@ class EnvModel:
 
     def visited_pairs(self) -> tuple[np.ndarray, np.ndarray]:
         """``(states, actions)`` of the recorded pairs, in row-major order."""
-        return np.nonzero(self.arrays.count)
+        states, actions = np.nonzero(self.arrays.count)
+        return states, actions
 
     def rewards(self) -> np.ndarray:
         """``(S, A)`` recorded mean rewards, NaN for pairs never taken."""

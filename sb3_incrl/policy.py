@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
@@ -21,6 +22,8 @@ class TabularPolicy(BasePolicy):
     """
 
     q_table: th.Tensor
+    observation_space: spaces.Discrete
+    action_space: spaces.Discrete
 
     def __init__(
         self,
@@ -41,7 +44,7 @@ class TabularPolicy(BasePolicy):
         """Numpy view sharing memory with :attr:`q_table` (``load_state_dict`` copies in place)."""
         return self._q_view
 
-    def load_q_table(self, state_dict: dict[str, th.Tensor]) -> None:
+    def load_q_table(self, state_dict: Mapping[str, th.Tensor]) -> None:
         """Copy a saved table into :attr:`q_table` in place (the numpy view stays valid), checked first."""
         if set(state_dict) != {"q_table"}:
             raise ValueError(f"the policy's saved state has {sorted(state_dict)}, expected ['q_table']")
@@ -72,7 +75,7 @@ class TabularPolicy(BasePolicy):
 
     def predict(
         self,
-        observation: np.ndarray | int,
+        observation: np.ndarray | dict[str, np.ndarray] | int,
         state: tuple[np.ndarray, ...] | None = None,
         episode_start: np.ndarray | None = None,
         deterministic: bool = False,

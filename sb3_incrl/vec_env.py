@@ -52,7 +52,7 @@ class TabularVecEnv(DummyVecEnv):
         # The int64 buffer would silently turn an observation 1.7 into state 1: refuse it here.
         if type(obs) is not int:
             check_integer_observation(obs)
-        self.buf_obs[None][env_idx] = obs
+        self.buf_obs[None][env_idx] = obs  # type: ignore[index]  # DummyVecEnv keys a non-Dict space's buffer by None
 
     def _obs_from_buf(self) -> VecEnvObs:
-        return self.buf_obs[None].copy()
+        return self.buf_obs[None].copy()  # type: ignore[index]  # as above

@@ -18,7 +18,7 @@ table cannot: it gives each pair one successor, and the table driver's model has
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import gymnasium as gym
 import numba as nb
@@ -153,7 +153,7 @@ def _result(original, drift, observed, steps, episodes, covered, n_sum, rho) -> 
     )
 
 
-def checked_state(value: object, n_states: int, what: str) -> int:
+def checked_state(value: Any, n_states: int, what: str) -> int:
     """An env's observation as a table index, refused before compiled code if it is not one.
 
     The detector steps an env the caller chose; an out-of-range state would be an unchecked

@@ -27,7 +27,7 @@ class ModelArrays(NamedTuple):
     episode (a terminal transition is never bootstrapped).
     """
 
-    count: np.ndarray
+    count: np.ndarray  # type: ignore[assignment]  # the field shadows tuple.count, which no code here calls
     reward_sum: np.ndarray
     reward_last: np.ndarray
     successor: np.ndarray

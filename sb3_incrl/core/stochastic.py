@@ -285,7 +285,7 @@ def adapt_after_change(
     neighbourhood is swept on the model and fused into Q."""
     drift = np.zeros(q.shape, np.bool_)
     drift[s, a] = True
-    found = DetectionResult(drift, empty_model(*q.shape, 1), 0, 0, 0, 0, 1.0, True)
+    found = DetectionResult(drift, empty_model(q.shape[0], q.shape[1], 1), 0, 0, 0, 0, 1.0, True)
     return adapt_q_table(q, model, found, m, gamma, theta, max_sweeps)
 
 
