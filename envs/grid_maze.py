@@ -116,9 +116,8 @@ def _parse_layout(text: str, source: str) -> tuple[np.ndarray, Cell, Cell]:
                 f"{source}: exactly one {char!r} ({what}) is required, found {len(found)}"
                 + (f" (at {where})" if where else "")
             )
-    start = tuple(int(x) for x in np.argwhere(grid == "S")[0])
-    goal = tuple(int(x) for x in np.argwhere(grid == "G")[0])
-    return grid == "#", start, goal
+    (start_row, start_col), (goal_row, goal_col) = np.argwhere(grid == "S")[0], np.argwhere(grid == "G")[0]
+    return grid == "#", (int(start_row), int(start_col)), (int(goal_row), int(goal_col))
 
 
 def grid_table(
@@ -195,7 +194,15 @@ class GridMaze(gymnasium.Env):
     """
 
     metadata = {"render_modes": ["ansi", "rgb_array"], "render_fps": 8}
-    drift_kinds = ("add_obstacle", "remove_obstacle", "move_goal", "set_layout", "set_slip", "add_hole", "add_door")
+    drift_kinds: tuple[str, ...] = (
+        "add_obstacle",
+        "remove_obstacle",
+        "move_goal",
+        "set_layout",
+        "set_slip",
+        "add_hole",
+        "add_door",
+    )
 
     def __init__(
         self,
@@ -228,11 +235,11 @@ class GridMaze(gymnasium.Env):
     @staticmethod
     def _layout_source(layout: str | None, layout_file: str | os.PathLike | None) -> tuple[str, str]:
         """(text, source name for error messages) from exactly one of the two arguments."""
-        if (layout is None) == (layout_file is None):
-            raise ValueError("give exactly one of layout (ASCII text) or layout_file")
-        if layout is not None:
+        if layout is not None and layout_file is None:
             return layout, "layout"
-        return read_layout_file(layout_file)
+        if layout_file is not None and layout is None:
+            return read_layout_file(layout_file)
+        raise ValueError("give exactly one of layout (ASCII text) or layout_file")
 
     def _set(self, walls: np.ndarray, start: Cell, goal: Cell) -> None:
         """Install a layout and rebuild the transition table used by step()."""
@@ -396,10 +403,9 @@ class GridMaze(gymnasium.Env):
         return self._agent, {}
 
     def step(self, action: int) -> tuple[int, SupportsFloat, bool, bool, dict[str, Any]]:
-        try:
-            row = self._table[self._agent]
-        except TypeError:
-            raise ResetNeeded("call reset() before step()") from None
+        if self._agent is None:
+            raise ResetNeeded("call reset() before step()")
+        row = self._table[self._agent]
         if not 0 <= action < 4:
             raise ValueError(f"action {action!r} is not in 0..3 ({', '.join(ACTION_NAMES)})")
         if self._slip > 0.0 and self.np_random.random() < self._slip:

@@ -194,7 +194,8 @@ class LargeGrid(GridMaze):
             view = array.view()
             view.flags.writeable = False
             views.append(view)
-        return transition_table(*views, self.cell_to_state(self._start))
+        next_state, reward, terminal = views
+        return transition_table(next_state, reward, terminal, self.cell_to_state(self._start))
 
     def close_segment(self, cell: Any, length: int, direction: str = "right") -> None:
         """Close ``length`` cells from ``cell`` going ``direction`` ("right" or "down"); walls on the way stay."""

@@ -77,8 +77,8 @@ def world_table(
     scratch = copy.deepcopy(world)
     for y in range(height):
         for x in range(width):
-            kind = cell_type(world, x, y)
-            if kind in TERMINAL_OBJECTS or not (kind is None or world.grid.get(x, y).can_overlap()):
+            kind, cell = cell_type(world, x, y), world.grid.get(x, y)
+            if kind in TERMINAL_OBJECTS or not (cell is None or cell.can_overlap()):
                 continue
             for direction in range(4):
                 s = (y * width + x) * 4 + direction
@@ -182,6 +182,8 @@ class MiniGridTabular(gym.Env):
 
     def goal_steps(self) -> int:
         """Steps of the shortest route from the start to the goal (lava ends an episode without it)."""
+        if self.goal_reward is None:
+            raise ValueError("goal_steps needs a constant goal_reward (this world keeps MiniGrid's reward)")
         next_state, reward, terminal = self.transition_table()
         return shortest_path_lengths(next_state, terminal & (reward == float(self.goal_reward)), self.start_state)
 

@@ -20,7 +20,7 @@ the ``Discrete`` state. :class:`NSGymDiscrete` gives it, and:
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any, SupportsFloat
 
 import gymnasium
@@ -107,7 +107,7 @@ def ns_frozen_lake(
 ) -> NSGymDiscrete:
     """NS-Gym's FrozenLake whose slip distribution (intended, right of it, left of it) is ``slip``
     and becomes ``changes[t]`` after t steps of the whole run (``global_time``)."""
-    limit = {} if max_episode_steps is None else {"max_episode_steps": max_episode_steps}
+    limit: dict[str, Any] = {} if max_episode_steps is None else {"max_episode_steps": max_episode_steps}
     base = gymnasium.make("FrozenLake-v1", map_name=map_name, is_slippery=False, **limit)
     env = ns_gym.wrappers.NSFrozenLakeWrapper(
         base,
@@ -127,7 +127,7 @@ def ns_cliff_walking(
     max_episode_steps: int | None = 1000,
 ) -> NSGymDiscrete:
     """NS-Gym's CliffWalking whose slip distribution (intended, right, left, back) becomes ``changes[t]``."""
-    limit = {} if max_episode_steps is None else {"max_episode_steps": max_episode_steps}
+    limit: dict[str, Any] = {} if max_episode_steps is None else {"max_episode_steps": max_episode_steps}
     base = gymnasium.make("CliffWalking-v1", **limit)
     env = ns_gym.wrappers.NSCliffWalkingWrapper(
         base,
@@ -141,7 +141,7 @@ def ns_cliff_walking(
 
 
 #: NS-Gym's builders by world name, for :func:`slip_change_tables`
-WORLDS = {"frozen_lake": ns_frozen_lake, "cliff_walking": ns_cliff_walking}
+WORLDS: dict[str, Callable[..., NSGymDiscrete]] = {"frozen_lake": ns_frozen_lake, "cliff_walking": ns_cliff_walking}
 
 
 def slip_change_tables(

@@ -49,7 +49,7 @@ class ToyTextDrifts(gymnasium.Wrapper):
         hole pays as much as ice, so no reward changes and IncrementalAdapt cannot see the
         drift: give the env ``reward_schedule: [1, -1, 0]``.
         """
-        lake = self.env.unwrapped
+        lake: Any = self.env.unwrapped  # gymnasium's FrozenLakeEnv (its attributes carry no types)
         row, col = check_cell(cell, lake.nrow, lake.ncol, "add_hole")
         if lake.desc[row, col] != b"F":
             raise ValueError(
@@ -70,7 +70,7 @@ class ToyTextDrifts(gymnasium.Wrapper):
         (gymnasium's ``is_slippery`` is p = 2/3); p = 0 makes the lake deterministic."""
         if isinstance(p, bool) or not isinstance(p, (int, float, np.integer, np.floating)) or not 0.0 <= p <= 1.0:
             raise ValueError(f"set_slip: p={p!r} must be a probability in [0, 1]")
-        lake = self.env.unwrapped
+        lake: Any = self.env.unwrapped  # as in add_hole
         n_actions = lake.action_space.n
         for s, actions in lake.P.items():
             # the outcome of moving in each direction: the only entry, or the middle one of a slippery row
@@ -83,7 +83,7 @@ class ToyTextDrifts(gymnasium.Wrapper):
 
     def add_cliff(self, cell: Any) -> None:
         """CliffWalking: a cell becomes cliff (-100 and back to the start, as the others)."""
-        walk = self.env.unwrapped
+        walk: Any = self.env.unwrapped  # gymnasium's CliffWalkingEnv (its attributes carry no types)
         rows, cols = walk.shape
         row, col = check_cell(cell, rows, cols, "add_cliff")
         state = row * cols + col

@@ -19,7 +19,7 @@ import copy
 import os
 import re
 from collections.abc import Sequence
-from typing import Any, NamedTuple, SupportsFloat
+from typing import Any, NamedTuple, SupportsFloat, cast
 
 import gymnasium
 import numpy as np
@@ -197,6 +197,7 @@ class Warehouse(gymnasium.Env):
     """
 
     metadata = {"render_modes": ["ansi", "rgb_array"], "render_fps": 8}
+    observation_space: spaces.Discrete
     drift_kinds = (
         "add_obstacle",
         "remove_obstacle",
@@ -315,7 +316,8 @@ class Warehouse(gymnasium.Env):
         """Copies of (next_state, reward, terminal): the current robot's, or with
         ``task_in_state`` the block-diagonal table of all robots (block k = robot k)."""
         if not self.task_in_state:
-            return tuple(a.copy() for a in self._tables[self.robot])  # type: ignore[return-value]
+            next_state, reward, terminal = self._tables[self.robot]
+            return next_state.copy(), reward.copy(), terminal.copy()
         n_cells = self.rows * self.cols
         next_state = np.concatenate([ns + k * n_cells for k, (ns, _, _) in enumerate(self._tables)])
         reward = np.concatenate([rw for _, rw, _ in self._tables])
@@ -505,5 +507,5 @@ def robot_env_fns(env_id: str = "sb3_incrl/Warehouse-v0", **kwargs: Any) -> list
     """One factory per robot of the layout, for ``DummyVecEnv``: the shared-table setting
     (``task_in_state=True`` is implied, so that the robots' states do not overlap)."""
     kwargs = {**kwargs, "task_in_state": True}
-    n_robots = gymnasium.make(env_id, **kwargs).unwrapped.n_robots
+    n_robots = cast(Warehouse, gymnasium.make(env_id, **kwargs).unwrapped).n_robots
     return [lambda k=k: gymnasium.make(env_id, **{**kwargs, "robot": k}) for k in range(n_robots)]

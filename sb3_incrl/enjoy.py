@@ -160,7 +160,7 @@ def walk_greedy(model: TabularQ, env: gym.Env, max_steps: int, seed: int, with_f
 
 def path_on_map(env: gym.Env, states: list[int]) -> str:
     """The env's ASCII layout with '*' on every cell walked (start and goal keep their letter)."""
-    unwrapped = env.unwrapped
+    unwrapped: Any = env.unwrapped  # a world of ours (GridMaze, Warehouse), with a layout and cells
     rows = [list(line) for line in unwrapped.layout.splitlines()]
     for state in states:
         row, col = unwrapped.state_to_cell(state)
@@ -169,7 +169,7 @@ def path_on_map(env: gym.Env, states: list[int]) -> str:
     return "\n".join("".join(row) for row in rows)
 
 
-def path_image(unwrapped: gym.Env, states: list[int]) -> Any:
+def path_image(unwrapped: Any, states: list[int]) -> Any:
     """``render_image`` of the path: GridMaze takes ``path``, Warehouse ``routes`` per robot."""
     parameters = inspect.signature(unwrapped.render_image).parameters
     if "path" in parameters:

@@ -91,8 +91,9 @@ def _encode(name: str, value: Any, progress_remaining: float) -> Any:
         if value is not TabularPolicy:
             raise TypeError(f"policy class {value.__qualname__} (only TabularPolicy is saved by name)")
         return {_TAG: "policy", "name": "TabularPolicy"}
-    if callable(value) and schedule_parameters(value) is not None:
-        return {_TAG: "schedule", **schedule_parameters(value)}
+    parameters = schedule_parameters(value) if callable(value) else None
+    if parameters is not None:
+        return {_TAG: "schedule", **parameters}
     if callable(value) and name == "learning_rate":
         current = float(value(progress_remaining))
         warnings.warn(

@@ -133,6 +133,7 @@ def study_overrides(storage: str, study_name: str, trial_id: int | None, section
     rl-zoo3's ``--storage``; the IncrementalAdapt parameters merge into the section's entry.
     """
     import optuna
+    import optuna.storages.journal
 
     backend: Any = storage
     if storage.endswith(".log"):

@@ -29,7 +29,7 @@ import numpy as np
 import yaml
 from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback, EvalCallback
 from stable_baselines3.common.env_util import make_vec_env
-from stable_baselines3.common.vec_env import SubprocVecEnv, VecEnv
+from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv
 
 import sb3_incrl  # noqa: F401  (registers the environments)
 from sb3_incrl.algorithm import TabularQ
@@ -53,7 +53,7 @@ from sb3_incrl.vec_env import TabularVecEnv
 #: the shipped config (zoo_configs/ is installed as sb3_incrl.zoo_configs, editable or not)
 DEFAULT_CONFIG = str(importlib.resources.files("sb3_incrl.zoo_configs").joinpath("tabular_q.yml"))
 #: "dummy" is SB3's DummyVecEnv without its per-step deep copies (integer observations)
-VEC_ENVS = {"dummy": TabularVecEnv, "subproc": SubprocVecEnv}
+VEC_ENVS: dict[str, type[DummyVecEnv] | type[SubprocVecEnv]] = {"dummy": TabularVecEnv, "subproc": SubprocVecEnv}
 HISTORY_FILE = "adaptation_history.json"
 
 
@@ -144,7 +144,7 @@ def make_envs(
     seed: int | None,
     env_kwargs: dict[str, Any],
     monitor_dir: str | None = None,
-    vec_env_cls: type[VecEnv] = TabularVecEnv,
+    vec_env_cls: type[DummyVecEnv] | type[SubprocVecEnv] = TabularVecEnv,
     follow_drifts: bool = False,
 ) -> VecEnv:
     """The VecEnv rl-zoo3's ExperimentManager.create_envs would build (Monitor, then wrappers).

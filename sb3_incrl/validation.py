@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import math
 from numbers import Integral, Real
-from typing import Any, NamedTuple
+from typing import Any, Literal, NamedTuple, overload
 
 import numba as nb
 import numpy as np
@@ -72,6 +72,10 @@ def check_number(name: str, value: Any, allowed: Interval = ANY_FINITE) -> float
     return value
 
 
+@overload
+def check_count(name: str, value: Any, minimum: int = 1, allow_none: Literal[False] = False) -> int: ...
+@overload
+def check_count(name: str, value: Any, minimum: int = 1, allow_none: bool = ...) -> int | None: ...
 def check_count(name: str, value: Any, minimum: int = 1, allow_none: bool = False) -> int | None:
     """``value`` as an int if it is an integer >= ``minimum`` (or None when allowed)."""
     if value is None and allow_none:

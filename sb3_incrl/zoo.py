@@ -67,9 +67,10 @@ def register_algorithm() -> None:
 
     ALGOS.setdefault(ALGO_NAME, TabularQ)
     hyperparams_opt.HYPERPARAMS_SAMPLER.setdefault(ALGO_NAME, optimize.sample_tabular_q_params)
-    hyperparams_opt.HYPERPARAMS_CONVERTER.setdefault(ALGO_NAME, optimize.convert_tabular_q_params)
-    exp_manager.EvalCallback = FollowingEval
-    exp_manager.TrialEvalCallback = following_trial_eval_class()
+    hyperparams_opt.HYPERPARAMS_CONVERTER.setdefault(ALGO_NAME, optimize.convert_tabular_q_params)  # type: ignore[arg-type]  # rl-zoo3 types its converters' argument as a dict, ours takes any Mapping
+    # rl-zoo3 has no hook for its evaluation callbacks: the module's classes are replaced (a subclass each)
+    exp_manager.EvalCallback = FollowingEval  # type: ignore[misc, assignment]
+    exp_manager.TrialEvalCallback = following_trial_eval_class()  # type: ignore[misc, assignment]
     exp_manager.get_callback_list = tuned_callback_list
 
 

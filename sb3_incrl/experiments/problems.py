@@ -76,7 +76,7 @@ class Problem:
 
     def make_env(self, drifted: bool, max_episode_steps: int | None = None) -> gym.Env:
         """The environment (with its registered wrappers) in the original or drifted layout."""
-        limit = {} if max_episode_steps is None else {"max_episode_steps": max_episode_steps}
+        limit: dict[str, Any] = {} if max_episode_steps is None else {"max_episode_steps": max_episode_steps}
         env = gym.make(self.env_id, **limit, **self.env_kwargs)
         if drifted:
             for drift in self.drifts:
@@ -91,7 +91,7 @@ class Problem:
         """
         key = (repr(self), drifted, float(gamma))
         if key not in _TABLES:
-            env = self.make_env(drifted).unwrapped
+            env: Any = self.make_env(drifted).unwrapped  # a world of ours: GridMaze, LargeGrid, Warehouse
             next_state, reward, terminal = env.transition_table()
             start = start_state(env)
             steps, value = optimal_route(next_state, reward, terminal, start, gamma)
@@ -102,7 +102,7 @@ class Problem:
 _TABLES: dict[tuple[str, bool, float], Tables] = {}
 
 
-def start_state(env: gym.Env) -> int:
+def start_state(env: Any) -> int:
     """The start as a state index (GridMaze gives a cell, other envs may give the state)."""
     start = env.start
     return int(env.cell_to_state(start)) if isinstance(start, tuple) else int(start)

@@ -452,6 +452,7 @@ def run_one_stochastic(
     slots = original.next_state.shape[2] + changed.next_state.shape[2]  # every successor of both worlds
     pre = pretrain(original, protocol, exploration, stage_rng(seed, run_index, exploration, "pretrain"), slots)
     worlds = {"original": original, "drifted": changed}
+    cap = problem.max_episode_steps if protocol.max_episode_steps is None else protocol.max_episode_steps
     q_star = {k: optimal_values(t, protocol.gamma) for k, t in worlds.items()}
     v_star = {k: float(q_star[k][1][t.start]) for k, t in worlds.items()}
     records = {
@@ -463,9 +464,7 @@ def run_one_stochastic(
         "exploration": exploration,
         "seed": int(seed),
         "run": int(run_index),
-        "optimal_steps": {
-            k: greedy_expected_steps(t, q_star[k][0], protocol.max_episode_steps) for k, t in worlds.items()
-        },
+        "optimal_steps": {k: greedy_expected_steps(t, q_star[k][0], cap) for k, t in worlds.items()},
         "optimal_return": v_star,
         "pretrain": pre.record,
         "methods": records,
