@@ -321,6 +321,7 @@ def test_a_foreign_config_json_is_refused(tmp_path, capsys) -> None:
     assert "config.json was not written by sb3-incrl reproduce" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_a_damaged_run_file_is_named_and_resume_recomputes_it(tmp_path, capsys) -> None:
     argv = ["reproduce", "simple-maze", "--runs", "2", "--episodes", "5", "--exploration", "epsilon_greedy",
             "--jobs", "1", "--out", str(tmp_path), "--no-progress"]

@@ -47,6 +47,7 @@ def test_threshold_follows_the_false_alarm_rate_and_refuses_bad_rates():
 
 
 @pytest.mark.parametrize("probs", [[1 / 3, 1 / 3, 1 / 3], [0.9, 0.05, 0.05], [1.0]])
+@pytest.mark.slow
 def test_no_alarm_on_a_stationary_pair(probs):
     model, stats = _pair()
     step, verdict = _stream(model, stats, np.array(probs), np.array([0.0, 1.0, -1.0]), 10.0, 200_000, H, make_rng(3))
@@ -99,6 +100,7 @@ def _two_reward_world(bump_reward: float):
     return stochastic_table(next_state, probability, terminal, reward, start=0)
 
 
+@pytest.mark.slow
 def test_a_two_reward_successor_is_no_change_and_a_deterministic_reward_change_is_found_in_a_few_visits():
     table = _two_reward_world(-1.0)
     q, model, stats = np.zeros((2, 2)), empty_model(2, 2, 4), empty_stats(2, 2, 4)

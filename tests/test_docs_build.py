@@ -14,6 +14,7 @@ pytest.importorskip("mkdocstrings", reason="the 'docs' extra (mkdocs, mkdocstrin
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 
 
+@pytest.mark.slow
 def test_mkdocs_build_strict(tmp_path: pathlib.Path) -> None:
     site = tmp_path / "site"
     result = subprocess.run([sys.executable, "-m", "mkdocs", "build", "--strict", "-d", str(site)],

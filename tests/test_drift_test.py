@@ -144,6 +144,7 @@ class RouteWatch(BaseCallback):
 
 
 @pytest.mark.parametrize("change_test", ["exact", "statistical"])
+@pytest.mark.slow
 def test_new_hole_with_the_same_reward_is_found_and_avoided(change_test: str) -> None:
     model = TabularQ("TabularPolicy", lake(), learning_rate=0.1, seed=0, exploration_final_eps=0.0)
     model.learn(60_000)

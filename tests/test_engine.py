@@ -52,6 +52,7 @@ def _z(a: np.ndarray, b: np.ndarray) -> float:
     return abs(a.mean() - b.mean()) / max(se, 1e-9)
 
 
+@pytest.mark.slow
 def test_sb3_path_gives_the_engine_curves_on_simple_maze() -> None:
     """The whole protocol (pre-training, drift, three methods) through model.learn, 20 seeds."""
     problem = PROBLEMS["simple-maze"]
@@ -72,6 +73,7 @@ def test_sb3_path_gives_the_engine_curves_on_simple_maze() -> None:
     assert inc_e.mean() < without_e.mean()  # the curves compared are not all alike
 
 
+@pytest.mark.slow
 def test_sb3_path_gives_the_engine_curves_on_maze_after_the_drift() -> None:
     """Maze-v0 after the drift, from the same pre-trained Q, the scheme through IncrementalAdapt, 20 seeds.
 
@@ -107,6 +109,7 @@ def simple_maze_pretrained():
 
 
 @pytest.mark.parametrize("method", [m for m in SB3_METHODS if m not in PAPER_METHODS])
+@pytest.mark.slow
 def test_sb3_path_gives_the_engine_curves_for_every_other_method(method: str, simple_maze_pretrained) -> None:
     """Each baseline and scheme variant through model.learn (its SB3 class or IncrementalAdapt's options) learns
     as the engine's method does from the same pre-trained Q: the same curve and costs within 4 standard errors."""

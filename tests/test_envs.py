@@ -314,6 +314,7 @@ def test_gym_make(env_id: str) -> None:
     assert env_id in gym.registry
 
 
+@pytest.mark.slow
 def test_module_prefix_make_in_fresh_interpreter() -> None:
     """gymnasium >= 1.0 loads no plugins: the 'module:' prefix imports what registers the ids."""
     code = (

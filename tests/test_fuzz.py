@@ -7,7 +7,10 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 
+
+@pytest.mark.slow
 def test_random_spaces_observations_and_rewards_never_crash_and_are_refused_exactly() -> None:
     script = Path(__file__).with_name("fuzz_boundary.py")
     done = subprocess.run([sys.executable, str(script), "300", "9"], capture_output=True, text=True, timeout=120)

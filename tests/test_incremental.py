@@ -169,6 +169,7 @@ def test_trigger_pair_the_detector_missed_is_a_drift_pair_of_its_own() -> None:
         (state((13, 11)), LEFT), (state((14, 10)), UP)}
 
 
+@pytest.mark.slow
 def test_stationary_maze_never_adapts() -> None:
     model = TabularQ("TabularPolicy", MAZE, seed=3)
     adapt = IncrementalAdapt()

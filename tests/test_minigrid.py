@@ -42,6 +42,7 @@ def test_steps_follow_minigrid_exactly() -> None:
     assert env.goal_steps() == 11
 
 
+@pytest.mark.slow
 def test_distshift_adapts_faster_than_old_policy_and_scratch() -> None:
     budget = 15_000
     for seed in range(3):

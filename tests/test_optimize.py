@@ -51,6 +51,7 @@ def load_study(storage: pathlib.Path, name: str) -> optuna.Study:
     return optuna.load_study(study_name=name, storage=backend)
 
 
+@pytest.mark.slow
 def test_sb3_incrl_train_optimize_then_train_with_the_best_trial(tmp_path, conf) -> None:
     logs = tmp_path / "logs"
     assert cli.main(["train", "--env", SIMPLE, "-conf", str(conf), "-optimize", "-f", str(logs), *SEARCH]) == 0

@@ -127,6 +127,7 @@ def test_without_re_measuring_old_and_new_outcomes_stay_mixed():
     assert len(stale) >= 5  # records still mostly the old slip, which a sweep would back up (20 measured)
 
 
+@pytest.mark.slow
 def test_sb3_loop_re_measures_after_a_slip_change():
     drift_at = 60_000
     env = DriftSchedule(ToyTextDrifts(gym.make("FrozenLake-v1", is_slippery=True)),

@@ -27,6 +27,7 @@ def _reproduce(out: Path, *extra: str) -> dict:
 
 
 @pytest.mark.parametrize("problem", ["maze", "simple-maze"])
+@pytest.mark.slow
 def test_small_reproduction_incremental_learning_beats_both_direct_methods(problem: str, tmp_path: Path) -> None:
     data = _reproduce(tmp_path, problem, "--runs", "10", "--episodes", "100", "--jobs", "2")
     for exploration in ("epsilon_greedy", "softmax"):
@@ -48,6 +49,7 @@ def _run_files(out: Path) -> dict[str, int]:
     return {str(p.relative_to(out)): p.stat().st_mtime_ns for p in sorted((out / "runs").rglob("run_*.json"))}
 
 
+@pytest.mark.slow
 def test_an_interrupted_reproduction_resumes_without_losing_or_repeating_runs(tmp_path: Path) -> None:
     args = ["reproduce", "maze", "--runs", "8", "--episodes", "200", "--exploration", "softmax", "--jobs", "1",
             "--out", str(tmp_path), "--no-progress"]
@@ -112,6 +114,7 @@ def test_an_out_holding_another_experiment_is_refused(tmp_path, capsys) -> None:
     assert {p: p.stat().st_mtime_ns for p in tmp_path.rglob("*")} == before
 
 
+@pytest.mark.slow
 def test_runs_through_a_local_ray_instance_give_the_same_numbers() -> None:
     ray = pytest.importorskip("ray", reason="the optional extra 'ray' (pip install 'sb3-incrl[ray]') is not installed")
     problem, protocol = PROBLEMS["simple-maze"], Protocol(episodes=20, pretrain_episodes=50)

@@ -72,6 +72,7 @@ def test_greedy_routes_are_judged_by_return_not_length() -> None:
     assert maze.optimal_steps == shortest_path_lengths(maze.next_state, maze.terminal, maze.start) == 43
 
 
+@pytest.mark.slow
 def test_incremental_learning_beats_both_direct_methods_on_every_drift_type(reproduction) -> None:
     _, data = reproduction
     assert list(data["summary"]) == list(WAREHOUSE_DRIFTS)
@@ -114,6 +115,7 @@ def test_pictures_show_optimal_routes_before_and_incremental_routes_after(reprod
         assert image.ndim == 3 and image.shape[0] > 300 and image.shape[1] > 800
 
 
+@pytest.mark.slow
 def test_outputs_exist_load_back_and_resume(reproduction) -> None:
     out, data = reproduction
     problems = WAREHOUSE.problems

@@ -27,6 +27,7 @@ def test_reward_noise_is_gaussian_and_repeats_with_the_seed():
         RewardNoise(gym.make("sb3_incrl/SimpleMaze-v0"), sd=-1)
 
 
+@pytest.mark.slow
 def test_statistical_mode_finds_no_drift_on_stationary_slippery_frozen_lake():
     env = gym.make("FrozenLake-v1", map_name="8x8", is_slippery=True)
     model = TabularQ("TabularPolicy", env, learning_rate=0.1, gamma=0.99, exploration_fraction=0.2, seed=0)
@@ -36,6 +37,7 @@ def test_statistical_mode_finds_no_drift_on_stationary_slippery_frozen_lake():
     assert model.env_model.n_pairs > 150
 
 
+@pytest.mark.slow
 def test_statistical_mode_finds_the_drift_on_a_noisy_maze_and_replaces_the_record():
     drift_at = 60_000
     env = DriftSchedule(RewardNoise(gym.make("sb3_incrl/SimpleMaze-v0"), sd=10.0),

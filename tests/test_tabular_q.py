@@ -33,6 +33,7 @@ def frozen_lake(**kwargs) -> gym.Env:
 
 
 @pytest.mark.parametrize("exploration", ["epsilon_greedy", "softmax"])
+@pytest.mark.slow
 def test_learns_the_optimal_37_step_path_on_maze(exploration: str) -> None:
     env = gym.make("sb3_incrl/Maze-v0")
     model = TabularQ("TabularPolicy", env, learning_rate=0.1, exploration=exploration, seed=1)
@@ -48,6 +49,7 @@ def test_learns_the_optimal_37_step_path_on_maze(exploration: str) -> None:
         state = int(table.next_state[state, action])
 
 
+@pytest.mark.slow
 def test_solves_frozen_lake_8x8() -> None:
     model = TabularQ("TabularPolicy", frozen_lake(), learning_rate=0.1, seed=0)
     model.learn(60_000)

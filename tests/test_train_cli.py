@@ -153,6 +153,7 @@ def test_enjoy_errors(logs: pathlib.Path, capsys: pytest.CaptureFixture, argv: l
     ("CliffWalking-v1", 15, -15.0, "o  o  o  o  o  C"),  # ansi frame: (2, 5) is cliff now
     ("sb3_incrl/Warehouse-v0", 21, 100.0, "#.PPPP.PPPP=PPPP*#"),  # map: aisle closed, path around it
 ])
+@pytest.mark.slow
 def test_other_shipped_sections_drift_and_adapt(tmp_path, capsys, env_id, steps, ret, drawn) -> None:
     """The shipped FrozenLake, CliffWalking and Warehouse sections: the drift is detected and
     the final greedy path goes round the new hole / cliff cell / closed aisle (CliffWalking

@@ -55,6 +55,7 @@ def read_only_venv(tmp_path: pathlib.Path, wheel: pathlib.Path) -> pathlib.Path:
     return venv
 
 
+@pytest.mark.slow
 def test_wheel_runs_from_a_read_only_site_packages(tmp_path: pathlib.Path) -> None:
     prefix = []
     if os.geteuid() == 0:

@@ -17,6 +17,7 @@ rl_zoo3 = pytest.importorskip("rl_zoo3", reason="the 'zoo' extra (rl_zoo3) is no
 SIMPLE = "sb3_incrl/SimpleMaze-v0"
 
 
+@pytest.mark.slow
 def test_rl_zoo3_trains_simple_maze_from_the_yaml(tmp_path: pathlib.Path) -> None:
     argv = ["train", "--algo", "tabular_q", "--env", f"sb3_incrl:{SIMPLE}", "-f", str(tmp_path), "--seed", "0",
             "--eval-freq", "20000", "--eval-episodes", "1", "-n", "40000", "--verbose", "0", "-tb", str(tmp_path / "tb")]
