@@ -11,6 +11,7 @@ Wrong types raise ``TypeError``, wrong values ``ValueError``; a ``bool`` is neve
 from __future__ import annotations
 
 import math
+from collections.abc import Collection, Iterable
 from numbers import Integral, Real
 from typing import Any, Literal, NamedTuple, overload
 
@@ -93,6 +94,14 @@ def check_choice(name: str, value: Any, allowed: Any) -> Any:
     if not isinstance(value, str | int) or value not in allowed:
         raise ValueError(f"{name}={value!r} is unknown; allowed: {sorted(allowed)}")
     return value
+
+
+def check_members(what: str, names: Iterable[Any], allowed: Collection[Any], refusal: str = "is unknown") -> None:
+    """ValueError naming the first of ``names`` that is not one of ``allowed``, and the allowed ones
+    (in their order: e.g. the methods of a registry)."""
+    for name in names:
+        if name not in allowed:
+            raise ValueError(f"{what} {name!r} {refusal}; allowed: {list(allowed)}")
 
 
 def check_discrete(name: str, space: Any) -> spaces.Discrete:

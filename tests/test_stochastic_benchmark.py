@@ -145,7 +145,7 @@ def test_bad_arguments_for_stochastic_problems_exit_2_with_a_message(argv: list[
 
 
 def test_the_api_refuses_a_planner_on_a_stochastic_problem() -> None:
-    with pytest.raises(ValueError, match="methods for stochastic problems: without, with, incremental, incremental-remeasure, replan"):
+    with pytest.raises(ValueError, match=r"a deterministic table\); allowed: \['without', 'with', 'incremental', 'incremental-remeasure', 'replan'\]"):
         run_one_stochastic(STOCHASTIC_PROBLEMS["ns-cliffwalking-slip"], StochasticProtocol(), "epsilon_greedy", 0, 0,
                            ["dyna-q"])
     with pytest.raises(ValueError, match="pretrain_steps=5 must be in"):

@@ -48,6 +48,7 @@ from sb3_incrl.experiments.stochastic_methods import (
     run_one_stochastic,
 )
 from sb3_incrl.jsonio import write_json_atomic
+from sb3_incrl.validation import check_members
 
 #: the problems of the matrix when ``--problems`` is not given
 DEFAULT_PROBLEMS = ("maze", "simple-maze", "blocking-maze", "shortcut-maze", "warehouse-pod-r0", "warehouse-aisle-r0")
@@ -69,9 +70,7 @@ class Kind(NamedTuple):
 
 
 def _check_deterministic_methods(methods: Sequence[str], problem: str) -> None:
-    unknown = [m for m in methods if m not in METHODS]
-    if unknown:
-        raise ValueError(f"method {unknown[0]!r} is unknown for {problem}; allowed: {', '.join(METHODS)}")
+    check_members("method", methods, METHODS, f"is unknown for {problem}")
 
 
 def _any_exploration(exploration: str) -> None:

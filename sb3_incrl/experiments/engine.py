@@ -199,23 +199,36 @@ def learn_tracked(
     n = params.shape[0]
     steps = np.zeros(n, np.int64)
     next_state, reward, terminal, start = table
-    optimal = greedy_route_is_optimal(q, next_state, reward, terminal, start, gamma, optimal_return)
-    first = 0 if optimal else -1
-    last_bad = -1 if optimal else 0
-    if optimal and stop_when_optimal:
-        return steps[:0], first, last_bad
+    tracker = OptimalTracker(greedy_route_is_optimal(q, next_state, reward, terminal, start, gamma, optimal_return))
+    if tracker.first == 0 and stop_when_optimal:
+        return steps[:0], tracker.first, tracker.last_bad
     for e in range(n):
         steps[e] = episode(
             q, model, table, exploration, float(params[e]), alpha, gamma, max_episode_steps, rng, learner
         )
-        if greedy_route_is_optimal(q, next_state, reward, terminal, start, gamma, optimal_return):
-            if first < 0:
-                first = e + 1
-                if stop_when_optimal:
-                    return steps[: e + 1], first, last_bad
-        else:
-            last_bad = e + 1
-    return steps, first, last_bad
+        optimal = greedy_route_is_optimal(q, next_state, reward, terminal, start, gamma, optimal_return)
+        if tracker.after_episode(e + 1, optimal) and stop_when_optimal:
+            return steps[: e + 1], tracker.first, tracker.last_bad
+    return steps, tracker.first, tracker.last_bad
+
+
+class OptimalTracker:
+    """When the greedy policy first became optimal and when it last was not, counted in episodes
+    (0: before learning, -1: never): what a stage records as ``episodes_to_optimal`` and
+    ``episodes_to_stable_optimal`` (:func:`stage_record`)."""
+
+    def __init__(self, optimal_at_start: bool) -> None:
+        self.first, self.last_bad = (0, -1) if optimal_at_start else (-1, 0)
+
+    def after_episode(self, episodes: int, optimal: bool) -> bool:
+        """The check after ``episodes`` episodes; True the first time the policy is optimal."""
+        if not optimal:
+            self.last_bad = episodes
+            return False
+        if self.first >= 0:
+            return False
+        self.first = episodes
+        return True
 
 
 def learn_stage(

@@ -53,11 +53,11 @@ from sb3_incrl.core.stochastic import (
     policy_values,
     remeasure_after_change,
 )
-from sb3_incrl.experiments.engine import Schedule, copy_model, stage_record, stage_rng
+from sb3_incrl.experiments.engine import OptimalTracker, Schedule, copy_model, stage_record, stage_rng
 from sb3_incrl.experiments.limits import greedy_expected_steps
 from sb3_incrl.experiments.methods import METHOD_LABELS
 from sb3_incrl.experiments.problems import StochasticProblem
-from sb3_incrl.validation import POSITIVE, UNIT, UNIT_OPEN_LOW, check_count, check_number
+from sb3_incrl.validation import POSITIVE, UNIT, UNIT_OPEN_LOW, check_count, check_members, check_number
 
 #: the explorations of the stochastic protocol (a softmax temperature would depend on each world's reward scale)
 STOCHASTIC_EXPLORATIONS = ("epsilon_greedy",)
@@ -256,15 +256,11 @@ def learn_episodes(
     ``engine.learn_tracked``."""
     steps = np.zeros(params.size, np.int64)
     cursor = new_cursor(table)
-    good = optimal(learner.q)
-    first, last_bad = (0, -1) if good else (-1, 0)
+    tracker = OptimalTracker(optimal(learner.q))
     for e in range(params.size):
         steps[e] = learn_episode(learner, table, protocol, exploration, float(params[e]), cursor, rng)
-        if optimal(learner.q):
-            first = e + 1 if first < 0 else first
-        else:
-            last_bad = e + 1
-    return steps, first, last_bad
+        tracker.after_episode(e + 1, optimal(learner.q))
+    return steps, tracker.first, tracker.last_bad
 
 
 class Pretrained:
@@ -393,13 +389,10 @@ register_stochastic_method(
 
 def check_stochastic_methods(methods: Sequence[str], problem: str = "a stochastic problem") -> None:
     """ValueError naming the first method that cannot run on a stochastic problem, and the ones that can."""
-    for name in methods:
-        if name not in STOCHASTIC_METHODS:
-            raise ValueError(
-                f"method {name!r} cannot run on {problem} (a stochastic problem: successor distributions, "
-                f"while {name!r} steps a deterministic table); methods for stochastic problems: "
-                f"{', '.join(STOCHASTIC_METHODS)}"
-            )
+    refusal = (
+        f"cannot run on {problem} (a stochastic problem: successor distributions, while it steps a deterministic table)"
+    )
+    check_members("method", methods, STOCHASTIC_METHODS, refusal)
 
 
 def after_change(
