@@ -79,10 +79,11 @@ class Instance:
 
     def tables(self, drifted: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray] | StochasticTable:
         """The exact dynamics: (next_state, reward, terminal), or a StochasticTable when the world slips."""
-        return self.make_env(drifted).unwrapped.transition_table()
+        world: Any = self.make_env(drifted).unwrapped  # a GridMaze (gymnasium types it as Env)
+        return world.transition_table()
 
     def start_state(self) -> int:
-        env = self.make_env(False).unwrapped
+        env: Any = self.make_env(False).unwrapped  # a GridMaze
         return env.cell_to_state(env.start)
 
     def to_dict(self) -> dict[str, Any]:
@@ -124,7 +125,7 @@ def layout_text(walls: np.ndarray, start: Cell, goal: Cell) -> str:
 
 
 def grid_of(world: World) -> Grid:
-    env = world.make_env().unwrapped
+    env: Any = world.make_env().unwrapped  # a GridMaze
     return Grid(np.asarray(env.walls).copy(), env.start, env.goal, world.holes)
 
 
@@ -156,9 +157,9 @@ def corridor_maze(rng: np.random.Generator) -> Grid:
         walls[2 * a + 1, 2 * b + 1] = False
         walls[r + a + 1, c + b + 1] = False  # the wall cell between the two rooms
         stack.append((a, b))
-    r, c = np.ogrid[:size, :size]
-    inner = (r > 0) & (r < size - 1) & (c > 0) & (c < size - 1)
-    between_rooms = inner & ((r % 2 == 1) ^ (c % 2 == 1))
+    rows, cols = np.ogrid[:size, :size]
+    inner = (rows > 0) & (rows < size - 1) & (cols > 0) & (cols < size - 1)
+    between_rooms = inner & ((rows % 2 == 1) ^ (cols % 2 == 1))
     walls &= ~(between_rooms & (rng.random((size, size)) < 0.06))
     return Grid(walls, (2 * n - 1, 1), (1, 2 * n - 1))
 
@@ -414,7 +415,7 @@ def instances(family: str, drift: str, seeds: Sequence[int], n: int, gamma: floa
 
 # ---------------------------------------------------------------------------------------- checks
 def goal_state(instance: Instance, drifted: bool) -> int:
-    env = instance.make_env(drifted).unwrapped
+    env: Any = instance.make_env(drifted).unwrapped  # a GridMaze
     return env.cell_to_state(env.goal)
 
 

@@ -203,6 +203,8 @@ class UntilOptimal(BaseCallback):
     detector run; put it
     after ``IncrementalAdapt`` in the callback list, so that a check sees the step's adaptation."""
 
+    model: TabularQ
+
     def __init__(self, is_optimal: Callable[[np.ndarray], bool], every: int, budget: int, after: int = 0) -> None:
         super().__init__()
         self.is_optimal, self.every, self.budget, self.after = is_optimal, every, budget, after
@@ -234,7 +236,7 @@ class UntilOptimal(BaseCallback):
 # ------------------------------------------------------------------------------------------ pre-training
 def _pretrain_model(instance: Instance, exploration: str, settings: Settings, seed: int) -> TabularQ:
     start, end = settings.pretrain_epsilon if exploration == "epsilon_greedy" else settings.pretrain_temperature
-    schedule = (
+    schedule: dict[str, Any] = (
         {"exploration_initial_eps": start, "exploration_final_eps": end}
         if exploration == "epsilon_greedy"
         else {"exploration_initial_temperature": start, "exploration_final_temperature": end}
@@ -348,7 +350,7 @@ def after_drift(
     entry = METHODS[method]
     env = instance.make_env(True, settings.episode_steps)
     param = settings.exploration_param(exploration)
-    constant = (
+    constant: dict[str, Any] = (
         {"exploration_initial_eps": param, "exploration_final_eps": param}
         if exploration == "epsilon_greedy"
         else {"exploration_initial_temperature": param, "exploration_final_temperature": param}
@@ -520,7 +522,7 @@ def pretrain_all(plan: Plan, settings: Settings, out: Path, n_jobs: int, backend
     """Pre-train every world the cells need, in rounds: a world that never becomes optimal is replaced by the
     cell's next candidate."""
     while True:
-        todo = {}
+        todo: dict[Path, tuple[Instance, str, Settings, Path]] = {}
         for cell in plan.cells:
             for instance in cell_instances(plan, cell, out):
                 folder = _pretrain_folder(out, instance, cell.exploration)
