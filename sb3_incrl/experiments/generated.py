@@ -28,7 +28,6 @@ Every task's record is written as soon as it finishes (``runs/``), so the same c
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import sys
 import time
@@ -51,6 +50,7 @@ from sb3_incrl.experiments.baselines import reward_scale
 from sb3_incrl.experiments.dispatch import BACKENDS, run_tasks
 from sb3_incrl.experiments.engine import greedy_route_is_optimal
 from sb3_incrl.experiments.limits import behaviour_policy, chain_matrix, outcomes, reachable_under
+from sb3_incrl.experiments.results import publish_table, write_csv_atomic
 from sb3_incrl.experiments.run_folder import jobs, name_list, out_dir, positive_int
 from sb3_incrl.experiments.stochastic_methods import GreedyCheck
 from sb3_incrl.experiments.surprise import LOCAL_RADIUS, VERIFY_RADIUS
@@ -665,12 +665,6 @@ def done_when_rows(summaries: Sequence[Mapping[str, Any]], candidate: str) -> li
     return rows
 
 
-def write_csv(path: Path, rows: Sequence[Sequence[str]]) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "w", newline="") as handle:
-        csv.writer(handle, lineterminator="\n").writerows(rows)
-
-
 def plot_ratios(summaries: Sequence[Mapping[str, Any]], methods: Sequence[str], path: Path) -> None:
     """Mean interaction relative to the cell's limit (log scale), one group of bars per cell."""
     import matplotlib
@@ -755,14 +749,14 @@ def run(args: argparse.Namespace) -> int:
         "best": best_methods(summaries, plan.methods),
     }
     write_json_atomic(out / "summary.json", jsonable(results))
-    write_csv(out / "table.csv", rows)
+    write_csv_atomic(out / "table.csv", rows)
     if args.publish is not None:
         args.publish.mkdir(parents=True, exist_ok=True)
         name = "generated" if args.seed_set == "held-out" else f"generated_{args.seed_set}"
         write_json_atomic(args.publish / f"{name}.json", jsonable(results))
-        write_csv(args.publish / f"{name}.csv", rows)
+        publish_table(name, rows, args.publish)
         if args.candidate in plan.methods:
-            write_csv(args.publish / f"{name}_done.csv", done_when_rows(summaries, args.candidate))
+            publish_table(f"{name}_done", done_when_rows(summaries, args.candidate), args.publish)
         plot_ratios(summaries, plan.methods, args.publish.parent / "figures" / f"{name}.png")
     for row in rows:
         print(" | ".join(row))
