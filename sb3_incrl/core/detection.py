@@ -41,6 +41,8 @@ from sb3_incrl.core.table import TransitionTable
 #: ``observe_detector_step`` codes
 NEW_PAIR = 1
 KNOWN_PAIR = 0
+#: the paper's detector stops after this many cover times of what it took without a new pair (``stall_window``)
+STALL_FACTOR = 10.0
 
 
 class DetectionResult(NamedTuple):
@@ -55,7 +57,8 @@ class DetectionResult(NamedTuple):
     :mod:`sb3_incrl.core.local_detection`, so that the newest model can be written in
     O(pairs taken) instead of over every array; None from the paper's detector. ``varying``
     how many of the pairs it judged have a record that varies (several successors or
-    rewards), which the exact drift test cannot judge.
+    rewards), which the exact drift test cannot judge. ``stalled``: the paper's detector stopped because
+    its coverage stopped growing (:func:`coverage_stalled`), before rho and before the budget.
     """
 
     drift: np.ndarray
@@ -69,6 +72,7 @@ class DetectionResult(NamedTuple):
     taken: np.ndarray | None = None
     region: np.ndarray | None = None
     varying: int = 0
+    stalled: bool = False
 
 
 @nb.njit(cache=True)
@@ -124,6 +128,23 @@ def detection_goes_on(covered: int, n_sum: int, rho: float, steps: int, max_step
 
 
 @nb.njit(cache=True)
+def stall_window(covered: int, stall_factor: float) -> float:
+    """Steps without a new pair after which coverage has stopped growing: ``stall_factor`` times a random
+    walk's cover time of the pairs taken so far (c ln c for c pairs, at least 16 pairs' worth), so the wait
+    scales with what the detector can reach, not with the model's size. Infinite if ``stall_factor`` <= 0."""
+    if stall_factor <= 0.0:
+        return np.inf
+    c = max(covered, 16)
+    return stall_factor * c * np.log(c)
+
+
+@nb.njit(cache=True)
+def coverage_stalled(covered: int, since_new: int, stall_factor: float) -> bool:
+    """Whether the detector has gone ``since_new`` steps without a new pair for longer than :func:`stall_window`."""
+    return since_new >= stall_window(covered, stall_factor)
+
+
+@nb.njit(cache=True)
 def episode_ends(done: bool, episode_steps: int, max_episode_steps: int, steps: int, max_steps: int) -> bool:
     """Whether the detector's episode ends after this step (the env ended it, or a step cap)."""
     return done or episode_steps >= max_episode_steps or steps >= max_steps
@@ -139,7 +160,13 @@ def _start(original: ModelArrays, slots: int) -> tuple[ModelArrays, np.ndarray, 
     )
 
 
-def _result(original, drift, observed, steps, episodes, covered, n_sum, rho) -> DetectionResult:
+def _checked_stall_factor(stall_factor: float) -> float:
+    if isinstance(stall_factor, bool) or not isinstance(stall_factor, (int, float, np.number)) or stall_factor < 0:
+        raise ValueError(f"stall_factor={stall_factor!r} must be a number >= 0 (0: never stop on a stall)")
+    return float(stall_factor)
+
+
+def _result(original, drift, observed, steps, episodes, covered, n_sum, rho, stalled=False) -> DetectionResult:
     return DetectionResult(
         drift=drift,
         observed=observed,
@@ -150,6 +177,7 @@ def _result(original, drift, observed, steps, episodes, covered, n_sum, rho) -> 
         coverage=float(covered / n_sum) if n_sum else 1.0,
         reached=bool(coverage_reached(covered, n_sum, rho)),
         varying=varying_pairs(original, observed),
+        stalled=stalled and not coverage_reached(covered, n_sum, rho),
     )
 
 
@@ -183,15 +211,20 @@ def detect_drift(
     reward_tolerance: float,
     rng: np.ndarray,
     seed: int | None = None,
+    stall_factor: float = STALL_FACTOR,
 ) -> DetectionResult:
     """Run the detector-agent in a gymnasium environment (Discrete spaces, the new layout).
 
-    ``seed`` seeds the environment's first reset; the actions come from ``rng``.
+    ``seed`` seeds the environment's first reset; the actions come from ``rng``. It also stops
+    when its coverage stops growing (:func:`coverage_stalled`; ``stall_factor`` 0: never, the paper's rule).
     """
     observed, drift, n_sum = _start(original, original.successor.shape[2])
     n_actions = original.count.shape[1]
-    covered = steps = episodes = 0
-    while detection_goes_on(covered, n_sum, rho, steps, max_steps):
+    covered = steps = episodes = last_new = 0
+    stall_factor = _checked_stall_factor(stall_factor)
+    while detection_goes_on(covered, n_sum, rho, steps, max_steps) and not coverage_stalled(
+        covered, steps - last_new, stall_factor
+    ):
         s = checked_state(env.reset(seed=seed if episodes == 0 else None)[0], original.count.shape[0], "reset state")
         episodes += 1
         episode_steps = 0
@@ -204,11 +237,15 @@ def detect_drift(
                 code = observe_detector_step(original, observed, drift, s, a, r, s_next, terminated, reward_tolerance)
             covered += code
             steps += 1
+            last_new = steps if code == NEW_PAIR else last_new
             episode_steps += 1
             s = s_next
-            if episode_ends(terminated or truncated, episode_steps, max_episode_steps, steps, max_steps):
+            if episode_ends(
+                terminated or truncated, episode_steps, max_episode_steps, steps, max_steps
+            ) or coverage_stalled(covered, steps - last_new, stall_factor):
                 break
-    return _result(original, drift, observed, steps, episodes, covered, n_sum, rho)
+    stalled = bool(coverage_stalled(covered, steps - last_new, stall_factor))
+    return _result(original, drift, observed, steps, episodes, covered, n_sum, rho, stalled)
 
 
 @nb.njit(cache=True)
@@ -223,12 +260,16 @@ def _detect_on_table(
     max_episode_steps: int,
     reward_tolerance: float,
     rng: np.ndarray,
-) -> tuple[int, int, int]:
+    stall_factor: float,
+) -> tuple[int, int, int, bool]:
     n_actions = table.next_state.shape[1]
     covered = 0
     steps = 0
     episodes = 0
-    while detection_goes_on(covered, n_sum, rho, steps, max_steps):
+    last_new = 0
+    while detection_goes_on(covered, n_sum, rho, steps, max_steps) and not coverage_stalled(
+        covered, steps - last_new, stall_factor
+    ):
         s = table.start
         episodes += 1
         episode_steps = 0
@@ -236,15 +277,20 @@ def _detect_on_table(
             a = uniform_action(n_actions, rng)
             s_next = table.next_state[s, a]
             done = table.terminal[s, a]
-            covered += observe_detector_step(
+            code = observe_detector_step(
                 original, observed, drift, s, a, table.reward[s, a], s_next, done, reward_tolerance
             )
+            covered += code
             steps += 1
+            if code == NEW_PAIR:
+                last_new = steps
             episode_steps += 1
             s = s_next
-            if episode_ends(done, episode_steps, max_episode_steps, steps, max_steps):
+            if episode_ends(done, episode_steps, max_episode_steps, steps, max_steps) or coverage_stalled(
+                covered, steps - last_new, stall_factor
+            ):
                 break
-    return steps, episodes, covered
+    return steps, episodes, covered, coverage_stalled(covered, steps - last_new, stall_factor)
 
 
 def detect_drift_on_table(
@@ -255,17 +301,29 @@ def detect_drift_on_table(
     max_episode_steps: int,
     reward_tolerance: float,
     rng: np.ndarray,
+    stall_factor: float = STALL_FACTOR,
 ) -> DetectionResult:
-    """The detector-agent on a deterministic transition table (``transition_table()`` of an env)."""
+    """The detector-agent on a deterministic transition table (``transition_table()`` of an env); it stops
+    as :func:`detect_drift` does."""
     if not isinstance(table, TransitionTable):
         raise TypeError(f"table must be a sb3_incrl.core.table.TransitionTable, got {type(table).__name__}")
     if table.next_state.shape != original.count.shape:
         raise ValueError(f"the table has {table.next_state.shape} (states, actions), the model {original.count.shape}")
     observed, drift, n_sum = _start(original, max(1, original.successor.shape[2]))
-    steps, episodes, covered = _detect_on_table(
-        table, original, observed, drift, n_sum, rho, max_steps, max_episode_steps, reward_tolerance, rng
+    steps, episodes, covered, stalled = _detect_on_table(
+        table,
+        original,
+        observed,
+        drift,
+        n_sum,
+        rho,
+        max_steps,
+        max_episode_steps,
+        reward_tolerance,
+        rng,
+        _checked_stall_factor(stall_factor),
     )
-    return _result(original, drift, observed, steps, episodes, covered, n_sum, rho)
+    return _result(original, drift, observed, steps, episodes, covered, n_sum, rho, bool(stalled))
 
 
 def merge_detections(first: DetectionResult | None, then: DetectionResult) -> DetectionResult:
