@@ -1,4 +1,4 @@
-"""propagate_changes: prioritized sweeping from the changed pairs as far as values move (issue 17, item 2).
+"""propagate_changes: prioritized sweeping from the changed pairs as far as values move.
 
 Worlds start well-learned with a complete model (``model_of_table``, Q* of the old table), so the
 exact answer after a change is known: Q* of the new table by value iteration.

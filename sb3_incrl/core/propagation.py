@@ -1,4 +1,4 @@
-"""Propagating a change as far as values move: prioritized sweeping from the changed pairs (issue 17, item 2).
+"""Propagating a change as far as values move: prioritized sweeping from the changed pairs (Moore & Atkeson).
 
 The paper sweeps a fixed m-degree neighbourhood of the drift pairs
 (:mod:`sb3_incrl.core.neighbourhood`, :func:`~sb3_incrl.core.sweeping.sweep_in_place`); a detour
