@@ -26,6 +26,7 @@ nav:
       - NS-Gym worlds: nsgym.md
       - MiniGrid worlds: minigrid.md
       - "Scale: large worlds, local and online detection": scale.md
+      - "Updates as far as values move, detectors that stop on a stall": propagation.md
       - "Design notes (measurements behind the code)": design.md
       - Published tables: results.md
   - API reference:
