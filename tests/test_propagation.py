@@ -226,6 +226,10 @@ def test_bad_input_is_refused_before_compiled_code(corridor: Change) -> None:
         propagate_changes(q.astype(np.float32), model, changed, GAMMA, THETA, 10)
     with pytest.raises(ValueError, match="index"):
         propagate_changes(q, model, changed, GAMMA, THETA, 10, graph_index(model_of_table(loca("A"))))
+    frozen = q.copy()
+    frozen.flags.writeable = False
+    with pytest.raises(ValueError, match="read-only"):
+        propagate_changes(frozen, model, changed, GAMMA, THETA, 10)
     assert np.array_equal(q, corridor.q_old)
 
 

@@ -152,6 +152,8 @@ def _check_arguments(q: np.ndarray, model: ModelArrays, changed: np.ndarray, gam
     """Refuse, before compiled code, what would write out of bounds or never stop."""
     if not isinstance(q, np.ndarray) or q.dtype != np.float64 or q.ndim != 2 or not q.flags.c_contiguous:
         raise TypeError(f"q must be a C-contiguous float64 (states, actions) array, got {type(q).__name__}")
+    if not q.flags.writeable:
+        raise ValueError("q is read-only: propagate_changes writes Q in place")
     if q.shape != model.count.shape:
         raise ValueError(f"q is {q.shape} (states, actions), the model {model.count.shape}")
     changed = np.asarray(changed).reshape(-1)
