@@ -3,7 +3,7 @@
     python benchmarks/bench_detection.py            # ~1 min on 2 cores
 
 The uniform detector-agent (Algorithm 1) walks at random until it has retaken rho of the recorded
-pairs or its budget runs out; with the stall rule (``stall_factor``, default 10) it also stops once
+pairs or its budget runs out; with the stall rule (``stall_factor=10``; the drivers' default 0 is the paper's rule) it also stops once
 ``stall_factor`` x c ln c steps (c: the pairs it has taken) bring no new pair. Cases, each over
 ``SEEDS`` seeds on the compiled table driver:
 
@@ -73,7 +73,7 @@ def main() -> None:
     }
     rows = []
     for name, (table, model, rho) in cases.items():
-        for rule, factor in (("off (paper)", 0.0), ("on (default)", 10.0)):
+        for rule, factor in (("off (paper)", 0.0), ("on (stall_factor 10)", 10.0)):
             found = [detect(table, model, rho, seed, factor) for seed in SEEDS]
             row = {
                 "case": name,
@@ -87,7 +87,7 @@ def main() -> None:
             }
             rows.append(row)
             print(
-                f"{name[:60]:60s} {rule:13s} steps {row['steps']:>10,.0f} coverage {row['coverage']:.3f} "
+                f"{name[:60]:60s} {rule:21s} steps {row['steps']:>10,.0f} coverage {row['coverage']:.3f} "
                 f"drift pairs {row['drift_pairs']:.1f} stalled {row['stalled']}/{row['runs']}",
                 flush=True,
             )

@@ -1,11 +1,12 @@
-"""The paper's detector stops when its coverage stops growing, so it cannot burn its budget where rho is out of reach."""
+"""With a stall rule (``stall_factor``) the paper's detector stops when its coverage stops growing, so it cannot burn
+its budget where rho is out of reach; without one (the default) it runs as the paper's."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from sb3_incrl.core.detection import detect_drift, detect_drift_on_table, stall_window
+from sb3_incrl.core.detection import STALL_FACTOR, detect_drift, detect_drift_on_table, stall_window
 from sb3_incrl.core.rng import make_rng
 from sb3_incrl.core.table import TransitionTable
 from sb3_incrl.envs import reachable_states
@@ -27,9 +28,9 @@ def loca_model_and_transition_table():
 
 def test_loca_phase_two_stops_after_its_column_instead_of_the_whole_budget() -> None:
     model, table = loca_model_and_transition_table()
-    burnt = detect_drift_on_table(table, model, 0.95, 200_000, 100, 0.0, make_rng(0), stall_factor=0.0)
+    burnt = detect_drift_on_table(table, model, 0.95, 200_000, 100, 0.0, make_rng(0))  # the paper's rule
     assert (burnt.steps, burnt.covered, burnt.n_sum, burnt.stalled) == (200_000, 16, 400, False)
-    found = detect_drift_on_table(table, model, 0.95, 200_000, 100, 0.0, make_rng(0))
+    found = detect_drift_on_table(table, model, 0.95, 200_000, 100, 0.0, make_rng(0), stall_factor=STALL_FACTOR)
     assert found.stalled and not found.reached and found.covered == 16
     assert found.steps == 591 and stall_window(16, 10.0) < found.steps < 1_000
     # the same drift pairs: the right terminal of each row, whose reward fell from 4 to 1
@@ -39,7 +40,9 @@ def test_loca_phase_two_stops_after_its_column_instead_of_the_whole_budget() -> 
 
 def test_the_gym_driver_stops_on_a_stall_too() -> None:
     model, _ = loca_model_and_transition_table()
-    found = detect_drift(LoCA(phase="transition"), model, 0.95, 200_000, 100, 0.0, make_rng(0), seed=0)
+    found = detect_drift(
+        LoCA(phase="transition"), model, 0.95, 200_000, 100, 0.0, make_rng(0), seed=0, stall_factor=STALL_FACTOR
+    )
     assert found.stalled and found.covered == 16 and found.steps < 1_000
     assert np.argwhere(found.drift).tolist() == [[24, 1], [49, 1], [74, 1], [99, 1]]
 
@@ -49,8 +52,8 @@ def test_a_detector_whose_coverage_grows_is_not_stopped(seed: int) -> None:
     """Maze-v0 with the paper's obstacle, rho = 0.95: the same run with and without the stall rule."""
     _, model = pretrained(MAZE)
     table = TransitionTable(*table_of(drifted_env(MAZE)))
-    plain = detect_drift_on_table(table, model, 0.95, 200_000, 10_000, 0.0, make_rng(seed), stall_factor=0.0)
-    found = detect_drift_on_table(table, model, 0.95, 200_000, 10_000, 0.0, make_rng(seed))
+    plain = detect_drift_on_table(table, model, 0.95, 200_000, 10_000, 0.0, make_rng(seed))
+    found = detect_drift_on_table(table, model, 0.95, 200_000, 10_000, 0.0, make_rng(seed), stall_factor=STALL_FACTOR)
     assert found.reached and not found.stalled
     assert (found.steps, found.covered) == (plain.steps, plain.covered)
     assert np.array_equal(found.drift, plain.drift)
@@ -61,7 +64,7 @@ def test_an_unreachable_rho_stops_on_the_stall_inside_the_budget() -> None:
     reachable pairs (the budget's run takes all 1024), then 70,000 steps find nothing new and it stops."""
     _, model = pretrained(MAZE)
     table = TransitionTable(*table_of(drifted_env(MAZE)))
-    found = detect_drift_on_table(table, model, 1.0, 300_000, 10_000, 0.0, make_rng(0))
+    found = detect_drift_on_table(table, model, 1.0, 300_000, 10_000, 0.0, make_rng(0), stall_factor=STALL_FACTOR)
     reachable = reachable_states(table.next_state, table.start)
     assert int(np.count_nonzero(model.count[reachable])) == 1024
     assert found.stalled and found.covered == 1022

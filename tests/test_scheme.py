@@ -44,8 +44,7 @@ def decision_states(table) -> np.ndarray:
 
 
 def full_detection(driver: str, seed: int = 0):
-    """rho = 1 cannot be reached after the drift: the detector runs its whole budget (the paper's rule: no stop
-    on a stall, ``stall_factor=0``)."""
+    """rho = 1 cannot be reached after the drift: the detector runs its whole budget."""
     _, model = pretrained(MAZE)
     env = drifted_env(MAZE)
     table = table_of(env)
@@ -53,9 +52,9 @@ def full_detection(driver: str, seed: int = 0):
     if driver == "table":
         return detect_drift_on_table(
             TransitionTable(*table), model, 1.0, budget, 10_000, 0.0,
-            make_rng(seed), stall_factor=0.0,
+            make_rng(seed),
         )
-    return detect_drift(env, model, 1.0, budget, 10_000, 0.0, make_rng(seed), seed, stall_factor=0.0)
+    return detect_drift(env, model, 1.0, budget, 10_000, 0.0, make_rng(seed), seed)
 
 
 @pytest.fixture(scope="module")

@@ -41,7 +41,9 @@ from sb3_incrl.core.table import TransitionTable
 #: ``observe_detector_step`` codes
 NEW_PAIR = 1
 KNOWN_PAIR = 0
-#: the paper's detector stops after this many cover times of what it took without a new pair (``stall_window``)
+#: a stall rule that lets the paper's detector stop after this many cover times of what it took without a new pair
+#: (``stall_window``); the drivers' default is 0 (the paper's rule: rho or the budget), since a hard-to-reach floor
+#: (the warehouse) can stall below rho = 0.95
 STALL_FACTOR = 10.0
 
 
@@ -211,12 +213,13 @@ def detect_drift(
     reward_tolerance: float,
     rng: np.ndarray,
     seed: int | None = None,
-    stall_factor: float = STALL_FACTOR,
+    stall_factor: float = 0.0,
 ) -> DetectionResult:
     """Run the detector-agent in a gymnasium environment (Discrete spaces, the new layout).
 
     ``seed`` seeds the environment's first reset; the actions come from ``rng``. It also stops
-    when its coverage stops growing (:func:`coverage_stalled`; ``stall_factor`` 0: never, the paper's rule).
+    when its coverage stops growing (:func:`coverage_stalled`) if ``stall_factor`` > 0 (``STALL_FACTOR``: 10);
+    0, the default, is the paper's rule.
     """
     observed, drift, n_sum = _start(original, original.successor.shape[2])
     n_actions = original.count.shape[1]
@@ -301,7 +304,7 @@ def detect_drift_on_table(
     max_episode_steps: int,
     reward_tolerance: float,
     rng: np.ndarray,
-    stall_factor: float = STALL_FACTOR,
+    stall_factor: float = 0.0,
 ) -> DetectionResult:
     """The detector-agent on a deterministic transition table (``transition_table()`` of an env); it stops
     as :func:`detect_drift` does."""
