@@ -96,10 +96,11 @@ METHODS: dict[str, LoCAMethod] = {
 
 def run_method(name: str, settings: LoCASettings, runs: int, seed: int) -> dict[str, Any]:
     """The protocol for one method of :data:`METHODS`, timed."""
-    started = time.perf_counter()
+    started, cpu = time.perf_counter(), time.process_time()
     method = METHODS[name]
     result = run_loca(method.make, settings, runs, seed, method.switch)
-    return {"method": name, "label": method.label, "n": runs, "seconds": time.perf_counter() - started, **result}
+    timing = {"seconds": time.perf_counter() - started, "cpu_seconds": time.process_time() - cpu}
+    return {"method": name, "label": method.label, "n": runs, **timing, **result}
 
 
 def _cell(mean: float, se: float, digits: int) -> str:
@@ -148,7 +149,9 @@ def write_csv(path: Path, header: list[str], rows: list[list[str]]) -> None:
 
 
 def mean_curve(entry: dict[str, Any]) -> np.ndarray:
-    """The evaluated phases' scores one after the other, averaged over the runs."""
+    """The evaluated phases' scores one after the other, averaged over the runs (a reference agent's: as stored)."""
+    if "curve" in entry:
+        return np.asarray(entry["curve"], dtype=np.float64)
     return np.mean([np.concatenate([r["scores"][p] for p in PHASES]) for r in entry["runs"]], axis=0)
 
 
