@@ -24,6 +24,7 @@ nav:
       - "Generated worlds: sb3-incrl benchmark --suite generated": generated_benchmark.md
       - "Statistical change test (stochastic worlds, noisy rewards)": drift_tests.md
       - NS-Gym worlds: nsgym.md
+      - "LoCA and LoCA2, against the reference code": loca.md
       - MiniGrid worlds: minigrid.md
       - "Scale: large worlds, local and online detection": scale.md
       - "Updates as far as values move, detectors that stop on a stall": propagation.md
