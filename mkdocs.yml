@@ -13,6 +13,7 @@ nav:
   - User guide:
       - TabularQ and the planners: guide/tabular_q.md
       - "Adaptation: IncrementalAdapt": guide/adaptation.md
+      - "Adaptation strategies: objects, presets, costs": adaptation.md
       - Worlds and drifts: guide/worlds.md
       - Configs, train, enjoy, rl-zoo3: configs.md
       - TensorBoard: tensorboard.md

@@ -19,7 +19,8 @@ import numpy as np
 
 from sb3_incrl.experiments import baselines
 from sb3_incrl.experiments.engine import Protocol, pretrain, stage_rng
-from sb3_incrl.experiments.methods import METHODS, Method, after_drift
+from sb3_incrl.experiments.methods import after_drift
+from sb3_incrl.experiments.registry import METHODS, Method
 from sb3_incrl.experiments.problems import PROBLEMS
 
 

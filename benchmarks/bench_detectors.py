@@ -3,7 +3,7 @@
     python benchmarks/bench_detectors.py [--problem maze|simple-maze] [--episodes 200] [--seeds 3]
 
 Each run starts from the authors' pre-training schedule (compiled, on the table), then learns
-with TabularQ and IncrementalAdapt(detector=...) for ``--episodes`` episodes in the drifted maze
+with TabularQ and IncrementalAdapt(test="exact", detector=...) for ``--episodes`` episodes in the drifted maze
 at epsilon 0.1; the drift (the paper's obstacle) is applied before the first episode and is not
 announced, so the scheme starts at the learner's first surprise. Rows: adaptations, detector
 steps, learning steps, their total (the interaction), and mean steps per episode after the drift
@@ -24,7 +24,8 @@ from sb3_incrl import IncrementalAdapt, TabularQ
 from sb3_incrl.core.model import empty_model
 from sb3_incrl.core.qlearning import EPSILON_GREEDY, run_episodes
 from sb3_incrl.core.rng import make_rng
-from sb3_incrl.core.scheme import DETECTORS
+from sb3_incrl.core.table import TransitionTable
+from sb3_incrl.adapt.detectors import DETECTOR_ALIASES
 from sb3_incrl.envs import DriftSchedule
 
 #: the paper's drift of each maze (the journal version's for SimpleMaze), applied before the first episode
@@ -52,13 +53,13 @@ def run(problem: str, detector: str, seed: int, episodes: int) -> dict[str, floa
     next_state, reward, terminal = env.transition_table()
     q = np.zeros(next_state.shape)
     arrays = empty_model(*q.shape)
-    run_episodes(q, arrays, next_state, reward, terminal, env.cell_to_state(env.start), EPSILON_GREEDY, PRETRAIN,
+    run_episodes(q, arrays, TransitionTable(next_state, reward, terminal, env.cell_to_state(env.start)), EPSILON_GREEDY, PRETRAIN,
                  0.01, 0.95, 10_000, make_rng(seed))
     model = TabularQ("TabularPolicy", DriftSchedule(gym.make(env_id), drifts), learning_rate=0.01,
                      exploration_initial_eps=0.1, exploration_final_eps=0.1, seed=seed)
     model.q_table[:] = q
     model.env_model.arrays = arrays
-    adapt = IncrementalAdapt(detector=detector)
+    adapt = IncrementalAdapt(test="exact", detector=detector, update="neighbourhood")
     started = time.perf_counter()
     model.learn(10**8, callback=[adapt, StopAfter(episodes)])
     lengths = model.get_env().envs[0].get_episode_lengths()
@@ -76,7 +77,7 @@ def main() -> None:
     print(f"{PROBLEMS[args.problem][0]}, paper's drift, {args.episodes} episodes at epsilon 0.1, mean of {args.seeds} seeds")
     print(f"{'detector':9} {'adaptations':>11} {'detector steps':>14} {'learning steps':>14} {'total':>9} "
           f"{'steps/ep 1-10':>13} {'steps/ep':>8} {'seconds':>7}")
-    for detector in DETECTORS:
+    for detector in DETECTOR_ALIASES:
         rows = [run(args.problem, detector, seed, args.episodes) for seed in range(args.seeds)]
         mean = {key: np.mean([row[key] for row in rows]) for key in rows[0]}
         print(f"{detector:9} {mean['adaptations']:11.1f} {mean['detector']:14.0f} {mean['learning']:14.0f} "

@@ -5,7 +5,7 @@ gymnasium's FrozenLake 8x8 with ``ToyTextDrifts.set_slip`` (p = 2/3 is gymnasium
 p = 0.2 is 0.8 / 0.1 / 0.1), epsilon 0.1, alpha 0.1, gamma 0.99, ``--pretrain`` steps with the
 statistical change test (a false drift there stops the run), then the slip changes and three
 runs learn on from the same Q and model: continue (no callback), adapted
-(``IncrementalAdapt(change_test="statistical")``) and re-measured (``remeasure=True``). theta is
+(``IncrementalAdapt(test=ChangeTest())``) and re-measured (``update=Remeasure()``). theta is
 1e-4 (the rewards are 0 / 1). The greedy value is evaluated exactly on the new P every 1000
 steps. Prints a table per change; run ``python benchmarks/bench_slip_change_sb3.py [--seeds 5]``.
 """
@@ -21,6 +21,7 @@ from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 
 from bench_slip_change import print_table
 from sb3_incrl import IncrementalAdapt, TabularQ
+from sb3_incrl.adapt import ChangeTest, Neighbourhood, Remeasure
 from sb3_incrl.core.model import ModelArrays
 from sb3_incrl.core.stochastic import StochasticTable, greedy_policy, optimal_values, policy_values, table_from_env
 from sb3_incrl.envs.toy_text import ToyTextDrifts
@@ -50,12 +51,13 @@ class StopAtTarget(BaseCallback):
 def compare(old: float, new: float, seeds: int, pretrain: int, budget: int) -> None:
     """One table: steps to 95 % of V* per method over the seeds (the budget when not reached)."""
     steps: dict[str, list[int]] = {"continue": [], "adapted": [], "re-measured": []}
+    plan = Neighbourhood(theta=THETA)
     for seed in range(seeds):
         env = ToyTextDrifts(gym.make("FrozenLake-v1", map_name="8x8", is_slippery=True, max_episode_steps=200))
         env.set_slip(old)
         model = TabularQ("TabularPolicy", env, learning_rate=0.1, gamma=GAMMA, exploration_initial_eps=0.1,
                          exploration_final_eps=0.1, seed=seed)
-        pre = IncrementalAdapt(change_test="statistical", theta=THETA)
+        pre = IncrementalAdapt(test=ChangeTest(), update=Neighbourhood(theta=THETA))
         model.learn(pretrain, callback=pre)
         if pre.history:
             raise RuntimeError(f"seed {seed}: {len(pre.history)} false drifts in the stationary pre-training")
@@ -68,7 +70,7 @@ def compare(old: float, new: float, seeds: int, pretrain: int, budget: int) -> N
             model.env_model.arrays = ModelArrays(*(x.copy() for x in arrays0))
             stop = StopAtTarget(table, target, model.num_timesteps)
             adapt = [] if name == "continue" else [
-                IncrementalAdapt(change_test="statistical", theta=THETA, remeasure=name == "re-measured")]
+                IncrementalAdapt(test=ChangeTest(), update=plan if name == "adapted" else Remeasure(plan))]
             started = time.perf_counter()
             model.learn(budget, callback=CallbackList(adapt + [stop]), reset_num_timesteps=False)
             steps[name].append(budget if stop.reached is None else stop.reached)

@@ -10,7 +10,7 @@ from sb3_incrl.envs import DriftSchedule, greedy_path
 env = DriftSchedule(gym.make("sb3_incrl/Maze-v0"),
                     drifts=[{"at_timestep": 300_000, "kind": "add_obstacle", "cell": [13, 10]}])
 model = TabularQ("TabularPolicy", env, learning_rate=0.1, exploration_fraction=0.3, seed=0)
-adapt = IncrementalAdapt()            # rho=0.95, m=12, theta=0.01
+adapt = IncrementalAdapt()            # the default strategy: IncrementalAdapt.default()
 model.learn(310_000, callback=adapt)
 
 maze = env.unwrapped

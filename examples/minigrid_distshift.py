@@ -15,6 +15,7 @@ import sys
 from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_incrl import IncrementalAdapt, TabularQ
+from sb3_incrl.adapt import Neighbourhood, Uniform
 from sb3_incrl.envs import DriftSchedule, greedy_path
 from sb3_incrl.envs.minigrid import MiniGridTabular
 
@@ -54,7 +55,8 @@ def after_drift(seed: int, budget: int, adapt: bool) -> tuple[int | None, int]:
     env = DriftSchedule(MiniGridTabular("MiniGrid-DistShift1-v0"), [DRIFT])
     model = TabularQ("TabularPolicy", env, seed=seed, **HYPERPARAMS)
     stop = StepsToOptimal(DRIFT_AT)
-    callbacks = [IncrementalAdapt(rho=0.8, m=20, max_detector_steps=50_000)] if adapt else []
+    strategy = {"test": "exact", "detector": Uniform(rho=0.8, max_steps=50_000), "update": Neighbourhood(m=20)}
+    callbacks = [IncrementalAdapt(**strategy)] if adapt else []
     model.learn(DRIFT_AT + budget, callback=[*callbacks, stop])
     return stop.steps, model.detector_timesteps
 

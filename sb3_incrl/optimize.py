@@ -6,8 +6,9 @@ and a *converter* ``trial.params -> hyperparameters`` used when a stored trial i
 (``HYPERPARAMS_CONVERTER``). :mod:`sb3_incrl.zoo` registers the two below under ``tabular_q``.
 
 The search covers TabularQ's learning rate, discount and exploration (scheme and schedule)
-and the scheme's own knobs: IncrementalAdapt's ``m``, ``rho``, ``theta`` (and its detector
-mode, where IncrementalAdapt has one). rl-zoo3 passes the sampler's result to the model's
+and the scheme's own knobs: the detector (``uniform``, with its ``rho``, or ``local-route``) and
+the neighbourhood update's ``m`` and ``theta`` (:func:`adaptation_kwargs` writes them as the
+strategy objects' YAML form). rl-zoo3 passes the sampler's result to the model's
 constructor only, so the adaptation parameters travel separately: the sampler leaves them
 with :func:`take_pending_adaptation`, which the launcher's callback builder applies to the
 section's IncrementalAdapt entry (:func:`merge_adaptation`) for that trial.
@@ -18,7 +19,6 @@ nor rl-zoo3 itself.
 
 from __future__ import annotations
 
-import inspect
 import threading
 from collections.abc import Mapping
 from typing import Any
@@ -34,11 +34,18 @@ ADAPT_PARAMS = ("m", "rho", "theta", "detector")
 _pending = threading.local()  # rl-zoo3 runs sampler and callback builder in one thread per job
 
 
-def detector_modes() -> tuple[str, ...]:
-    """IncrementalAdapt's detector modes worth searching, or () if it has no ``detector`` argument."""
-    if "detector" not in inspect.signature(IncrementalAdapt.__init__).parameters:
-        return ()
-    return ("uniform", "local")
+#: the detectors searched: the paper's (with its rho) and the directed local one with the route check
+DETECTORS = ("uniform", "local-route")
+
+
+def adaptation_kwargs(params: Mapping[str, Any]) -> dict[str, Any]:
+    """IncrementalAdapt's keyword arguments (strategy objects in their YAML form) from raw trial params."""
+    detector = params.get("detector", "uniform")
+    return {
+        "test": "exact",
+        "detector": {"uniform": {"rho": params["rho"]}} if detector == "uniform" else detector,
+        "update": {"neighbourhood": {"m": params["m"], "theta": params["theta"]}},
+    }
 
 
 def sample_params(trial: Any) -> dict[str, Any]:
@@ -47,8 +54,8 @@ def sample_params(trial: Any) -> dict[str, Any]:
     Ranges: alpha log-uniform in [0.02, 1] (the paper's 0.01 needs millions of steps on the
     mazes); 1 - gamma log-uniform in [0.005, 0.2]; epsilon-greedy's decay fraction and final
     epsilon, or softmax's temperatures on the +-100 reward scale; m in [0, 20] (Maze-v0 needs
-    >= 10 right after the paper's drift, SimpleMaze-v0 >= 2); rho in [0.7, 0.99] (full
-    coverage is impossible when a drift seals cells off); theta log-uniform in [1e-4, 1].
+    >= 10 right after the paper's drift, SimpleMaze-v0 >= 2); the detector, and for the uniform one rho in
+    [0.7, 0.99] (full coverage is impossible when a drift seals cells off); theta log-uniform in [1e-4, 1].
     """
     params = {
         "learning_rate": trial.suggest_float("learning_rate", 0.02, 1.0, log=True),
@@ -66,11 +73,10 @@ def sample_params(trial: Any) -> dict[str, Any]:
             "exploration_final_temperature", 0.05, 1.0, log=True
         )
     params["m"] = trial.suggest_int("m", 0, 20)
-    params["rho"] = trial.suggest_float("rho", 0.7, 0.99)
     params["theta"] = trial.suggest_float("theta", 1e-4, 1.0, log=True)
-    modes = detector_modes()
-    if modes:
-        params["detector"] = trial.suggest_categorical("detector", list(modes))
+    params["detector"] = trial.suggest_categorical("detector", list(DETECTORS))
+    if params["detector"] == "uniform":
+        params["rho"] = trial.suggest_float("rho", 0.7, 0.99)
     return params
 
 
@@ -78,12 +84,11 @@ def convert_tabular_q_params(params: Mapping[str, Any]) -> dict[str, Any]:
     """rl-zoo3's converter: raw trial params -> config-section hyperparameters.
 
     TabularQ's keys as the section writes them (``gamma = 1 - one_minus_gamma``), plus
-    ``callback: [{sb3_incrl.callbacks.IncrementalAdapt: {m, rho, theta, ...}}]``.
+    ``callback: [{sb3_incrl.callbacks.IncrementalAdapt: {test, detector, update}}]`` (:func:`adaptation_kwargs`).
     """
     hyperparams = {key: value for key, value in params.items() if key not in (*ADAPT_PARAMS, "one_minus_gamma")}
     hyperparams["gamma"] = 1.0 - params["one_minus_gamma"]
-    adapt = {key: params[key] for key in ADAPT_PARAMS if key in params}
-    hyperparams["callback"] = [{ADAPT_PATH: adapt}]
+    hyperparams["callback"] = [{ADAPT_PATH: adaptation_kwargs(params)}]
     return hyperparams
 
 
@@ -111,19 +116,29 @@ def _is_adapt_entry(entry: Any) -> bool:
 def merge_adaptation(callback: Any, adapt: Mapping[str, Any]) -> list[Any]:
     """A section's ``callback`` value with ``adapt`` merged into its IncrementalAdapt entries.
 
-    The section's other IncrementalAdapt arguments (``max_detector_steps`` ...) are kept; with
-    no IncrementalAdapt entry, one is appended.
+    The section's other IncrementalAdapt arguments are kept, and so are the parameters of a strategy object
+    both name (``detector: {uniform: {max_steps: ...}}`` beside the trial's ``rho``); with no IncrementalAdapt
+    entry, one is appended.
     """
     entries = [] if callback is None else list(callback) if isinstance(callback, list) else [callback]
     merged, found = [], False
     for entry in entries:
         if _is_adapt_entry(entry):
             path, kwargs = next(iter(entry.items())) if isinstance(entry, Mapping) else (entry, {})
-            merged.append({path: {**(kwargs or {}), **adapt}})
+            merged.append({path: deep_merge(kwargs or {}, adapt)})
             found = True
         else:
             merged.append(entry)
     return merged if found else [*merged, {ADAPT_PATH: dict(adapt)}]
+
+
+def deep_merge(base: Mapping[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
+    """``base`` with ``over``'s entries, mappings that both hold merged in turn."""
+    merged = dict(base)
+    for key, value in over.items():
+        both = isinstance(value, Mapping) and isinstance(merged.get(key), Mapping)
+        merged[key] = deep_merge(merged[key], value) if both else value
+    return merged
 
 
 def study_overrides(storage: str, study_name: str, trial_id: int | None, section: Mapping[str, Any]) -> dict[str, Any]:

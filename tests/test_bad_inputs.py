@@ -184,7 +184,7 @@ def test_a_detector_env_of_another_size_is_refused_with_a_message() -> None:
     model = TabularQ("TabularPolicy", env, seed=0).learn(3_000)
     drifted = TransformReward(gym.make("FrozenLake-v1", is_slippery=False), lambda r: r - 1.0)  # every reward differs
     model.set_env(drifted)
-    adapt = IncrementalAdapt(detector_env=gym.make("FrozenLake-v1", map_name="8x8"))
+    adapt = IncrementalAdapt.paper(detector_env=gym.make("FrozenLake-v1", map_name="8x8"))
     with pytest.raises(ValueError, match=r"has the observation space Discrete\(64\), but the model's table is built "
                                          r"for Discrete\(16\)"):
         model.learn(200, callback=adapt, reset_num_timesteps=False)

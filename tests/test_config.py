@@ -21,7 +21,7 @@ GOOD = {
     "n_timesteps": 1000,
     "learning_rate": 0.1,
     "env_wrapper": [{"sb3_incrl.envs.drift.DriftSchedule": {"drifts": [{"at_timestep": 500, "kind": "add_obstacle", "cell": [7, 4]}]}}],
-    "callback": [{"sb3_incrl.callbacks.IncrementalAdapt": {"m": 3}}],
+    "callback": [{"sb3_incrl.callbacks.IncrementalAdapt": {"update": {"neighbourhood": {"m": 3}}}}],
 }
 
 
@@ -91,7 +91,8 @@ def test_wrong_type(tmp_path, capsys) -> None:
     ("env_wrapper", "DriftSchedule", "'DriftSchedule' must be a dotted import path"),
     ("callback", "stable_baselines3.common.callbacks.Nope", "module 'stable_baselines3.common.callbacks' has no attribute 'Nope'"),
     ("callback", "sb3_incrl.envs.drift.DriftSchedule", "is not a subclass of stable_baselines3.common.callbacks.BaseCallback"),
-    ("callback", [{"sb3_incrl.callbacks.IncrementalAdapt": {"m": -1}}], "m=-1 must be an integer >= 0"),
+    ("callback", [{"sb3_incrl.callbacks.IncrementalAdapt": {"update": {"neighbourhood": {"m": -1}}}}],
+     "m=-1 must be an integer >= 0"),
     ("env_wrapper", [{"sb3_incrl.envs.drift.DriftSchedule": {"drifts": [{"at_episode": 1, "kind": "teleport"}]}}],
      "unknown kind 'teleport'; this env allows ['add_obstacle'"),
 ])

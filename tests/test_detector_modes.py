@@ -6,6 +6,7 @@ import gymnasium as gym
 import pytest
 
 from sb3_incrl import IncrementalAdapt, TabularQ
+from sb3_incrl.adapt import ChangeTest, ExactTest, Local, Neighbourhood, NoDetector, Periodic, Remeasure, Route, Uniform
 from sb3_incrl.envs import DriftSchedule
 
 from conftest import greedy_steps, pretrained, table_of
@@ -36,7 +37,7 @@ def after(env_id: str, drift: dict):
 def test_each_detector_mode_adapts_to_an_unannounced_drift(detector: str) -> None:
     env = DriftSchedule(gym.make(MAZE), [{"at_timestep": 10, **OBSTACLE}])
     model = pretrained_model(env, MAZE, epsilon=0.1)
-    adapt = IncrementalAdapt(detector=detector)
+    adapt = IncrementalAdapt(test="exact", detector=detector, update="neighbourhood")
     model.learn(3_000, callback=adapt)
     first = adapt.history[0]
     assert first["cause"] == "surprise" and first["detector"] == detector and first["timestep"] > 10
@@ -57,7 +58,7 @@ def shortcut_run(epsilon: float, steps: int, **kwargs) -> tuple[TabularQ, Increm
     """A greedy learner on SimpleMaze; the shortcut opens after 20 steps; it never surprises the learner."""
     env = DriftSchedule(gym.make(SIMPLE), [{"at_timestep": 20, **SHORTCUT}])
     model = pretrained_model(env, SIMPLE, epsilon)
-    adapt = IncrementalAdapt(**kwargs)
+    adapt = IncrementalAdapt.paper(**kwargs)
     model.learn(steps, callback=adapt)
     return model, adapt
 
@@ -79,7 +80,7 @@ def test_info_key_announces_the_drift_at_its_step() -> None:
 def test_notify_drift_runs_the_detector_at_the_next_step() -> None:
     env = gym.make(SIMPLE)
     model = pretrained_model(env, SIMPLE, 0.0)
-    adapt = IncrementalAdapt()
+    adapt = IncrementalAdapt.paper()
     model.learn(100, callback=adapt)
     assert adapt.history == []
     env.unwrapped.remove_obstacle(SHORTCUT["cell"])
@@ -91,7 +92,7 @@ def test_notify_drift_runs_the_detector_at_the_next_step() -> None:
 
 
 def test_periodic_check_finds_a_shortcut_within_its_budget() -> None:
-    model, adapt = shortcut_run(0.0, 2_000, check_every=500, check_budget=5_000)
+    model, adapt = shortcut_run(0.0, 2_000, check=Periodic(500, Uniform(max_steps=5_000)))
     (record,) = adapt.history
     assert record["cause"] == "check" and record["timestep"] == 500 and record["detector_steps"] <= 5_000
     assert greedy_steps(model.q_table, after(SIMPLE, SHORTCUT)) == 5
@@ -101,12 +102,29 @@ def test_periodic_check_finds_a_shortcut_within_its_budget() -> None:
 
 @pytest.mark.parametrize("kwargs, match", [
     ({"detector": "random"}, r"detector='random' is unknown; allowed: \['local', 'local-route', 'none', 'route', 'uniform'\]"),
-    ({"check_every": 0}, r"check_every=0 must be an integer >= 1 or None"),
-    ({"check_budget": 0}, r"check_budget=0 must be an integer >= 1"),
-    ({"local_radius": -1}, r"local_radius=-1 must be an integer >= 0"),
-    ({"change_test": "bayes"}, r"change_test='bayes' is unknown"),
-    ({"false_alarm_rate": 0.01}, r"false_alarm_rate=0.01 applies to a statistical change_test"),
+    ({"detector": {"local": {"radius": -1}}}, r"radius=-1 must be an integer >= 0"),
+    ({"test": "bayes"}, r"test='bayes' is unknown"),
+    ({"test": ChangeTest(), "detector": Uniform()}, r"detector=Uniform\(.*\) would never run with test=ChangeTest"),
+    ({"test": ExactTest(), "update": Remeasure()}, r"update=Remeasure\(.*\) re-measures after a statistical change"),
+    ({"test": ChangeTest(), "check": Periodic(500)}, r"check=Periodic\(.*\) needs a test with an exact part"),
+    ({"test": ChangeTest(), "notice_key": "drift"}, r"notice_key='drift' needs a test with an exact part"),
+    ({"detector": NoDetector(), "detector_env": gym.make(SIMPLE)}, r"detector_env=.* is never explored"),
 ])
-def test_invalid_detector_options(kwargs: dict, match: str) -> None:
+def test_invalid_strategies_are_refused(kwargs: dict, match: str) -> None:
     with pytest.raises(ValueError, match=match):
         IncrementalAdapt(**kwargs)
+
+
+@pytest.mark.parametrize("make, match", [
+    (lambda: Periodic(0), r"every=0 must be an integer >= 1"),
+    (lambda: Periodic(500, Local(1)), r"needs a detector that needs no surprise"),
+    (lambda: Local(radius=-1), r"radius=-1 must be an integer >= 0"),
+    (lambda: Route(max_steps=0), r"max_steps=0 must be an integer >= 1"),
+    (lambda: ChangeTest(false_alarm_rate=1.0), r"false_alarm_rate=1.0 must be in \(0, 1\)"),
+    (lambda: Neighbourhood(m=-2), r"m=-2 must be an integer >= 0 or None"),
+])
+def test_invalid_strategy_objects_are_refused(make, match: str) -> None:
+    with pytest.raises(ValueError, match=match):
+        make()
+    with pytest.raises(TypeError, match=r"a detector chain takes detectors other than NoDetector"):
+        Local(1) >> NoDetector()

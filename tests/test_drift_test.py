@@ -11,6 +11,7 @@ import pytest
 from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_incrl import IncrementalAdapt, TabularQ
+from sb3_incrl.adapt import ChangeTest
 from sb3_incrl.core.model import DEPARTS, SAME, VARIES, drift_test, empty_model, newest_model, record_transition
 from sb3_incrl.envs import DriftSchedule
 from sb3_incrl.envs.toy_text import ToyTextDrifts
@@ -83,7 +84,7 @@ def test_step_reward_maze_finds_exactly_the_six_drift_pairs_once() -> None:
               {"at_episode": 0, "kind": "add_obstacle", "cell": [8, 4]}]
     model.set_env(DriftSchedule(gym.make(SIMPLE, step_reward=-0.1), drifts))
     model.exploration_schedule = lambda _: 0.1
-    adapt = IncrementalAdapt()
+    adapt = IncrementalAdapt.paper()
     model.learn(5_000, callback=adapt, reset_num_timesteps=False)
     (record,) = adapt.history
     assert record["drift_pairs"] == 6 and {tuple(p) for p in record["drift_pair_list"]} == SIMPLE_DRIFT_PAIRS
@@ -94,7 +95,7 @@ def test_statistical_test_sees_no_drift_in_a_stationary_slippery_lake() -> None:
     """Where the exact test warns, the statistical one (its default false-alarm rate) stays quiet:
     measured over 100k steps: 0 adaptations on FrozenLake 4x4 and 8x8 (the exact test: 4 and 29)."""
     model = TabularQ("TabularPolicy", gym.make("FrozenLake-v1", is_slippery=True), seed=0)
-    adapt = IncrementalAdapt(change_test="statistical")
+    adapt = IncrementalAdapt(test=ChangeTest())
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         model.learn(20_000, callback=adapt)
@@ -105,9 +106,9 @@ def test_stochastic_env_warns_once_pointing_to_the_statistical_test() -> None:
     model = TabularQ("TabularPolicy", gym.make("FrozenLake-v1", is_slippery=True), seed=0)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        model.learn(20_000, callback=IncrementalAdapt())
+        model.learn(20_000, callback=IncrementalAdapt.paper())
     messages = [str(w.message) for w in caught if "IncrementalAdapt" in str(w.message)]
-    assert len(messages) == 1 and "change_test='statistical'" in messages[0]
+    assert len(messages) == 1 and "test=AutoTest() or ChangeTest()" in messages[0]
 
 
 # ---------------------------------------------------------------- transition drift: a new hole, same reward
@@ -143,7 +144,7 @@ class RouteWatch(BaseCallback):
         return True
 
 
-@pytest.mark.parametrize("change_test", ["exact", "statistical"])
+@pytest.mark.parametrize("change_test", ["exact", "change"])
 @pytest.mark.slow
 def test_new_hole_with_the_same_reward_is_found_and_avoided(change_test: str) -> None:
     model = TabularQ("TabularPolicy", lake(), learning_rate=0.1, seed=0, exploration_final_eps=0.0)
@@ -155,7 +156,7 @@ def test_new_hole_with_the_same_reward_is_found_and_avoided(change_test: str) ->
     drifted = DriftSchedule(lake(), [{"at_episode": 0, "kind": "add_hole", "cell": list(cell), "reward": 0.0}])
     model.set_env(drifted)
     model.exploration_schedule = lambda _: 0.05
-    adapt = IncrementalAdapt(change_test=change_test)
+    adapt = IncrementalAdapt(test=change_test)
     watch = RouteWatch(drifted, hole)
     model.learn(3_000, callback=[adapt, watch], reset_num_timesteps=False)
     first = adapt.history[0]
@@ -172,6 +173,6 @@ def test_new_hole_with_the_same_reward_is_found_and_avoided(change_test: str) ->
     # third with the statistical one (it alarms at a later meeting; the issue allows 5), and stays safe.
     assert watch.met_at is not None and True in watch.safe_after
     first_safe = watch.safe_after.index(True)
-    assert first_safe == {"exact": 0, "statistical": 2}[change_test] and all(watch.safe_after[first_safe:])
+    assert first_safe == {"exact": 0, "change": 2}[change_test] and all(watch.safe_after[first_safe:])
     print(f"\nhole {cell}: drift pairs {first['drift_pairs']}, detector steps {first['detector_steps']}, "
           f"safe after episodes {watch.safe_after[:6]}, adaptations {len(adapt.history)}")

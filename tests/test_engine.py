@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from sb3_incrl import TabularQ
+from sb3_incrl.adapt import Uniform
 from sb3_incrl.core.model import empty_model
 from sb3_incrl.core.qlearning import EXPLORATIONS, run_episodes, softmax_action
 from sb3_incrl.core.rng import make_rng
@@ -154,7 +155,7 @@ def test_default_protocol_on_maze_reproduces_the_measured_facts() -> None:
     assert record["pretrain"]["optimal"] and record["pretrain"]["episodes"] >= 5000
     inc = record["methods"]["incremental"]
     assert inc["optimal_at_start"] and inc["drift_pairs"] == 2 and inc["coverage_reached"]
-    assert inc["detector_coverage"] >= protocol.rho and 10_000 < inc["detector_steps"] < 60_000
+    assert inc["detector_coverage"] >= Uniform().rho and 10_000 < inc["detector_steps"] < 60_000
     assert inc["total_steps"] == inc["learning_steps"] + inc["detector_steps"]
     assert np.mean(inc["steps"]) < 50
     assert np.mean(record["methods"]["with"]["steps"]) > 1000  # the old Q leads into the obstacle for long

@@ -12,6 +12,7 @@ from stable_baselines3 import PPO
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 from sb3_incrl import IncrementalAdapt, TabularQ
+from sb3_incrl.adapt import ExactTest, Neighbourhood, Uniform
 from sb3_incrl.core.model import empty_model
 from sb3_incrl.core.qlearning import EPSILON_GREEDY, run_episodes
 from sb3_incrl.core.table import TransitionTable
@@ -90,7 +91,7 @@ def test_incremental_reaches_the_new_optimum_far_sooner_than_q_learning() -> Non
         with_old.append(q_learning_steps_to_optimal_path(q_old.copy(), table, 2000 + seed))
         model = pretrained_model(drifted_env(MAZE), MAZE, seed)
         stop = StopOnOptimalPath(table)
-        adapt = IncrementalAdapt()
+        adapt = IncrementalAdapt.paper()
         model.learn(100_000, callback=[adapt, stop])
         # Optimal at the end of the very episode in which the drift was met (Q_n is optimal at once).
         assert len(adapt.history) == 1
@@ -128,7 +129,7 @@ def test_paper_drift_is_met_inside_one_learn_and_adapted_at_once(exploration: st
     model = pretrained_model(env, MAZE, **EXPLORATION_KWARGS[exploration])
     table = after(MAZE, PAPER_DRIFT)
     stop = StopOnOptimalPath(table, every=1)  # checks right after IncrementalAdapt, on the same step
-    adapt = IncrementalAdapt(m=12)
+    adapt = IncrementalAdapt.paper()
     model.learn(5_000, callback=[adapt, stop])
     (record,) = adapt.history
     assert stop.reached_at == record["timestep"] > 10
@@ -143,7 +144,7 @@ def test_paper_drift_is_met_inside_one_learn_and_adapted_at_once(exploration: st
 def test_same_seed_same_adaptation() -> None:
     def run() -> tuple[np.ndarray, list[dict]]:
         model = pretrained_model(drifting(MAZE, PAPER_DRIFT), MAZE, seed=4)
-        adapt = IncrementalAdapt()
+        adapt = IncrementalAdapt.paper()
         model.learn(1_000, callback=adapt)
         return model.q_table.copy(), [{k: v for k, v in r.items() if k != "adapt_seconds"} for r in adapt.history]
 
@@ -155,7 +156,7 @@ def test_trigger_pair_the_detector_missed_is_a_drift_pair_of_its_own() -> None:
     """A 50-step detector budget never gets near the obstacle: the learner's own surprising step is
     still a drift pair (its observation the newest model of it), so it is swept and never triggers again."""
     model = pretrained_model(drifting(MAZE, PAPER_DRIFT), MAZE)
-    adapt = IncrementalAdapt(max_detector_steps=50)
+    adapt = IncrementalAdapt(test="exact", detector=Uniform(max_steps=50), update=Neighbourhood())
     model.learn(300, callback=adapt)
     first = adapt.history[0]
     (trigger,) = first["trigger"]
@@ -172,7 +173,7 @@ def test_trigger_pair_the_detector_missed_is_a_drift_pair_of_its_own() -> None:
 @pytest.mark.slow
 def test_stationary_maze_never_adapts() -> None:
     model = TabularQ("TabularPolicy", MAZE, seed=3)
-    adapt = IncrementalAdapt()
+    adapt = IncrementalAdapt.paper()
     model.learn(200_000, callback=adapt)
     assert model.env_model.n_pairs > 900  # the maze was explored, so every reward was checked often
     assert adapt.history == [] and model.adaptation_history == [] and model.detector_timesteps == 0
@@ -201,7 +202,7 @@ def test_simple_maze_drifts_are_detected_and_adapted(name: str, seed: int) -> No
     assert table.optimal_steps == optimal
     model = pretrained_model(drifting(SIMPLE, drifts), SIMPLE, seed)
     stop = StopOnOptimalPath(table, every=1)
-    adapt = IncrementalAdapt()
+    adapt = IncrementalAdapt.paper()
     model.learn(50_000, callback=[adapt, stop])
     (record,) = adapt.history
     assert stop.reached_at == record["timestep"]  # optimal right after adaptation
@@ -231,7 +232,7 @@ def test_several_drifts_in_one_learn_keep_sb3_bookkeeping(tmp_path) -> None:
     env = drifting(MAZE, drifts)
     history_path = tmp_path / "history.json"
     model = pretrained_model(env, MAZE, tensorboard_log=str(tmp_path / "tb"))
-    adapt = IncrementalAdapt(m=30, history_path=history_path)
+    adapt = IncrementalAdapt(test="exact", detector="uniform", update=Neighbourhood(m=30), history_path=history_path)
     model.learn(3_000, callback=adapt, tb_log_name="drifts", log_interval=1)
     assert model.num_timesteps == 3_000
     check_bookkeeping(model)
@@ -270,7 +271,7 @@ def test_several_drifts_in_one_learn_keep_sb3_bookkeeping(tmp_path) -> None:
 def test_drift_between_two_learn_calls(tmp_path) -> None:
     env = gym.make(MAZE)
     model = pretrained_model(env, MAZE)
-    adapt = IncrementalAdapt(history_path=tmp_path / "h.json")
+    adapt = IncrementalAdapt.paper(history_path=tmp_path / "h.json")
     model.learn(500, callback=adapt)
     assert adapt.history == [] and model.detector_timesteps == 0
     env.unwrapped.add_obstacle((13, 10))
@@ -292,7 +293,7 @@ def test_detector_env_can_be_given_as_env_or_factory() -> None:
 
     for detector_env in (factory, drifted_env(MAZE)):
         model = pretrained_model(drifting(MAZE, PAPER_DRIFT), MAZE)
-        adapt = IncrementalAdapt(detector_env=detector_env)
+        adapt = IncrementalAdapt.paper(detector_env=detector_env)
         model.learn(300, callback=adapt)
         assert len(adapt.history) == 1
         assert greedy_steps(model.q_table, after(MAZE, PAPER_DRIFT)) == 43
@@ -300,25 +301,36 @@ def test_detector_env_can_be_given_as_env_or_factory() -> None:
 
 
 # ---------------------------------------------------------------- invalid parameters
-@pytest.mark.parametrize("kwargs, match", [
-    ({"rho": 0.0}, r"rho=0.0 is outside the allowed range \(0.0, 1.0\]"),
-    ({"rho": 1.5}, r"rho=1.5 is outside"),
-    ({"rho": float("nan")}, r"rho=nan"),
-    ({"m": -1}, r"m=-1 must be an integer >= 0"),
-    ({"m": 2.5}, r"m=2.5 must be an integer"),
-    ({"m": True}, r"m=True must be an integer"),
-    ({"theta": 0.0}, r"theta=0.0 is outside the allowed range \(0.0, inf\)"),
-    ({"theta": -1.0}, r"theta=-1.0"),
-    ({"max_sweeps": 0}, r"max_sweeps=0 must be an integer >= 1"),
-    ({"max_detector_steps": 0}, r"max_detector_steps=0 must be an integer >= 1"),
-    ({"max_detector_steps": 1.5}, r"max_detector_steps=1.5"),
-    ({"max_detector_episode_steps": 0}, r"max_detector_episode_steps=0 must be an integer >= 1"),
-    ({"max_detector_episode_steps": 2.5}, r"max_detector_episode_steps=2.5 must be an integer >= 1"),
-    ({"reward_tolerance": -0.1}, r"reward_tolerance=-0.1 is outside the allowed range \[0.0, inf\)"),
+@pytest.mark.parametrize("make, match", [
+    (lambda: Uniform(rho=0.0), r"rho=0.0 is outside the allowed range \(0.0, 1.0\]"),
+    (lambda: Uniform(rho=1.5), r"rho=1.5 is outside"),
+    (lambda: Uniform(rho=float("nan")), r"rho=nan"),
+    (lambda: Neighbourhood(m=-1), r"m=-1 must be an integer >= 0"),
+    (lambda: Neighbourhood(m=2.5), r"m=2.5 must be an integer"),
+    (lambda: Neighbourhood(m=True), r"m=True must be an integer"),
+    (lambda: Neighbourhood(theta=0.0), r"theta=0.0 is outside the allowed range \(0.0, inf\)"),
+    (lambda: Neighbourhood(theta=-1.0), r"theta=-1.0"),
+    (lambda: Neighbourhood(max_sweeps=0), r"max_sweeps=0 must be an integer >= 1"),
+    (lambda: Uniform(max_steps=0), r"max_steps=0 must be an integer >= 1"),
+    (lambda: Uniform(max_steps=1.5), r"max_steps=1.5"),
+    (lambda: Uniform(episode_steps=0), r"episode_steps=0 must be an integer >= 1"),
+    (lambda: Uniform(episode_steps=2.5), r"episode_steps=2.5 must be an integer >= 1"),
+    (lambda: ExactTest(reward_tolerance=-0.1), r"reward_tolerance=-0.1 is outside the allowed range \[0.0, inf\)"),
 ])
-def test_invalid_parameters_are_rejected_at_construction(kwargs: dict, match: str) -> None:
+def test_invalid_parameters_are_rejected_at_construction(make, match: str) -> None:
     with pytest.raises(ValueError, match=match):
-        IncrementalAdapt(**kwargs)
+        make()
+
+
+@pytest.mark.parametrize("old, new", [
+    ({"rho": 0.9}, r"rho=0.9: detector=Uniform\(rho=...\)"),
+    ({"m": 30}, r"m=30: update=Neighbourhood\(m=...\)"),
+    ({"change_test": "statistical"}, r"change_test='statistical': test=ExactTest\(\) / ChangeTest\(\)"),
+    ({"check_every": 500}, r"check_every=500: check=Periodic\(every=...\)"),
+])
+def test_the_former_keywords_name_the_object_that_takes_them_now(old: dict, new: str) -> None:
+    with pytest.raises(TypeError, match=new):
+        IncrementalAdapt(**old)
 
 
 def test_invalid_detector_env_and_model_type() -> None:
@@ -326,4 +338,4 @@ def test_invalid_detector_env_and_model_type() -> None:
         IncrementalAdapt(detector_env="Maze")
     ppo = PPO("MlpPolicy", "CartPole-v1", n_steps=16, batch_size=16, device="cpu")
     with pytest.raises(TypeError, match="IncrementalAdapt works with a TabularQ model, got PPO"):
-        ppo.learn(16, callback=IncrementalAdapt())
+        ppo.learn(16, callback=IncrementalAdapt.paper())

@@ -8,6 +8,7 @@ import pytest
 from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_incrl import IncrementalAdapt, TabularQ
+from sb3_incrl.adapt import Neighbourhood, Uniform
 from sb3_incrl.envs import greedy_path, reachable_states, shortest_path_lengths, value_iteration
 from sb3_incrl.envs.grid_maze import grid_table
 from sb3_incrl.envs.large import LargeGrid, detour_cell, model_of_table, route_bottlenecks, solve_table
@@ -122,7 +123,7 @@ def test_tabular_q_adapts_online_to_an_obstacle_on_its_route_at_300_x_300(route_
     agent, env, before = drifted_300(route_300)
     table = env.unwrapped.table()
     _, v_new = solve_table(table, GAMMA)
-    adapt = IncrementalAdapt(detector="none", m=12, theta=1e-12)
+    adapt = IncrementalAdapt(test="exact", detector="none", update=Neighbourhood(m=12, theta=1e-12))
     agent.learn(3_000, callback=adapt)
     first = adapt.history[0]
     (s, a), = first["drift_pair_list"]
@@ -137,7 +138,7 @@ def test_tabular_q_adapts_online_to_an_obstacle_on_its_route_at_300_x_300(route_
 
 def test_incremental_adapt_runs_through_learn_on_300_x_300(route_300) -> None:
     agent, env, before = drifted_300(route_300)
-    adapt = IncrementalAdapt(m=12, theta=1e-12, max_detector_steps=5_000)
+    adapt = IncrementalAdapt(test="exact", detector=Uniform(max_steps=5_000), update=Neighbourhood(theta=1e-12))
     agent.learn(800, callback=adapt)
     trigger = adapt.history[0]["trigger"][0]
     assert (trigger["state"], trigger["reward"], trigger["recorded"]) == (before, -100.0, 0.0)

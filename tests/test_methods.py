@@ -46,5 +46,5 @@ def test_stage_seeds_keep_the_paper_codes_and_separate_new_names() -> None:
 
 
 def test_an_unknown_method_is_refused_by_name() -> None:
-    with pytest.raises(ValueError, match=r"method 'dyna' is unknown; allowed: \['without', 'with', 'incremental'"):
+    with pytest.raises(ValueError, match=r"method 'dyna' is unknown; allowed: \['without', 'with', .*'incremental'"):
         run_one(PROBLEMS["simple-maze"], Protocol(episodes=5), "softmax", 0, 0, methods=["dyna"])

@@ -13,6 +13,7 @@ import pytest
 
 pytest.importorskip("minigrid", reason="the 'minigrid' extra is not installed")
 from sb3_incrl import IncrementalAdapt, TabularQ  # noqa: E402
+from sb3_incrl.adapt import Uniform  # noqa: E402
 from sb3_incrl.envs.minigrid import MiniGridTabular  # noqa: E402
 
 EXAMPLE = pathlib.Path(__file__).resolve().parent.parent / "examples" / "minigrid_distshift.py"
@@ -57,7 +58,7 @@ def test_distshift_adapts_faster_than_old_policy_and_scratch() -> None:
 def test_constant_goal_reward_gives_no_false_drift(goal_reward, false_drifts) -> None:
     env = MiniGridTabular("MiniGrid-DistShift1-v0", goal_reward=goal_reward)
     model = TabularQ("TabularPolicy", env, seed=0, **example.HYPERPARAMS)
-    adapt = IncrementalAdapt(rho=0.8, max_detector_steps=1000)
+    adapt = IncrementalAdapt(test="exact", detector=Uniform(rho=0.8, max_steps=1000), update="neighbourhood")
     model.learn(10_000, callback=adapt)
     assert (len(adapt.history) > 0) == false_drifts  # stationary world: every adaptation is a false drift
 

@@ -13,6 +13,7 @@ import pathlib
 import pytest
 
 from sb3_incrl import TabularQ, cli
+from sb3_incrl.adapt import ExactTest, Neighbourhood, Strategy, Uniform
 from sb3_incrl.callbacks import IncrementalAdapt
 from sb3_incrl.config import load_yaml
 
@@ -33,7 +34,7 @@ CONF = f"""{SIMPLE}:
           - {{at_timestep: 4000, kind: add_obstacle, cell: [7, 4]}}
           - {{at_timestep: 4000, kind: add_obstacle, cell: [8, 4]}}
   callback:
-    - sb3_incrl.callbacks.IncrementalAdapt: {{max_detector_steps: 30000}}
+    - sb3_incrl.callbacks.IncrementalAdapt: {{detector: {{uniform: {{max_steps: 30000}}}}}}
 """
 SEARCH = ["--n-trials", "2", "--n-evaluations", "2", "--eval-episodes", "1", "--seed", "3",
           "--eval-env-kwargs", "step_reward:-1", "--verbose", "0"]
@@ -62,7 +63,7 @@ def test_sb3_incrl_train_optimize_then_train_with_the_best_trial(tmp_path, conf)
     assert len(study.trials) == 2
     # every evaluation after the drift is on the drifted layout: 100 - 10 for its 11-step optimum
     assert study.best_value == 90.0
-    assert {"learning_rate", "one_minus_gamma", "exploration", "m", "rho", "theta"} <= set(study.best_params)
+    assert {"learning_rate", "one_minus_gamma", "exploration", "m", "theta", "detector"} <= set(study.best_params)
 
     assert cli.main(["train", "--env", SIMPLE, "-conf", str(conf), "--storage", str(storage),
                      "--study-name", f"tabular_q_{ENV_NAME}", "-f", str(logs), "--eval-freq", "0",
@@ -72,8 +73,9 @@ def test_sb3_incrl_train_optimize_then_train_with_the_best_trial(tmp_path, conf)
     best = study.best_params
     assert saved["learning_rate"] == best["learning_rate"] and saved["gamma"] == 1.0 - best["one_minus_gamma"]
     adapt = saved["callback"][0]["sb3_incrl.callbacks.IncrementalAdapt"]
-    searched = {"detector": best["detector"]} if "detector" in best else {}  # once IncrementalAdapt has modes
-    assert adapt == {"max_detector_steps": 30000, "m": best["m"], "rho": best["rho"], "theta": best["theta"], **searched}
+    detector = {"uniform": {"max_steps": 30000, "rho": best["rho"]}} if best["detector"] == "uniform" else "local-route"
+    assert adapt == {"test": "exact", "detector": detector,
+                     "update": {"neighbourhood": {"m": best["m"], "theta": best["theta"]}}}
     model = TabularQ.load(run / f"{ENV_NAME}.zip")
     assert model.gamma == saved["gamma"] and model.exploration == best["exploration"]
 
@@ -94,19 +96,20 @@ def test_sampled_adaptation_parameters_reach_incremental_adapt() -> None:
 
     params = {"learning_rate": 0.2, "one_minus_gamma": 0.05, "exploration": "softmax", "exploration_fraction": 0.3,
               "exploration_initial_temperature": 20.0, "exploration_final_temperature": 0.5,
-              "m": 4, "rho": 0.8, "theta": 0.001}
-    params.update({"detector": "local"} if optimize.detector_modes() else {})
+              "m": 4, "rho": 0.8, "theta": 0.001, "detector": "uniform"}
     kwargs = HYPERPARAMS_SAMPLER["tabular_q"](optuna.trial.FixedTrial(params), 4, 1, {})
     assert kwargs == {"learning_rate": 0.2, "gamma": 0.95, "exploration": "softmax", "exploration_fraction": 0.3,
                       "exploration_initial_temperature": 20.0, "exploration_final_temperature": 0.5}
-    section = [{"sb3_incrl.callbacks.IncrementalAdapt": {"m": 12, "max_detector_steps": 1234}}]
+    section = [{"sb3_incrl.callbacks.IncrementalAdapt": {"update": {"neighbourhood": {"m": 12}},
+                                                         "detector": {"uniform": {"max_steps": 1234}}}}]
     (adapt,) = zoo.tuned_callback_list({"callback": section})
     assert isinstance(adapt, IncrementalAdapt)
-    assert (adapt.m, adapt.rho, adapt.theta, adapt.max_detector_steps) == (4, 0.8, 0.001, 1234)
+    assert adapt.strategy == Strategy(ExactTest(), Uniform(rho=0.8, max_steps=1234), Neighbourhood(m=4, theta=0.001))
     (untouched,) = zoo.tuned_callback_list({"callback": section})  # the next build has no pending trial
-    assert untouched.m == 12
+    assert untouched.strategy.update == Neighbourhood(m=12)
     converted = HYPERPARAMS_CONVERTER["tabular_q"](params)
-    assert converted["callback"][0]["sb3_incrl.callbacks.IncrementalAdapt"]["m"] == 4 and converted["gamma"] == 0.95
+    adapt_kwargs = converted["callback"][0]["sb3_incrl.callbacks.IncrementalAdapt"]
+    assert adapt_kwargs["update"]["neighbourhood"]["m"] == 4 and converted["gamma"] == 0.95
 
 
 def test_optimize_refuses_a_search_whose_evaluations_never_see_the_drift(tmp_path, capsys) -> None:

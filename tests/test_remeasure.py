@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from sb3_incrl import IncrementalAdapt, TabularQ
+from sb3_incrl.adapt import ChangeTest, ExactTest, Remeasure
 from sb3_incrl.core.change_test import (
     NO_CHANGE, REMEASURED, empty_stats, estimator_window, forget_records, threshold,
 )
@@ -133,12 +134,13 @@ def test_sb3_loop_re_measures_after_a_slip_change():
     env = DriftSchedule(ToyTextDrifts(gym.make("FrozenLake-v1", is_slippery=True)),
                         drifts=[{"at_timestep": drift_at, "kind": "set_slip", "p": 0.2}])
     model = TabularQ("TabularPolicy", env, learning_rate=0.1, gamma=GAMMA, exploration_fraction=0.1, seed=0)
-    adapt = IncrementalAdapt(change_test="statistical", remeasure=True)
+    adapt = IncrementalAdapt(test=ChangeTest(), update=Remeasure())
     model.learn(drift_at + 20_000, callback=adapt)
     assert adapt.history and all(record["timestep"] > drift_at for record in adapt.history)
     assert adapt._monitor.remeasuring
-    causes = [record["cause"] for record in adapt.history]
-    assert causes[0] == "change" and causes.count("remeasure") > 50  # re-plans as records double (1 + 225 measured)
+    first = adapt.history[0]  # one record per change, its re-plans counted inside it
+    assert first["cause"] == "change" and first["replans"] > 50  # re-plans as records double (225 measured)
+    assert all(record["cause"] == "change" for record in adapt.history)
     arrays = model.env_model.arrays
     assert arrays.count.sum() <= 20_000  # the records hold the new slip's outcomes alone (19 949 measured)
     after = table_from_env(env.unwrapped)
@@ -149,7 +151,7 @@ def test_sb3_loop_re_measures_after_a_slip_change():
 
 
 def test_remeasure_needs_the_statistical_test():
-    with pytest.raises(ValueError, match="remeasure=True"):
-        IncrementalAdapt(remeasure=True)
-    with pytest.raises(ValueError, match="remeasure='yes'"):
-        IncrementalAdapt(change_test="statistical", remeasure="yes")
+    with pytest.raises(ValueError, match=r"update=Remeasure\(.*\) re-measures after a statistical change"):
+        IncrementalAdapt(test=ExactTest(), update=Remeasure())
+    with pytest.raises(TypeError, match="Remeasure\\(plan='yes'\\) takes an update other than Remeasure"):
+        Remeasure(plan="yes")

@@ -10,7 +10,8 @@ from sb3_incrl import IncrementalAdapt, TabularQ
 from sb3_incrl.core.local_detection import detect_online
 from sb3_incrl.core.model import empty_model, record_transition
 from sb3_incrl.core.route_search import detect_route, detect_route_on_table, goal_reward
-from sb3_incrl.core.scheme import SCHEME_DEFAULTS, adapt_q_table
+from sb3_incrl.core.scheme import adapt_q_table
+from sb3_incrl.adapt import Neighbourhood
 from sb3_incrl.core.table import TransitionTable
 from sb3_incrl.envs import DriftSchedule, value_iteration
 from sb3_incrl.envs.grid_maze import GridMaze
@@ -74,7 +75,7 @@ def test_the_route_detector_finds_the_opened_gap_in_seven_steps_and_the_scheme_e
     assert sorted(zip(*np.nonzero(found.drift))) == [(state(2, 0), UP), (state(2, 2), UP)]
     assert found.observed.successor[state(2, 0), UP, 0] == state(1, 0)
     assert found.observed.count[state(1, 0), UP] == 1  # untried before: the wall cell's move, now taken
-    p = SCHEME_DEFAULTS
+    p = Neighbourhood()
     adapted = adapt_q_table(q_old, model, found, p.m, 0.95, p.theta, p.max_sweeps)
     assert greedy_steps(adapted.q, table_of(GridMaze(layout=AFTER))) == 7  # the new optimal route
 
@@ -122,7 +123,7 @@ def test_bad_inputs_are_refused_before_compiled_code() -> None:
 
 def greedy_route_learner_after_the_blocking_drift(at_timestep: int, steps: int):
     """A greedy TabularQ pre-trained on the blocking maze, learning ``steps`` steps through ``model.learn`` with
-    ``IncrementalAdapt(detector="route")`` while the wall moves at ``at_timestep``: (model, callback, new maze env)."""
+    ``IncrementalAdapt(test="exact", detector="route")`` while the wall moves at ``at_timestep``: (model, callback, new maze env)."""
     env_id = "sb3_incrl/BlockingMaze-v0"
     q, arrays = pretrained(env_id, 0)
     env = DriftSchedule(gym.make(env_id), [{"at_timestep": at_timestep, "kind": "set_layout",
@@ -131,7 +132,7 @@ def greedy_route_learner_after_the_blocking_drift(at_timestep: int, steps: int):
                      exploration_final_eps=0.0, seed=0)
     model.q_table[:] = q
     model.env_model.arrays = arrays
-    adapt = IncrementalAdapt(detector="route")
+    adapt = IncrementalAdapt(test="exact", detector="route")
     model.learn(steps, callback=adapt)
     after = gym.make(env_id)
     after.unwrapped.set_layout(LAYOUTS["blocking"][1])
@@ -179,7 +180,7 @@ def test_incremental_local_is_a_benchmark_method_whose_detector_starts_at_the_su
 
 
 def test_sb3_and_engine_agree_on_what_the_route_detector_finds_after_the_same_surprise() -> None:
-    """The blocking maze, pre-trained, drifted: ``IncrementalAdapt(detector="route")`` through ``model.learn``
+    """The blocking maze, pre-trained, drifted: ``IncrementalAdapt(test="exact", detector="route")`` through ``model.learn``
     (a greedy learner, so its first surprise is the closed gap's pair) and the engine's driver from the
     start state find the same drift pairs with the same detector steps."""
     _, adapt, after = greedy_route_learner_after_the_blocking_drift(at_timestep=1, steps=60)

@@ -1,4 +1,4 @@
-"""IncrementalAdapt(change_test="statistical") on SB3's loop: no false drift when stationary, the drift found."""
+"""IncrementalAdapt(test=ChangeTest()) on SB3's loop: no false drift when stationary, the drift found."""
 
 from __future__ import annotations
 
@@ -8,6 +8,7 @@ import pytest
 
 import sb3_incrl.envs  # noqa: F401
 from sb3_incrl import IncrementalAdapt, TabularQ
+from sb3_incrl.adapt import ChangeTest
 from sb3_incrl.envs import DriftSchedule
 from sb3_incrl.envs.drift import RewardNoise
 
@@ -31,7 +32,7 @@ def test_reward_noise_is_gaussian_and_repeats_with_the_seed():
 def test_statistical_mode_finds_no_drift_on_stationary_slippery_frozen_lake():
     env = gym.make("FrozenLake-v1", map_name="8x8", is_slippery=True)
     model = TabularQ("TabularPolicy", env, learning_rate=0.1, gamma=0.99, exploration_fraction=0.2, seed=0)
-    adapt = IncrementalAdapt(change_test="statistical", false_alarm_rate=1e-8)
+    adapt = IncrementalAdapt(test=ChangeTest(false_alarm_rate=1e-8))
     model.learn(100_000, callback=adapt)
     assert adapt.history == []
     assert model.env_model.n_pairs > 150
@@ -43,7 +44,7 @@ def test_statistical_mode_finds_the_drift_on_a_noisy_maze_and_replaces_the_recor
     env = DriftSchedule(RewardNoise(gym.make("sb3_incrl/SimpleMaze-v0"), sd=10.0),
                         drifts=[{"at_timestep": drift_at, "kind": "add_obstacle", "cell": [7, 4]}])
     model = TabularQ("TabularPolicy", env, learning_rate=0.1, exploration_fraction=0.3, seed=0)
-    adapt = IncrementalAdapt(change_test="statistical", false_alarm_rate=1e-8)
+    adapt = IncrementalAdapt(test=ChangeTest(false_alarm_rate=1e-8))
     model.learn(100_000, callback=adapt)
     assert adapt.history, "the obstacle on the learned path was not found"
     assert all(record["timestep"] > drift_at for record in adapt.history)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from sb3_incrl.adapt import ExactTest, Neighbourhood, NoDetector, Strategy
 from sb3_incrl.core.table import TransitionTable
 from sb3_incrl.experiments.engine import Protocol, copy_model, learn_stage, pretrain, stage_rng
 from sb3_incrl.experiments.methods import after_drift
@@ -28,7 +29,8 @@ def test_without_a_drift_nothing_surprises_and_learning_is_plain_q_learning_step
     q_b, model_b = q_old.copy(), copy_model(model_old)
     timed = learn_on_surprise(q_b, model_b, TransitionTable(t.next_state, t.reward, t.terminal, t.start),
                               t.optimal_return, "epsilon_greedy", params, PROTOCOL,
-                              stage_rng(0, 0, "epsilon_greedy", "x"), None, stage_rng(0, 0, "epsilon_greedy", "d"))
+                              stage_rng(0, 0, "epsilon_greedy", "x"), Strategy(ExactTest(), NoDetector(), Neighbourhood()),
+                              stage_rng(0, 0, "epsilon_greedy", "d"))
     assert timed["adaptations"] == 0 and timed["first_surprise_episode"] == -1
     np.testing.assert_array_equal(timed["steps"], plain["steps"])
     np.testing.assert_array_equal(q_b, q_a)

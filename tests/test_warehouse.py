@@ -515,7 +515,7 @@ def test_tabular_q_with_incremental_adapt_on_a_shared_table() -> None:
             if name == "successor":
                 block[block >= 0] += robot * n
             whole[robot * n:(robot + 1) * n] = block
-    callback = IncrementalAdapt(detector_env=lambda: vec.get_attr("unwrapped", [0])[0].all_robots_copy())
+    callback = IncrementalAdapt.paper(detector_env=lambda: vec.get_attr("unwrapped", [0])[0].all_robots_copy())
     model.learn(2_000, callback=callback)
     assert len(callback.history) == 1
     record = callback.history[0]

@@ -28,7 +28,7 @@ def test_rl_zoo3_trains_simple_maze_from_the_yaml(tmp_path: pathlib.Path) -> Non
                  "sb3_incrl-SimpleMaze-v0/config.yml", "sb3_incrl-SimpleMaze-v0/args.yml"):
         assert (run / name).is_file(), name
     saved = load_yaml(run / "sb3_incrl-SimpleMaze-v0" / "config.yml")  # rl-zoo3's OrderedDict tag, read safely
-    assert saved["callback"][0]["sb3_incrl.callbacks.IncrementalAdapt"]["m"] == 12
+    assert saved["callback"][0]["sb3_incrl.callbacks.IncrementalAdapt"]["update"] == {"neighbourhood": {"m": 12, "theta": 0.01}}
     model = TabularQ.load(run / "sb3_incrl-SimpleMaze-v0.zip")
     assert model.num_timesteps == 40_000 and model.learning_rate.__class__.__name__ == "ConstantSchedule"
     assert len(model.adaptation_history) == 1  # the YAML's drift at 30k reached IncrementalAdapt

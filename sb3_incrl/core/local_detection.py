@@ -484,11 +484,20 @@ def detect_local(
 
 
 def detect_online(
-    original: ModelArrays, s: int, a: int, r: float, s_next: int, terminal: bool, reward_tolerance: float = 0.0
+    original: ModelArrays,
+    s: int,
+    a: int,
+    r: float,
+    s_next: int,
+    terminal: bool,
+    reward_tolerance: float = 0.0,
+    scratch: tuple[ModelArrays, np.ndarray] | None = None,
 ) -> DetectionResult:
     """The learner's surprising step as the detector's only observation: no extra interaction.
 
     (s, a) is a drift pair if the drift test says its transition departs from the record.
+    ``scratch``: an (observed model, drift mask) of the record's shape, empty at (s, a), written
+    instead of allocating two (S, A) arrays (what a caller adapting at 10^6 states keeps).
     """
     n_states, n_actions = original.count.shape
     for name, value, high in (("s", s, n_states), ("a", a, n_actions), ("s_next", s_next, n_states)):
@@ -496,8 +505,11 @@ def detect_online(
             raise ValueError(f"{name}={value!r} is outside [0, {high})")
     if not np.isfinite(r):
         raise ValueError(f"r={r!r} is not finite")
-    observed = empty_model(n_states, n_actions, original.successor.shape[2])
-    drift = np.zeros((n_states, n_actions), np.bool_)
+    if scratch is None:
+        observed = empty_model(n_states, n_actions, original.successor.shape[2])
+        drift = np.zeros((n_states, n_actions), np.bool_)
+    else:
+        observed, drift = scratch
     s, a, s_next = int(s), int(a), int(s_next)
     covered = observe_detector_step(
         original, observed, drift, s, a, float(r), s_next, bool(terminal), float(reward_tolerance)

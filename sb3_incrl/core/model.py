@@ -117,7 +117,7 @@ def drift_test(model: ModelArrays, s: int, a: int, r: float, s_next: int, termin
     record (one successor, equal rewards) the step departs when its successor or termination
     differs (a transition drift: a new hole ends the episode with the same reward) or its
     reward differs from the last recorded one beyond ``tolerance`` and float32 rounding. A
-    record that varies is left to the statistical test (``change_test="statistical"``) unless
+    record that varies is left to the statistical test (``ChangeTest``, ``AutoTest``) unless
     a ``tolerance`` > 0 was given for noisy rewards: then the reward is compared with the mean.
     """
     if model.count[s, a] == 0:

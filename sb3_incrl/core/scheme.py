@@ -1,9 +1,8 @@
-"""The integrated scheme after detection, Algorithm 3 lines 10-14 (SPEC steps 3-5), and its defaults.
+"""The integrated scheme after detection, Algorithm 3 lines 10-14 (SPEC steps 3-5).
 
 One sequence so that the SB3 callback and the batch engine run the same steps:
-newest model -> m-degree neighbourhood -> prioritized sweeping -> fusion. The defaults live
-here, in core, so that the engine's protocol and ``IncrementalAdapt`` read the same numbers
-without the engine importing the SB3 callback (and torch).
+newest model -> m-degree neighbourhood -> prioritized sweeping -> fusion
+(``sb3_incrl.adapt.updates.Neighbourhood`` runs it; its parameters' defaults live there).
 :func:`adapt_in_place` does the steps at the cost of the drift's neighbourhood: the newest model
 is written at the detector's pairs only, the neighbourhood search touches only its own pairs
 (given a kept :class:`~sb3_incrl.core.neighbourhood.GraphIndex`), and sweeping in place on Q
@@ -21,32 +20,6 @@ from sb3_incrl.core.detection import DetectionResult
 from sb3_incrl.core.model import ModelArrays, update_newest_model, with_more_slots
 from sb3_incrl.core.neighbourhood import OUTSIDE, GraphIndex, Neighbourhood, neighbourhood
 from sb3_incrl.core.sweeping import SweepResult, sweep_in_place
-
-
-class SchemeDefaults(NamedTuple):
-    """The scheme's parameters by default; ``IncrementalAdapt``'s docstring says why each is what it is."""
-
-    rho: float = 0.95
-    m: int = 12
-    theta: float = 0.01
-    max_sweeps: int = 10_000
-    max_detector_steps: int = 200_000
-    reward_tolerance: float = 0.0
-    change_test: str = "exact"
-    detector: str = "uniform"
-
-
-SCHEME_DEFAULTS = SchemeDefaults()
-
-
-#: the drift tests a user can choose: "exact" is :func:`sb3_incrl.core.model.drift_test` (deterministic
-#: pairs); "statistical" is :mod:`sb3_incrl.core.change_test` (stochastic pairs and noisy rewards)
-CHANGE_TESTS = ("exact", "statistical")
-#: what runs after a surprise: the paper's random detector, the directed local one
-#: (core.local_detection), none (the surprising pairs are the drift pairs), or none unless the newest
-#: model knows no route to the goal (core.route_search: then blocked and untried pairs are re-verified),
-#: or the local one followed by that route check
-DETECTORS = ("uniform", "local", "none", "route", "local-route")
 
 
 class Adaptation(NamedTuple):
@@ -81,6 +54,18 @@ def detector_pairs(detection: DetectionResult) -> np.ndarray:
     return np.flatnonzero(detection.observed.count)
 
 
+def install_detection(model: ModelArrays, detection: DetectionResult) -> tuple[ModelArrays, np.ndarray, np.ndarray]:
+    """The newest model written into ``model`` at the detector's pairs: (the model written, the flat pairs the
+    detector took, the flat drift pairs)."""
+    taken = detector_pairs(detection)
+    model = update_newest_model(model, detection.observed, taken, detection.drift)
+    if detection.taken is None:  # a detection that does not list its pairs may mark drift pairs it did not take
+        drift_pairs = np.flatnonzero(detection.drift)
+    else:
+        drift_pairs = taken[detection.drift.reshape(-1)[taken]]
+    return model, taken, drift_pairs
+
+
 def adapt_in_place(
     q: np.ndarray,
     model: ModelArrays,
@@ -99,12 +84,7 @@ def adapt_in_place(
     successors changed since the index was built, default the detector's pairs. Without an
     index, one is built from the newest model.
     """
-    taken = detector_pairs(detection)
-    model = update_newest_model(model, detection.observed, taken, detection.drift)
-    if detection.taken is None:  # a detection that does not list its pairs may mark drift pairs it did not take
-        drift_pairs = np.flatnonzero(detection.drift)
-    else:
-        drift_pairs = taken[detection.drift.reshape(-1)[taken]]
+    model, taken, drift_pairs = install_detection(model, detection)
     if index is not None and changed is None:
         changed = taken
     found = neighbourhood(model, drift_pairs, m, index, changed)

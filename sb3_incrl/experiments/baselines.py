@@ -1,9 +1,8 @@
-"""The baselines after the drift, as entries of ``experiments.methods.METHODS``.
+"""The baselines after the drift, as entries of ``experiments.registry.METHODS``.
 
-Dyna-Q, Dyna-Q+, prioritized sweeping, PRQ-learning and replan start from the same pre-trained Q
+Dyna-Q, Dyna-Q+, prioritized sweeping and PRQ-learning start from the same pre-trained Q
 and model as the paper's three methods and learn over the protocol's post-drift schedule, each
-with its episode function from ``core`` (``planned_episode``, ``prql_episode``, or plain
-Q-learning after replanning): the compiled functions ``sb3_incrl.planners`` runs through
+with its episode function from ``core`` (``planned_episode``, ``prql_episode``): the compiled functions ``sb3_incrl.planners`` runs through
 ``model.learn``. Every record has the method's compute beside its interaction:
 ``planning_backups`` (Q-values rewritten from the model) and, for the planners,
 ``priority_evaluations`` (backups computed only to rank the queue).
@@ -19,8 +18,8 @@ import numpy as np
 from sb3_incrl.core.model import ModelArrays, empty_model
 from sb3_incrl.core.planning import BACKUPS, EVALUATIONS, Planner, new_planner, planned_episode
 from sb3_incrl.core.prql import new_reuse, prql_episode
-from sb3_incrl.experiments.engine import adapt, learn_stage
-from sb3_incrl.experiments.methods import AfterDrift, Method, Start, register_method, start_from_old
+from sb3_incrl.experiments.engine import learn_stage
+from sb3_incrl.experiments.registry import AfterDrift, Method, Start, register_method, start_from_old
 
 
 @dataclass(frozen=True)
@@ -126,15 +125,6 @@ def prql_learner(options: Baselines = DEFAULTS):
     return learn
 
 
-def start_replanned(ctx: AfterDrift) -> Start:
-    """The scheme with m = infinity: the paper's detector (the same stream as ``incremental``), then in-place
-    sweeps to theta over every pair that can reach a drift pair, on the newest model."""
-    q, model, record = adapt(
-        ctx.q_old, ctx.model_old, ctx.tables, ctx.protocol, ctx.rng("detector"), m=ctx.q_old.shape[0]
-    )
-    return Start(q, model, {**record, "planning_backups": record["sweep_backups"]})
-
-
 register_method(
     Method(
         "dyna-q",
@@ -179,13 +169,5 @@ register_method(
         start_new_task,
         prql_learner(),
         "policy reuse of the old greedy policy while learning a new Q from 0",
-    )
-)
-register_method(
-    Method(
-        "replan",
-        "replan (m = infinity)",
-        start_replanned,
-        description="the paper's detector at the drift, then sweeps over every pair that can reach it",
     )
 )

@@ -5,8 +5,8 @@ episodes, then until the greedy route is optimal, i.e. its return is V*(start));
 drift; then learn for ``Protocol.episodes`` episodes in the new layout with each method
 (``sb3_incrl.experiments.methods``). The per-step work is
 ``sb3_incrl.core.qlearning.run_episodes`` (the code ``TabularQ`` runs, compiled once), the
-scheme is ``detect_drift_on_table`` + ``adapt_q_table`` (what ``IncrementalAdapt`` runs): this
-module only sequences them, seeds them and records what happened. Runs are independent, so
+scheme is a strategy object of :mod:`sb3_incrl.adapt` (what ``IncrementalAdapt`` runs,
+``experiments.surprise``): this module only sequences them, seeds them and records what happened. Runs are independent, so
 :mod:`sb3_incrl.experiments.dispatch` spreads them over processes.
 """
 
@@ -19,15 +19,13 @@ from typing import Any
 import numba as nb
 import numpy as np
 
-from sb3_incrl.core.detection import detect_drift_on_table
 from sb3_incrl.core.model import ModelArrays, empty_model
 from sb3_incrl.core.qlearning import EXPLORATIONS, q_learning_episode
 from sb3_incrl.core.rng import make_rng
-from sb3_incrl.core.scheme import SCHEME_DEFAULTS, adapt_q_table
 from sb3_incrl.core.table import TransitionTable
 from sb3_incrl.envs import greedy_path
 from sb3_incrl.experiments.problems import GAMMA, Problem, Tables
-from sb3_incrl.validation import NON_NEGATIVE, POSITIVE, UNIT, UNIT_OPEN_LOW, check_count, check_number
+from sb3_incrl.validation import NON_NEGATIVE, UNIT, UNIT_OPEN_LOW, check_count, check_number
 
 #: random streams of a run: one per stage, so that a method's numbers do not depend on another's
 #: (the paper's methods keep these codes; any other stage name, e.g. a newer method's, is hashed)
@@ -55,7 +53,8 @@ class Protocol:
     after the paper's "the optimal path is learned"), then goes on at the schedule's final
     value until the greedy route (first-index argmax, as ``TabularPolicy`` acts) is optimal
     (its discounted return is V*(start)), or ``pretrain_max_episodes`` in all. The post-drift
-    schedule is the same for the three methods. The scheme's parameters default to ``SCHEME_DEFAULTS`` (``IncrementalAdapt``'s too).
+    schedule is the same for the three methods. The scheme's parameters live on its strategy objects
+    (``experiments.surprise``); ``reward_tolerance`` is the planners'.
     """
 
     episodes: int = 1000
@@ -68,25 +67,13 @@ class Protocol:
     alpha: float = 0.01
     gamma: float = GAMMA
     max_episode_steps: int = 10_000
-    rho: float = SCHEME_DEFAULTS.rho
-    m: int = SCHEME_DEFAULTS.m
-    theta: float = SCHEME_DEFAULTS.theta
-    max_sweeps: int = SCHEME_DEFAULTS.max_sweeps
-    max_detector_steps: int = SCHEME_DEFAULTS.max_detector_steps
-    reward_tolerance: float = SCHEME_DEFAULTS.reward_tolerance
+    reward_tolerance: float = 0.0
 
     def __post_init__(self) -> None:
-        for name in ("episodes", "pretrain_max_episodes", "max_episode_steps", "max_sweeps", "max_detector_steps"):
+        for name in ("episodes", "pretrain_max_episodes", "max_episode_steps"):
             check_count(name, getattr(self, name))
         check_count("pretrain_episodes", self.pretrain_episodes, minimum=0)
-        check_count("m", self.m, minimum=0)
-        for name, allowed in (
-            ("alpha", UNIT_OPEN_LOW),
-            ("gamma", UNIT),
-            ("rho", UNIT_OPEN_LOW),
-            ("theta", POSITIVE),
-            ("reward_tolerance", NON_NEGATIVE),
-        ):
+        for name, allowed in (("alpha", UNIT_OPEN_LOW), ("gamma", UNIT), ("reward_tolerance", NON_NEGATIVE)):
             check_number(name, getattr(self, name), allowed)
         if not self.pretrain_episodes <= self.pretrain_max_episodes:
             raise ValueError(
@@ -308,40 +295,6 @@ def pretrain(
         "route": greedy_route(q, tables),
     }
     return q, model, record
-
-
-def adapt(
-    q_old: np.ndarray, model: ModelArrays, tables: Tables, protocol: Protocol, rng: np.ndarray, m: int | None = None
-) -> tuple[np.ndarray, ModelArrays, dict[str, Any]]:
-    """The scheme on the new layout: detector-agent, neighbourhood, sweeping, fusion -> (Q_n, newest model, record).
-
-    ``m`` overrides ``protocol.m`` (the number of states: every pair that can reach a drift, i.e. replanning).
-    """
-    table = tables.table
-    detection = detect_drift_on_table(
-        table,
-        model,
-        protocol.rho,
-        protocol.max_detector_steps,
-        protocol.max_episode_steps,
-        protocol.reward_tolerance,
-        rng,
-    )
-    adaptation = adapt_q_table(
-        q_old, model, detection, protocol.m if m is None else m, protocol.gamma, protocol.theta, protocol.max_sweeps
-    )
-    record = {
-        "detector_steps": detection.steps,
-        "detector_episodes": detection.episodes,
-        "detector_coverage": detection.coverage,
-        "coverage_reached": detection.reached,
-        "drift_pairs": int(np.count_nonzero(detection.drift)),
-        "neighbourhood_pairs": adaptation.neighbourhood_pairs,
-        "sweeps": adaptation.sweep.sweeps,
-        "sweep_backups": adaptation.sweep.backups,
-        "sweep_converged": adaptation.sweep.converged,
-    }
-    return adaptation.q, adaptation.model, record
 
 
 def copy_model(model: ModelArrays) -> ModelArrays:

@@ -13,7 +13,7 @@ matplotlib.use("Agg")  # files only: no display needed (CI, servers)
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from sb3_incrl.experiments.methods import METHOD_LABELS  # noqa: E402
+from sb3_incrl.experiments.registry import method_label  # noqa: E402
 from sb3_incrl.jsonio import atomic_path  # noqa: E402
 
 #: episodes per point of the curves (the paper plots bins of 10 episodes)
@@ -44,7 +44,7 @@ def _draw_panel(ax: plt.Axes, panel: Panel) -> None:
     for method, steps in panel.steps_by_method.items():
         x, y = binned_means(steps)
         color, style = _STYLES.get(method, (None, "-."))  # other methods: matplotlib's next colour
-        ax.plot(x, y, style, color=color, label=METHOD_LABELS[method], linewidth=1.6)
+        ax.plot(x, y, style, color=color, label=method_label(method), linewidth=1.6)
     label = panel.optimal_label or (
         f"optimal path ({panel.optimal_steps:g} steps)"
         if float(panel.optimal_steps).is_integer()
@@ -111,7 +111,7 @@ def plot_ratios(ratios: Mapping[tuple[str, str], float], title: str, path: Path)
             x,
             [ratios.get((p, method), np.nan) for p in problems],
             width,
-            label=METHOD_LABELS[method],
+            label=method_label(method),
             color=_STYLES.get(method, (None,))[0],
         )
     ax.axhline(1.0, color="grey", linestyle=":", linewidth=1, label="physical limit")

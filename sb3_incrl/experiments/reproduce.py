@@ -21,8 +21,9 @@ from sb3_incrl.experiments import results
 from sb3_incrl.experiments.dispatch import BACKENDS
 from sb3_incrl.experiments.engine import Protocol
 from sb3_incrl.experiments.figures import Panel, plot_learning_steps, plot_panels, plot_pictures
-from sb3_incrl.experiments.methods import METHOD_LABELS, PAPER_METHODS, run_one
+from sb3_incrl.experiments.methods import PAPER_METHODS, run_one
 from sb3_incrl.experiments.problems import EXPERIMENTS, Experiment, Problem
+from sb3_incrl.experiments.registry import method_label
 from sb3_incrl.experiments.run_folder import Done, Options, Stage, Task, drive, jobs, out_dir, positive_int
 from sb3_incrl.jsonio import write_json_atomic
 
@@ -219,6 +220,6 @@ def route_pictures(problems: tuple[Problem, ...], records: Records) -> list[list
         row = [(f"before the drift ({exploration.replace('_', '-')})", original.render_image(routes=before))]
         for method in PAPER_METHODS:
             after = {robot[n]: r["methods"][method]["route"] for n, r in runs.items()}
-            row.append((f"after: {METHOD_LABELS[method]}", drifted.render_image(routes=after)))
+            row.append((f"after: {method_label(method)}", drifted.render_image(routes=after)))
         rows.append(row)
     return rows

@@ -30,7 +30,8 @@ from typing import Any
 
 import numpy as np
 
-from sb3_incrl.experiments.methods import METHOD_LABELS, PAPER_METHODS
+from sb3_incrl.experiments.methods import PAPER_METHODS
+from sb3_incrl.experiments.registry import method_label
 from sb3_incrl.jsonio import write_text_atomic
 
 #: episodes after the drift averaged in the summary's first column (the paper's early phase)
@@ -101,7 +102,7 @@ def summarize_method(records: Sequence[Mapping[str, Any]], method: str) -> dict[
     reached = [m["episodes_to_optimal"] for m in items if m["episodes_to_optimal"] >= 0]
     stable = [m["episodes_to_stable_optimal"] for m in items if m["episodes_to_stable_optimal"] >= 0]
     summary = {
-        "label": METHOD_LABELS[method],
+        "label": method_label(method),
         "runs": len(items),
         "early_episodes": early,
         "mean_steps_early": float(steps[:, :early].mean()),

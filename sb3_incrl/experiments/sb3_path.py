@@ -31,7 +31,7 @@ from sb3_incrl.experiments.engine import (
 )
 from sb3_incrl.experiments.methods import PAPER_METHODS
 from sb3_incrl.experiments.problems import Problem, Tables
-from sb3_incrl.experiments.surprise import LOCAL_RADIUS, VERIFY_RADIUS
+from sb3_incrl.experiments.registry import METHODS
 from sb3_incrl.planners import PRQL, DynaQ, DynaQPlus, PrioritizedSweepingQ
 
 
@@ -166,18 +166,6 @@ def pretrain_sb3(
     return model.q_table.copy(), copy_model(model.env_model.arrays), pre
 
 
-#: the engine's methods that are the scheme, as ``IncrementalAdapt``'s options beyond the protocol's
-#: (the callback adapts at the first surprise, so ``incremental`` / ``replan``, which the engine starts at
-#: the drift, see the same drift a few steps later; ``"m": None`` is m = the number of states)
-SCHEME_METHODS: dict[str, dict[str, Any]] = {
-    "incremental": {},
-    "incremental-surprise": {},
-    "incremental-online": {"detector": "none"},
-    "replan": {"m": None},
-    "incremental-local": {"detector": "local", "local_radius": LOCAL_RADIUS},
-    "incremental-route": {"detector": "route"},
-    "incremental-local-route": {"detector": "local-route", "local_radius": VERIFY_RADIUS},
-}
 #: the engine's planning baselines as the SB3 classes a user passes to ``model.learn``
 PLANNERS: dict[str, type[TabularQ]] = {
     "dyna-q": DynaQ,
@@ -185,8 +173,17 @@ PLANNERS: dict[str, type[TabularQ]] = {
     "dyna-q+-scaled": DynaQPlus,
     "prioritized-sweeping": PrioritizedSweepingQ,
 }
+
+
+def scheme_methods() -> tuple[str, ...]:
+    """The registry's scheme methods (each runs its strategy object through ``IncrementalAdapt``; the callback
+    adapts at the first surprise, so ``incremental`` / ``replan``, which the engine starts at the drift, see the
+    same drift a few steps later)."""
+    return tuple(name for name, method in METHODS.items() if method.strategy is not None)
+
+
 #: every method ``after_drift_sb3`` runs
-SB3_METHODS = (*PAPER_METHODS, *(m for m in SCHEME_METHODS if m not in PAPER_METHODS), *PLANNERS, "prql")
+SB3_METHODS = (*PAPER_METHODS, *(m for m in scheme_methods() if m not in PAPER_METHODS), *PLANNERS, "prql")
 
 
 def _planner_options(method: str, protocol: Protocol, model_old: ModelArrays) -> dict[str, Any]:
@@ -199,21 +196,6 @@ def _planner_options(method: str, protocol: Protocol, model_old: ModelArrays) ->
     if cls is PrioritizedSweepingQ:
         options["theta"] = BASELINES.theta
     return options
-
-
-def _scheme(protocol: Protocol, n_states: int, options: dict[str, Any]) -> IncrementalAdapt:
-    m = options.get("m", protocol.m)
-    return IncrementalAdapt(
-        rho=protocol.rho,
-        m=n_states if m is None else m,
-        theta=protocol.theta,
-        max_sweeps=protocol.max_sweeps,
-        max_detector_steps=protocol.max_detector_steps,
-        max_detector_episode_steps=protocol.max_episode_steps,
-        reward_tolerance=protocol.reward_tolerance,
-        detector=options.get("detector", "uniform"),
-        local_radius=options.get("local_radius", LOCAL_RADIUS),
-    )
 
 
 def _scheme_record(history: list[dict[str, Any]]) -> dict[str, Any]:
@@ -278,9 +260,8 @@ def after_drift_sb3(
     if method not in ("without", "prql"):  # PRQL learns a new Q, reusing the old one as a policy
         model.q_table[:] = q_old
         model.env_model.arrays = copy_model(model_old)
-    extra: list[BaseCallback] = []
-    if method in SCHEME_METHODS:
-        extra.append(_scheme(protocol, q_old.shape[0], SCHEME_METHODS[method]))
+    strategy = METHODS[method].strategy
+    extra: list[BaseCallback] = [] if strategy is None else [IncrementalAdapt.of(strategy)]
     params = protocol.schedule(exploration, pretrain=False).values(protocol.episodes)
     tracker = EpisodeTracker(
         problem.tables(True, protocol.gamma),
@@ -293,7 +274,7 @@ def after_drift_sb3(
     _learn(model, tracker, protocol, extra)
     record = tracker.record()
     record["detector_steps"] = int(model.detector_timesteps)
-    if method in SCHEME_METHODS:
+    if strategy is not None:
         record.update(_scheme_record(model.adaptation_history))
     if method in PLANNERS:
         record.update(planning_backups=model.planning_backups, priority_evaluations=model.priority_evaluations)

@@ -30,6 +30,7 @@ from typing import Any
 
 import numpy as np
 
+from sb3_incrl.adapt.updates import Neighbourhood
 from sb3_incrl.core.change_test import (
     DEFAULT_FALSE_ALARM_RATE,
     REMEASURED,
@@ -40,7 +41,6 @@ from sb3_incrl.core.change_test import (
 )
 from sb3_incrl.core.model import ModelArrays, empty_model
 from sb3_incrl.core.qlearning import EXPLORATIONS
-from sb3_incrl.core.scheme import SCHEME_DEFAULTS
 from sb3_incrl.core.stochastic import (
     EPISODES,
     STEPS,
@@ -55,8 +55,8 @@ from sb3_incrl.core.stochastic import (
 )
 from sb3_incrl.experiments.engine import OptimalTracker, Schedule, copy_model, stage_record, stage_rng
 from sb3_incrl.experiments.limits import greedy_expected_steps
-from sb3_incrl.experiments.methods import METHOD_LABELS
 from sb3_incrl.experiments.problems import StochasticProblem
+from sb3_incrl.experiments.registry import register_label
 from sb3_incrl.validation import POSITIVE, UNIT, UNIT_OPEN_LOW, check_count, check_members, check_number
 
 #: the explorations of the stochastic protocol (a softmax temperature would depend on each world's reward scale)
@@ -80,9 +80,9 @@ class StochasticProtocol:
     gamma: float = 0.99
     max_episode_steps: int | None = None
     false_alarm_rate: float = DEFAULT_FALSE_ALARM_RATE
-    m: int = SCHEME_DEFAULTS.m
+    m: int = Neighbourhood.m
     theta: float = 1e-4
-    max_sweeps: int = SCHEME_DEFAULTS.max_sweeps
+    max_sweeps: int = Neighbourhood.max_sweeps
     optimal_rtol: float = 0.05
 
     def __post_init__(self) -> None:
@@ -324,7 +324,7 @@ STOCHASTIC_METHODS: dict[str, StochasticMethod] = {}
 def register_stochastic_method(method: StochasticMethod) -> None:
     """Make a method available to ``sb3-incrl benchmark`` on the stochastic problems (its label to the figures)."""
     STOCHASTIC_METHODS[method.name] = method
-    METHOD_LABELS.setdefault(method.name, method.label)
+    register_label(method.name, method.label)
 
 
 def start_from_scratch(pre: Pretrained, protocol: StochasticProtocol, slots: int) -> Learner:

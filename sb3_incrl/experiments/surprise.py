@@ -1,44 +1,48 @@
-"""Learning with the timing an agent really has: the drift is noticed when a step surprises the learner.
+"""The scheme's methods over a transition table: adapting at the drift, or at each step that surprises the learner.
 
 The batch engine's ``incremental`` method starts the scheme at the drift, as the paper assumes
-a known change time (or as an agent told by a notice, e.g. ``DriftSchedule``'s ``info["drift"]``).
-Without a notice, ``IncrementalAdapt`` starts it when one of the learner's own steps departs
-from the recorded model (``drift_test``). This module is that path over a transition table:
-Q-learning steps (the code ``run_episodes`` runs: ``select_action``, ``record_transition``,
-``q_update``) until a step departs; then, as the callback does before the step's update, the
-surprising step becomes a drift pair (``detect_online``), merged with what the method's
-detector finds, the scheme adapts Q and the model, and the step is learned; the episode goes on.
-Every later surprise triggers again.
+a known change time (or as an agent told by a notice, e.g. ``DriftSchedule``'s ``info["drift"]``):
+:func:`adapt_at_drift`. Without a notice, ``IncrementalAdapt`` starts it when one of the
+learner's own steps departs from the recorded model (``drift_test``): :func:`learn_on_surprise`
+is that path over a transition table. Q-learning steps (the code ``run_episodes`` runs:
+``select_action``, ``record_transition``, ``q_update``) until a step departs; then, as the
+callback does before the step's update, the surprising step becomes a drift pair
+(``detect_online``), the strategy's detector finds the others and its update writes Q and the
+model in place; the step is learned; the episode goes on. Every later surprise triggers again.
 
-Two methods of ``METHODS`` learn this way, both from the old Q and model (no notice, so no
-reason to change anything before a surprise): ``incremental-surprise`` (the paper's uniform
-detector, run at each surprise) and ``incremental-online`` (no detector: the surprising step is
-the drift pair; no extra interaction).
+Every scheme method is registered here by :func:`scheme_method` from a
+:class:`~sb3_incrl.adapt.strategy.Strategy`: the same object ``IncrementalAdapt`` runs through
+``model.learn`` (``experiments.sb3_path``).
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from typing import Any
 
 import numba as nb
 import numpy as np
 
-from sb3_incrl.core.detection import DetectionResult, detect_drift_on_table, merge_detections
-from sb3_incrl.core.local_detection import detect_local_on_table, detect_online
+from sb3_incrl.adapt.detectors import Local, NoDetector, Route, TableWorld, Uniform
+from sb3_incrl.adapt.strategy import DEFAULT, Strategy
+from sb3_incrl.adapt.tests import ExactTest
+from sb3_incrl.adapt.updates import Neighbourhood, UpdateResult
+from sb3_incrl.core.detection import DetectionResult
+from sb3_incrl.core.local_detection import detect_online
 from sb3_incrl.core.model import DEPARTS, SLOTS_FULL, ModelArrays, drift_test, record_transition
 from sb3_incrl.core.qlearning import EXPLORATIONS, q_update, select_action
-from sb3_incrl.core.route_search import detect_route_on_table
-from sb3_incrl.core.scheme import adapt_q_table
 from sb3_incrl.core.table import TransitionTable
-from sb3_incrl.experiments.engine import greedy_route_is_optimal, stage_record
-from sb3_incrl.experiments.methods import AfterDrift, LearnFn, Method, Start, register_method, start_from_old
+from sb3_incrl.experiments.engine import copy_model, greedy_route_is_optimal, stage_record
+from sb3_incrl.experiments.registry import (
+    AfterDrift,
+    LearnFn,
+    Method,
+    Start,
+    StartFn,
+    q_learning,
+    register_method,
+    start_from_old,
+)
 
-#: the local detector's neighbourhood radius (``IncrementalAdapt(local_radius=3)``'s default)
-LOCAL_RADIUS = 3
-#: the radius of the local detector before the route check in ``incremental-local-route``: the pairs entering
-#: a changed state are within 1 step of it (the benchmark measured radius 1 cheaper than 2 and 3, as good)
-VERIFY_RADIUS = 1
 #: ``steps_until_surprise`` outcomes
 ENDED = 0
 SURPRISED = 1
@@ -83,12 +87,50 @@ def steps_until_surprise(
     return ENDED
 
 
-#: what a method's detector finds once the learner is surprised: (model, table, rng, surprise) -> the
-#: detection of this drift including ``surprise`` (``detect_online`` of the learner's step); every detector
-#: starts from the table's start state, as ``IncrementalAdapt``'s starts from a reset of its copy of the
-#: environment (its steps are an episode of their own); None: nothing beyond the surprising step itself
-#: (the online scheme, no extra interaction)
-Detector = Callable[[ModelArrays, TransitionTable, np.ndarray, DetectionResult], DetectionResult] | None
+def check_table_strategy(strategy: Strategy) -> None:
+    """The batch engine steps deterministic tables with the exact test: on them ``AutoTest`` is the exact test
+    (no record ever varies; its evidence is checked at each surprise), ``ChangeTest`` is refused."""
+    if not strategy.test.exact:
+        raise ValueError(
+            f"the batch engine steps deterministic tables with the exact test; test={strategy.test!r} runs "
+            "through model.learn only"
+        )
+
+
+def check_evidence(model: ModelArrays, strategy: Strategy) -> None:
+    """``AutoTest`` at a surprise on a table: the record must show the evidence of a deterministic world that
+    makes it exact (through ``model.learn`` it would hand the run to the change test, which the engine lacks)."""
+    needed = getattr(strategy.test, "min_evidence", 0)
+    if needed and int(model.count.sum()) - int(np.count_nonzero(model.count)) < needed:
+        raise ValueError(
+            f"test={strategy.test!r}: the record shows less evidence of a deterministic world than {needed} "
+            "repeated outcomes, so the step would go to the change test, which the batch engine does not run"
+        )
+
+
+def scheme_record(detection: DetectionResult, result: UpdateResult) -> dict[str, Any]:
+    """What one adaptation records (the keys ``IncrementalAdapt``'s history has too)."""
+    return {
+        "detector_steps": detection.steps,
+        "detector_episodes": detection.episodes,
+        "detector_coverage": detection.coverage,
+        "coverage_reached": detection.reached,
+        "drift_pairs": int(np.count_nonzero(detection.drift)),
+        "neighbourhood_pairs": result.pairs,
+        "sweeps": result.sweeps,
+        "sweep_backups": result.backups,
+        "sweep_converged": result.converged,
+    }
+
+
+def adapt_at_drift(
+    q: np.ndarray, model: ModelArrays, world: TableWorld, strategy: Strategy, gamma: float
+) -> tuple[ModelArrays, dict[str, Any]]:
+    """The scheme at a known change time (no surprise to look at), in place on ``q`` and ``model``:
+    (the model written, the record)."""
+    detection = strategy.notice_detector().detect(world, model, None, strategy.test.reward_tolerance)
+    result = strategy.update.apply(q, model, detection, gamma)
+    return result.model, scheme_record(detection, result)
 
 
 def learn_on_surprise(
@@ -100,11 +142,13 @@ def learn_on_surprise(
     params: np.ndarray,
     protocol: Any,
     rng: np.ndarray,
-    detector: Detector,
+    strategy: Strategy,
     detector_rng: np.ndarray,
 ) -> dict[str, Any]:
     """Q-learning for ``len(params)`` episodes, adapting at every surprise; the stage's record plus the scheme's."""
-    code, p = EXPLORATIONS[exploration], protocol
+    check_table_strategy(strategy)
+    code, p, tolerance = EXPLORATIONS[exploration], protocol, strategy.test.reward_tolerance
+    world = TableWorld(table, detector_rng, p.max_episode_steps)
     steps = np.zeros(params.size, np.int64)
     step = np.zeros(5, np.int64)
     optimal = greedy_route_is_optimal(q, *table, p.gamma, optimal_return)
@@ -123,21 +167,13 @@ def learn_on_surprise(
         s, t = table.start, 0
         while (
             steps_until_surprise(
-                q, model, table, s, t, code, param, p.alpha, p.gamma, p.max_episode_steps, rng, p.reward_tolerance, step
+                q, model, table, s, t, code, param, p.alpha, p.gamma, p.max_episode_steps, rng, tolerance, step
             )
             == SURPRISED
         ):
             t, s, a, s_next, done = (int(x) for x in step)
-            model = _adapt(
-                q,
-                model,
-                table,
-                (s, a, float(table.reward[s, a]), s_next, bool(done)),
-                protocol,
-                detector,
-                detector_rng,
-                scheme,
-            )
+            surprise = (s, a, float(table.reward[s, a]), s_next, bool(done))
+            model = _adapt(q, model, world, surprise, strategy, p.gamma, scheme)
             if scheme["first_surprise_episode"] < 0:
                 scheme["first_surprise_episode"] = e + 1
             record_transition(model, s, a, table.reward[s, a], s_next, bool(done))
@@ -160,78 +196,44 @@ def learn_on_surprise(
 def _adapt(
     q: np.ndarray,
     model: ModelArrays,
-    table: TransitionTable,
+    world: TableWorld,
     surprise: tuple,
-    protocol: Any,
-    detector: Detector,
-    rng: np.ndarray,
+    strategy: Strategy,
+    gamma: float,
     scheme: dict[str, Any],
 ) -> ModelArrays:
-    """The scheme at a surprise, as ``IncrementalAdapt.adapt``: the step's drift pair merged with the detector's."""
+    """The scheme at a surprise, as ``IncrementalAdapt.adapt``: the step's drift pair, the strategy's detector
+    after it, its update in place; returns the model written."""
     s, a, r, s_next, done = surprise
-    detection = detect_online(model, s, a, r, s_next, done, protocol.reward_tolerance)
-    if detector is not None:
-        detection = detector(model, table, rng, detection)
-    adaptation = adapt_q_table(q, model, detection, protocol.m, protocol.gamma, protocol.theta, protocol.max_sweeps)
-    q[:] = adaptation.q
-    scheme["adaptations"] += 1
-    scheme["detector_steps"] += detection.steps
-    scheme["detector_episodes"] += detection.episodes
-    scheme["drift_pairs"] += int(np.count_nonzero(detection.drift))
-    scheme["neighbourhood_pairs"] += adaptation.neighbourhood_pairs
-    scheme["sweeps"] += adaptation.sweep.sweeps
-    scheme["sweep_backups"] += adaptation.sweep.backups
-    return adaptation.model
-
-
-def uniform_detector(ctx: AfterDrift) -> Detector:
-    """The paper's detector-agent (Algorithm 1) on the new table, started by a surprise."""
-    p = ctx.protocol
-    return lambda model, table, rng, surprise: merge_detections(
-        surprise,
-        detect_drift_on_table(table, model, p.rho, p.max_detector_steps, p.max_episode_steps, p.reward_tolerance, rng),
+    tolerance = strategy.test.reward_tolerance
+    check_evidence(model, strategy)
+    detection = strategy.detector.detect(
+        world, model, detect_online(model, s, a, r, s_next, done, tolerance), tolerance
     )
+    result = strategy.update.apply(q, model, detection, gamma)
+    scheme["adaptations"] += 1
+    for key, value in scheme_record(detection, result).items():
+        if key in scheme and key != "first_surprise_episode":
+            scheme[key] += value
+    return result.model
 
 
-def local_detector(radius: int = LOCAL_RADIUS) -> Callable[[AfterDrift], Detector]:
-    """The directed local detector (``core.local_detection``) around the surprising state."""
+def start_at_drift(strategy: Strategy) -> StartFn:
+    """A method's ``start``: the strategy at the drift on copies of the old Q and model (the detector's stream)."""
+    check_table_strategy(strategy)
 
-    def detector(ctx: AfterDrift) -> Detector:
-        p = ctx.protocol
-        return lambda model, table, rng, surprise: merge_detections(
-            surprise,
-            detect_local_on_table(
-                table,
-                model,
-                np.flatnonzero(surprise.drift.any(axis=1)),
-                radius,
-                p.max_detector_steps,
-                p.reward_tolerance,
-                start_state=table.start,
-            ),
-        )
+    def start(ctx: AfterDrift) -> Start:
+        q, model = ctx.q_old.copy(), copy_model(ctx.model_old)
+        world = TableWorld(ctx.tables.table, ctx.rng("detector"), ctx.protocol.max_episode_steps)
+        model, record = adapt_at_drift(q, model, world, strategy, ctx.protocol.gamma)
+        return Start(q, model, {**record, "planning_backups": record["sweep_backups"]})
 
-    return detector
+    return start
 
 
-def route_detector(first: Callable[[AfterDrift], Detector] | None = None) -> Callable[[AfterDrift], Detector]:
-    """The route detector (``core.route_search``: blocked and untried pairs re-verified only when no route to the
-    goal is known), after ``first``'s detection if given (else right after the surprise)."""
-
-    def detector(ctx: AfterDrift) -> Detector:
-        p, before = ctx.protocol, None if first is None else first(ctx)
-
-        def detect(model, table, rng, surprise):
-            known = surprise if before is None else before(model, table, rng, surprise)
-            return detect_route_on_table(table, model, known, table.start, p.max_detector_steps, p.reward_tolerance)
-
-        return detect
-
-    return detector
-
-
-def learn_at_surprises(detector: Callable[[AfterDrift], Detector]) -> LearnFn:
-    """A method's ``learn``: ``learn_on_surprise`` over the drifted table with ``detector(ctx)``."""
+def learn_at_surprises(strategy: Strategy) -> LearnFn:
+    """A method's ``learn``: ``learn_on_surprise`` over the drifted table with ``strategy``."""
+    check_table_strategy(strategy)
 
     def learn(name: str, start: Start, ctx: AfterDrift) -> dict[str, Any]:
         params = ctx.protocol.schedule(ctx.exploration, pretrain=False).values(ctx.protocol.episodes)
@@ -244,60 +246,85 @@ def learn_at_surprises(detector: Callable[[AfterDrift], Detector]) -> LearnFn:
             params,
             ctx.protocol,
             ctx.rng(name),
-            detector(ctx),
+            strategy,
             ctx.rng("detector"),
         )
 
     return learn
 
 
-register_method(
-    Method(
+def scheme_method(name: str, label: str, strategy: Strategy, at: str, description: str) -> Method:
+    """The registry entry of a scheme: at the drift (then Q-learning) or at each surprise, from ``strategy``."""
+    if at == "drift":
+        return Method(name, label, start_at_drift(strategy), q_learning, description, strategy, at)
+    if at == "surprise":
+        return Method(name, label, start_from_old, learn_at_surprises(strategy), description, strategy, at)
+    raise ValueError(f"at={at!r} is unknown; allowed: ['drift', 'surprise']")
+
+
+PAPER = Strategy.paper()
+
+for _method in (
+    scheme_method(
+        "incremental",
+        "incremental learning",
+        PAPER,
+        "drift",
+        "the paper's scheme (uniform detector at the drift), then Q-learning",
+    ),
+    scheme_method(
+        "replan",
+        "replan (m = infinity)",
+        Strategy(ExactTest(), Uniform(), Neighbourhood(m=None)),
+        "drift",
+        "the paper's detector at the drift, then sweeps over every pair that can reach it",
+    ),
+    scheme_method(
         "incremental-surprise",
         "incremental, detector at each surprise",
-        start_from_old,
-        learn_at_surprises(uniform_detector),
-        description="the paper's scheme (uniform detector) started when the learner's own step departs "
+        PAPER,
+        "surprise",
+        "the paper's scheme (uniform detector) started when the learner's own step departs "
         "from its model, again at every later surprise; no notice of the drift",
-    )
-)
-register_method(
-    Method(
+    ),
+    scheme_method(
         "incremental-online",
         "incremental, no detector (online)",
-        start_from_old,
-        learn_at_surprises(lambda ctx: None),
-        description="the scheme with the learner's surprising step as the drift pair: its neighbourhood "
+        Strategy(ExactTest(), NoDetector(), Neighbourhood()),
+        "surprise",
+        "the scheme with the learner's surprising step as the drift pair: its neighbourhood "
         "swept at once, again at every new surprise; no extra interaction",
-    )
-)
-register_method(
-    Method(
+    ),
+    scheme_method(
         "incremental-local",
         "incremental, local detector at each surprise",
-        start_from_old,
-        learn_at_surprises(local_detector()),
-        description="the scheme started at a surprise with the directed local detector: the pairs within "
-        f"{LOCAL_RADIUS} steps of the surprise (and of every drift pair it finds) retaken",
-    )
-)
-register_method(
-    Method(
+        Strategy(ExactTest(), Local(3), Neighbourhood()),
+        "surprise",
+        "the scheme started at a surprise with the directed local detector: the pairs within "
+        "3 steps of the surprise (and of every drift pair it finds) retaken",
+    ),
+    scheme_method(
         "incremental-route",
         "incremental, route detector at each surprise",
-        start_from_old,
-        learn_at_surprises(route_detector()),
-        description="the online scheme, plus, when the newest model knows no route to the goal, blocked "
+        Strategy(ExactTest(), Route(), Neighbourhood()),
+        "surprise",
+        "the online scheme, plus, when the newest model knows no route to the goal, blocked "
         "and untried pairs re-verified nearest-first until a route is known",
-    )
-)
-register_method(
-    Method(
+    ),
+    scheme_method(
         "incremental-local-route",
         "incremental, local (radius 1) + route detectors at each surprise",
-        start_from_old,
-        learn_at_surprises(route_detector(local_detector(VERIFY_RADIUS))),
-        description=f"the local detector (radius {VERIFY_RADIUS}) at each surprise, then the route detector "
+        Strategy(ExactTest(), Local(1) >> Route(), Neighbourhood()),
+        "surprise",
+        "the local detector (radius 1) at each surprise, then the route detector "
         "when the newest model knows no route to the goal",
-    )
-)
+    ),
+    scheme_method(
+        "incremental-default",
+        "IncrementalAdapt() (the default strategy)",
+        DEFAULT,
+        "surprise",
+        "the default strategy (sb3_incrl.adapt.strategy.DEFAULT) at each surprise",
+    ),
+):
+    register_method(_method)

@@ -1,0 +1,117 @@
+"""What ``IncrementalAdapt`` adds to ``TabularQ.learn``'s per-step cost, measured in one run.
+
+    python benchmarks/bench_callback.py [--steps 20000] [--repeats 5]
+
+Worlds: the paper's Maze-v0 and a 100 x 100 ``LargeGrid`` warehouse, both deterministic and
+stationary, the learner started well-learned (Q and model of the true table) and acting
+epsilon-greedy (0.1), so every step is judged and none departs: this is the callback's cost on
+every step of a run, not the cost of an adaptation. Per world, ``--repeats`` rounds of: plain
+``learn``, ``learn`` with ``IncrementalAdapt()`` (the default strategy), with
+``IncrementalAdapt.paper()``; the fastest round of each is kept (the machine is shared), and the
+overhead is its per-step time over plain ``learn``'s, minus 1. Writes
+``docs/results/callback_overhead.csv`` (the table) and ``.json`` (the raw times).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import time
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+from stable_baselines3.common.callbacks import BaseCallback
+
+import sb3_incrl.envs  # noqa: F401  (registers the worlds)
+from sb3_incrl import IncrementalAdapt, TabularQ
+from sb3_incrl.envs.large import LargeGrid, model_of_table, solve_table
+from sb3_incrl.jsonio import write_json_atomic
+
+ROOT = Path(__file__).resolve().parent.parent
+GAMMA = 0.95
+class DoNothing(BaseCallback):
+    """SB3's share: a callback that does nothing (its locals update and on_step are paid by any callback)."""
+
+    history: list = []
+
+    def _on_step(self) -> bool:
+        return True
+
+
+VARIANTS = {
+    "TabularQ.learn": lambda: [],
+    "+ a callback doing nothing": lambda: [DoNothing()],
+    "+ IncrementalAdapt()": lambda: [IncrementalAdapt()],
+    "+ IncrementalAdapt.paper()": lambda: [IncrementalAdapt.paper()],
+}
+
+
+def world(name: str) -> gym.Env:
+    if name == "Maze-v0":
+        return gym.make("sb3_incrl/Maze-v0")
+    return gym.wrappers.TimeLimit(LargeGrid(size=100, seed=0), 10_000)
+
+
+def well_learned(name: str) -> TabularQ:
+    """A TabularQ on the world with Q* and a model of every pair, acting epsilon-greedy (0.1)."""
+    env = world(name)
+    model = TabularQ("TabularPolicy", env, gamma=GAMMA, exploration_initial_eps=0.1, exploration_final_eps=0.1,
+                     seed=0)
+    table = env.unwrapped.table() if name != "Maze-v0" else None
+    if table is None:
+        from sb3_incrl.core.table import TransitionTable
+
+        u = env.unwrapped
+        table = TransitionTable(*u.transition_table(), u.cell_to_state(u.start))
+    q, _ = solve_table(table, GAMMA)
+    model.q_table[:] = q
+    model.env_model.arrays = model_of_table(table)
+    return model
+
+
+def seconds_per_step(model: TabularQ, make_callbacks, steps: int) -> float:
+    callbacks = make_callbacks()
+    started = time.perf_counter()
+    model.learn(steps, callback=callbacks, reset_num_timesteps=False)
+    elapsed = time.perf_counter() - started
+    assert all(not c.history for c in callbacks), "a stationary world raised a drift"
+    return elapsed / steps
+
+
+def measure(name: str, steps: int, repeats: int) -> dict[str, float]:
+    model = well_learned(name)
+    model.learn(2_000)  # warm-up: compile and load every kernel once
+    for make in VARIANTS.values():
+        seconds_per_step(model, make, 500)
+    best = {variant: np.inf for variant in VARIANTS}
+    for _ in range(repeats):
+        for variant, make in VARIANTS.items():
+            best[variant] = min(best[variant], seconds_per_step(model, make, steps))
+    return best
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--steps", type=int, default=20_000)
+    parser.add_argument("--repeats", type=int, default=5)
+    args = parser.parse_args()
+    raw, rows = {}, [["world", "learn", "us per step", "overhead"]]
+    for name in ("Maze-v0", "LargeGrid 100 x 100"):
+        best = measure(name, args.steps, args.repeats)
+        raw[name] = best
+        plain = best["TabularQ.learn"]
+        for variant, seconds in best.items():
+            overhead = "" if variant == "TabularQ.learn" else f"{100 * (seconds / plain - 1):+.1f} %"
+            rows.append([name, variant, f"{1e6 * seconds:.2f}", overhead])
+    for row in rows:
+        print(" | ".join(row))
+    out = ROOT / "docs" / "results"
+    out.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(out / "callback_overhead.json", {"steps": args.steps, "repeats": args.repeats, "seconds": raw})
+    with open(out / "callback_overhead.csv", "w", newline="") as f:
+        csv.writer(f).writerows(rows)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,143 @@
+"""One local drift at up to 10^6 states, adapted to through ``model.learn`` (``IncrementalAdapt`` in place).
+
+    python benchmarks/bench_scale_sb3.py                  # sizes 100, 300, 1000 (a process each)
+    python benchmarks/bench_scale_sb3.py --sizes 300
+
+The counterpart of ``bench_scale.py`` on SB3's loop: a ``TabularQ`` on ``LargeGrid`` (warehouse)
+at size x size cells, well-learned without pre-training (Q of value iteration, a model of every
+pair: ``solve_table``, ``model_of_table``; its route's Q-values raised by one ulp, so that ties
+among equally short routes do not move it), greedy (epsilon 0); an obstacle appears in the middle
+of its route at step 1, so its first step into it is the surprise. ``IncrementalAdapt`` with the
+exact test (the model records each pair once, so the automatic test would read the departure as
+a sign of a stochastic world), each detector (``none``, ``local-route``), and the neighbourhood
+update (gamma 0.99, theta 1e-12, as in ``bench_scale.py``) adapts in place with its kept
+predecessor index; the detector explores a second env with the same drift (``detector_env``).
+Per size: the change's ``adapt_seconds`` (what ``IncrementalAdapt.adapt`` spent: detection,
+newest model, neighbourhood, sweep), its pairs and backups, whether the greedy route is optimal
+afterwards, and the process's peak RSS up to the end of ``learn`` (the check afterwards solves the
+new table, which the SB3 path does not). Writes ``docs/results/scale_sb3.csv`` and ``.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import resource
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+from stable_baselines3.common.callbacks import BaseCallback
+
+from sb3_incrl import IncrementalAdapt, TabularQ
+from sb3_incrl.adapt import ExactTest, Local, Neighbourhood, NoDetector, Route
+from sb3_incrl.envs import greedy_path
+from sb3_incrl.envs.large import LargeGrid, model_of_table, solve_table
+from sb3_incrl.jsonio import write_json_atomic
+
+ROOT = Path(__file__).resolve().parent.parent
+GAMMA, THETA = 0.99, 1e-12
+DETECTORS = {"none": NoDetector(), "local-route": Local(1) >> Route(max_steps=10_000)}
+
+
+class StopAfterChange(BaseCallback):
+    """Stops learning at the step after the first change was adapted to."""
+
+    def __init__(self, adapt: IncrementalAdapt) -> None:
+        super().__init__()
+        self.adapt = adapt
+
+    def _on_step(self) -> bool:
+        return not self.adapt.history
+
+
+class DriftAtFirstStep(gym.Wrapper):
+    """Puts an obstacle at ``cell`` before the first step (no info key: only a surprise can find it)."""
+
+    def __init__(self, env: gym.Env, cell: tuple[int, int]) -> None:
+        super().__init__(env)
+        self.cell, self.done = cell, False
+
+    def step(self, action):
+        if not self.done:
+            self.env.unwrapped.add_obstacle(self.cell)
+            self.done = True
+        return self.env.step(action)
+
+
+def peak_rss_mib() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def measure(size: int, detector: str) -> dict:
+    env = LargeGrid(size=size, seed=0)
+    table = env.table()
+    q, _ = solve_table(table, GAMMA)
+    route = greedy_path(table.next_state, table.terminal, q, table.start, 4 * size * size)
+    steps = np.array(route[:-1])
+    q[steps, q[steps].argmax(axis=1)] = np.nextafter(q[steps, q[steps].argmax(axis=1)], np.inf)  # ties: this route
+    cell = env.state_to_cell(route[len(route) // 2])
+    model = TabularQ("TabularPolicy", gym.wrappers.TimeLimit(DriftAtFirstStep(env, cell), 10 * size * size),
+                     gamma=GAMMA, exploration_initial_eps=0.0, exploration_final_eps=0.0, seed=0)
+    model.q_table[:] = q
+    model.env_model.arrays = model_of_table(table)
+    del table, q
+    detector_env = None
+    if detector != "none":
+        detector_env = LargeGrid(size=size, seed=0)
+        detector_env.add_obstacle(cell)
+    adapt = IncrementalAdapt(test=ExactTest(), detector=DETECTORS[detector],
+                             update=Neighbourhood(theta=THETA), detector_env=detector_env)
+    started = time.perf_counter()
+    model.learn(4 * size * size, callback=[adapt, StopAfterChange(adapt)])
+    seconds = time.perf_counter() - started
+    rss = peak_rss_mib()  # before the check below, which solves the new table (not part of the SB3 path)
+    record = adapt.history[0]
+    new_table = env.table()
+    _, v_new = solve_table(new_table, GAMMA)
+    path = greedy_path(new_table.next_state, new_table.terminal, model.q_table, new_table.start, 4 * size * size)
+    last = path[-2]
+    optimal = bool(new_table.terminal[last, model.q_table[last].argmax()]) and bool(
+        np.isclose(100.0 * GAMMA ** (len(path) - 2), v_new[new_table.start], rtol=1e-9))
+    return {"size": size, "states": size * size, "detector": detector, "adapt_seconds": record["adapt_seconds"],
+            "detector_steps": record["detector_steps"], "drift_pairs": record["drift_pairs"],
+            "neighbourhood_pairs": record["neighbourhood_pairs"], "sweep_backups": record["sweep_backups"],
+            "route_optimal": optimal, "learn_seconds": seconds, "peak_rss_mib": rss}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--sizes", type=int, nargs="+", default=[100, 300, 1000])
+    parser.add_argument("--one", nargs=2, help=argparse.SUPPRESS)  # SIZE DETECTOR in this process
+    args = parser.parse_args()
+    if args.one is not None:
+        measure(31, args.one[1])  # load every compiled function once, so no timing includes numba's cache
+        print(json.dumps(measure(int(args.one[0]), args.one[1])))
+        return
+    results = []
+    for size in args.sizes:
+        for detector in DETECTORS:
+            out = subprocess.run([sys.executable, __file__, "--one", str(size), detector], check=True,
+                                 capture_output=True, text=True)
+            results.append(json.loads(out.stdout.splitlines()[-1]))
+            print(results[-1], flush=True)
+    rows = [["states", "detector", "detector steps", "drift pairs", "neighbourhood pairs", "sweep backups",
+             "adapt ms", "route optimal after", "peak RSS MiB"]]
+    for r in results:
+        rows.append([f"{r['states']:,}", r["detector"], f"{r['detector_steps']:,}", str(r["drift_pairs"]),
+                     f"{r['neighbourhood_pairs']:,}", f"{r['sweep_backups']:,}", f"{1000 * r['adapt_seconds']:.1f}",
+                     "yes" if r["route_optimal"] else "no", f"{r['peak_rss_mib']:.0f}"])
+    print("\n".join(" | ".join(row) for row in rows))
+    out = ROOT / "docs" / "results"
+    out.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(out / "scale_sb3.json", results)
+    with open(out / "scale_sb3.csv", "w", newline="") as f:
+        csv.writer(f).writerows(rows)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,149 @@
+"""What an adaptation writes once the drift pairs are known: update objects, in place on Q and the model.
+
+``apply(q, model, detection, gamma, index, changed)`` writes the newest model (the detector's
+observations) and Q_n into the arrays given, at the cost of the pairs it touches, and returns
+the model written (a grown copy only when a pair needs more successor slots) and what it did.
+The same object runs in the batch engine and in ``IncrementalAdapt``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from sb3_incrl.core.detection import DetectionResult
+from sb3_incrl.core.model import ModelArrays
+from sb3_incrl.core.neighbourhood import GraphIndex
+from sb3_incrl.core.propagation import propagate_changes
+from sb3_incrl.core.scheme import adapt_in_place, install_detection
+from sb3_incrl.validation import POSITIVE, check_count, check_number
+
+
+class UpdateResult(NamedTuple):
+    """What an update did: the model written, the pairs it swept (``pairs``), its sweeps, backups, last
+    Delta_max and whether it met theta within its bound."""
+
+    model: ModelArrays
+    pairs: int
+    sweeps: int
+    backups: int
+    delta_max: float
+    converged: bool
+
+
+class Update:
+    """An update: Q_n and the newest model from a detection, in place."""
+
+    def apply(
+        self,
+        q: np.ndarray,
+        model: ModelArrays,
+        detection: DetectionResult,
+        gamma: float,
+        index: GraphIndex | None = None,
+        changed: np.ndarray | None = None,
+    ) -> UpdateResult:
+        raise NotImplementedError
+
+    @property
+    def remeasures(self) -> bool:
+        """Whether a statistical change makes every other record be re-measured."""
+        return False
+
+
+@dataclass(frozen=True)
+class Neighbourhood(Update):
+    """The paper's update (Eq. 6, Algorithms 2-3): sweep the m-degree neighbourhood of the drift pairs on the
+    newest model until Delta_max < ``theta`` (at most ``max_sweeps``); ``m=None``: every pair that can reach a
+    drift pair (replanning)."""
+
+    m: int | None = 12
+    theta: float = 0.01
+    max_sweeps: int = 10_000
+
+    def __post_init__(self) -> None:
+        check_count("m", self.m, minimum=0, allow_none=True)
+        check_number("theta", self.theta, POSITIVE)
+        check_count("max_sweeps", self.max_sweeps)
+
+    def apply(self, q, model, detection, gamma, index=None, changed=None):
+        m = q.shape[0] if self.m is None else self.m
+        done = adapt_in_place(q, model, detection, m, gamma, self.theta, self.max_sweeps, index, changed)
+        s = done.sweep
+        return UpdateResult(done.model, done.neighbourhood_pairs, s.sweeps, s.backups, s.delta_max, s.converged)
+
+    def __str__(self) -> str:
+        return "neighbourhood"
+
+
+@dataclass(frozen=True)
+class Sweep(Update):
+    """Propagation as far as values move: prioritized sweeping over the newest model from the pairs whose record
+    changed, each backup queueing the predecessors it moves by >= ``theta`` (no radius:
+    :func:`~sb3_incrl.core.propagation.propagate_changes`), at most ``max_backups`` pairs written."""
+
+    theta: float = 1e-3
+    max_backups: int = 1_000_000
+
+    def __post_init__(self) -> None:
+        check_number("theta", self.theta, POSITIVE)
+        check_count("max_backups", self.max_backups)
+
+    def apply(self, q, model, detection, gamma, index=None, changed=None):
+        model, taken, _ = install_detection(model, detection)
+        since = None if index is None else (taken if changed is None else changed)
+        s = propagate_changes(q, model, taken, gamma, self.theta, self.max_backups, index, since)
+        return UpdateResult(model, s.backups, s.sweeps, s.backups, s.delta_max, s.converged)
+
+    def __str__(self) -> str:
+        return "sweep"
+
+
+@dataclass(frozen=True)
+class Remeasure(Update):
+    """For a change that moves every pair at once (a slip change): at a change found by the statistical test,
+    every other record is forgotten and re-learned from the new world, with a re-plan by ``plan`` each time a
+    pair's new evidence doubles. Needs a statistical test (``ChangeTest`` or ``AutoTest``)."""
+
+    plan: Update = Neighbourhood()
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.plan, Update) or isinstance(self.plan, Remeasure):
+            raise TypeError(f"Remeasure(plan={self.plan!r}) takes an update other than Remeasure")
+
+    def apply(self, q, model, detection, gamma, index=None, changed=None):
+        return self.plan.apply(q, model, detection, gamma, index, changed)
+
+    @property
+    def remeasures(self) -> bool:
+        return True
+
+    def __str__(self) -> str:
+        return "remeasure"
+
+
+UPDATE_ALIASES: dict[str, Callable[[], Update]] = {
+    "neighbourhood": Neighbourhood,
+    "sweep": Sweep,
+    "remeasure": Remeasure,
+}
+UPDATE_CLASSES: dict[str, type[Update]] = dict(UPDATE_ALIASES)  # type: ignore[arg-type]
+
+
+def as_update(spec: Any) -> Update:
+    """An update from an object, an alias or a one-key mapping ``{name: {param: value}}``."""
+    if isinstance(spec, Update):
+        return spec
+    if isinstance(spec, str) and spec in UPDATE_ALIASES:
+        return UPDATE_ALIASES[spec]()
+    if isinstance(spec, dict) and len(spec) == 1:
+        ((name, params),) = spec.items()
+        if name in UPDATE_CLASSES and isinstance(params, dict):
+            return UPDATE_CLASSES[name](**params)
+    raise ValueError(
+        f"update={spec!r} is unknown; allowed: an Update (Neighbourhood(m, theta, max_sweeps), Sweep(theta, "
+        f"max_backups), Remeasure(plan)), an alias {sorted(UPDATE_ALIASES)} or a mapping {{name: {{parameter: value}}}}"
+    )

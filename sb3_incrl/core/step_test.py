@@ -1,0 +1,77 @@
+"""The per-step judgement ``IncrementalAdapt`` makes of one vectorised step, in one compiled call.
+
+For each environment's step: the exact drift test's verdict against the record
+(:func:`~sb3_incrl.core.model.drift_test`), and whether it adds an edge to the model's graph (a successor the record lacks), so that a kept
+predecessor index (:class:`~sb3_incrl.core.neighbourhood.GraphIndex`) knows the pairs that changed.
+The model's arrays are passed one by one: numba types a tuple of arrays in Python, several
+microseconds a call, and this runs at every step.
+"""
+
+from __future__ import annotations
+
+import numba as nb
+import numpy as np
+
+from sb3_incrl.core.model import DEPARTS, VARIES, ModelArrays, drift_test
+
+#: bits of :func:`judge_steps`' result: a step departs, meets a record that varies, adds an edge; an episode
+#: ended (nothing judged)
+DEPARTED, VARIED, NEW_EDGES, ENDED = 1, 2, 4, 8
+
+
+@nb.njit(cache=True, _nrt=False)
+def adds_edge(model: ModelArrays, s: int, a: int, s_next: int) -> bool:
+    """Whether recording a step of (s, a) to ``s_next`` adds an edge: no slot of the record holds ``s_next``."""
+    for k in range(model.successor.shape[2]):
+        x = model.successor[s, a, k]
+        if x == s_next:
+            return False
+        if x < 0:
+            return True
+    return True
+
+
+@nb.njit(cache=True)
+def judge_steps(
+    count: np.ndarray,
+    reward_sum: np.ndarray,
+    reward_last: np.ndarray,
+    successor: np.ndarray,
+    successor_count: np.ndarray,
+    successor_terminal: np.ndarray,
+    obs: np.ndarray,
+    actions: np.ndarray,
+    rewards: np.ndarray,
+    next_obs: np.ndarray,
+    terminals: np.ndarray,
+    tolerance: float,
+    stop_at_end: bool,
+    edges: np.ndarray,
+) -> int:
+    """The bits above for one vectorised step; ``edges`` gets the flat pairs that add an edge, then -1.
+
+    ``stop_at_end``: return ``ENDED`` at once if a step ended an episode (``terminals`` are then
+    ``dones``, whose next observations are the next episode's: judge again with the true ones).
+    """
+    model = ModelArrays(count, reward_sum, reward_last, successor, successor_count, successor_terminal)
+    n_actions = count.shape[1]
+    if stop_at_end:
+        for i in range(obs.shape[0]):
+            if terminals[i]:
+                return ENDED
+    code = 0
+    n_edges = 0
+    for i in range(obs.shape[0]):
+        s, a = obs[i], actions[i]
+        verdict = drift_test(model, s, a, rewards[i], next_obs[i], terminals[i], tolerance)
+        if verdict == VARIES:
+            code |= VARIED
+        elif verdict == DEPARTS:
+            code |= DEPARTED
+        if adds_edge(model, s, a, next_obs[i]):
+            code |= NEW_EDGES
+            edges[n_edges] = s * n_actions + a
+            n_edges += 1
+    for j in range(n_edges, edges.shape[0]):
+        edges[j] = -1
+    return code

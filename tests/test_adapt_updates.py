@@ -1,0 +1,48 @@
+"""The update objects through ``model.learn``: ``Sweep`` (as far as values move) where ``Neighbourhood(m=12)`` is not
+enough, in place on the model's own Q and record."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+from sb3_incrl import IncrementalAdapt, TabularQ
+from sb3_incrl.adapt import ExactTest, Neighbourhood, NoDetector, Sweep
+from sb3_incrl.envs import DriftSchedule, greedy_path
+from sb3_incrl.envs.detour import closing, corridor_layout, corridor_with_detour
+from sb3_incrl.envs.grid_maze import GridMaze
+from sb3_incrl.envs.large import model_of_table, solve_table
+
+GAMMA = 0.95
+
+
+def greedy_steps(q: np.ndarray, closed: bool) -> int | None:
+    t = corridor_with_detour(closed=closed)
+    path = greedy_path(t.next_state, t.terminal, q, t.start, t.next_state.shape[0])
+    return len(path) - 1 if t.terminal[path[-2], q[path[-2]].argmax()] else None
+
+
+def corridor_learner() -> TabularQ:
+    """Q* and a complete model of the open corridor (30 steps); the corridor closes at the first step, unannounced."""
+    env = DriftSchedule(gym.wrappers.TimeLimit(GridMaze(layout=corridor_layout()), 2_000),
+                        [{"at_timestep": 1, "kind": "add_obstacle", "cell": list(closing())}])
+    model = TabularQ("TabularPolicy", env, gamma=GAMMA, exploration_initial_eps=0.0, exploration_final_eps=0.0, seed=0)
+    table = corridor_with_detour()
+    model.q_table[:] = solve_table(table, GAMMA)[0]
+    model.env_model.arrays = model_of_table(table)
+    return model
+
+
+
+@pytest.mark.parametrize("update, steps", [(Sweep(theta=1e-6), 56), (Neighbourhood(m=12, theta=1e-6), None)])
+def test_a_closed_corridor_is_adapted_to_by_propagation_not_by_a_radius_of_12(update, steps) -> None:
+    model = corridor_learner()
+    q_before = model.q_table
+    adapt = IncrementalAdapt(test=ExactTest(), detector=NoDetector(), update=update)
+    model.learn(20, callback=adapt)
+    (record,) = adapt.history  # the learner's bump into the closed cell: one change, one record
+    assert record["cause"] == "surprise" and record["update"] == str(update)
+    assert np.shares_memory(model.q_table, q_before)  # written in place
+    assert greedy_steps(model.q_table, closed=True) == steps  # the 56-step detour; m = 12 leaves it looping
+    assert greedy_steps(solve_table(corridor_with_detour(closed=True), GAMMA)[0], closed=True) == 56
