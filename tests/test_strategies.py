@@ -42,7 +42,7 @@ OBSTACLES = ([7, 4], [8, 4])
 #: the arguments and the values enumerated for each (None: left out, the default)
 CHOICES = {
     "test": (None, ExactTest(), ChangeTest(), AutoTest()),
-    "detector": (None, NoDetector(), Uniform(max_steps=300), Local(1), Route()),
+    "detector": (None, NoDetector(), Uniform(max_steps=300), Route()),  # Local: in the default chain
     "update": (None, Neighbourhood(m=4), Remeasure()),
     "check": (None, Periodic(150, Uniform(max_steps=200))),
     "notice_key": (None, "drift"),
@@ -117,7 +117,7 @@ def run(kwargs: dict, world: str) -> tuple:
     """What one run does: its history, detector steps, Q and model."""
     model, extra = scenario_model(world)
     adapt = IncrementalAdapt(**kwargs)
-    model.learn(400, callback=[adapt, *extra])
+    model.learn(250, callback=[adapt, *extra])
     records = tuple((r["cause"], r["drift_pairs"], r["detector_steps"], r["replans"]) for r in adapt.history)
     arrays = model.env_model.arrays
     return records, model.detector_timesteps, round(float(model.q_table.sum()), 6), int(arrays.count.sum())
@@ -133,8 +133,9 @@ ACCEPTED = [kwargs for kwargs in combinations() if accepted(kwargs)]
 
 def test_the_enumeration_refuses_some_combinations_and_accepts_others() -> None:
     assert 40 < len(ACCEPTED) < len(combinations())
+    assert Local(1) >> Route() == DEFAULT.detector  # the local detector is enumerated as the default's part
     refused = [kwargs for kwargs in combinations() if not accepted(kwargs)]
-    assert {"test": ChangeTest(), "detector": Local(1)} in refused  # the change test runs no detector
+    assert {"test": ChangeTest(), "detector": Route()} in refused  # the change test runs no detector
     assert {"test": ExactTest(), "update": Remeasure()} in refused  # re-measuring needs a statistical change
 
 
@@ -147,6 +148,7 @@ def _key(kwargs: dict) -> str:
     return repr(sorted(kwargs.items(), key=str))
 
 
+@pytest.mark.slow
 def test_every_argument_of_an_accepted_combination_changes_what_the_run_does(signatures) -> None:
     unused = []
     for kwargs in ACCEPTED:

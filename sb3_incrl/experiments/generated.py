@@ -40,6 +40,7 @@ from typing import Any, NamedTuple
 import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 
+from sb3_incrl.adapt import ChangeTest, ExactTest, Local, Neighbourhood, NoDetector, Remeasure, Route, Strategy, Sweep
 from sb3_incrl.algorithm import TabularQ
 from sb3_incrl.callbacks import IncrementalAdapt
 from sb3_incrl.core.qlearning import EXPLORATIONS
@@ -53,7 +54,6 @@ from sb3_incrl.experiments.limits import behaviour_policy, chain_matrix, outcome
 from sb3_incrl.experiments.results import publish_table, write_csv_atomic
 from sb3_incrl.experiments.run_folder import jobs, name_list, out_dir, positive_int
 from sb3_incrl.experiments.stochastic_methods import GreedyCheck
-from sb3_incrl.experiments.surprise import LOCAL_RADIUS, VERIFY_RADIUS
 from sb3_incrl.jsonio import jsonable, write_json_atomic
 from sb3_incrl.planners import DynaQ, DynaQPlus, PrioritizedSweepingQ
 
@@ -121,16 +121,9 @@ def _planning(**options: Any) -> Callable[[Context], dict[str, Any]]:
     return lambda ctx: {"planning_steps": BASELINES.planning_steps, **options}
 
 
-def _adapt(**options: Any) -> Callable[[Context], BaseCallback]:
-    """An ``IncrementalAdapt`` factory; ``m="states"`` is m = the number of states."""
-
-    def make(ctx: Context) -> BaseCallback:
-        kwargs = dict(options)
-        if kwargs.get("m") == "states":
-            kwargs["m"] = ctx.n_states
-        return IncrementalAdapt(**kwargs)
-
-    return make
+def _adapt(strategy: Strategy) -> Callable[[Context], BaseCallback]:
+    """An ``IncrementalAdapt`` factory running ``strategy``."""
+    return lambda ctx: IncrementalAdapt.of(strategy)
 
 
 #: the methods of the benchmark (one line each: a new strategy object is a new entry)
@@ -144,36 +137,48 @@ METHODS: dict[str, Method] = {
         lambda ctx: {**_planning()(ctx), "kappa": BASELINES.kappa * ctx.reward_scale},
     ),
     "prioritized-sweeping": Method("Prioritized sweeping", PrioritizedSweepingQ, _planning(theta=BASELINES.theta)),
-    "incremental": Method("IncrementalAdapt() (paper: uniform, m=12)", TabularQ, _none, _adapt()),
+    "incremental": Method("IncrementalAdapt.paper() (uniform, m=12)", TabularQ, _none, _adapt(Strategy.paper())),
+    "incremental-default": Method("IncrementalAdapt() (the default)", TabularQ, _none, _adapt(Strategy.default())),
     "incremental-local": Method(
         "IncrementalAdapt local",
         TabularQ,
         _none,
-        _adapt(detector="local", local_radius=LOCAL_RADIUS),
+        _adapt(Strategy(ExactTest(), Local(3), Neighbourhood())),
         cells="deterministic",
     ),
     "incremental-route": Method(
-        "IncrementalAdapt route", TabularQ, _none, _adapt(detector="route"), cells="deterministic"
+        "IncrementalAdapt route",
+        TabularQ,
+        _none,
+        _adapt(Strategy(ExactTest(), Route(), Neighbourhood())),
+        cells="deterministic",
     ),
     "incremental-local-route": Method(
         "IncrementalAdapt local-route",
         TabularQ,
         _none,
-        _adapt(detector="local-route", local_radius=VERIFY_RADIUS),
+        _adapt(Strategy(ExactTest(), Local(1) >> Route(), Neighbourhood())),
         cells="deterministic",
     ),
     "incremental-local-route-mS": Method(
         "IncrementalAdapt local-route, m=S",
         TabularQ,
         _none,
-        _adapt(detector="local-route", local_radius=VERIFY_RADIUS, m="states"),
+        _adapt(Strategy(ExactTest(), Local(1) >> Route(), Neighbourhood(m=None))),
+        cells="deterministic",
+    ),
+    "incremental-local-route-sweep": Method(
+        "IncrementalAdapt local-route, Sweep()",
+        TabularQ,
+        _none,
+        _adapt(Strategy(ExactTest(), Local(1) >> Route(), Sweep())),
         cells="deterministic",
     ),
     "incremental-statistical": Method(
         "IncrementalAdapt statistical, remeasure",
         TabularQ,
         _none,
-        _adapt(change_test="statistical", remeasure=True),
+        _adapt(Strategy(ChangeTest(), NoDetector(), Remeasure())),
         cells="stochastic",
     ),
 }
