@@ -36,7 +36,7 @@ import numba as nb
 import numpy as np
 
 from sb3_incrl.core.detection import NEW_PAIR, DetectionResult, checked_state, checked_step, observe_detector_step
-from sb3_incrl.core.model import SLOTS_FULL, ModelArrays, empty_model
+from sb3_incrl.core.model import SLOTS_FULL, ModelArrays, empty_model, with_more_slots
 from sb3_incrl.core.table import TransitionTable
 
 #: ``plan_route`` found no untaken pair of the neighbourhood within reach
@@ -305,27 +305,28 @@ def walk_route_in_env(
     steps: int,
     max_steps: int,
     reward_tolerance: float,
-) -> tuple[int, int, bool]:
+) -> tuple[int, int, bool, ModelArrays]:
     """:func:`walk_route_on_table` in a gymnasium environment: ``actions`` taken through ``checked_step``; an
-    episode that ends (terminated or truncated) goes on from ``env.reset``."""
+    episode that ends (terminated or truncated) goes on from ``env.reset``. Returns the steps so far, the
+    state, whether an episode ended, and ``observed`` (a copy with more successor slots if it needed them)."""
     n_states = original.count.shape[0]
     for a in actions:
         expected, _ = predicted_step(original, observed, current, a)
         s_next, r, terminated, truncated = checked_step(env, a, n_states)
-        if (
+        while (
             observe_local_step(
                 original, observed, drift, search, current, a, r, s_next, terminated, radius, reward_tolerance
             )
             == SLOTS_FULL
-        ):
-            raise ValueError("the detector's model has too few successor slots for this environment")
+        ):  # a pair with more successors than the model has slots (a slip): nothing was recorded, grow and record
+            observed = with_more_slots(observed, 2 * observed.successor.shape[2])
         steps += 1
         current = s_next
         if terminated or truncated:
-            return steps, checked_state(env.reset()[0], n_states, "reset state"), True
+            return steps, checked_state(env.reset()[0], n_states, "reset state"), True, observed
         if s_next != expected or steps >= max_steps:
-            return steps, current, False
-    return steps, current, False
+            return steps, current, False, observed
+    return steps, current, False, observed
 
 
 @nb.njit(cache=True)
@@ -464,7 +465,7 @@ def detect_local(
         if length == NO_ROUTE:
             finished = True
             break
-        steps, current, ended = walk_route_in_env(
+        steps, current, ended, observed = walk_route_in_env(
             env,
             original,
             observed,

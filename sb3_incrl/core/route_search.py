@@ -243,7 +243,7 @@ def detect_route(
         length, final = plan_to_candidate(original, observed, search, current)
         if length == NO_ROUTE:
             break
-        steps, current, ended = walk_route_in_env(
+        steps, current, ended, observed = walk_route_in_env(
             env,
             original,
             observed,
