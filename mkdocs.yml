@@ -31,6 +31,7 @@ nav:
       - "Updates as far as values move, detectors that stop on a stall": propagation.md
       - "Design notes (measurements behind the code)": design.md
       - Published tables: results.md
+      - "Reliability: faults, long runs, properties": reliability.md
   - API reference:
       - sb3_incrl: api/sb3_incrl.md
       - sb3_incrl.core: api/core.md

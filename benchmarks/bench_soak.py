@@ -241,13 +241,17 @@ def main() -> None:
         args.steps, args.period, args.check = 10_000_000, 1_000_000, 10_000
     chosen = strategies() if args.strategies == "all" else {n: strategies()[n] for n in args.strategies.split(",")}
     rows, raw = [], []
+    args.out.mkdir(parents=True, exist_ok=True)
     for n_envs in (int(n) for n in args.envs.split(",")):
         for name, make_adapt in chosen.items():
             result = soak(name, make_adapt, args, n_envs)
             raw.append(result)
             rows.append(table_row(result))
             print(" | ".join(rows[-1]), flush=True)
-    args.out.mkdir(parents=True, exist_ok=True)
+            write_results(args, rows, raw)  # after each run: an interrupted soak keeps its finished rows
+
+
+def write_results(args: argparse.Namespace, rows: list[list[str]], raw: list[dict[str, Any]]) -> None:
     text = io.StringIO(newline="")
     csv.writer(text).writerows([TABLE_HEADER, *rows])
     write_text_atomic(args.out / "soak.csv", text.getvalue())

@@ -216,7 +216,7 @@ def test_q_stays_finite_through_any_drift_schedule_with_every_strategy(data, str
 
 # ------------------------------------------------------------------ save -> load -> learn equals learn
 @SLOW_EXAMPLES
-@given(layouts(), st.integers(1, 500), st.integers(1, 500), st.integers(0, 2**16), st.sampled_from(EXPLORATIONS))
+@given(layouts(), st.integers(1, 500), st.integers(1, 500), st.integers(0, 2**16), st.sampled_from(sorted(EXPLORATIONS)))
 def test_save_load_learn_equals_learn(tmp_path_factory, layout, first, second, seed, exploration) -> None:
     """A loaded model starts a new episode (SB3 keeps no env state in the file), so both continue from a reset."""
 
