@@ -43,6 +43,10 @@ class World(NamedTuple):
     terminal: np.ndarray  # bool (S, A)
 
 
+#: rewards in [-10, 10] in steps of 0.001 (as the authors' -0.001 step reward: most are not float32 numbers)
+REWARDS = st.integers(-10_000, 10_000).map(lambda k: k / 1000)
+
+
 @st.composite
 def worlds(draw: Any, max_states: int = 10) -> World:
     """A random deterministic world: 2-10 states, 1-4 actions, rewards in [-10, 10], some terminal pairs."""
@@ -51,7 +55,7 @@ def worlds(draw: Any, max_states: int = 10) -> World:
     shape = (n_states, n_actions)
     flat = n_states * n_actions
     next_state = np.array(draw(st.lists(st.integers(0, n_states - 1), min_size=flat, max_size=flat)), np.int64)
-    reward = np.array(draw(st.lists(st.floats(-10, 10, width=32), min_size=flat, max_size=flat)), np.float64)
+    reward = np.array(draw(st.lists(REWARDS, min_size=flat, max_size=flat)), np.float64)
     terminal = np.array(draw(st.lists(st.booleans(), min_size=flat, max_size=flat)), bool) & (
         np.array(draw(st.lists(st.integers(0, 3), min_size=flat, max_size=flat))) == 0
     )
@@ -67,7 +71,7 @@ def drifted(draw: Any, world: World) -> tuple[World, np.ndarray]:
     for p in pairs:
         s, a = divmod(p, n_actions)
         new.next_state[s, a] = draw(st.integers(0, n_states - 1))
-        new.reward[s, a] = draw(st.floats(-10, 10, width=32))
+        new.reward[s, a] = draw(REWARDS)
         new.terminal[s, a] = draw(st.booleans())
     return new, np.array(sorted(pairs), np.int64)
 
