@@ -120,6 +120,7 @@ def test_invalid_strategies_are_refused(kwargs: dict, match: str) -> None:
     (lambda: Periodic(500, Local(1)), r"needs a detector that needs no surprise"),
     (lambda: Local(radius=-1), r"radius=-1 must be an integer >= 0"),
     (lambda: Route(max_steps=0), r"max_steps=0 must be an integer >= 1"),
+    (lambda: Uniform(stall_factor=-1), r"stall_factor=-1.0 is outside the allowed range"),
     (lambda: ChangeTest(false_alarm_rate=1.0), r"false_alarm_rate=1.0 must be in \(0, 1\)"),
     (lambda: Neighbourhood(m=-2), r"m=-2 must be an integer >= 0 or None"),
 ])

@@ -24,7 +24,7 @@ from sb3_incrl.core.local_detection import detect_local, detect_local_on_table
 from sb3_incrl.core.model import ModelArrays
 from sb3_incrl.core.route_search import detect_route, detect_route_on_table
 from sb3_incrl.core.table import TransitionTable
-from sb3_incrl.validation import UNIT_OPEN_LOW, check_count, check_number
+from sb3_incrl.validation import NON_NEGATIVE, UNIT_OPEN_LOW, check_count, check_number
 
 
 @dataclass(frozen=True)
@@ -35,9 +35,17 @@ class TableWorld:
     rng: np.ndarray
     episode_steps: int
 
-    def uniform(self, model: ModelArrays, rho: float, max_steps: int, episode_steps: int | None, tolerance: float):
+    def uniform(
+        self,
+        model: ModelArrays,
+        rho: float,
+        max_steps: int,
+        episode_steps: int | None,
+        tolerance: float,
+        stall_factor: float,
+    ):
         cap = self.episode_steps if episode_steps is None else episode_steps
-        return detect_drift_on_table(self.table, model, rho, max_steps, cap, tolerance, self.rng)
+        return detect_drift_on_table(self.table, model, rho, max_steps, cap, tolerance, self.rng, stall_factor)
 
     def local(self, model: ModelArrays, states: np.ndarray, radius: int, max_steps: int, tolerance: float):
         return detect_local_on_table(
@@ -66,9 +74,19 @@ class EnvWorld:
             if made:
                 env.close()
 
-    def uniform(self, model: ModelArrays, rho: float, max_steps: int, episode_steps: int | None, tolerance: float):
+    def uniform(
+        self,
+        model: ModelArrays,
+        rho: float,
+        max_steps: int,
+        episode_steps: int | None,
+        tolerance: float,
+        stall_factor: float,
+    ):
         cap = self.episode_steps if episode_steps is None else episode_steps
-        return self._run(lambda env: detect_drift(env, model, rho, max_steps, cap, tolerance, self.rng, self.seed))
+        return self._run(
+            lambda env: detect_drift(env, model, rho, max_steps, cap, tolerance, self.rng, self.seed, stall_factor)
+        )
 
     def local(self, model: ModelArrays, states: np.ndarray, radius: int, max_steps: int, tolerance: float):
         return self._run(lambda env: detect_local(env, model, states, radius, max_steps, tolerance, self.seed))
@@ -120,20 +138,24 @@ class NoDetector(Detector):
 class Uniform(Detector):
     """The paper's detector-agent (Algorithm 1): random actions, episode after episode, until ``rho`` of the
     model's pairs are retaken or ``max_steps`` are spent; ``episode_steps`` caps an episode (None: the
-    training env's time limit, else 10,000; the protocol's episode cap in the engine)."""
+    training env's time limit, else 10,000; the protocol's episode cap in the engine); ``stall_factor`` > 0
+    also stops it once its coverage stops growing (:func:`~sb3_incrl.core.detection.coverage_stalled`;
+    0: the paper's rule)."""
 
     rho: float = 0.95
     max_steps: int = 200_000
     episode_steps: int | None = None
+    stall_factor: float = 0.0
     needs_surprise = False
 
     def __post_init__(self) -> None:
         check_number("rho", self.rho, UNIT_OPEN_LOW)
         check_count("max_steps", self.max_steps)
         check_count("episode_steps", self.episode_steps, allow_none=True)
+        check_number("stall_factor", self.stall_factor, NON_NEGATIVE)
 
     def detect(self, world, model, surprise, tolerance):
-        found = world.uniform(model, self.rho, self.max_steps, self.episode_steps, tolerance)
+        found = world.uniform(model, self.rho, self.max_steps, self.episode_steps, tolerance, self.stall_factor)
         return merge_detections(surprise, found)
 
     def __str__(self) -> str:
