@@ -22,6 +22,8 @@ from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.monitor import Monitor
 
 from sb3_incrl import IncrementalAdapt, TabularQ
+from sb3_incrl.adapt import ChangeTest, ExactTest, Local, NoDetector, Periodic, Remeasure, Route, Uniform
+from sb3_incrl.adapt.updates import Sweep
 from sb3_incrl.envs import DriftSchedule
 from sb3_incrl.planners import PRQL, DynaQ, DynaQPlus, PrioritizedSweepingQ
 from sb3_incrl.vec_env import TabularVecEnv
@@ -266,16 +268,19 @@ def test_sb3_check_env(make_env: Callable[[], gym.Env], expected: list[str]) -> 
         assert f"Discrete {space}" in message and "non-zero start" in message
 
 
-#: every adaptation strategy IncrementalAdapt offers: name -> its arguments
-STRATEGIES: dict[str, dict[str, Any]] = {
-    "uniform": {"detector": "uniform"},
-    "local": {"detector": "local"},
-    "none": {"detector": "none"},
-    "route": {"detector": "route"},
-    "local-route": {"detector": "local-route", "local_radius": 1},
-    "statistical": {"change_test": "statistical"},
-    "statistical-remeasure": {"change_test": "statistical", "remeasure": True},
+#: every adaptation strategy, as the objects IncrementalAdapt runs: name -> a new callback running it
+STRATEGIES: dict[str, Callable[[], IncrementalAdapt]] = {
+    "paper": IncrementalAdapt.paper,  # ExactTest, Uniform (rho 0.95), Neighbourhood (m 12)
+    "default": IncrementalAdapt.default,  # AutoTest, Local(1) >> Route(), Neighbourhood
+    "local": lambda: IncrementalAdapt(test=ExactTest(), detector=Local(3)),
+    "none": lambda: IncrementalAdapt(test=ExactTest(), detector=NoDetector()),
+    "route": lambda: IncrementalAdapt(test=ExactTest(), detector=Route()),
+    "sweep": lambda: IncrementalAdapt(test=ExactTest(), detector=Local(1) >> Route(), update=Sweep()),
+    "periodic": lambda: IncrementalAdapt.paper(check=Periodic(250, Uniform(max_steps=2_000))),
+    "statistical": lambda: IncrementalAdapt(test=ChangeTest()),
+    "remeasure": lambda: IncrementalAdapt(test=ChangeTest(), update=Remeasure()),
 }
+STATISTICAL = ("statistical", "remeasure")
 
 
 def pretrained_model(name: str, **kwargs: Any) -> TabularQ:
@@ -295,7 +300,7 @@ ADAPTING = [
     (name, strategy)
     for name in ALGORITHMS
     for strategy in STRATEGIES
-    if not (name in PLANNERS and STRATEGIES[strategy].get("change_test") == "statistical")
+    if not (name in PLANNERS and strategy in STATISTICAL)
 ]
 
 
@@ -310,13 +315,13 @@ def cells(marks: dict[str, pytest.MarkDecorator]) -> list[Any]:
     return [pytest.param(name, strategy, marks=marks.get(strategy, ())) for name, strategy in ADAPTING]
 
 
-@pytest.mark.parametrize(("name", "strategy"), cells({"uniform": RESEEDS}))
+@pytest.mark.parametrize(("name", "strategy"), cells({"paper": RESEEDS, "periodic": RESEEDS}))
 def test_stop_and_resume_in_an_adaptation(name: str, strategy: str) -> None:
-    straight, adapt = pretrained_model(name), IncrementalAdapt(**STRATEGIES[strategy])
+    straight, adapt = pretrained_model(name), STRATEGIES[strategy]()
     straight.learn(1_200, callback=adapt)
     assert adapt.history and adapt.history[0]["timestep"] > 20  # the drift was adapted to
     stopped = pretrained_model(name)
-    resumed = IncrementalAdapt(**STRATEGIES[strategy])
+    resumed = STRATEGIES[strategy]()
     stopper = StopEvery(41)
     stopped.learn(1_200, callback=[resumed, stopper])
     while stopped.num_timesteps < 1_200:
@@ -341,15 +346,15 @@ class SnapshotEnv(BaseCallback):
 
 @pytest.mark.parametrize(
     ("name", "strategy"),
-    cells({"uniform": RESEEDS, "statistical": LOSES_STATISTICS, "statistical-remeasure": LOSES_STATISTICS}),
+    cells({"paper": RESEEDS, "periodic": RESEEDS, "statistical": LOSES_STATISTICS, "remeasure": LOSES_STATISTICS}),
 )
 def test_continuing_from_a_checkpoint_in_an_adaptation(name: str, strategy: str, tmp_path) -> None:
-    straight = pretrained_model(name).learn(1_200, callback=IncrementalAdapt(**STRATEGIES[strategy]))
+    straight = pretrained_model(name).learn(1_200, callback=STRATEGIES[strategy]())
     checkpointed, snapshot = pretrained_model(name), SnapshotEnv(at=300)
     checkpoints = CheckpointCallback(save_freq=300, save_path=str(tmp_path), name_prefix="ckpt")
-    checkpointed.learn(1_200, callback=[IncrementalAdapt(**STRATEGIES[strategy]), checkpoints, snapshot])
+    checkpointed.learn(1_200, callback=[STRATEGIES[strategy](), checkpoints, snapshot])
     # Between the first drift (adapted to at step ~22) and the second (step 500).
     resumed = type(straight).load(tmp_path / "ckpt_300_steps.zip", env=snapshot.env, force_reset=False)
     assert resumed.num_timesteps == 300 and len(resumed.adaptation_history) >= 1
-    resumed.learn(900, callback=IncrementalAdapt(**STRATEGIES[strategy]), reset_num_timesteps=False)
+    resumed.learn(900, callback=STRATEGIES[strategy](), reset_num_timesteps=False)
     assert_same_state(method_state(resumed), method_state(straight))
