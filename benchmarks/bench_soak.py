@@ -27,7 +27,6 @@ from __future__ import annotations
 import argparse
 import csv
 import io
-import json
 import os
 import resource
 import time
@@ -38,14 +37,14 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
-from stable_baselines3.common.callbacks import BaseCallback
-from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
-
 import sb3_incrl  # noqa: F401  (registers the environments)
 from sb3_incrl import IncrementalAdapt, TabularQ
+from sb3_incrl.adapt.updates import Remeasure
 from sb3_incrl.core.stochastic import greedy_policy, optimal_values, policy_values
 from sb3_incrl.envs.drift import DriftSchedule
 from sb3_incrl.jsonio import write_json_atomic, write_text_atomic
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
 ENV_ID, GAMMA = "sb3_incrl/Maze-v0", 0.95
 #: the cycle of drifts (obstacle, slip, reward; then each undone)
@@ -70,8 +69,8 @@ def strategies() -> dict[str, Callable[[], IncrementalAdapt]]:
     }
     return {
         **exact,
-        "statistical": lambda: IncrementalAdapt(change_test="statistical"),
-        "statistical-remeasure": lambda: IncrementalAdapt(change_test="statistical", remeasure=True),
+        "statistical": lambda: IncrementalAdapt(test="change"),
+        "statistical-remeasure": lambda: IncrementalAdapt(test="change", update=Remeasure()),
     }
 
 

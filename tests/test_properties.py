@@ -12,6 +12,7 @@
 from __future__ import annotations
 
 import warnings
+from collections.abc import Callable
 from typing import Any, NamedTuple
 
 import gymnasium as gym
@@ -19,6 +20,7 @@ import numpy as np
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 from sb3_incrl import IncrementalAdapt, TabularQ
+from sb3_incrl.adapt.updates import Remeasure
 from sb3_incrl.core.detection import DetectionResult
 from sb3_incrl.core.model import DEPARTS, ModelArrays, drift_test, empty_model, record_transition
 from sb3_incrl.core.neighbourhood import OUTSIDE
@@ -165,10 +167,10 @@ def test_the_exact_test_never_reports_a_change_on_a_world_that_did_not_change(da
 
 # ------------------------------------------------------------------ Q stays finite, with every strategy
 #: the adaptation strategies of IncrementalAdapt
-STRATEGIES = {
-    **{f"exact-{d}": {"detector": d} for d in ("uniform", "local", "none", "route", "local-route")},
-    "statistical": {"change_test": "statistical"},
-    "statistical-remeasure": {"change_test": "statistical", "remeasure": True},
+STRATEGIES: dict[str, Callable[[], dict[str, Any]]] = {
+    **{f"exact-{d}": (lambda d=d: {"detector": d}) for d in ("uniform", "local", "none", "route", "local-route")},
+    "change": lambda: {"test": "change"},
+    "change-remeasure": lambda: {"test": "change", "update": Remeasure()},
 }
 
 
@@ -210,7 +212,7 @@ def test_q_stays_finite_through_any_drift_schedule_with_every_strategy(data, str
     except ValueError:  # a drift the layout cannot take (an obstacle on the goal, a goal in a wall ...)
         assume(False)
     model = TabularQ("TabularPolicy", DummyVecEnv([lambda: env]), gamma=0.95, seed=seed)
-    adapt = IncrementalAdapt(max_detector_steps=2_000, **STRATEGIES[strategy])
+    adapt = IncrementalAdapt(**STRATEGIES[strategy]())
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the exact test's "varies" on a slippery world: the property is finiteness
         model.learn(800, callback=adapt)
