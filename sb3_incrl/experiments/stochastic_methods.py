@@ -26,7 +26,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, replace
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -80,7 +80,7 @@ class StochasticProtocol:
     gamma: float = 0.99
     max_episode_steps: int | None = None
     false_alarm_rate: float = DEFAULT_FALSE_ALARM_RATE
-    m: int = Neighbourhood.m
+    m: int = cast(int, Neighbourhood.m)  # the neighbourhood's default degree, 12 (None, all pairs, is not offered here)
     theta: float = 1e-4
     max_sweeps: int = Neighbourhood.max_sweeps
     optimal_rtol: float = 0.05
