@@ -95,6 +95,6 @@ class Strategy:
         return {"test": str(self.test), "detector": str(self.detector), "update": str(self.update)}
 
 
-#: ``IncrementalAdapt()``: the automatic test, the local detector (radius 1) then the route check, the paper's
-#: neighbourhood update (docs/adaptation.md says why)
-DEFAULT = Strategy(AutoTest(), Local(1) >> Route(), Neighbourhood())
+#: ``IncrementalAdapt()``: the automatic test, the local detector (radius 1) then the route check, and the
+#: neighbourhood of every pair that reaches a drift pair swept to convergence (docs/adaptation.md says why)
+DEFAULT = Strategy(AutoTest(), Local(1) >> Route(), Neighbourhood(m=None))
