@@ -12,7 +12,7 @@ import math
 import pathlib
 import sys
 import time
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from typing import Any, ClassVar, NamedTuple, TypeVar, cast
 
 import numpy as np
@@ -204,6 +204,11 @@ class TabularQ(BaseAlgorithm):
         self.detector_timesteps = 0
         #: one JSON-able record per drift adapted to (written by IncrementalAdapt, saved with the model)
         self.adaptation_history: list[dict[str, Any]] = []
+        #: the adaptation callback's state between steps (detector stream, next check, change statistics) as
+        #: plain data: written by a save, taken up by the IncrementalAdapt that attaches next
+        self.adaptation_state: dict[str, Any] = {}
+        #: the attached IncrementalAdapt's ``state`` (not saved): what a save writes as ``adaptation_state``
+        self._adaptation_state_of: Callable[[], dict[str, Any]] | None = None
         #: saves a callback asked for during the current step, written once the step is learned
         self._saves_after_step: list[tuple[Any, ...]] | None = None
 
@@ -460,7 +465,13 @@ class TabularQ(BaseAlgorithm):
 
     def _excluded_save_params(self) -> list[str]:
         # Rebuilt on load from what is saved (the seed's stream is saved as its state array).
-        return [*super()._excluded_save_params(), "lr_schedule", "exploration_schedule", "_saves_after_step"]
+        return [
+            *super()._excluded_save_params(),
+            "lr_schedule",
+            "exploration_schedule",
+            "_saves_after_step",
+            "_adaptation_state_of",
+        ]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         return ["policy", "env_model"], []
@@ -483,11 +494,16 @@ class TabularQ(BaseAlgorithm):
         if self._saves_after_step is not None:
             self._saves_after_step.append((path, exclude, include))
             return
+        self.adaptation_state = self.current_adaptation_state()
         excluded = set(exclude or ()) | set(self._excluded_save_params()) | set(self._get_torch_save_params()[0])
         excluded -= set(include or ())
         attributes = {name: value for name, value in self.__dict__.items() if name not in excluded}
         data = to_json_data(attributes, self._current_progress_remaining)
         save_to_zip_file(path, data=data, params=self.get_parameters(), pytorch_variables=None)
+
+    def current_adaptation_state(self) -> dict[str, Any]:
+        """The adaptation callback's state as it is now (the attached callback's, else the saved one)."""
+        return self.adaptation_state if self._adaptation_state_of is None else self._adaptation_state_of()
 
     @classmethod
     def load(

@@ -146,6 +146,9 @@ class IncrementalAdapt(BaseCallback):
         self._warned_varies = False
         self._notified = False
         self._next_check = 0
+        self._changes = 0  # changes adapted to (history records), which seed the detector's env per change
+        self._rng = make_rng(None)
+        self._attached: TabularQ | None = None  # the model whose adaptation_state this callback keeps
         self._index: GraphIndex | None = None
         self._changed: list[int] = []
         self._edges = np.full(1, -1, np.int64)
@@ -185,17 +188,60 @@ class IncrementalAdapt(BaseCallback):
     def _init_callback(self) -> None:
         if not isinstance(self.model, TabularQ):
             raise TypeError(f"IncrementalAdapt works with a TabularQ model, got {type(self.model).__name__}")
-        seed = self.model.seed
-        self._rng = make_rng(None if seed is None else np.random.SeedSequence([seed, 0x1D5]))
-        self._after_reset = True  # the first step of a learn call also reads the reset infos of every env
-        if self.strategy.check is not None:
-            self._next_check = self.model.num_timesteps + self.strategy.check.every
         arrays = self.model.env_model.arrays
+        if not self._keeps_state_of(self.model):
+            self._take_up(self.model.current_adaptation_state(), arrays)
+        self._after_reset = True  # the first step of a learn call also reads the reset infos of every env
+        check, now = self.strategy.check, self.model.num_timesteps
+        if check is not None and not now < self._next_check <= now + check.every:  # none yet, or counters reset
+            self._next_check = now + check.every
         self._index, self._changed = graph_index(arrays), []  # kept while the model changes: O(pairs) once
         self._scratch(arrays)
         self._edges = np.full(self.training_env.num_envs, -1, np.int64)
         if isinstance(self.strategy.test, AutoTest) and self._monitor is None and record_varies(arrays):
             self._monitor = self._new_monitor()
+
+    def state(self) -> dict[str, Any]:
+        """What this callback carries from one step to the next, as plain data: the detector's random stream,
+        the next periodic check, the changes so far and the change test's statistics. A save of its model
+        writes it (``model.adaptation_state``), and an IncrementalAdapt that attaches to the loaded model
+        takes it up, so that it goes on as this one would have."""
+        return {
+            "detector_rng": self._rng,
+            "next_check": self._next_check if self.strategy.check is not None else None,
+            "changes": self._changes,
+            "monitor": None if self._monitor is None else self._monitor.state(),
+        }
+
+    def _keeps_state_of(self, model: TabularQ) -> bool:
+        return self._attached is model and getattr(model._adaptation_state_of, "__self__", None) is self
+
+    def _take_up(self, state: dict[str, Any], arrays: ModelArrays) -> None:
+        """Go on from the model's adaptation state (none: a new stream seeded by the model's seed); the model
+        this callback kept before keeps a copy of this callback's state as it is now."""
+        if self._attached is not None and getattr(self._attached._adaptation_state_of, "__self__", None) is self:
+            self._attached.adaptation_state = copy.deepcopy(self.state())
+            self._attached._adaptation_state_of = None
+        try:
+            rng, seed = state.get("detector_rng"), self.model.seed
+            if rng is None:
+                self._rng = make_rng(None if seed is None else np.random.SeedSequence([seed, 0x1D5]))
+            elif isinstance(rng, np.ndarray) and rng.dtype == np.uint64 and rng.shape == (1,):
+                self._rng = rng.copy()
+            else:
+                raise ValueError(f"detector_rng={rng!r} is not a uint64 array of shape (1,)")
+            self._next_check = int(state.get("next_check") or 0)
+            self._changes = int(state.get("changes", 0))
+            self._monitor = None
+            if state.get("monitor") is not None and self.strategy.test.statistical:
+                self._monitor = self._new_monitor()
+                self._monitor.restore(state["monitor"], arrays)
+            elif not self.strategy.test.exact:
+                self._monitor = self._new_monitor()
+        except (KeyError, TypeError, ValueError) as err:
+            raise ValueError(f"IncrementalAdapt: the model's adaptation_state cannot be taken up: {err}") from None
+        self._attached = self.model
+        self.model._adaptation_state_of = self.state
 
     def notify_drift(self) -> None:
         """Announce a drift: the detector runs at the next step, whether the learner is surprised or not."""
@@ -272,8 +318,9 @@ class IncrementalAdapt(BaseCallback):
             result = self.strategy.update.apply(self.model.q_table, arrays, detection, self.model.gamma)
             self.model.env_model.arrays = result.model
             seconds = time.perf_counter() - started
-            if self._monitor.cause == "remeasure" and self.history and self.history[-1]["cause"] == "change":
-                self._count_replan(self.history[-1], result, seconds)
+            history = self.model.adaptation_history
+            if self._monitor.cause == "remeasure" and history and history[-1]["cause"] == "change":
+                self._count_replan(history[-1], result, seconds)
             else:
                 record = self._history_record([], detection, result, seconds)
                 record.update(cause=self._monitor.cause, detector="none")
@@ -385,7 +432,7 @@ class IncrementalAdapt(BaseCallback):
 
     def _world(self) -> EnvWorld:
         """The detector's world: a copy of the new environment per detector run, seeded per change."""
-        seed = None if self.model.seed is None else self.model.seed + len(self.history)
+        seed = None if self.model.seed is None else self.model.seed + self._changes
         return EnvWorld(self._make_detector_env, self._rng, self._episode_cap(), seed)
 
     def _trigger(self, step: Step) -> list[dict[str, Any]]:
@@ -459,7 +506,7 @@ class IncrementalAdapt(BaseCallback):
         drift_pairs = np.flatnonzero(detection.drift) if detection.taken is None else _drift_pairs(detection)
         n_actions = detection.drift.shape[1]
         return {
-            "drift": len(self.history) + 1,
+            "drift": self._changes + 1,
             "timestep": int(self.model.num_timesteps),
             "episode": int(self.model._episode_num),
             "trigger": trigger,
@@ -484,6 +531,7 @@ class IncrementalAdapt(BaseCallback):
         """The record into the history (the callback's and the model's), the log and the history file."""
         self.history.append(record)
         self.model.adaptation_history.append(record)
+        self._changes += 1
         self._log(record)
         if self.history_path is not None:
             self.save_history(self.history_path)

@@ -11,8 +11,10 @@ naming the file and what is wrong.
 
 from __future__ import annotations
 
+import base64
 import io
 import json
+import math
 import os
 import warnings
 import zipfile
@@ -39,6 +41,8 @@ TENSOR_FILES = ("policy", "env_model")
 TRUST_HINT = "if you trust the file (e.g. your own model saved by an older sb3-incrl), load it with trust=True"
 
 _TAG = ":tabular:"
+#: the array kinds a model file holds: booleans, integers, floats (never objects)
+ARRAY_KINDS = "biuf"
 
 
 class ModelFileError(ValueError):
@@ -83,8 +87,6 @@ def _encode(name: str, value: Any, progress_remaining: float) -> Any:
     """One attribute as JSON; raises ``TypeError`` for a value JSON cannot hold."""
     if isinstance(value, spaces.Discrete):
         return {_TAG: "Discrete", "n": int(value.n), "start": int(value.start)}
-    if isinstance(value, np.ndarray):
-        return {_TAG: "ndarray", "dtype": value.dtype.str, "shape": list(value.shape), "values": value.ravel().tolist()}
     if isinstance(value, deque):
         return {_TAG: "deque", "maxlen": value.maxlen, "items": [_plain(name, item) for item in value]}
     if isinstance(value, type) and issubclass(value, TabularPolicy):
@@ -106,7 +108,9 @@ def _encode(name: str, value: Any, progress_remaining: float) -> Any:
 
 
 def _plain(name: str, value: Any) -> Any:
-    """Plain JSON data (numpy scalars turned into Python ones); ``TypeError`` otherwise."""
+    """Plain JSON data (numpy scalars turned into Python ones, arrays tagged); ``TypeError`` otherwise."""
+    if isinstance(value, np.ndarray):
+        return _encode_array(value)
     if isinstance(value, np.generic):
         return value.item()
     if isinstance(value, Mapping):
@@ -116,6 +120,18 @@ def _plain(name: str, value: Any) -> Any:
     if value is None or isinstance(value, bool | int | float | str):
         return value
     raise TypeError(f"{type(value).__name__} value {value!r}")
+
+
+def _encode_array(value: np.ndarray) -> dict[str, Any]:
+    """A numeric or boolean array as its dtype, shape and little-endian bytes in base64 (compact, exact)."""
+    if value.dtype.kind not in ARRAY_KINDS:
+        raise TypeError(f"array of dtype {value.dtype}")
+    data = np.ascontiguousarray(value, dtype=value.dtype.newbyteorder("<"))
+    return {_TAG: "ndarray", "dtype": data.dtype.str, "shape": list(data.shape), "base64": _b64(data)}
+
+
+def _b64(data: np.ndarray) -> str:
+    return base64.b64encode(data.tobytes()).decode("ascii")
 
 
 def to_json_data(attributes: Mapping[str, Any], progress_remaining: float) -> dict[str, Any]:
@@ -133,13 +149,18 @@ def to_json_data(attributes: Mapping[str, Any], progress_remaining: float) -> di
 
 
 def _decode(value: Any) -> Any:
-    if not (isinstance(value, dict) and _TAG in value):
+    """A saved value as the attribute: tagged values (at any depth of a mapping or list) rebuilt."""
+    if isinstance(value, list):
+        return [_decode(v) for v in value]
+    if not isinstance(value, dict):
         return value
+    if _TAG not in value:
+        return {k: _decode(v) for k, v in value.items()}
     kind = value[_TAG]
     if kind == "Discrete":
         return spaces.Discrete(int(value["n"]), start=int(value["start"]))
     if kind == "ndarray":
-        return np.array(value["values"], dtype=np.dtype(value["dtype"])).reshape(value["shape"])
+        return _decode_array(value)
     if kind == "deque":
         return deque(value["items"], maxlen=value["maxlen"])
     if kind == "policy" and value.get("name") == "TabularPolicy":
@@ -147,6 +168,19 @@ def _decode(value: Any) -> Any:
     if kind == "schedule":
         return schedule_of(value)
     raise ValueError(f"unknown tagged value {value!r}")
+
+
+def _decode_array(value: Mapping[str, Any]) -> np.ndarray:
+    """An array written by :func:`_encode_array` (or, by sb3-incrl 0.2.0, as a list of ``values``)."""
+    dtype, shape = np.dtype(value["dtype"]), tuple(int(n) for n in value["shape"])
+    if dtype.kind not in ARRAY_KINDS or any(n < 0 for n in shape):
+        raise ValueError(f"an array of dtype {dtype} and shape {shape} (allowed: numbers or booleans)")
+    if "base64" not in value:
+        return np.array(value["values"], dtype=dtype).reshape(shape)
+    raw = base64.b64decode(value["base64"], validate=True)
+    if len(raw) != dtype.itemsize * math.prod(shape):
+        raise ValueError(f"an array of shape {shape} and dtype {dtype} holds {len(raw)} bytes")
+    return np.frombuffer(raw, dtype=dtype).reshape(shape).astype(dtype.newbyteorder("="))
 
 
 def needs_unpickling(value: Any) -> bool:

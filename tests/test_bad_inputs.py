@@ -241,6 +241,11 @@ def saved(tmp_path_factory) -> Path:
     return folder
 
 
+def _retag(data: dict, **fields) -> dict:
+    """The data with its random stream's array entry changed (``base64=``, ``dtype=``)."""
+    return {**data, "_rng": {**data["_rng"], **fields}}
+
+
 def _malformed(saved: Path, tmp: Path, kind: str) -> Path:
     model = saved / "model.zip"
     big_policy = zipfile.ZipFile(saved / "big.zip").read("policy.pth")
@@ -253,6 +258,8 @@ def _malformed(saved: Path, tmp: Path, kind: str) -> Path:
         "wrong table size": lambda: _rewrite(model, tmp / "a.zip", change=lambda n, b: big_policy if n == "policy.pth" else b),
         "garbage tensors": lambda: _rewrite(model, tmp / "a.zip", change=lambda n, b: b"junk" if n == "env_model.pth" else b),
         "gamma 5": lambda: _rewrite(model, tmp / "a.zip", change=_with_data(lambda d: {**d, "gamma": 5.0})),
+        "short array": lambda: _rewrite(model, tmp / "a.zip", change=_with_data(lambda d: _retag(d, base64="AAAA"))),
+        "object array": lambda: _rewrite(model, tmp / "a.zip", change=_with_data(lambda d: _retag(d, dtype="|O"))),
         "not a zip": lambda: (tmp / "a.zip").write_text("hello") and tmp / "a.zip",
         "missing": lambda: tmp / "nothing.zip",
     }
@@ -269,6 +276,8 @@ def _malformed(saved: Path, tmp: Path, kind: str) -> Path:
     ("wrong table size", r"the saved Q-table is torch.float64\[64, 4\], expected torch.float64\[16, 4\]"),
     ("garbage tensors", r"'env_model.pth' is not a readable tensor file"),
     ("gamma 5", r"gamma=5.0 is outside the allowed range \[0.0, 1.0\]"),
+    ("short array", r"a data entry is malformed .*an array of shape \(1,\) and dtype uint64 holds 3 bytes"),
+    ("object array", r"a data entry is malformed .*an array of dtype object"),
     ("not a zip", r"is not a zip file"),
     ("missing", r"no such model file"),
 ])
@@ -302,6 +311,51 @@ def test_a_saved_model_holds_json_only_and_loads_back_as_it_was(saved) -> None:
     model = TabularQ.load(saved / "model.zip")
     assert model.exploration_rate == 0.05  # as saved, so predict(deterministic=False) acts as the saved model did
     assert model.observation_space == spaces.Discrete(16) and model.action_space == spaces.Discrete(4)
+
+
+@pytest.fixture(scope="module")
+def adapted(tmp_path_factory) -> Path:
+    """A model saved with the change test's statistics (IncrementalAdapt(test=ChangeTest()) on slippery FrozenLake)."""
+    path = tmp_path_factory.mktemp("adapted") / "model.zip"
+    model = TabularQ("TabularPolicy", gym.make("FrozenLake-v1"), seed=0)
+    model.learn(1_000, callback=IncrementalAdapt(test="change"))
+    model.save(path)
+    return path
+
+
+def _stats(state: dict, name: str, **fields) -> dict:
+    stats = state["monitor"]["stats"]
+    return {**state, "monitor": {**state["monitor"], "stats": {**stats, name: {**stats[name], **fields}}}}
+
+
+@pytest.mark.parametrize(("change", "message"), [
+    (lambda s: {**s, "detector_rng": [1, 2]}, r"detector_rng=\[1, 2\] is not a uint64 array of shape \(1,\)"),
+    # compiled code reads the statistics unchecked: a wrong shape would write outside an array
+    (lambda s: _stats(s, "reward_mean", shape=[2, 4, 1], base64=base64.b64encode(bytes(64)).decode()),
+     r"change statistic 'reward_mean' is not a float64 array of shape \(16, 4, 4\)"),
+    (lambda s: {**s, "monitor": {**s["monitor"], "pending": [[99, 0, 1, 0, 0]]}},
+     r"a pending change \(99, 0, 1, 0\) outside a model of \(16, 4\)"),
+    (lambda s: {**s, "monitor": {**s["monitor"], "stats": {}}}, r"change statistics with fields \[\]"),
+])
+def test_a_malformed_adaptation_state_is_refused_when_a_callback_takes_it_up(adapted, tmp_path, change, message) -> None:
+    path = _rewrite(adapted, tmp_path / "a.zip",
+                    change=_with_data(lambda d: {**d, "adaptation_state": change(d["adaptation_state"])}))
+    model = TabularQ.load(path, env=gym.make("FrozenLake-v1"))
+    with pytest.raises(ValueError, match=r"the model's adaptation_state cannot be taken up: " + message):
+        model.learn(10, callback=IncrementalAdapt(test="change"), reset_num_timesteps=False)
+
+
+def test_the_change_statistics_are_saved_as_json_and_taken_up_after_a_load(adapted) -> None:
+    with zipfile.ZipFile(adapted) as archive:
+        text = archive.read("data").decode()
+    assert ":serialized:" not in text and '"adaptation_state"' in text
+    model = TabularQ.load(adapted, env=gym.make("FrozenLake-v1"))
+    saved = model.adaptation_state["monitor"]["stats"]
+    assert saved["cycle_count"].shape == (16, 4, 4) and saved["cycle_count"].sum() > 0
+    adapt = IncrementalAdapt(test="change")
+    model.learn(1, callback=adapt, reset_num_timesteps=False)
+    # one step later, the statistics differ from the saved ones at one pair at the most (new ones: at every pair)
+    assert (adapt._monitor.stats.cycle_count != saved["cycle_count"]).any(axis=2).sum() <= 1
 
 
 # ------------------------------------------------------------------ results folders

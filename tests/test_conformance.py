@@ -304,18 +304,7 @@ ADAPTING = [
 ]
 
 
-#: IncrementalAdapt re-seeds the uniform detector's stream at every ``learn`` call (a second drift then draws
-#: other actions after a resume), and keeps the change test's statistics outside the saved model
-RESEEDS = pytest.mark.xfail(strict=True, reason="IncrementalAdapt re-seeds its detector stream in each learn call")
-LOSES_STATISTICS = pytest.mark.xfail(strict=True, reason="the change test's statistics are not saved with the model")
-
-
-def cells(marks: dict[str, pytest.MarkDecorator]) -> list[Any]:
-    """The applicable (algorithm, strategy) cells, each strategy with its known failure marked."""
-    return [pytest.param(name, strategy, marks=marks.get(strategy, ())) for name, strategy in ADAPTING]
-
-
-@pytest.mark.parametrize(("name", "strategy"), cells({"paper": RESEEDS, "periodic": RESEEDS}))
+@pytest.mark.parametrize(("name", "strategy"), ADAPTING)
 def test_stop_and_resume_in_an_adaptation(name: str, strategy: str) -> None:
     straight, adapt = pretrained_model(name), STRATEGIES[strategy]()
     straight.learn(1_200, callback=adapt)
@@ -344,10 +333,7 @@ class SnapshotEnv(BaseCallback):
         return True
 
 
-@pytest.mark.parametrize(
-    ("name", "strategy"),
-    cells({"paper": RESEEDS, "periodic": RESEEDS, "statistical": LOSES_STATISTICS, "remeasure": LOSES_STATISTICS}),
-)
+@pytest.mark.parametrize(("name", "strategy"), ADAPTING)
 def test_continuing_from_a_checkpoint_in_an_adaptation(name: str, strategy: str, tmp_path) -> None:
     straight = pretrained_model(name).learn(1_200, callback=STRATEGIES[strategy]())
     checkpointed, snapshot = pretrained_model(name), SnapshotEnv(at=300)

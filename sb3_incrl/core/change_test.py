@@ -42,7 +42,8 @@ The statistics live in :class:`ChangeStats`, beside the model (no kernel that ta
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
+from collections.abc import Mapping
+from typing import Any, NamedTuple
 
 import numba as nb
 import numpy as np
@@ -506,6 +507,35 @@ class ChangeMonitor:
             self._pending.append((int(obs[i]), int(actions[i]), int(verdicts[i]), int(next_obs[i]), bool(terminals[i])))
         return model
 
+    def state(self) -> dict[str, Any]:
+        """What the monitor carries from one step to the next, as plain data (lists and arrays)."""
+        return {
+            "remeasuring": self.remeasuring,
+            "cause": self.cause,
+            "pending": [list(p) for p in self._pending],
+            "last_pairs": None if self._last_pairs is None else list(self._last_pairs),
+            "stats": None if self.stats is None else self.stats._asdict(),
+        }
+
+    def restore(self, state: Mapping[str, Any], model: ModelArrays) -> None:
+        """Go on from a :meth:`state` (copied), checked against ``model``: ``ValueError`` naming what does not fit."""
+        n_states, n_actions = model.count.shape
+        pending = [tuple(int(x) for x in p) for p in state["pending"]]
+        for s, a, verdict, s_next, _ in pending:
+            if not (0 <= s < n_states and 0 <= a < n_actions and -1 <= s_next < n_states and 0 < verdict <= 3):
+                raise ValueError(f"a pending change {(s, a, verdict, s_next)} outside a model of {model.count.shape}")
+        last = state["last_pairs"]
+        if last is not None:
+            last = tuple(np.array(x, np.int64) for x in last)
+            if len(last) != 2 or last[0].shape != last[1].shape or last[0].ndim != 1:
+                raise ValueError("the last pairs are not two equal-length vectors of states and actions")
+            if ((last[0] < 0) | (last[0] >= n_states) | (last[1] < 0) | (last[1] >= n_actions)).any():
+                raise ValueError(f"a last pair outside a model of {model.count.shape}")
+        self.remeasuring, self.cause = bool(state["remeasuring"]), str(state["cause"])
+        self._pending = [(s, a, v, s2, bool(t)) for s, a, v, s2, t in pending]
+        self._last_pairs = last
+        self.stats = None if state["stats"] is None else _checked_stats(state["stats"])
+
     def _fit(self, model: ModelArrays) -> ChangeStats:
         """The statistics, made or grown to the model's shape."""
         if self.stats is None or self.stats.cycle_count.shape[:2] != model.count.shape:
@@ -513,3 +543,19 @@ class ChangeMonitor:
         elif self.stats.cycle_count.shape[2] < model.successor.shape[2]:
             self.stats = with_more_stat_slots(self.stats, model.successor.shape[2])
         return self.stats
+
+
+def _checked_stats(saved: Mapping[str, Any]) -> ChangeStats:
+    """Saved statistics as a ChangeStats of their own copies; ``ValueError`` unless every array has the
+    dtype and shape of statistics of that size (compiled code reads them unchecked)."""
+    if set(saved) != set(ChangeStats._fields):
+        raise ValueError(f"change statistics with fields {sorted(saved)}, expected {sorted(ChangeStats._fields)}")
+    count = np.asarray(saved["cycle_count"])
+    if count.ndim != 3:
+        raise ValueError(f"change statistics of shape {count.shape}, expected (states, actions, slots)")
+    template = empty_stats(*count.shape)
+    for name, like in zip(ChangeStats._fields, template):
+        array = saved[name]
+        if not isinstance(array, np.ndarray) or array.dtype != like.dtype or array.shape != like.shape:
+            raise ValueError(f"change statistic {name!r} is not a {like.dtype} array of shape {like.shape}")
+    return ChangeStats(*(np.array(saved[name]) for name in ChangeStats._fields))
