@@ -11,6 +11,7 @@ The table is a :class:`~sb3_incrl.core.table.TransitionTable` of a :class:`~sb3_
 from __future__ import annotations
 
 import numpy as np
+from sb3_incrl.core.stochastic import StochasticTable
 from sb3_incrl.core.table import TransitionTable, transition_table
 from sb3_incrl.envs.grid_maze import Cell, GridMaze
 
@@ -35,11 +36,21 @@ def closing(length: int = 30) -> Cell:
     return 1, 1 + length // 2
 
 
-def corridor_with_detour(length: int = 30, depth: int = 13, closed: bool = False, **rewards: float) -> TransitionTable:
-    """The corridor world's table (``GridMaze`` rewards: +100 goal, -100 bump by default), its corridor
-    closed at :func:`closing` if ``closed``."""
-    env = GridMaze(layout=corridor_layout(length, depth), **rewards)
+def corridor_with_detour(
+    length: int = 30,
+    depth: int = 13,
+    closed: bool = False,
+    goal_reward: float = 100.0,
+    wall_reward: float = -100.0,
+    step_reward: float = 0.0,
+) -> TransitionTable:
+    """The corridor world's table (``GridMaze``'s rewards), its corridor closed at :func:`closing` if ``closed``."""
+    env = GridMaze(
+        layout=corridor_layout(length, depth), goal_reward=goal_reward, wall_reward=wall_reward, step_reward=step_reward
+    )
     if closed:
         env.add_obstacle(closing(length))
-    next_state, reward, terminal = env.transition_table()
+    table = env.transition_table()
+    assert not isinstance(table, StochasticTable)  # no slip: the deterministic table
+    next_state, reward, terminal = table
     return transition_table(next_state, reward, terminal, env.cell_to_state(env.start))

@@ -207,7 +207,7 @@ class LoCA(gymnasium.Env):
         if "state" in options:
             state = options["state"]
             if not self.observation_space.contains(state) or isinstance(state, bool):
-                raise ValueError(f"state={state!r} is not a state in 0..{self.observation_space.n - 1}")
+                raise ValueError(f"state={state!r} is not a state in 0..{self.width * self.height - 1}")
             self._state = int(state)
         else:
             starts = self.start_states()

@@ -223,7 +223,9 @@ class TabularQ(BaseAlgorithm):
             start, end = self.exploration_initial_eps, self.exploration_final_eps
         else:
             start, end = self.exploration_initial_temperature, self.exploration_final_temperature
-        self.exploration_schedule = ExplorationSchedule(start, end, self.exploration_fraction)
+        self.exploration_schedule: ExplorationSchedule | Callable[[float], float] = ExplorationSchedule(
+            start, end, self.exploration_fraction
+        )
         self.exploration_rate = self.exploration_schedule(self._current_progress_remaining)
         self._abs_td_sum = 0.0
         self._n_td = 0

@@ -115,6 +115,8 @@ class IncrementalAdapt(BaseCallback):
     ``m``, ``change_test`` ...) raise a ``TypeError`` naming the object that takes each now.
     """
 
+    model: TabularQ
+
     def __init__(
         self,
         test: Any = None,
@@ -170,7 +172,7 @@ class IncrementalAdapt(BaseCallback):
     def of(cls, strategy: Strategy, **kwargs: Any) -> IncrementalAdapt:
         """The callback running ``strategy``; ``kwargs``: the callback's other arguments, or a part of the strategy
         to put in its place (``IncrementalAdapt.paper(check=Periodic(500))``)."""
-        parts = {
+        parts: dict[str, Any] = {
             "test": strategy.test,
             "detector": strategy.detector,
             "update": strategy.update,
@@ -296,7 +298,7 @@ class IncrementalAdapt(BaseCallback):
         if not self._shown_deterministic:
             count = self.model.env_model.arrays.count
             evidence = int(count.sum()) - int(np.count_nonzero(count))
-            self._shown_deterministic = evidence >= self.strategy.test.min_evidence
+            self._shown_deterministic = evidence >= getattr(self.strategy.test, "min_evidence", 0)
         return self._shown_deterministic
 
     def _track_edges(self, pairs: np.ndarray) -> None:
@@ -309,8 +311,9 @@ class IncrementalAdapt(BaseCallback):
         """The statistical change test: the pairs it found changed at the last step (their records now replaced
         by their new outcomes) are the drift pairs, found from the learner's own steps (no detector-agent).
         A re-plan while re-measuring is counted in its change's record."""
-        arrays = self.model.env_model.arrays
-        drift = self._monitor.flush(arrays)
+        arrays, monitor = self.model.env_model.arrays, self._monitor
+        assert monitor is not None  # the change test runs
+        drift = monitor.flush(arrays)
         if drift is not None:
             started = time.perf_counter()
             pairs = np.flatnonzero(drift)
@@ -319,13 +322,13 @@ class IncrementalAdapt(BaseCallback):
             self.model.env_model.arrays = result.model
             seconds = time.perf_counter() - started
             history = self.model.adaptation_history
-            if self._monitor.cause == "remeasure" and history and history[-1]["cause"] == "change":
+            if monitor.cause == "remeasure" and history and history[-1]["cause"] == "change":
                 self._count_replan(history[-1], result, seconds)
             else:
                 record = self._history_record([], detection, result, seconds)
-                record.update(cause=self._monitor.cause, detector="none")
+                record.update(cause=monitor.cause, detector="none")
                 self._publish(record)
-        self.model.env_model.arrays = self._monitor.observe(
+        self.model.env_model.arrays = monitor.observe(
             self.model.env_model.arrays, *step, grow=lambda m: with_more_slots(m, 2 * m.successor.shape[2])
         )
         return True
@@ -414,7 +417,7 @@ class IncrementalAdapt(BaseCallback):
         result = self._update(detection)
         record = self._history_record(trigger, detection, result, time.perf_counter() - started)
         record.update(cause=cause, detector=str(detector))
-        if surprises is not None:
+        if surprises is not None and surprises.taken is not None:
             self._clear_scratch(surprises.taken)
         self._publish(record)
         return record
@@ -426,7 +429,7 @@ class IncrementalAdapt(BaseCallback):
         """The strategy's detector after a surprise; with none to look at, the check's or the notice's."""
         if surprises is not None:
             return self.strategy.detector
-        if cause == "check":
+        if cause == "check" and self.strategy.check is not None:
             return self.strategy.check.detector
         return self.strategy.notice_detector()
 
@@ -563,13 +566,15 @@ class IncrementalAdapt(BaseCallback):
 
 def _drift_pairs(detection: DetectionResult) -> np.ndarray:
     """Flat indices of the drift pairs of a detection that lists the pairs it took, in increasing order."""
+    assert detection.taken is not None
     taken = np.sort(detection.taken)
     return taken[detection.drift.reshape(-1)[taken]]
 
 
 def _no_observation(arrays: ModelArrays) -> ModelArrays:
     """An empty detector model of the record's shape (the statistical test observes with the learner's steps)."""
-    return empty_model(*arrays.count.shape, 1)
+    n_states, n_actions = arrays.count.shape
+    return empty_model(n_states, n_actions, 1)
 
 
 def record_varies(arrays: ModelArrays) -> bool:

@@ -31,13 +31,14 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from sb3_incrl.core.qlearning import EXPLORATIONS
+from sb3_incrl.core.stochastic import StochasticTable
 from sb3_incrl.experiments import results
 from sb3_incrl.experiments.dispatch import BACKENDS
 from sb3_incrl.experiments.engine import Protocol
 from sb3_incrl.experiments.figures import Panel, plot_panels, plot_ratios
 from sb3_incrl.experiments.limits import physical_limit
 from sb3_incrl.experiments.methods import METHODS, run_one
-from sb3_incrl.experiments.problems import PROBLEMS, STOCHASTIC_PROBLEMS, Problem, StochasticProblem
+from sb3_incrl.experiments.problems import PROBLEMS, STOCHASTIC_PROBLEMS, Problem, StochasticProblem, Tables
 from sb3_incrl.experiments.run_folder import Done, Options, Stage, Task, drive, jobs, name_list, out_dir, positive_int
 from sb3_incrl.experiments.stochastic_methods import (
     STOCHASTIC_EXPLORATIONS,
@@ -139,7 +140,7 @@ def plan(
         else:
             kind.check_exploration(exploration)
             per_exploration[p.name] = [exploration]
-    episodes_kw = {} if episodes is None else {"episodes": episodes}
+    episodes_kw: dict[str, Any] = {} if episodes is None else {"episodes": episodes}
     kinds = {kind_of(p).name for p in problems}
     if STOCHASTIC.name in kinds and importlib.util.find_spec("ns_gym") is None:
         raise ValueError(
@@ -213,7 +214,9 @@ def limit_record(
     problem: Problem | StochasticProblem, protocol: Protocol | StochasticProtocol, exploration: str
 ) -> dict[str, Any]:
     """The physical limit of one problem and exploration (random ties; first-index ties for epsilon-greedy)."""
+    tables: Tables | StochasticTable
     if isinstance(problem, StochasticProblem):
+        assert isinstance(protocol, StochasticProtocol)
         tables, protocol = problem.tables(True), protocol.for_problem(problem)
     else:
         tables = problem.tables(True, protocol.gamma)

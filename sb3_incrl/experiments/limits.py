@@ -30,14 +30,13 @@ The limit of a protocol is the sum of the per-episode expectations over its epis
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 
 from sb3_incrl.core.qlearning import EPSILON_GREEDY, EXPLORATIONS
 from sb3_incrl.core.stochastic import StochasticTable, optimal_values
 from sb3_incrl.envs import value_iteration
-from sb3_incrl.experiments.engine import Protocol
 from sb3_incrl.experiments.problems import Tables
 
 #: Q* values this close (relative to the row's largest |Q*|) count as tied
@@ -184,13 +183,11 @@ def greedy_expected_steps(
     ).steps
 
 
-def physical_limit(
-    tables: Tables | StochasticTable, protocol: Protocol, exploration: str, ties: str = "random"
-) -> Limit:
+def physical_limit(tables: Tables | StochasticTable, protocol: Any, exploration: str, ties: str = "random") -> Limit:
     """The expected interaction of Q* of ``tables`` under the protocol's post-drift schedule, summed over its episodes.
 
-    ``protocol``: anything with ``gamma``, ``episodes``, ``max_episode_steps`` and ``schedule()``
-    (:class:`~sb3_incrl.experiments.engine.Protocol`, or the stochastic problems' protocol).
+    ``protocol``: anything with ``gamma``, ``episodes``, an ``int`` ``max_episode_steps`` and ``schedule()``
+    (:class:`~sb3_incrl.experiments.engine.Protocol`, or the stochastic problems' protocol for the problem).
     """
     q_star = optimal_q(tables, protocol.gamma)
     world = outcomes(tables)

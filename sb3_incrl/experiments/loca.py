@@ -25,7 +25,7 @@ import copy
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, cast
 
 import gymnasium as gym
 import numba as nb
@@ -33,8 +33,10 @@ import numpy as np
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 
+from sb3_incrl.algorithm import TabularQ
 from sb3_incrl.core.qlearning import greedy_action, uniform_action
 from sb3_incrl.core.rng import make_rng, random_uniform
+from sb3_incrl.envs.loca import LoCA
 
 PHASES = ("train", "transition", "test")
 
@@ -134,10 +136,15 @@ def greedy_episodes_return(
     return total / episodes
 
 
+def loca_of(env: gym.Env) -> LoCA:
+    """The LoCA domain inside ``env``'s wrappers."""
+    return cast(LoCA, env.unwrapped)
+
+
 def evaluation_rewards(env: gym.Env, metric: str) -> np.ndarray:
     """The rewards an evaluation scores: the current task's (``return``) or 1 for entering the
     terminal of the task's larger reward and 0 elsewhere (``success``, the reference's eval mode)."""
-    loca = env.unwrapped
+    loca = loca_of(env)
     table = loca.table()
     if metric == "return":
         return table.reward
@@ -147,7 +154,7 @@ def evaluation_rewards(env: gym.Env, metric: str) -> np.ndarray:
 
 def evaluate(q: np.ndarray, env: gym.Env, settings: LoCASettings, rng: np.ndarray) -> float:
     """One evaluation of the greedy policy of ``q`` in ``env``'s current task (see :class:`LoCASettings`)."""
-    loca = env.unwrapped
+    loca = loca_of(env)
     table = loca.table()
     gamma = settings.gamma if settings.metric == "return" else 1.0
     return greedy_episodes_return(
@@ -184,8 +191,9 @@ class LoCAEvaluation(BaseCallback):
 
     def _evaluate_if_due(self, updates: int) -> None:
         if updates in self._points:
-            self.eval_env.unwrapped.set_phase(self.phase)
-            self.scores[self.phase].append(evaluate(self.model.q_table, self.eval_env, self.settings, self.rng))
+            loca_of(self.eval_env).set_phase(self.phase)
+            q = cast(TabularQ, self.model).q_table
+            self.scores[self.phase].append(evaluate(q, self.eval_env, self.settings, self.rng))
 
     def _on_training_start(self) -> None:
         self._points = set(self.settings.evaluation_points(self.phase))
@@ -209,7 +217,9 @@ def learn_phase(model: BaseAlgorithm, callbacks: CallbackList, phase: str, setti
     The env takes the phase's task and start states; ``_last_obs = None`` makes SB3's ``learn``
     reset it, so the phase starts with a new episode (as every phase of the reference).
     """
-    model.get_env().env_method("set_phase", phase)
+    env = model.get_env()
+    assert env is not None
+    env.env_method("set_phase", phase)
     evaluation = callbacks.callbacks[0]
     assert isinstance(evaluation, LoCAEvaluation)
     evaluation.phase = phase
@@ -282,7 +292,9 @@ def run_loca(
         model, callback, evaluation = _copy(shared) if settings.shared_pretraining else shared
         run_seed = _seed(post_stream)
         model.set_random_seed(run_seed)
-        model.get_env().seed(run_seed)
+        env = model.get_env()
+        assert env is not None
+        env.seed(run_seed)
         evaluation.rng = make_rng(post_stream)
         detector_before = int(getattr(model, "detector_timesteps", 0))
         callbacks = _callbacks(evaluation, callback)
@@ -325,7 +337,7 @@ def optimal_return(settings: LoCASettings, phase: str) -> float:
     """The expected score of an optimal policy (random ties) in ``phase``'s task over the evaluation
     episodes: value iteration on the exact stochastic model, then ``eval_max_steps`` steps of it."""
     env = settings.env()
-    loca = env.unwrapped
+    loca = loca_of(env)
     loca.set_phase(phase)
     table, outcome = loca.table(), loca.outcome_probabilities()
     gamma = settings.gamma if settings.metric == "return" else 1.0

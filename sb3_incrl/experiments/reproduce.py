@@ -14,9 +14,10 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 from sb3_incrl.core.qlearning import EXPLORATIONS
+from sb3_incrl.envs.warehouse import Warehouse
 from sb3_incrl.experiments import results
 from sb3_incrl.experiments.dispatch import BACKENDS
 from sb3_incrl.experiments.engine import Protocol
@@ -210,8 +211,8 @@ def _figures(
 def route_pictures(problems: tuple[Problem, ...], records: Records) -> list[list[tuple[str, Any]]]:
     """Per exploration: the layout with the robots' routes after pre-training, then the drifted
     layout with each method's route after the episodes (run 0; ``render_image(routes=...)``)."""
-    original = problems[0].make_env(drifted=False).unwrapped
-    drifted = problems[0].make_env(drifted=True).unwrapped
+    original = cast(Warehouse, problems[0].make_env(drifted=False).unwrapped)
+    drifted = cast(Warehouse, problems[0].make_env(drifted=True).unwrapped)
     robot = {p.name: p.env_kwargs.get("robot", 0) for p in problems}
     rows = []
     for exploration in records[problems[0].name]:

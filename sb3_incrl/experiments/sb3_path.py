@@ -21,6 +21,7 @@ from sb3_incrl.core.model import ModelArrays
 from sb3_incrl.experiments.baselines import DEFAULTS as BASELINES
 from sb3_incrl.experiments.baselines import reward_scale
 from sb3_incrl.experiments.engine import (
+    OptimalTracker,
     Protocol,
     copy_model,
     greedy_route,
@@ -36,13 +37,16 @@ from sb3_incrl.planners import PRQL, DynaQ, DynaQPlus, PrioritizedSweepingQ
 
 
 class EpisodeTracker(BaseCallback):
-    """Per-episode exploration schedule, steps per episode, greedy-path checks, and when to stop.
+    """Per-episode exploration schedule, steps per episode, greedy-path checks (``engine.OptimalTracker``),
+    and when to stop.
 
     TabularQ calls callbacks before the update of the step, so an episode's greedy check is
     done at the next step (or at the end of training), once its last update is in the table.
     Stops at the first check with at least ``min_episodes`` episodes and an optimal greedy
     path when ``stop_when_optimal``, and after ``max_episodes`` in any case.
     """
+
+    model: TabularQ
 
     def __init__(
         self,
@@ -61,8 +65,7 @@ class EpisodeTracker(BaseCallback):
         self.max_episodes = max_episodes
         self.stop_when_optimal = stop_when_optimal
         self.steps: list[int] = []
-        self.first = -1
-        self.last_bad = -1
+        self.tracker = OptimalTracker(False)
         self._current = 0
         self._pending = False
 
@@ -79,18 +82,14 @@ class EpisodeTracker(BaseCallback):
 
     def _on_training_start(self) -> None:
         self.model.exploration_schedule = self._exploration
-        optimal = self.optimal()
-        self.first, self.last_bad = (0, -1) if optimal else (-1, 0)
+        self.tracker = OptimalTracker(self.optimal())
 
     def _check(self) -> bool:
         """Greedy check after the episode just finished; False when learning should stop."""
         self._pending = False
         n = len(self.steps)
         optimal = self.optimal()
-        if optimal and self.first < 0:
-            self.first = n
-        if not optimal:
-            self.last_bad = n
+        self.tracker.after_episode(n, optimal)
         if self.stop_when_optimal and optimal and n >= self.min_episodes:
             return False
         return n < self.max_episodes
@@ -110,7 +109,7 @@ class EpisodeTracker(BaseCallback):
             self._check()
 
     def record(self) -> dict[str, Any]:
-        record = stage_record(np.array(self.steps, np.int64), self.first, self.last_bad)
+        record = stage_record(np.array(self.steps, np.int64), self.tracker.first, self.tracker.last_bad)
         record["route"] = greedy_route(self.model.q_table, self.tables)
         return record
 
@@ -276,7 +275,7 @@ def after_drift_sb3(
     record["detector_steps"] = int(model.detector_timesteps)
     if strategy is not None:
         record.update(_scheme_record(model.adaptation_history))
-    if method in PLANNERS:
+    if isinstance(model, DynaQ | DynaQPlus | PrioritizedSweepingQ):  # the methods of PLANNERS
         record.update(planning_backups=model.planning_backups, priority_evaluations=model.priority_evaluations)
     record["total_steps"] = record["learning_steps"] + record["detector_steps"]
     return record
