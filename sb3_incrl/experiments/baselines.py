@@ -18,8 +18,7 @@ import numpy as np
 from sb3_incrl.core.model import ModelArrays, empty_model
 from sb3_incrl.core.planning import BACKUPS, EVALUATIONS, Planner, new_planner, planned_episode
 from sb3_incrl.core.prql import new_reuse, prql_episode
-from sb3_incrl.experiments.engine import learn_stage
-from sb3_incrl.experiments.registry import AfterDrift, Method, Start, register_method, start_from_old
+from sb3_incrl.experiments.registry import AfterDrift, Method, Start, q_learning, register_method, start_from_old
 
 
 @dataclass(frozen=True)
@@ -42,10 +41,6 @@ class Baselines:
 
 
 DEFAULTS = Baselines()
-
-
-def _schedule(ctx: AfterDrift) -> np.ndarray:
-    return ctx.protocol.schedule(ctx.exploration, pretrain=False).values(ctx.protocol.episodes)
 
 
 def reward_scale(model: ModelArrays) -> float:
@@ -80,19 +75,7 @@ def planning_learner(plan: str, options: Baselines = DEFAULTS, scaled_kappa: boo
             theta=options.theta,
             tolerance=ctx.protocol.reward_tolerance,
         )
-        record = learn_stage(
-            start.q,
-            start.model,
-            ctx.tables,
-            ctx.protocol,
-            ctx.exploration,
-            _schedule(ctx),
-            ctx.rng(name),
-            False,
-            planned_episode,
-            planner,
-        )
-        return {**record, **planner_record(planner)}
+        return {**q_learning(name, start, ctx, planned_episode, planner), **planner_record(planner)}
 
     return learn
 
@@ -108,19 +91,7 @@ def prql_learner(options: Baselines = DEFAULTS):
 
     def learn(name: str, start: Start, ctx: AfterDrift) -> dict[str, Any]:
         reuse = new_reuse(ctx.q_old, 1, options.psi, options.nu, options.upsilon, 0.0, options.delta_tau)
-        record = learn_stage(
-            start.q,
-            start.model,
-            ctx.tables,
-            ctx.protocol,
-            ctx.exploration,
-            _schedule(ctx),
-            ctx.rng(name),
-            False,
-            prql_episode,
-            reuse,
-        )
-        return {**record, "reuse_episodes": int(reuse.uses[0])}
+        return {**q_learning(name, start, ctx, prql_episode, reuse), "reuse_episodes": int(reuse.uses[0])}
 
     return learn
 

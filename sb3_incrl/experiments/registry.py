@@ -18,8 +18,10 @@ import numpy as np
 
 from sb3_incrl.adapt.strategy import Strategy
 from sb3_incrl.core.model import ModelArrays, empty_model
+from sb3_incrl.core.qlearning import q_learning_episode
 from sb3_incrl.experiments.engine import Protocol, copy_model, learn_stage, stage_rng
 from sb3_incrl.experiments.problems import Tables
+from sb3_incrl.validation import check_members
 
 
 class AfterDrift(NamedTuple):
@@ -51,11 +53,14 @@ StartFn = Callable[[AfterDrift], Start]
 LearnFn = Callable[[str, Start, AfterDrift], dict[str, Any]]
 
 
-def q_learning(name: str, start: Start, ctx: AfterDrift) -> dict[str, Any]:
-    """Plain Q-learning for the protocol's episodes, from ``start`` (in place), on the method's own stream."""
+def q_learning(
+    name: str, start: Start, ctx: AfterDrift, episode: Callable[..., int] = q_learning_episode, learner: Any = None
+) -> dict[str, Any]:
+    """Q-learning for the protocol's episodes, from ``start`` (in place), on the method's own stream; a planning
+    or reuse method passes its ``episode`` and what it carries (``learner``: a planner, PRQL's reuse)."""
     params = ctx.protocol.schedule(ctx.exploration, pretrain=False).values(ctx.protocol.episodes)
     return learn_stage(
-        start.q, start.model, ctx.tables, ctx.protocol, ctx.exploration, params, ctx.rng(name), stop_when_optimal=False
+        start.q, start.model, ctx.tables, ctx.protocol, ctx.exploration, params, ctx.rng(name), False, episode, learner
     )
 
 
@@ -120,6 +125,4 @@ def method_label(name: str) -> str:
 
 def check_methods(names: Sequence[str]) -> None:
     """ValueError naming the first unknown method and the allowed ones."""
-    for name in names:
-        if name not in METHODS:
-            raise ValueError(f"method {name!r} is unknown; allowed: {list(METHODS)}")
+    check_members("method", names, METHODS)

@@ -31,7 +31,7 @@ from sb3_incrl.core.local_detection import detect_online
 from sb3_incrl.core.model import DEPARTS, SLOTS_FULL, ModelArrays, drift_test, record_transition
 from sb3_incrl.core.qlearning import EXPLORATIONS, q_update, select_action
 from sb3_incrl.core.table import TransitionTable
-from sb3_incrl.experiments.engine import copy_model, greedy_route_is_optimal, stage_record
+from sb3_incrl.experiments.engine import OptimalTracker, copy_model, greedy_route_is_optimal, stage_record
 from sb3_incrl.experiments.registry import (
     AfterDrift,
     LearnFn,
@@ -151,8 +151,7 @@ def learn_on_surprise(
     world = TableWorld(table, detector_rng, p.max_episode_steps)
     steps = np.zeros(params.size, np.int64)
     step = np.zeros(5, np.int64)
-    optimal = greedy_route_is_optimal(q, *table, p.gamma, optimal_return)
-    first, last_bad = (0, -1) if optimal else (-1, 0)
+    tracker = OptimalTracker(greedy_route_is_optimal(q, *table, p.gamma, optimal_return))
     scheme = {
         "adaptations": 0,
         "detector_steps": 0,
@@ -183,11 +182,8 @@ def learn_on_surprise(
                 step[0] = t
                 break
         steps[e] = step[0]
-        if greedy_route_is_optimal(q, *table, p.gamma, optimal_return):
-            first = e + 1 if first < 0 else first
-        else:
-            last_bad = e + 1
-    record = stage_record(steps, first, last_bad)
+        tracker.after_episode(e + 1, greedy_route_is_optimal(q, *table, p.gamma, optimal_return))
+    record = stage_record(steps, tracker.first, tracker.last_bad)
     record.update(scheme)
     record["planning_backups"] = scheme["sweep_backups"]
     return record
