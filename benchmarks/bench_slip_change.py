@@ -10,13 +10,15 @@ forgotten and re-learned from the new world, with a re-plan each time a pair's n
 doubles: ``remeasure_after_change``, ``learn_steps(..., measure_until)``). The greedy policy's
 value is evaluated exactly on the true new P (``policy_values``) every ``--check`` steps. Prints
 a table per change (both directions by default); run:
-``python benchmarks/bench_slip_change.py [--seeds 10]``.
+``python benchmarks/bench_slip_change.py [--seeds 10] [--publish]`` (``--publish``: the two default
+changes' tables into ``docs/results/slip_change_to_uniform.csv`` / ``slip_change_from_uniform.csv``).
 """
 
 from __future__ import annotations
 
 import argparse
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -30,12 +32,17 @@ from sb3_incrl.core.stochastic import (
     adapt_after_change, greedy_policy, learn_steps, new_cursor, optimal_values, policy_values, remeasure_after_change,
 )
 from sb3_incrl.envs.nsgym import slip_change_tables
+from sb3_incrl.experiments.results import publish_table
+
+ROOT = Path(__file__).resolve().parent.parent
 
 GAMMA, ALPHA, EPSILON, EPISODE_STEPS, THETA = 0.99, 0.1, 0.1, 200, 1e-4
 M = 12
 PEAKED, UNIFORM = [0.8, 0.1, 0.1], [1 / 3, 1 / 3, 1 / 3]
 #: the methods after the change, and how each adapts (None: plain Q-learning, no change test)
 METHODS = {"scratch": None, "continue": None, "adapted": "adapted", "re-measured": "re-measured"}
+#: the published table of each default change
+TABLES = {(tuple(PEAKED), tuple(UNIFORM)): "slip_change_to_uniform", (tuple(UNIFORM), tuple(PEAKED)): "slip_change_from_uniform"}
 
 
 def run(table, q, model, stats, h, steps, rng, target, check, method):
@@ -80,15 +87,20 @@ def main() -> None:
     parser.add_argument("--rate", type=float, default=DEFAULT_FALSE_ALARM_RATE)
     parser.add_argument("--old", type=float, nargs=3, help="one change old -> new (default: both below)")
     parser.add_argument("--new", type=float, nargs=3)
+    parser.add_argument("--publish", action="store_true", help="write the default changes' tables to docs/results")
     args = parser.parse_args()
     globals()["M"] = args.m
     changes = [(args.old, args.new)] if args.old and args.new else [(PEAKED, UNIFORM), (UNIFORM, PEAKED)]
     for old, new in changes:
-        compare(args, old, new)
+        rows = compare(args, old, new)
+        name = TABLES.get((tuple(old), tuple(new)))
+        if args.publish and name is not None:
+            print(f"wrote {publish_table(name, rows, ROOT / 'docs' / 'results')}; python scripts/tables.py publishes it")
 
 
-def compare(args: argparse.Namespace, old: list[float], new: list[float]) -> None:
-    """The table of one slip change: steps to 95 % of the new optimum per method, over the seeds."""
+def compare(args: argparse.Namespace, old: list[float], new: list[float]) -> list[list[str]]:
+    """The table of one slip change: steps to 95 % of the new optimum per method, over the seeds (printed, and
+    returned as rows, header first)."""
     before, after = slip_change_tables("frozen_lake", old, new)
     _, v_new = optimal_values(after, GAMMA)
     _, v_old = optimal_values(before, GAMMA)
@@ -115,19 +127,23 @@ def compare(args: argparse.Namespace, old: list[float], new: list[float]) -> Non
             steps[name].append(reached if reached >= 0 else args.budget)
             print(f"  {name}: {reached:,} steps ({alarms} changes found, {replans} re-plans, "
                   f"{time.perf_counter() - t0:.1f} s)")
-    print_table(f"slip {fmt(old)} -> {fmt(new)}, m = {M}", steps)
+    return print_table(f"slip {fmt(old)} -> {fmt(new)}, m = {M}", steps)
 
 
-def print_table(title: str, steps: dict[str, list[int]]) -> None:
-    """Mean and median steps per method, and in how many seeds re-measuring was faster."""
-    print(f"\n| {title} | mean steps to 95 % | median | seeds re-measured is faster (ties) |")
-    print("|---|---:|---:|---:|")
+def print_table(title: str, steps: dict[str, list[int]]) -> list[list[str]]:
+    """Mean and median steps per method, and in how many seeds re-measuring was faster; the rows, header first."""
+    rows = [[title, "mean steps to 95 %", "median", "seeds re-measured is faster (ties)"]]
     for name, values in steps.items():
         wins = sum(r < v for v, r in zip(values, steps["re-measured"]))
         ties = sum(r == v for v, r in zip(values, steps["re-measured"]))
         versus = f"{wins}/{len(values)} ({ties})" if name != "re-measured" else ""
-        print(f"| {name} | {np.mean(values):,.0f} | {np.median(values):,.0f} | {versus} |")
+        rows.append([name, f"{np.mean(values):,.0f}", f"{np.median(values):,.0f}", versus])
+    print(f"\n| {' | '.join(rows[0])} |")
+    print("|---|---:|---:|---:|")
+    for row in rows[1:]:
+        print(f"| {' | '.join(row)} |")
     print()
+    return rows
 
 
 def fmt(slip: list[float]) -> str:

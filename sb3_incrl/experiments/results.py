@@ -70,10 +70,10 @@ def write_steps_csv(
     write_csv_atomic(path, rows)
 
 
-def write_csv_atomic(path: Path, rows: Iterable[Sequence[Any]]) -> None:
+def write_csv_atomic(path: Path, rows: Iterable[Sequence[Any]], lineterminator: str = "\r\n") -> None:
     """Write CSV rows atomically (see :func:`sb3_incrl.jsonio.atomic_path`)."""
     text = io.StringIO(newline="")
-    csv.writer(text).writerows(rows)
+    csv.writer(text, lineterminator=lineterminator).writerows(rows)
     write_text_atomic(path, text.getvalue())
 
 
@@ -85,7 +85,7 @@ def publish_table(name: str, rows: Iterable[Sequence[Any]], folder: str | os.Pat
     """
     path = Path(folder) / f"{name}.csv"
     path.parent.mkdir(parents=True, exist_ok=True)
-    write_csv_atomic(path, rows)
+    write_csv_atomic(path, rows, lineterminator="\n")  # as scripts/tables.py writes every results CSV
     return path
 
 
