@@ -135,8 +135,21 @@ def _model(
     )
 
 
-def _learn(model: TabularQ, tracker: EpisodeTracker, protocol: Protocol, extra: list[BaseCallback]) -> None:
-    model.learn(tracker.max_episodes * protocol.max_episode_steps + 1, callback=[tracker, *extra])
+def _learn(
+    model: TabularQ, problem: Problem, protocol: Protocol, exploration: str, drifted: bool, extra: list[BaseCallback]
+) -> EpisodeTracker:
+    """One stage through ``model.learn``, tracked: the pre-training (``drifted`` False: until the greedy path is
+    optimal, after at least the protocol's pre-training episodes) or the episodes after the drift."""
+    if drifted:
+        episodes, most = protocol.episodes, protocol.episodes
+    else:
+        episodes, most = protocol.pretrain_episodes, protocol.pretrain_max_episodes
+    params = protocol.schedule(exploration, pretrain=not drifted).values(most)
+    tracker = EpisodeTracker(
+        problem.tables(drifted, protocol.gamma), protocol.gamma, params, episodes, most, stop_when_optimal=not drifted
+    )
+    model.learn(most * protocol.max_episode_steps + 1, callback=[tracker, *extra])
+    return tracker
 
 
 def pretrain_sb3(
@@ -144,16 +157,7 @@ def pretrain_sb3(
 ) -> tuple[np.ndarray, ModelArrays, dict[str, Any]]:
     """The engine's ``pretrain`` through ``model.learn``: (old Q, old model, record)."""
     model = _model(problem, protocol, exploration, False, stage_seed(seed, run_index, exploration, "pretrain"))
-    params = protocol.schedule(exploration, pretrain=True).values(protocol.pretrain_max_episodes)
-    tracker = EpisodeTracker(
-        problem.tables(False, protocol.gamma),
-        protocol.gamma,
-        params,
-        protocol.pretrain_episodes,
-        protocol.pretrain_max_episodes,
-        stop_when_optimal=True,
-    )
-    _learn(model, tracker, protocol, [])
+    tracker = _learn(model, problem, protocol, exploration, False, [])
     record = tracker.record()
     pre = {
         "steps": record["steps"],
@@ -261,16 +265,7 @@ def after_drift_sb3(
         model.env_model.arrays = copy_model(model_old)
     strategy = METHODS[method].strategy
     extra: list[BaseCallback] = [] if strategy is None else [IncrementalAdapt.of(strategy)]
-    params = protocol.schedule(exploration, pretrain=False).values(protocol.episodes)
-    tracker = EpisodeTracker(
-        problem.tables(True, protocol.gamma),
-        protocol.gamma,
-        params,
-        protocol.episodes,
-        protocol.episodes,
-        stop_when_optimal=False,
-    )
-    _learn(model, tracker, protocol, extra)
+    tracker = _learn(model, problem, protocol, exploration, True, extra)
     record = tracker.record()
     record["detector_steps"] = int(model.detector_timesteps)
     if strategy is not None:
