@@ -3,23 +3,25 @@
 The world is Maze-v0 (the paper's maze, 22 x 22 cells) with a drift every ``--period`` learner
 steps, cycling through the three kinds users meet: an obstacle on the route (the paper's
 (13, 10)), a slip change (each move slips to a perpendicular one with p = 0.1, then back to 0),
-and a reward change (the goal moves from (1, 19) to (1, 20), then back). Each adaptation strategy of
-``IncrementalAdapt`` learns through the whole schedule with one ``model.learn`` call
-(TabularQ, epsilon-greedy with a floor of 0.1), alone and through a ``SubprocVecEnv`` of 4 envs.
+and a reward change (the goal moves from (1, 19) to (1, 20), then back). Each strategy of
+:func:`strategies` (``IncrementalAdapt()``, ``.paper()``, a ``Sweep`` update, ``NoDetector``, the exact
+test with no detector, and TabularQ alone) learns through the whole schedule with one ``model.learn``
+call (TabularQ, epsilon-greedy with a floor of 0.1), alone or through a ``SubprocVecEnv`` (``--envs 4``).
 
 Every ``--check`` steps the greedy policy's exact value in the current world is compared with
-V*(start) (a drift counts as adapted to once the gap is <= 5 %); every period the process's
-resident memory (current and peak, workers included), the adaptation history, the logger's
-keys, the model's record and the warnings so far are recorded. Flat memory means: the peak
-RSS at the last period within 10 % of the first's.
+V*(start) (a drift counts as adapted to once the gap is <= 5 %); every period the resident memory
+of the process and its workers (now and peak: /proc VmRSS, VmHWM), the adaptation history, the
+logger's keys, the model's record and the warnings so far are recorded, and the run so far is saved
+(an interrupted run keeps its periods, marked unfinished).
 
-Prints one table row per strategy and env count and writes ``docs/results/soak.csv`` (the table)
-and ``docs/results/soak.json`` (per period). ``--full`` is the issue's size: 10^7 steps, a drift
-every 10^6; the default is 3 x 10^5 steps with a drift every 3 x 10^4 (the same ten drifts in
-1/33 of the steps: what fits a shared machine, docs/reliability.md gives the measured speed).
+Writes ``docs/results/soak/soak.json`` (every run, per period; a run replaces the earlier one of its
+strategy and env count) and the tables ``docs/results/soak.csv`` and ``docs/results/soak_drifts.csv``
+(:func:`table_rows`, :func:`drift_rows`: ``scripts/tables.py`` makes the same from the JSON). Run one
+strategy per process, so that each peak RSS is its own. ``--full`` is the issue's size: 10^7 steps, a
+drift every 10^6.
 
-    python benchmarks/bench_soak.py                 # 3 x 10^5 steps per strategy and env count
-    python benchmarks/bench_soak.py --full          # 10^7 steps per strategy and env count
+    python benchmarks/bench_soak.py --strategies default --envs 1                # 3 x 10^5 steps, a drift every 3 x 10^4
+    python benchmarks/bench_soak.py --full --strategies default --envs 1         # 10^7 steps, a drift every 10^6
 """
 
 from __future__ import annotations
@@ -27,8 +29,8 @@ from __future__ import annotations
 import argparse
 import csv
 import io
+import json
 import os
-import resource
 import time
 import warnings
 from collections.abc import Callable
@@ -39,7 +41,7 @@ import gymnasium as gym
 import numpy as np
 import sb3_incrl  # noqa: F401  (registers the environments)
 from sb3_incrl import IncrementalAdapt, TabularQ
-from sb3_incrl.adapt.updates import Remeasure
+from sb3_incrl.adapt import ExactTest, NoDetector, Sweep
 from sb3_incrl.core.stochastic import greedy_policy, optimal_values, policy_values
 from sb3_incrl.envs.drift import DriftSchedule
 from sb3_incrl.jsonio import write_json_atomic, write_text_atomic
@@ -60,40 +62,40 @@ CYCLE = (
 GAP = 0.05
 
 
-def strategies() -> dict[str, Callable[[], IncrementalAdapt]]:
-    """Every adaptation strategy of ``IncrementalAdapt`` (its detectors with the exact test, and the
-    statistical test alone and with re-measuring)."""
-    exact = {
-        f"exact-{detector}": (lambda d=detector: IncrementalAdapt(detector=d))
-        for detector in ("uniform", "local", "none", "route", "local-route")
-    }
+def strategies() -> dict[str, Callable[[], IncrementalAdapt | None]]:
+    """The adaptation strategies soaked: the default, the paper's scheme, the default with the propagation update,
+    the default with no detector, and the exact test with no detector (the one that wrote a record per slipping
+    step before one change became one record)."""
     return {
-        **exact,
-        "statistical": lambda: IncrementalAdapt(test="change"),
-        "statistical-remeasure": lambda: IncrementalAdapt(test="change", update=Remeasure()),
+        "q-learning": lambda: None,  # TabularQ alone: what learning does without adaptation
+        "default": lambda: IncrementalAdapt(),
+        "paper": lambda: IncrementalAdapt.paper(),
+        "sweep": lambda: IncrementalAdapt(update=Sweep()),
+        "no-detector": lambda: IncrementalAdapt(detector=NoDetector()),
+        "exact-no-detector": lambda: IncrementalAdapt(test=ExactTest(), detector=NoDetector()),
     }
 
 
 def schedule(steps: int, period: int, n_envs: int) -> list[dict[str, Any]]:
     """Drifts at every ``period`` learner steps; each env counts its own steps (1 / n_envs of them)."""
-    return [
-        {"at_timestep": k * period // n_envs, **CYCLE[(k - 1) % len(CYCLE)]} for k in range(1, steps // period)
-    ]
+    return [{"at_timestep": k * period // n_envs, **CYCLE[(k - 1) % len(CYCLE)]} for k in range(1, steps // period)]
 
 
 def make_env(drifts: list[dict[str, Any]]) -> Callable[[], gym.Env]:
     return lambda: DriftSchedule(gym.make(ENV_ID), drifts)
 
 
-def rss_mib(pids: list[int]) -> float:
-    """Resident memory of the processes, MiB (Linux /proc)."""
-    pages = 0
+def rss_mib(pids: list[int]) -> tuple[float, float]:
+    """(resident memory now, peak resident memory) of the processes together, MiB (Linux /proc: VmRSS, VmHWM)."""
+    now = peak = 0
     for pid in pids:
         try:
-            pages += int(Path(f"/proc/{pid}/statm").read_text().split()[1])
-        except OSError:
-            pass
-    return pages * resource.getpagesize() / 2**20
+            fields = dict(line.split(":", 1) for line in Path(f"/proc/{pid}/status").read_text().splitlines())
+        except (OSError, ValueError):
+            continue
+        now += int(fields.get("VmRSS", "0 kB").split()[0])
+        peak += int(fields.get("VmHWM", "0 kB").split()[0])
+    return now / 1024, peak / 1024
 
 
 def greedy_gap(world: Any, q: np.ndarray) -> float:
@@ -105,13 +107,24 @@ def greedy_gap(world: Any, q: np.ndarray) -> float:
 
 
 class Probe(BaseCallback):
-    """Measures the soak: the greedy gap every ``check`` steps, memory and sizes every ``period`` steps."""
+    """Measures the soak: the greedy gap every ``check`` steps, memory and sizes every ``period`` steps
+    (``on_period`` is called with the run so far, to save it)."""
 
-    def __init__(self, adapt: IncrementalAdapt, period: int, check: int, drifts: int, worker_pids: list[int]):
+    def __init__(
+        self,
+        adapt: IncrementalAdapt | None,
+        period: int,
+        check: int,
+        drifts: int,
+        worker_pids: list[int],
+        on_period: Callable[[], None],
+    ) -> None:
         super().__init__()
         self.adapt, self.period, self.check, self.worker_pids = adapt, period, check, worker_pids
+        self.on_period = on_period
         self.drift_at = [k * period for k in range(1, drifts + 1)]
         self.adapted_after: list[int | None] = [None] * drifts
+        self.last_gap: list[float | None] = [None] * drifts
         self.periods: list[dict[str, Any]] = []
         self.warnings: list[warnings.WarningMessage] = []
         self.started = time.perf_counter()
@@ -130,20 +143,23 @@ class Probe(BaseCallback):
 
     def _check_gap(self, t: int) -> None:
         last = max((k for k, at in enumerate(self.drift_at) if at <= t), default=None)
-        if last is None or self.adapted_after[last] is not None:
+        if last is None:
             return
-        if greedy_gap(self._world(), self.model.q_table) <= GAP:
+        gap = greedy_gap(self._world(), self.model.q_table)
+        self.last_gap[last] = gap
+        if self.adapted_after[last] is None and gap <= GAP:
             self.adapted_after[last] = t - self.drift_at[last]
 
     def _record_period(self, t: int) -> None:
         arrays = self.model.env_model.arrays
+        rss, peak = rss_mib([os.getpid(), *self.worker_pids])
         self.periods.append(
             {
                 "steps": t,
                 "seconds": time.perf_counter() - self.started,
-                "rss_mib": rss_mib([os.getpid(), *self.worker_pids]),
-                "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
-                "history": len(self.adapt.history),
+                "rss_mib": rss,
+                "peak_rss_mib": peak,
+                "history": len(self.adapt.history) if self.adapt is not None else 0,
                 "model_history": len(self.model.adaptation_history),
                 "logger_keys": len(self.model.logger.name_to_value),
                 "model_record_bytes": int(sum(a.nbytes for a in arrays)),
@@ -151,14 +167,19 @@ class Probe(BaseCallback):
                 "warnings": len(self.warnings),
             }
         )
+        print(f"  {t:,} steps {self.periods[-1]['seconds']:.0f} s: {self.periods[-1]}", flush=True)
+        self.on_period()
 
 
 def _worker_pids(env: Any) -> list[int]:
     return [p.pid for p in getattr(env, "processes", [])]
 
 
-def soak(name: str, make_adapt: Callable[[], IncrementalAdapt], args: argparse.Namespace, n_envs: int) -> dict:
-    """One strategy through the whole schedule: its per-period records and drifts adapted to."""
+def soak(
+    name: str, make_adapt: Callable[[], IncrementalAdapt | None], args: argparse.Namespace, n_envs: int, save: Callable
+) -> dict:
+    """One strategy through the whole schedule: its per-period records and drifts adapted to (``save(result)`` after
+    each period, with ``finished`` False until the end)."""
     drifts = schedule(args.steps, args.period, n_envs)
     factories = [make_env(drifts)] * n_envs
     env = SubprocVecEnv(factories) if n_envs > 1 else DummyVecEnv(factories)
@@ -166,30 +187,39 @@ def soak(name: str, make_adapt: Callable[[], IncrementalAdapt], args: argparse.N
         "TabularPolicy", env, gamma=GAMMA, exploration_fraction=0.02, exploration_final_eps=0.1, seed=args.seed
     )
     adapt = make_adapt()
-    probe = Probe(adapt, args.period, args.check, len(drifts), _worker_pids(env))
+    probe: Probe
+
+    def result(finished: bool) -> dict[str, Any]:
+        return {
+            "strategy": name,
+            "n_envs": n_envs,
+            "target_steps": args.steps,
+            "period": args.period,
+            "finished": finished,
+            "steps": int(model.num_timesteps),
+            "seconds": time.perf_counter() - probe.started,
+            "drifts": len(drifts),
+            "adapted_after": probe.adapted_after,
+            "last_gap": probe.last_gap,
+            "kinds": [d["kind"] for d in drifts],
+            "warnings": len(probe.warnings),
+            "warning_texts": sorted({str(w.message)[:200] for w in probe.warnings}),
+            "history": [
+                {k: r[k] for k in ("timestep", "last_timestep", "cause", "drift_pairs", "replans", "merged")}
+                for r in (adapt.history if adapt is not None else [])
+            ],
+            "periods": probe.periods,
+        }
+
+    probe = Probe(adapt, args.period, args.check, len(drifts), _worker_pids(env), lambda: save(result(False)))
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         probe.warnings = caught
-        model.learn(args.steps, callback=[adapt, probe])
+        model.learn(args.steps, callback=[probe] if adapt is None else [adapt, probe])
     env.close()
-    delays = [d for d in probe.adapted_after if d is not None]
-    rss = [p["rss_mib"] for p in probe.periods]
-    return {
-        "strategy": name,
-        "n_envs": n_envs,
-        "steps": model.num_timesteps,
-        "seconds": time.perf_counter() - probe.started,
-        "drifts": len(drifts),
-        "adapted": len(delays),
-        "adapted_after": probe.adapted_after,
-        "kinds": [d["kind"] for d in drifts],
-        "rss_first_mib": rss[0],
-        "rss_last_mib": rss[-1],
-        "rss_growth": rss[-1] / rss[0] - 1,
-        "warnings": len(probe.warnings),
-        "warning_texts": sorted({str(w.message)[:200] for w in probe.warnings}),
-        "periods": probe.periods,
-    }
+    final = result(True)
+    save(final)
+    return final
 
 
 TABLE_HEADER = (
@@ -197,8 +227,8 @@ TABLE_HEADER = (
     "envs",
     "steps",
     "steps/s",
-    "RSS at period 1 (MiB)",
-    "RSS at the end (MiB)",
+    "peak RSS at 10^6 steps (MiB)",
+    "peak RSS at the end (MiB)",
     "growth",
     "drifts adapted to",
     "median steps to adapt",
@@ -207,22 +237,56 @@ TABLE_HEADER = (
 )
 
 
-def table_row(r: dict[str, Any]) -> list[str]:
-    delays = [d for d in r["adapted_after"] if d is not None]
-    last = r["periods"][-1]
-    return [
-        r["strategy"],
-        str(r["n_envs"]),
-        f"{r['steps']:,}",
-        f"{r['steps'] / r['seconds']:,.0f}",
-        f"{r['rss_first_mib']:.0f}",
-        f"{r['rss_last_mib']:.0f}",
-        f"{100 * r['rss_growth']:+.1f} %",
-        f"{r['adapted']} / {r['drifts']}",
-        f"{int(np.median(delays)):,}" if delays else "-",
-        str(last["history"]),
-        str(r["warnings"]),
-    ]
+def _reached(r: dict[str, Any]) -> list[int]:
+    """The drifts of a run that happened within the steps it ran (an unfinished run counts only those)."""
+    return [k for k in range(r["drifts"]) if (k + 1) * r["period"] < r["steps"]]
+
+
+def table_rows(raw: dict[str, Any]) -> list[list[str]]:
+    """The soak table (``docs/results/soak.csv``) from ``docs/results/soak/soak.json``."""
+    rows = [list(TABLE_HEADER)]
+    for r in raw["runs"]:
+        reached = _reached(r)
+        delays = [r["adapted_after"][k] for k in reached if r["adapted_after"][k] is not None]
+        first, last = r["periods"][0], r["periods"][-1]
+        steps = f"{r['steps']:,}" + ("" if r["finished"] else f" of {r['target_steps']:,} (stopped)")
+        rows.append(
+            [
+                r["strategy"],
+                str(r["n_envs"]),
+                steps,
+                f"{last['steps'] / last['seconds']:,.0f}",
+                f"{first['peak_rss_mib']:.0f}",
+                f"{last['peak_rss_mib']:.0f}",
+                f"{100 * (last['peak_rss_mib'] / first['peak_rss_mib'] - 1):+.1f} %",
+                f"{len(delays)} / {len(reached)}",
+                f"{int(np.median(delays)):,}" if delays else "-",
+                str(last["history"]),
+                str(r["warnings"]),
+            ]
+        )
+    return rows
+
+
+def drift_rows(raw: dict[str, Any]) -> list[list[str]]:
+    """Per drift of each run (``docs/results/soak_drifts.csv``): its kind, whether and when the greedy policy came
+    within 5 % of V*(start), and the gap at the last check before the next drift."""
+    rows = [["strategy", "envs", "drift", "at step", "kind", "adapted after (steps)", "gap at the last check"]]
+    for r in raw["runs"]:
+        for k in _reached(r):
+            after, gap = r["adapted_after"][k], r["last_gap"][k]
+            rows.append(
+                [
+                    r["strategy"],
+                    str(r["n_envs"]),
+                    str(k + 1),
+                    f"{(k + 1) * r['period']:,}",
+                    r["kinds"][k] + (f" {CYCLE[k % len(CYCLE)].get('p', '')}" if "slip" in r["kinds"][k] else ""),
+                    "no" if after is None else f"{after:,}",
+                    "-" if gap is None else f"{100 * gap:.1f} %",
+                ]
+            )
+    return rows
 
 
 def main() -> None:
@@ -234,27 +298,35 @@ def main() -> None:
     parser.add_argument("--strategies", default="all", help="comma-separated names of strategies(), or all")
     parser.add_argument("--envs", default="1,4", help="comma-separated env counts (default 1,4: SubprocVecEnv)")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--out", type=Path, default=Path("docs/results"), help="where soak.csv/json go")
+    parser.add_argument("--out", type=Path, default=Path("docs/results"), help="where soak.csv and soak/ go")
+    parser.add_argument("--fresh", action="store_true", help="drop the runs already in soak/soak.json")
     args = parser.parse_args()
     if args.full:
-        args.steps, args.period, args.check = 10_000_000, 1_000_000, 10_000
+        args.steps, args.period, args.check = args.steps if args.steps != 300_000 else 10_000_000, 1_000_000, 10_000
     chosen = strategies() if args.strategies == "all" else {n: strategies()[n] for n in args.strategies.split(",")}
-    rows, raw = [], []
-    args.out.mkdir(parents=True, exist_ok=True)
+    raw_path = args.out / "soak" / "soak.json"
+    raw_path.parent.mkdir(parents=True, exist_ok=True)
+    runs = [] if args.fresh or not raw_path.is_file() else json.loads(raw_path.read_text())["runs"]
     for n_envs in (int(n) for n in args.envs.split(",")):
         for name, make_adapt in chosen.items():
-            result = soak(name, make_adapt, args, n_envs)
-            raw.append(result)
-            rows.append(table_row(result))
-            print(" | ".join(rows[-1]), flush=True)
-            write_results(args, rows, raw)  # after each run: an interrupted soak keeps its finished rows
+
+            def save(result: dict[str, Any], key: tuple[str, int] = (name, n_envs)) -> None:
+                kept = [r for r in runs if (r["strategy"], r["n_envs"]) != key]
+                runs[:] = [*kept, result]
+                write_results(args.out, {"runs": runs})
+
+            print(f"{name}, {n_envs} env(s), {args.steps:,} steps, a drift every {args.period:,}", flush=True)
+            result = soak(name, make_adapt, args, n_envs, save)
+            print(" | ".join(table_rows({"runs": [result]})[1]), flush=True)
 
 
-def write_results(args: argparse.Namespace, rows: list[list[str]], raw: list[dict[str, Any]]) -> None:
-    text = io.StringIO(newline="")
-    csv.writer(text).writerows([TABLE_HEADER, *rows])
-    write_text_atomic(args.out / "soak.csv", text.getvalue())
-    write_json_atomic(args.out / "soak.json", {"steps": args.steps, "period": args.period, "runs": raw})
+def write_results(out: Path, raw: dict[str, Any]) -> None:
+    """The raw runs (``soak/soak.json``) and the two tables made from them (as ``scripts/tables.py`` makes them)."""
+    write_json_atomic(out / "soak" / "soak.json", raw, indent=1)
+    for name, rows in (("soak", table_rows(raw)), ("soak_drifts", drift_rows(raw))):
+        text = io.StringIO(newline="")
+        csv.writer(text, lineterminator="\n").writerows(rows)
+        write_text_atomic(out / f"{name}.csv", text.getvalue())
 
 
 if __name__ == "__main__":

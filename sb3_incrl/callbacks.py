@@ -21,7 +21,16 @@ from sb3_incrl.algorithm import TabularQ
 from sb3_incrl.core.change_test import ChangeMonitor
 from sb3_incrl.core.detection import DetectionResult, merge_detections
 from sb3_incrl.core.local_detection import detect_online
-from sb3_incrl.core.model import DEPARTS, VARIES, ModelArrays, drift_test, empty_model, with_more_slots
+from sb3_incrl.core.model import (
+    DEPARTS,
+    REWARD_ATOL,
+    REWARD_RTOL,
+    VARIES,
+    ModelArrays,
+    drift_test,
+    empty_model,
+    with_more_slots,
+)
 from sb3_incrl.core.neighbourhood import GraphIndex, graph_index
 from sb3_incrl.core.rng import make_rng
 from sb3_incrl.core.step_test import DEPARTED, ENDED, NEW_EDGES, VARIED, judge_steps
@@ -30,6 +39,13 @@ from sb3_incrl.validation import check_detector_spaces
 
 #: per-episode cap of the detector when the training env has no time limit to copy
 DEFAULT_DETECTOR_EPISODE_STEPS = 10_000
+#: a pair whose record a change wrote and that departs from it again within this many of its own visits keeps
+#: producing new outcomes: it is stochastic (a deterministic drift's new outcome stays), and it counts inside
+#: that change's record instead of starting a new one
+STOCHASTIC_VISITS = 64
+#: learner steps a record stays open after its last detection once it is a stochastic change (it holds a
+#: stochastic pair, or the change test found it): a detection within them counts inside it
+MERGE_WINDOW = 10_000
 
 DetectorEnv = gym.Env | Callable[[], gym.Env]
 #: one vectorised step as the model records it: states, actions, rewards, next states, terminals
@@ -106,8 +122,18 @@ class IncrementalAdapt(BaseCallback):
         Default: a deep copy of the first training env's unwrapped env in its current (drifted) layout
         (wrappers such as ``DriftSchedule`` are not copied, so the detector never triggers a drift).
     :param history_path: if given, the history (one record per change) is written there as JSON after
-        each change (it is also kept in ``model.adaptation_history``, which ``model.save`` stores).
+        each new record and at the end of training (it is also kept in ``model.adaptation_history``, which
+        ``model.save`` stores).
     :param verbose: 1 prints a line per change.
+
+    One change is one history record. A pair that departs again from the record a change wrote for it within
+    ``stochastic_visits`` of its own visits is stochastic: the model keeps both outcomes (so the exact test no
+    longer judges it; ``AutoTest`` hands over to the change test), it is re-planned at the next step, and the
+    re-plan is counted inside that change's record (``replans``, ``stochastic_pairs``). Such a record, and a
+    change the statistical test found, stays open for ``merge_window`` learner steps after its last detection:
+    a surprise or a statistical change within them counts inside it too (``merged``, its pairs added to
+    ``drift_pair_list``, its detector steps and sweeps added), so a slip change writes a handful of records,
+    not one per slipping step. Records of a deterministic world (an obstacle, a moved goal) are unchanged.
 
     The detector's steps are real interaction: they are logged (``incremental/detector_steps``), added
     to ``model.detector_timesteps`` and kept in the history, but they do not count in
@@ -157,6 +183,15 @@ class IncrementalAdapt(BaseCallback):
         self._observed: ModelArrays | None = None
         self._shown_deterministic = False
         self._drift = np.zeros((0, 0), np.bool_)
+        #: the record a change wrote at each of its drift pairs (flat pair -> (record, the pair's count then))
+        self._written: dict[int, tuple[dict[str, Any], int]] = {}
+        #: stochastic pairs to re-plan at the next step (once the model holds their new outcome), by record
+        self._replan: list[tuple[dict[str, Any], int]] = []
+
+    #: see the class docstring: a pair that departs again within this many of its visits is stochastic
+    stochastic_visits = STOCHASTIC_VISITS
+    #: see the class docstring: learner steps a stochastic change's record absorbs further detections
+    merge_window = MERGE_WINDOW
 
     @classmethod
     def paper(cls, **kwargs: Any) -> IncrementalAdapt:
@@ -256,6 +291,8 @@ class IncrementalAdapt(BaseCallback):
         return loc["obs"], loc["actions"], loc["rewards"], next_obs, terminals
 
     def _on_step(self) -> bool:
+        if self._replan:
+            self._replan_stochastic()
         if self._monitor is not None:
             return self._statistical_step(self._observed_step())
         loc = self.locals
@@ -280,17 +317,136 @@ class IncrementalAdapt(BaseCallback):
         test, once the world shows it varies) or the scheme; whether this step is done with."""
         if code & NEW_EDGES:
             self._track_edges(self._edges[self._edges >= 0])
+        if code & DEPARTED and self._written:
+            repeats = self._repeats(step)
+            if repeats.any():
+                code |= VARIED  # the pair's record varies once the model holds this step
+                if not self.strategy.test.statistical:
+                    step = tuple(x[~repeats] for x in step)
+                    if not self._departs(step):
+                        code &= ~DEPARTED
         if self.strategy.test.statistical and (code & VARIED or code & DEPARTED and not self._deterministic()):
             self._monitor = self._new_monitor()
+            self._shows_stochastic()
             self._statistical_step(step)
             return True
         if code & VARIED:
             self._warn_varies(step)
+            self._shows_stochastic()
         if code & DEPARTED:
             self.adapt(*step)
             self._notified = False
             return True
         return False
+
+    def _departs(self, step: Step) -> bool:
+        arrays, tolerance = self.model.env_model.arrays, self._tolerance()
+        return any(drift_test(arrays, s, a, r, s2, t, tolerance) == DEPARTS for s, a, r, s2, t in zip(*step))
+
+    def _repeats(self, step: Step) -> np.ndarray:
+        """Which entries of the step depart again from a record a change wrote less than ``stochastic_visits``
+        visits of their pair ago (stochastic pairs): each is counted in that record and queued for a re-plan."""
+        arrays, tolerance = self.model.env_model.arrays, self._tolerance()
+        n_actions = arrays.count.shape[1]
+        repeats = np.zeros(len(step[0]), np.bool_)
+        for i, (s, a, r, s2, t) in enumerate(zip(*step)):
+            written = self._written.get(int(s) * n_actions + int(a))
+            if written is None or drift_test(arrays, s, a, r, s2, t, tolerance) != DEPARTS:
+                continue
+            record, count = written
+            if arrays.count[s, a] - count < self.stochastic_visits:
+                repeats[i] = True
+                record["stochastic_pairs"] += 1
+                record["last_timestep"] = int(self.model.num_timesteps)
+                self._replan.append((record, int(s) * n_actions + int(a)))
+        if repeats.any():
+            self._shows_stochastic()
+        return repeats
+
+    def _replan_stochastic(self) -> None:
+        """The stochastic pairs found at the last step re-planned on their record (which now holds both outcomes),
+        each re-plan counted in its change's record."""
+        by_record: dict[int, tuple[dict[str, Any], list[int]]] = {}
+        for record, pair in self._replan:
+            by_record.setdefault(id(record), (record, []))[1].append(pair)
+        self._replan = []
+        arrays = self.model.env_model.arrays
+        for record, pairs in by_record.values():
+            started = time.perf_counter()
+            taken = np.unique(np.asarray(pairs, np.int64))
+            observed, drift = self._scratch(arrays)  # empty: the record is the model's own
+            drift.reshape(-1)[taken] = True
+            detection = DetectionResult(drift, observed, 0, 0, 0, 0, 1.0, True, taken=taken)
+            result = self._update(detection)
+            self._clear_scratch(taken)
+            self._count_replan(record, result, time.perf_counter() - started)
+            arrays = self.model.env_model.arrays
+
+    def _open_now(self) -> dict[str, Any] | None:
+        """The latest record, if it is a stochastic change whose last detection is within ``merge_window`` steps."""
+        if not self.history:
+            return None
+        last = self.history[-1]
+        recent = self.model.num_timesteps - last["last_timestep"] <= self.merge_window
+        return last if last["stochastic"] and recent else None
+
+    def _shows_stochastic(self) -> None:
+        """The world just showed a stochastic outcome (a pair departing again, a record that varies, the switch to
+        the change test): the latest records, each within ``merge_window`` steps of the next (the last one of now),
+        are one stochastic change, merged into the first of them."""
+        if not self.history:
+            return
+        since, tail = self.model.num_timesteps, []
+        for record in reversed(self.history):
+            if record["cause"] not in ("surprise", "change") or since - record["last_timestep"] > self.merge_window:
+                break
+            tail.append(record)
+            since = record["timestep"]
+        if not tail:
+            return
+        first, later = tail[-1], tail[-2::-1]
+        first["stochastic"] = True
+        if not later:
+            return
+        for record in later:
+            self._merge(first, record)
+        gone = {id(record) for record in later}
+        self.history[:] = [r for r in self.history if id(r) not in gone]
+        self.model.adaptation_history[:] = [r for r in self.model.adaptation_history if id(r) not in gone]
+        self._changes -= len(later)  # ``first`` is the last record now: the next one is numbered after it
+        self._written = {p: (first if id(r) in gone else r, c) for p, (r, c) in self._written.items()}
+        self._replan = [(first if id(r) in gone else r, p) for r, p in self._replan]
+
+    def _remember(self, record: dict[str, Any], pairs: list[list[int]]) -> None:
+        """The drift pairs a record wrote, with their counts now (a later departure within ``stochastic_visits``
+        visits shows a stochastic pair)."""
+        arrays = self.model.env_model.arrays
+        n_actions = arrays.count.shape[1]
+        for s, a in pairs:
+            self._written[s * n_actions + a] = (record, int(arrays.count[s, a]))
+
+    def _merge(self, into: dict[str, Any], record: dict[str, Any]) -> None:
+        """A detection of the open change counted inside its record: its pairs added, its costs summed."""
+        into["merged"] += 1
+        into["replans"] += 1 + record["replans"]
+        for key in (
+            "detector_steps",
+            "detector_episodes",
+            "varying_pairs",
+            "sweeps",
+            "sweep_backups",
+            "adapt_seconds",
+            "stochastic_pairs",
+        ):
+            into[key] += record[key]
+        into["merged"] += record["merged"]
+        into["sweep_delta_max"] = record["sweep_delta_max"]
+        into["sweep_converged"] = into["sweep_converged"] and record["sweep_converged"]
+        into["neighbourhood_pairs"] = max(into["neighbourhood_pairs"], record["neighbourhood_pairs"])
+        pairs = sorted({tuple(p) for p in into["drift_pair_list"]} | {tuple(p) for p in record["drift_pair_list"]})
+        into["drift_pair_list"] = [list(p) for p in pairs]
+        into["drift_pairs"] = len(pairs)
+        into["last_timestep"] = max(into["last_timestep"], record["last_timestep"])
 
     def _deterministic(self) -> bool:
         """AutoTest: whether the record shows enough evidence of a deterministic world (its pairs seen again,
@@ -327,7 +483,12 @@ class IncrementalAdapt(BaseCallback):
             else:
                 record = self._history_record([], detection, result, seconds)
                 record.update(cause=monitor.cause, detector="none")
-                self._publish(record)
+                record["stochastic"] = True  # the change test's changes: stochastic outcomes
+                open_record = self._open_now()
+                if open_record is not None:
+                    self._merge(open_record, record)
+                else:
+                    self._publish(record)
         self.model.env_model.arrays = monitor.observe(
             self.model.env_model.arrays, *step, grow=lambda m: with_more_slots(m, 2 * m.successor.shape[2])
         )
@@ -419,8 +580,15 @@ class IncrementalAdapt(BaseCallback):
         record.update(cause=cause, detector=str(detector))
         if surprises is not None and surprises.taken is not None:
             self._clear_scratch(surprises.taken)
-        self._publish(record)
-        return record
+        open_record = self._open_now() if cause == "surprise" else None
+        if open_record is not None:
+            self._merge(open_record, record)
+        else:
+            self._publish(record)
+        self._remember(open_record or record, record["drift_pair_list"])
+        if record["varying_pairs"]:  # the detector met pairs whose outcomes vary
+            self._shows_stochastic()
+        return open_record or record
 
     def _tolerance(self) -> float:
         return self.strategy.test.reward_tolerance
@@ -526,6 +694,10 @@ class IncrementalAdapt(BaseCallback):
             "sweep_delta_max": result.delta_max,
             "sweep_converged": result.converged,
             "replans": 0,
+            "merged": 0,
+            "stochastic": False,
+            "stochastic_pairs": 0,
+            "last_timestep": int(self.model.num_timesteps),
             "adapt_seconds": seconds,
             **self.strategy.describe(),
         }
@@ -582,4 +754,5 @@ def record_varies(arrays: ModelArrays) -> bool:
     taken = arrays.count > 0
     several = arrays.successor.shape[2] > 1 and bool((arrays.successor[:, :, 1] >= 0).any())
     mean = np.divide(arrays.reward_sum, arrays.count, out=np.zeros_like(arrays.reward_sum), where=taken)
-    return several or bool((taken & ~np.isclose(mean, arrays.reward_last, rtol=1e-6, atol=0.0)).any())
+    agree = np.isclose(mean, arrays.reward_last, rtol=REWARD_RTOL, atol=REWARD_ATOL)
+    return several or bool((taken & ~agree).any())

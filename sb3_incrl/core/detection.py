@@ -26,6 +26,7 @@ import numpy as np
 
 from sb3_incrl.core.model import (
     DEPARTS,
+    REWARD_ATOL,
     REWARD_RTOL,
     SLOTS_FULL,
     ModelArrays,
@@ -113,7 +114,7 @@ def varying_pairs(original: ModelArrays, observed: ModelArrays) -> int:
     with np.errstate(invalid="ignore", divide="ignore"):
         mean = original.reward_sum / original.count
     last = original.reward_last
-    rewards_vary = np.abs(mean - last) > REWARD_RTOL * np.maximum(np.abs(mean), np.abs(last))
+    rewards_vary = np.abs(mean - last) > np.maximum(REWARD_RTOL * np.maximum(np.abs(mean), np.abs(last)), REWARD_ATOL)
     return int(np.count_nonzero((observed.count > 0) & (original.count > 0) & (several | rewards_vary)))
 
 

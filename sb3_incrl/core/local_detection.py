@@ -29,6 +29,8 @@ a search touches memory in proportion to the states it visits.
 
 from __future__ import annotations
 
+# numba caches compiled code per source file, so a cached caller does not see a change to model.py's drift_test /
+# rewards_agree: this file is edited with them (last: the float32 absolute tolerance, REWARD_ATOL)
 from typing import NamedTuple
 
 import gymnasium as gym

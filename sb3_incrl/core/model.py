@@ -95,12 +95,19 @@ DEPARTS = 2  #: a deterministic record departs from the step: a drift pair
 #: bits (three -0.1 average to -0.10000000000000002): float32 keeps ~6e-8 relative, 1e-6 leaves margin
 #: and still tells the authors' step reward -0.001 from 0 or from -0.002.
 REWARD_RTOL = 1e-6
+#: absolute precision of reward comparisons: float32's smallest normal number, 2^-126 ~ 1.18e-38. Below it a
+#: float32 keeps a few bits or none (1e-44 is handed over as 9.8e-45, 1e-46 as 0, and 0 on a flush-to-zero
+#: CPU), so rewards that differ by less cannot be told apart after SB3's hand-over: they agree.
+REWARD_ATOL = float(np.finfo(np.float32).tiny)
+# (numba caches compiled code per file: the compiled callers of drift_test in step_test.py, detection.py,
+# local_detection.py and route_search.py must be edited with it, or a cached copy keeps the old comparison)
 
 
 @nb.njit(cache=True)
 def rewards_agree(x: float, y: float, tolerance: float) -> bool:
-    """Whether two rewards are the same up to ``tolerance`` plus float32 rounding (``REWARD_RTOL``)."""
-    return abs(x - y) <= tolerance + REWARD_RTOL * max(abs(x), abs(y))
+    """Whether two rewards are the same up to ``tolerance`` plus float32 rounding (``REWARD_RTOL`` relative,
+    ``REWARD_ATOL`` absolute: below float32's normal range)."""
+    return abs(x - y) <= tolerance + max(REWARD_RTOL * max(abs(x), abs(y)), REWARD_ATOL)
 
 
 @nb.njit(cache=True)

@@ -25,6 +25,8 @@ breadth-first searches and walks (:mod:`sb3_incrl.core.local_detection`) with an
 
 from __future__ import annotations
 
+# numba caches compiled code per source file, so a cached caller does not see a change to model.py's drift_test /
+# rewards_agree: this file is edited with them (last: the float32 absolute tolerance, REWARD_ATOL)
 import gymnasium as gym
 import numba as nb
 import numpy as np

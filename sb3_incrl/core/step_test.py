@@ -9,6 +9,8 @@ microseconds a call, and this runs at every step.
 
 from __future__ import annotations
 
+# numba caches compiled code per source file, so a cached caller does not see a change to model.py's drift_test /
+# rewards_agree: this file is edited with them (last: the float32 absolute tolerance, REWARD_ATOL)
 import numba as nb
 import numpy as np
 
