@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import os
 from dataclasses import replace
 
 import numpy as np
@@ -22,6 +23,7 @@ from sb3_incrl.experiments.loca import (
     optimal_return,
     run_loca,
 )
+from sb3_incrl.experiments.loca_reference import run_reference_agent
 from sb3_incrl.experiments.loca_report import METHODS, reference_hyperparameters
 from stable_baselines3.common.callbacks import CallbackList
 
@@ -112,3 +114,31 @@ def test_reproduce_loca_writes_json_csv_and_figure(tmp_path) -> None:
 def test_unknown_method_is_refused(tmp_path, capsys) -> None:
     assert main(["reproduce", "loca", "--methods", "sarsa", "--out", str(tmp_path)]) == 2
     assert "unknown methods ['sarsa']" in capsys.readouterr().err
+
+
+def test_reference_code_must_be_a_loca_checkout(tmp_path, capsys) -> None:
+    assert main(["reproduce", "loca", "--reference-code", str(tmp_path), "--out", str(tmp_path / "out")]) == 2
+    assert "holds no LoCA_tabular/domain.py" in capsys.readouterr().err
+    (tmp_path / "domain.py").write_text("")
+    (tmp_path / "main.py").write_text("")
+    assert main(["reproduce", "loca2", "--reference-code", str(tmp_path), "--out", str(tmp_path / "out")]) == 2
+    assert "runs LoCA's agents, not loca2's" in capsys.readouterr().err
+
+
+@pytest.mark.skipif(not os.environ.get("LOCA_REFERENCE"), reason="set LOCA_REFERENCE to a chandar-lab/LoCA checkout")
+def test_reference_agent_runs_by_the_reference_code() -> None:
+    result = run_reference_agent(os.environ["LOCA_REFERENCE"], "qlearning", 2, 0, (2000, 500, 1000))
+    assert result["n"] == 2 and len(result["curve"]) == 2 and len(result["regrets"]) == 2
+    assert all(0 <= r <= 1000 for r in result["regrets"])
+
+
+def test_detector_share_is_shown_for_the_adapting_methods_only(tmp_path) -> None:
+    args = ["reproduce", "loca", "--runs", "1", "--phase-steps", "2000", "500", "1000", "--jobs", "1"]
+    assert main([*args, "--methods", "tabular-q,incremental", "--out", str(tmp_path)]) == 0
+    with open(tmp_path / "loca.csv") as handle:
+        header, tabular, incremental = list(csv.reader(handle))
+    column = header.index("Detector share of interaction, phases 2-3")
+    assert tabular[column] == "-" and incremental[column].endswith(" %")
+    report = json.loads((tmp_path / "loca.json").read_text())
+    steps = report["methods"][1]["runs"][0]["detector_steps"]
+    assert float(incremental[column].rstrip(" %")) == pytest.approx(100 * steps / (steps + 1500), abs=0.05)

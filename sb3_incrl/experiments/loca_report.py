@@ -31,6 +31,8 @@ from sb3_incrl.callbacks import IncrementalAdapt
 from sb3_incrl.experiments.baselines import DEFAULTS as BASELINES
 from sb3_incrl.experiments.dispatch import run_tasks
 from sb3_incrl.experiments.loca import LOCA, LOCA2, PHASES, LoCASettings, optimal_return, run_loca
+from sb3_incrl.experiments.loca_reference import AGENTS as REFERENCE_AGENTS
+from sb3_incrl.experiments.loca_reference import code_folder, run_reference_agent
 from sb3_incrl.jsonio import atomic_path, jsonable, write_json_atomic
 from sb3_incrl.planners import PRQL, DynaQ, DynaQPlus, PrioritizedSweepingQ
 
@@ -79,6 +81,8 @@ class LoCAMethod(NamedTuple):
     label: str
     make: Callable[[gym.Env, LoCASettings, int], tuple[BaseAlgorithm, BaseCallback | None]]
     switch: Callable[..., tuple[BaseAlgorithm, BaseCallback | None]] | None = None
+    #: whether it runs a detector (its share of the interaction is shown)
+    detects: bool = False
 
 
 _PLANNING = {"planning_steps": BASELINES.planning_steps}
@@ -90,8 +94,36 @@ METHODS: dict[str, LoCAMethod] = {
         "PrioritizedSweepingQ", _learner(PrioritizedSweepingQ, theta=BASELINES.theta, **_PLANNING)
     ),
     "prql": LoCAMethod("PRQL (phase 1: TabularQ)", _learner(TabularQ), _prql_after),
-    "incremental": LoCAMethod("TabularQ + IncrementalAdapt()", _learner(TabularQ, IncrementalAdapt)),
+    "incremental": LoCAMethod("TabularQ + IncrementalAdapt()", _learner(TabularQ, IncrementalAdapt), detects=True),
+    "incremental-paper": LoCAMethod(
+        "TabularQ + IncrementalAdapt.paper()", _learner(TabularQ, IncrementalAdapt.paper), detects=True
+    ),
 }
+
+
+#: runs per method when ``--runs`` is not given: 10 for TabularQ (its agreement with the reference
+#: Q-learning is judged at 10 runs each), 3 for the others (their phase 1, shared by the runs, is most of
+#: the cost), so that the whole table, the reference agents included, is one command of about 15 minutes
+#: on 2 cores (``docs/loca.md`` gives the CPU seconds measured per method)
+RUNS: dict[str, dict[str, int]] = {"loca": {"tabular-q": 10}, "loca2": {"tabular-q": 5}}
+DEFAULT_RUNS = 3
+#: the reference agents' runs (``--reference-code``): Q-learning 10 (the agreement), mb_vi 2 (5 value-iteration
+#: sweeps per step in numpy: its pre-training alone is about 6 CPU-minutes here), the others 5
+REFERENCE_RUNS: dict[str, int] = {"qlearning": 10, "sarsa_lambda": 5, "mb_su": 5, "mb_vi": 2}
+#: the order in which tasks start: the longest first (so that ``--jobs 2`` balances), by CPU time measured here
+COST_ORDER = (
+    "reference:mb_vi",
+    "dyna-q+",
+    "dyna-q",
+    "prioritized-sweeping",
+    "tabular-q",
+    "incremental",
+    "incremental-paper",
+    "prql",
+    "reference:mb_su",
+    "reference:sarsa_lambda",
+    "reference:qlearning",
+)
 
 
 def run_method(name: str, settings: LoCASettings, runs: int, seed: int) -> dict[str, Any]:
@@ -101,6 +133,15 @@ def run_method(name: str, settings: LoCASettings, runs: int, seed: int) -> dict[
     result = run_loca(method.make, settings, runs, seed, method.switch)
     timing = {"seconds": time.perf_counter() - started, "cpu_seconds": time.process_time() - cpu}
     return {"method": name, "label": method.label, "n": runs, **timing, **result}
+
+
+def run_task(task: str, settings: LoCASettings, runs: int, seed: int, code: str | None) -> dict[str, Any]:
+    """A method of :data:`METHODS`, or ``reference:<agent>``: a reference agent run by the reference code in ``code``."""
+    if task.startswith("reference:"):
+        assert code is not None
+        agent = task.split(":", 1)[1]
+        return {"task": task, **run_reference_agent(code, agent, runs, seed, settings.steps)}
+    return {"task": task, **run_method(task, settings, runs, seed)}
 
 
 def _cell(mean: float, se: float, digits: int) -> str:
@@ -113,9 +154,34 @@ def reference_agents(out: Path, name: str) -> list[dict[str, Any]]:
     return json.loads(path.read_text())["agents"] if path.exists() else []
 
 
+def _run_records(method: dict[str, Any]) -> list[dict[str, Any]]:
+    runs = method.get("runs")
+    return runs if isinstance(runs, list) else []
+
+
 def _detector_steps(method: dict[str, Any]) -> str:
-    runs = method.get("runs", [])
-    return f"{np.mean([r['detector_steps'] for r in runs]):,.0f}" if runs and "detector_steps" in runs[0] else "-"
+    runs = _run_records(method)
+    if not runs or "detector_steps" not in runs[0] or not METHODS[method["method"]].detects:
+        return "-"
+    return f"{np.mean([r['detector_steps'] for r in runs]):,.0f}"
+
+
+def detector_share(method: dict[str, Any], settings: LoCASettings) -> float | None:
+    """The detector's share of a run's interaction in phases 2-3: its steps over (its steps + the learner's)."""
+    runs = _run_records(method)
+    if not runs or "detector_steps" not in runs[0] or not METHODS[method["method"]].detects:
+        return None
+    detector = float(np.mean([r["detector_steps"] for r in runs]))
+    return detector / (detector + sum(settings.steps[1:]))
+
+
+def _share(method: dict[str, Any], settings: LoCASettings) -> str:
+    share = detector_share(method, settings)
+    return "-" if share is None else f"{100 * share:.1f} %"
+
+
+def _cpu(method: dict[str, Any]) -> str:
+    return f"{method['cpu_seconds']:,.0f}" if "cpu_seconds" in method else "-"
 
 
 def table_rows(
@@ -125,18 +191,43 @@ def table_rows(
     LoCA2: the last return of each phase and the mean over phase 3, beside an optimal policy's)."""
     everything = [(m, "sb3-incrl") for m in methods] + [(r, "reference") for r in references]
     if settings.metric == "success":
-        header = ["Method", "Code", "LoCA regret (± s.e.)", "Runs", "Detector steps per run"]
+        header = [
+            "Method",
+            "Code",
+            "LoCA regret (± s.e.)",
+            "Runs",
+            "Detector steps per run",
+            "Detector share of interaction, phases 2-3",
+            "CPU seconds",
+        ]
         rows = [
-            [m["label"], code, _cell(m["regret"], m["regret_se"], 0), str(m["n"]), _detector_steps(m)]
+            [
+                m["label"],
+                code,
+                _cell(m["regret"], m["regret_se"], 0),
+                str(m["n"]),
+                _detector_steps(m),
+                _share(m, settings),
+                _cpu(m),
+            ]
             for m, code in everything
         ]
         return header, rows
-    header = ["Method", "Code", *(f"Return, end of phase {i + 1}" for i in range(3)), "Mean return, phase 3", "Runs"]
+    header = [
+        "Method",
+        "Code",
+        *(f"Return, end of phase {i + 1}" for i in range(3)),
+        "Mean return, phase 3",
+        "Runs",
+        "Detector share of interaction, phases 2-3",
+        "CPU seconds",
+    ]
     optimal = [f"{optimal_return(settings, p):.3f}" for p in PHASES]
-    rows = [["optimal policy", "exact", *optimal, optimal[-1], "-"]]
+    rows = [["optimal policy", "exact", *optimal, optimal[-1], "-", "-", "-"]]
     for m, code in everything:
         finals = [_cell(m[p]["final"], m[p]["final_se"], 3) for p in PHASES]
-        rows.append([m["label"], code, *finals, _cell(m["test"]["mean"], m["test"]["mean_se"], 3), str(m["n"])])
+        mean = _cell(m["test"]["mean"], m["test"]["mean_se"], 3)
+        rows.append([m["label"], code, *finals, mean, str(m["n"]), _share(m, settings), _cpu(m)])
     return header, rows
 
 
@@ -168,7 +259,10 @@ def plot_curves(
     x = np.concatenate([offsets[PHASES.index(p)] + np.array(settings.evaluation_points(p)) for p in settings.evaluated])
     fig, ax = plt.subplots(figsize=(8, 4.5))
     for entry, style in [(m, "-") for m in methods] + [(r, "--") for r in references]:
-        ax.plot(x / 1000, mean_curve(entry), style, linewidth=1.4, label=entry["label"])
+        curve = mean_curve(entry)
+        if curve.shape != x.shape:  # a reference agent stored at other phase lengths
+            continue
+        ax.plot(x / 1000, curve, style, linewidth=1.4, label=f"{entry['label']} ({entry['n']} runs)")
     for p in settings.evaluated:
         ax.hlines(
             optimal_return(settings, p),
@@ -188,8 +282,10 @@ def plot_curves(
     plt.close(fig)
 
 
-def _method_path(out: Path, name: str, method: str) -> Path:
-    return out / f"{name}_runs" / f"{method}.json"
+def _method_path(out: Path, name: str, task: str) -> Path:
+    if task.startswith("reference:"):
+        return out / f"{name}_reference_runs" / f"{task.split(':', 1)[1]}.json"
+    return out / f"{name}_runs" / f"{task}.json"
 
 
 def _saved_method(out: Path, name: str, method: str, key: dict[str, Any]) -> dict[str, Any] | None:
@@ -199,47 +295,100 @@ def _saved_method(out: Path, name: str, method: str, key: dict[str, Any]) -> dic
         saved = json.loads(path.read_text())
     except (OSError, ValueError):
         return None
-    return saved if all(saved.get(k) == v for k, v in key.items()) else None
+    return saved if isinstance(saved, dict) and all(saved.get(k) == v for k, v in key.items()) else None
+
+
+def _runs_of(name: str, task: str, runs: int | None) -> int:
+    if runs is not None:
+        return runs
+    if task.startswith("reference:"):
+        return REFERENCE_RUNS[task.split(":", 1)[1]]
+    return RUNS[name].get(task, DEFAULT_RUNS)
+
+
+def _order(tasks: list[str]) -> list[str]:
+    rank = {t: i for i, t in enumerate(COST_ORDER)}
+    return sorted(tasks, key=lambda t: rank.get(t, len(rank)))
+
+
+def _write_references(out: Path, name: str, references: list[dict[str, Any]]) -> None:
+    """``<name>_reference.json``: the reference agents measured here (read back by :func:`reference_agents`);
+    an agent not run this time keeps its earlier entry."""
+    source = (
+        "chandar-lab/LoCA, LoCA_tabular/, run by sb3_incrl.experiments.loca_reference (main.py settings: alpha 0.2, "
+        "Sarsa(lambda) 0.05, lambda 0.95, epsilon 0.1, q_init 4, model_iterations 5; one pre-training, then the "
+        "runs of phases 2-3), numpy.random.seed(seed)"
+    )
+    merged = {entry["method"]: entry for entry in reference_agents(out, name)}
+    merged.update({entry["method"]: entry for entry in references})
+    ordered = [merged[a] for a in REFERENCE_AGENTS if a in merged]
+    write_json_atomic(out / f"{name}_reference.json", jsonable({"source": source, "agents": ordered}))
 
 
 def run(args: argparse.Namespace) -> int:
-    """``reproduce loca|loca2``: every method (or ``--methods``) through the protocol, then JSON, CSV, figure."""
+    """``reproduce loca|loca2``: every method (or ``--methods``) through the protocol, then JSON, CSV, figure;
+    with ``--reference-code`` (LoCA only) the reference agents too, by the reference code."""
     name = args.problem
     settings = EXPERIMENTS[name]
     if getattr(args, "phase_steps", None):
         settings = replace(settings, steps=tuple(args.phase_steps))
-    runs = args.runs if args.runs is not None else 10
     methods = args.methods.split(",") if getattr(args, "methods", None) else list(METHODS)
     unknown = [m for m in methods if m not in METHODS]
     if unknown:
         print(f"sb3-incrl reproduce: error: unknown methods {unknown}; allowed: {list(METHODS)}", file=sys.stderr)
         return 2
+    code = getattr(args, "reference_code", None)
+    agents: list[str] = []
+    if code is not None:
+        if settings.metric != "success":
+            print(f"sb3-incrl reproduce: error: --reference-code runs LoCA's agents, not {name}'s", file=sys.stderr)
+            return 2
+        try:
+            code = str(code_folder(code))
+        except FileNotFoundError as err:
+            print(f"sb3-incrl reproduce: error: {err}", file=sys.stderr)
+            return 2
+        chosen = getattr(args, "reference_agents", None)
+        agents = chosen.split(",") if chosen else list(REFERENCE_AGENTS)
+        if any(a not in REFERENCE_AGENTS for a in agents):
+            print(f"sb3-incrl reproduce: error: reference agents are {list(REFERENCE_AGENTS)}", file=sys.stderr)
+            return 2
     out = args.out if args.out is not None else Path("results") / name
     (out / f"{name}_runs").mkdir(parents=True, exist_ok=True)
+    if agents:
+        (out / f"{name}_reference_runs").mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()
-    key = {"settings": jsonable(asdict(settings)), "n": runs, "seed": args.seed}
-    done = {m: saved for m in methods if (saved := _saved_method(out, name, m, key)) is not None}
-    todo = [(m, settings, runs, args.seed) for m in methods if m not in done]
-    for result in run_tasks(run_method, todo, args.jobs):
-        write_json_atomic(_method_path(out, name, result["method"]), jsonable({**key, **result}))
-        done[result["method"]] = result
+    tasks = [*methods, *(f"reference:{a}" for a in agents)]
+
+    def key(task: str) -> dict[str, Any]:
+        return {"settings": jsonable(asdict(settings)), "n": _runs_of(name, task, args.runs), "seed": args.seed}
+
+    done = {t: saved for t in tasks if (saved := _saved_method(out, name, t, key(t))) is not None}
+    todo = [(t, settings, _runs_of(name, t, args.runs), args.seed, code) for t in _order(tasks) if t not in done]
+    for result in run_tasks(run_task, todo, args.jobs):
+        write_json_atomic(_method_path(out, name, result["task"]), jsonable({**key(result["task"]), **result}))
+        done[result["task"]] = result
     results = [done[m] for m in methods]
+    if agents:
+        _write_references(out, name, [done[f"reference:{a}"] for a in agents])
     report = {
         "settings": asdict(settings),
-        "runs": runs,
+        "runs": {t: _runs_of(name, t, args.runs) for t in tasks},
         "seed": args.seed,
         "jobs": args.jobs,
         "computed": [task[0] for task in todo],
         "seconds": time.perf_counter() - started,
+        "cpu_seconds": {t: done[t].get("cpu_seconds") for t in tasks},
         "methods": results,
     }
     write_json_atomic(out / f"{name}.json", jsonable(report))
     references = reference_agents(out, name)
     header, rows = table_rows(results, references, settings)
     write_csv(out / f"{name}.csv", header, rows)
-    plot_curves(out / f"{name}.png", results, references, settings, f"{name}: {runs} runs per method")
+    counts = sorted({m["n"] for m in results})
+    plot_curves(out / f"{name}.png", results, references, settings, f"{name}: {'/'.join(map(str, counts))} runs")
     print(" | ".join(header))
     for row in rows:
         print(" | ".join(row))
-    print(f"\n{len(methods)} methods x {runs} runs in {report['seconds']:.0f} s; results in {out}/")
+    print(f"\n{len(tasks)} methods and agents ({len(todo)} computed) in {report['seconds']:.0f} s; results in {out}/")
     return 0

@@ -30,6 +30,8 @@ from sb3_incrl.jsonio import write_json_atomic
 
 #: the LoCA benchmarks (``experiments/loca_report.py``)
 LOCA_EXPERIMENTS = ("loca", "loca2")
+#: NS-Gym's own evaluation of the package's learners (``experiments/nsgym_eval.py``)
+NSGYM_EXPERIMENTS = ("nsgym",)
 #: ``--engine`` choices: both give the same record per run (see ``_runner``)
 ENGINES = ("batch", "sb3")
 #: bumped when the run files change meaning, so that an old folder is not resumed by mistake
@@ -37,9 +39,16 @@ FORMAT = 2  # 2: greedy routes judged by return and recorded
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("problem", choices=sorted([*EXPERIMENTS, *LOCA_EXPERIMENTS]), help="which experiment")
     parser.add_argument(
-        "--runs", type=positive_int, default=None, help="independent runs per exploration (default 100; loca: 10)"
+        "problem", choices=sorted([*EXPERIMENTS, *LOCA_EXPERIMENTS, *NSGYM_EXPERIMENTS]), help="which experiment"
+    )
+    parser.add_argument(
+        "--runs",
+        type=positive_int,
+        default=None,
+        help="independent runs per exploration (default 100; loca, loca2: every method's and reference agent's "
+        "runs, default a budget per method: TabularQ and reference Q-learning 10, mb_vi 2, the others 3 (loca2: 5); "
+        "nsgym: episodes per cell, default 200 (MCTS 10))",
     )
     parser.add_argument(
         "--episodes",
@@ -69,9 +78,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="loky: local processes; ray: a Ray cluster (pip install 'sb3-incrl[ray]')",
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
-    parser.add_argument("--methods", default=None, help="loca, loca2: comma-separated methods (default: all)")
+    parser.add_argument("--methods", default=None, help="loca, loca2, nsgym: comma-separated methods (default: all)")
     parser.add_argument(
         "--phase-steps", type=positive_int, nargs=3, default=None, help="loca, loca2: steps of phases 1, 2, 3"
+    )
+    parser.add_argument(
+        "--reference-code",
+        type=Path,
+        default=None,
+        help="loca: a checkout of chandar-lab/LoCA; runs its agents (qlearning, sarsa_lambda, mb_su, mb_vi) too",
+    )
+    parser.add_argument(
+        "--reference-agents", default=None, help="loca, with --reference-code: comma-separated agents (default: all)"
     )
     parser.add_argument(
         "--resume",
@@ -107,6 +125,10 @@ def run(args: argparse.Namespace) -> int:
         from sb3_incrl.experiments.loca_report import run as run_loca
 
         return run_loca(args)
+    if args.problem in NSGYM_EXPERIMENTS:
+        from sb3_incrl.experiments.nsgym_eval import run as run_nsgym
+
+        return run_nsgym(args)
     if args.runs is None:
         args.runs = 100
     experiment = EXPERIMENTS[args.problem]
