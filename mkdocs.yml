@@ -25,6 +25,7 @@ nav:
       - "Generated worlds: sb3-incrl benchmark --suite generated": generated_benchmark.md
       - "Statistical change test (stochastic worlds, noisy rewards)": drift_tests.md
       - NS-Gym worlds: nsgym.md
+      - "NS-Gym's own evaluation, the learners as its agents": nsgym_eval.md
       - "LoCA and LoCA2, against the reference code": loca.md
       - MiniGrid worlds: minigrid.md
       - "Scale: large worlds, local and online detection": scale.md

@@ -36,6 +36,9 @@ SOURCES: dict[str, tuple[str, str]] = {
     "reproduce_maze": ("docs/results/reproduce_maze.json", "sb3_incrl.experiments.results:report_rows"),
     "reproduce_simple_maze": ("docs/results/reproduce_simple_maze.json", "sb3_incrl.experiments.results:report_rows"),
     "reproduce_warehouse": ("docs/results/reproduce_warehouse.json", "sb3_incrl.experiments.results:report_rows"),
+    "loca": ("docs/results/loca.json", "sb3_incrl.experiments.loca_report:report_rows"),
+    "loca2": ("docs/results/loca2.json", "sb3_incrl.experiments.loca_report:report_rows"),
+    "nsgym_eval": ("docs/results/nsgym/nsgym_eval.json", "sb3_incrl.experiments.nsgym_eval:table_rows"),
 }
 
 BLOCK = re.compile(r"^<!-- table: (?P<name>[A-Za-z0-9_.-]+) -->\n(?P<body>.*?)^<!-- /table -->$", re.M | re.S)

@@ -234,9 +234,17 @@ def table_rows(
 def write_csv(path: Path, header: list[str], rows: list[list[str]]) -> None:
     """The table as the docs' table contract wants it: the header row, then the cells as shown."""
     with atomic_path(path) as tmp, open(tmp, "w", newline="") as handle:
-        writer = csv.writer(handle)
+        writer = csv.writer(handle, lineterminator="\n")
         writer.writerow(header)
         writer.writerows(rows)
+
+
+def report_rows(report: dict[str, Any]) -> list[list[str]]:
+    """The table of a ``<name>.json`` report (its methods and the reference agents it holds), header first:
+    what ``scripts/tables.py`` writes ``docs/results/loca.csv`` and ``loca2.csv`` from."""
+    fields = {k: tuple(v) if isinstance(v, list) else v for k, v in report["settings"].items()}
+    header, rows = table_rows(report["methods"], report.get("references", []), LoCASettings(**fields))
+    return [header, *rows]
 
 
 def mean_curve(entry: dict[str, Any]) -> np.ndarray:
@@ -381,8 +389,9 @@ def run(args: argparse.Namespace) -> int:
         "cpu_seconds": {t: done[t].get("cpu_seconds") for t in tasks},
         "methods": results,
     }
-    write_json_atomic(out / f"{name}.json", jsonable(report))
     references = reference_agents(out, name)
+    report["references"] = references
+    write_json_atomic(out / f"{name}.json", jsonable(report))
     header, rows = table_rows(results, references, settings)
     write_csv(out / f"{name}.csv", header, rows)
     counts = sorted({m["n"] for m in results})
