@@ -177,7 +177,7 @@ def detector_share(method: dict[str, Any], settings: LoCASettings) -> float | No
 
 def _share(method: dict[str, Any], settings: LoCASettings) -> str:
     share = detector_share(method, settings)
-    return "-" if share is None else f"{100 * share:.1f} %"
+    return "-" if share is None else f"{100 * share:.3g} %"
 
 
 def _cpu(method: dict[str, Any]) -> str:

@@ -26,6 +26,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import math
 import queue
 import random
 import sys
@@ -79,7 +80,8 @@ def make_world(
         kwargs["is_slippery"] = False
     base = gym.make(spec["id"], **kwargs)
     if schedule is None:
-        update = ns_gym.update_functions.DistributionNoUpdate(ns_gym.schedulers.ContinuousScheduler())
+        # a scheduler that never fires (a firing one makes the wrapper rebuild its whole P table at every step)
+        update = ns_gym.update_functions.DistributionNoUpdate(ns_gym.schedulers.ContinuousScheduler(start=math.inf))
     else:
         update = ns_gym.update_functions.DistributionDecrementUpdate(
             ns_gym.schedulers.DiscreteScheduler({schedule.at}), k=schedule.k
@@ -404,9 +406,15 @@ class Settings:
 
     schedule: Schedule = Schedule()
     pretrain_steps: int = 20_000
-    episodes: int = 200
-    planner_episodes: int = 10
+    episodes: int = 100
+    planner_episodes: int = 5
     seed: int = 0
+
+
+def listens(method: str) -> bool:
+    """Whether ``method`` reads NS-Gym's change notification (IncrementalAdapt's notice; MCTS's planning env,
+    which notification updates). For the others a notified cell is the same episodes as the unnotified one."""
+    return method.startswith("incremental") or method == "mcts"
 
 
 def run_cell(world: str, notify: bool, method: str, settings: Settings) -> dict[str, Any]:
@@ -502,7 +510,7 @@ def run(args: argparse.Namespace) -> int:
         return 2
     settings = Settings(seed=args.seed)
     if args.runs is not None:
-        settings = Settings(episodes=args.runs, planner_episodes=min(args.runs, 10), seed=args.seed)
+        settings = Settings(episodes=args.runs, planner_episodes=min(args.runs, 5), seed=args.seed)
     methods = args.methods.split(",") if getattr(args, "methods", None) else [*LEARNERS, "random", "mcts"]
     unknown = [m for m in methods if m not in LEARNERS and m not in BASELINES_RUN]
     if unknown:
@@ -510,6 +518,7 @@ def run(args: argparse.Namespace) -> int:
         return 2
     out = args.out if args.out is not None else Path("results")
     raw = out / "nsgym" / "nsgym_eval.json"
+    raw.parent.mkdir(parents=True, exist_ok=True)
     previous = json.loads(raw.read_text()) if raw.is_file() else {}
     key = {"settings": jsonable(asdict(settings))}
     kept = previous.get("cells", []) if previous.get("settings") == key["settings"] else []
@@ -519,6 +528,10 @@ def run(args: argparse.Namespace) -> int:
         for world in WORLDS:
             for notify in (False, True):
                 if (world, notify, method) in done:
+                    continue
+                if notify and not listens(method):  # the same episodes: nothing it runs reads the flag
+                    cell = {**done[(world, False, method)], "notify": True, "same_as_not_notified": True}
+                    done[(world, notify, method)] = cell
                     continue
                 cell = run_cell(world, notify, method, settings)
                 done[(world, notify, method)] = cell
