@@ -227,9 +227,10 @@ TABLE_HEADER = (
     "envs",
     "steps",
     "steps/s",
-    "peak RSS at 10^6 steps (MiB)",
-    "peak RSS at the end (MiB)",
-    "growth",
+    "peak RSS after period 1 (MiB)",
+    "after period 4 (MiB)",
+    "at the end (MiB)",
+    "growth from period 4",
     "drifts adapted to",
     "median steps to adapt",
     "history records",
@@ -249,6 +250,7 @@ def table_rows(raw: dict[str, Any]) -> list[list[str]]:
         reached = _reached(r)
         delays = [r["adapted_after"][k] for k in reached if r["adapted_after"][k] is not None]
         first, last = r["periods"][0], r["periods"][-1]
+        fourth = r["periods"][min(3, len(r["periods"]) - 1)]  # after the first obstacle, slip and goal drifts
         steps = f"{r['steps']:,}" + ("" if r["finished"] else f" of {r['target_steps']:,} (stopped)")
         rows.append(
             [
@@ -257,8 +259,9 @@ def table_rows(raw: dict[str, Any]) -> list[list[str]]:
                 steps,
                 f"{last['steps'] / last['seconds']:,.0f}",
                 f"{first['peak_rss_mib']:.0f}",
+                f"{fourth['peak_rss_mib']:.0f}",
                 f"{last['peak_rss_mib']:.0f}",
-                f"{100 * (last['peak_rss_mib'] / first['peak_rss_mib'] - 1):+.1f} %",
+                f"{100 * (last['peak_rss_mib'] / fourth['peak_rss_mib'] - 1):+.1f} %",
                 f"{len(delays)} / {len(reached)}",
                 f"{int(np.median(delays)):,}" if delays else "-",
                 str(last["history"]),

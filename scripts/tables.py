@@ -39,6 +39,8 @@ SOURCES: dict[str, tuple[str, str]] = {
     "loca": ("docs/results/loca.json", "sb3_incrl.experiments.loca_report:report_rows"),
     "loca2": ("docs/results/loca2.json", "sb3_incrl.experiments.loca_report:report_rows"),
     "nsgym_eval": ("docs/results/nsgym/nsgym_eval.json", "sb3_incrl.experiments.nsgym_eval:table_rows"),
+    "soak": ("docs/results/soak/soak.json", "benchmarks/bench_soak.py:table_rows"),
+    "soak_drifts": ("docs/results/soak/soak.json", "benchmarks/bench_soak.py:drift_rows"),
 }
 
 BLOCK = re.compile(r"^<!-- table: (?P<name>[A-Za-z0-9_.-]+) -->\n(?P<body>.*?)^<!-- /table -->$", re.M | re.S)
