@@ -46,3 +46,41 @@ def test_a_closed_corridor_is_adapted_to_by_propagation_not_by_a_radius_of_12(up
     assert np.shares_memory(model.q_table, q_before)  # written in place
     assert greedy_steps(model.q_table, closed=True) == steps  # the 56-step detour; m = 12 leaves it looping
     assert greedy_steps(solve_table(corridor_with_detour(closed=True), GAMMA)[0], closed=True) == 56
+
+
+def model_table(arrays, like):
+    """The deterministic table the recorded model says (unrecorded pairs as ``like`` has them)."""
+    known = arrays.count > 0
+    next_state = np.where(known, arrays.successor[..., 0], like.next_state)
+    reward = np.where(known, arrays.reward_last, like.reward)
+    terminal = np.where(known, arrays.successor_terminal[..., 0], like.terminal)
+    return like._replace(next_state=next_state, reward=reward, terminal=terminal)
+
+
+def lagging_learner() -> TabularQ:
+    """The corridor learner whose detour values lag its model (zero, as an exploration that stopped visiting the
+    detour leaves them): Q is no longer the model's fixed point away from the route."""
+    model = corridor_learner()
+    table = corridor_with_detour()
+    on_route = set(greedy_path(table.next_state, table.terminal, model.q_table, table.start, table.next_state.shape[0]))
+    lagging = [s for s in range(model.q_table.shape[0]) if s not in on_route]
+    model.q_table[lagging] = 0.0
+    return model
+
+
+@pytest.mark.parametrize("seeds, steps", [("model", 56), ("changed", None)])
+def test_a_sweep_from_the_model_repairs_values_that_lag_it(seeds, steps) -> None:
+    model = lagging_learner()
+    adapt = IncrementalAdapt(test=ExactTest(), detector=NoDetector(), update=Sweep(theta=1e-6, seeds=seeds))
+    model.learn(20, callback=adapt)
+    assert greedy_steps(model.q_table, closed=True) == steps  # from the changed pairs only, the zeros stay
+    if seeds == "model":  # Q is the newest model's values: value iteration's Q wherever the model is not stale
+        closed = corridor_with_detour(closed=True)
+        q_model = solve_table(model_table(model.env_model.arrays, closed), GAMMA)[0]
+        known = model.env_model.arrays.count > 0
+        assert np.abs(model.q_table - q_model)[known].max() < 1e-6 / (1 - GAMMA)
+
+
+def test_sweep_seeds_are_checked() -> None:
+    with pytest.raises(ValueError, match=r"seeds='all'.*\['model', 'changed'\]"):
+        Sweep(seeds="all")

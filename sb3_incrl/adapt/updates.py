@@ -17,7 +17,7 @@ import numpy as np
 from sb3_incrl.core.detection import DetectionResult
 from sb3_incrl.core.model import ModelArrays
 from sb3_incrl.core.neighbourhood import GraphIndex
-from sb3_incrl.core.propagation import propagate_changes
+from sb3_incrl.core.propagation import inconsistent_pairs, propagate_changes
 from sb3_incrl.core.scheme import adapt_in_place, install_detection
 from sb3_incrl.validation import POSITIVE, check_count, check_number
 
@@ -81,25 +81,37 @@ class Neighbourhood(Update):
 
 @dataclass(frozen=True)
 class Sweep(Update):
-    """Propagation as far as values move: prioritized sweeping over the newest model from the pairs whose record
-    changed, each backup queueing the predecessors it moves by >= ``theta`` (no radius:
-    :func:`~sb3_incrl.core.propagation.propagate_changes`), at most ``max_backups`` pairs written."""
+    """Propagation as far as values move: prioritized sweeping over the newest model (Moore & Atkeson), each
+    backup queueing the predecessors it moves by >= ``theta``, at most ``max_backups`` pairs written (no radius:
+    :func:`~sb3_incrl.core.propagation.propagate_changes`).
+
+    ``seeds="model"`` starts from the changed pairs and from every pair whose value is not yet the newest
+    model's (:func:`~sb3_incrl.core.propagation.inconsistent_pairs`: what Q-learning left lagging), so Q
+    becomes the newest model's values; ``seeds="changed"`` starts from the changed pairs only."""
 
     theta: float = 1e-3
     max_backups: int = 1_000_000
+    seeds: str = "model"
 
     def __post_init__(self) -> None:
         check_number("theta", self.theta, POSITIVE)
         check_count("max_backups", self.max_backups)
+        if self.seeds not in SWEEP_SEEDS:
+            raise ValueError(f"Sweep(seeds={self.seeds!r}) is unknown; allowed: {list(SWEEP_SEEDS)}")
 
     def apply(self, q, model, detection, gamma, index=None, changed=None):
         model, taken, _ = install_detection(model, detection)
         since = None if index is None else (taken if changed is None else changed)
-        s = propagate_changes(q, model, taken, gamma, self.theta, self.max_backups, index, since)
+        seeds = taken if self.seeds == "changed" else np.union1d(taken, inconsistent_pairs(q, model, gamma, self.theta))
+        s = propagate_changes(q, model, seeds, gamma, self.theta, self.max_backups, index, since)
         return UpdateResult(model, s.backups, s.sweeps, s.backups, s.delta_max, s.converged)
 
     def __str__(self) -> str:
         return "sweep"
+
+
+#: where a :class:`Sweep` starts: the changed pairs and every pair Q lags the model at, or the changed pairs only
+SWEEP_SEEDS = ("model", "changed")
 
 
 @dataclass(frozen=True)

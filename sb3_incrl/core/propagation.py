@@ -148,6 +148,30 @@ def _propagate(q, model, index, seeds, to, via, gamma, theta, max_backups):
     return written, computed, left, converged
 
 
+@nb.njit(cache=True)
+def _inconsistent(q: np.ndarray, model: ModelArrays, gamma: float, theta: float) -> np.ndarray:
+    out = np.empty(q.size, np.int64)
+    n = 0
+    for x in range(q.size):
+        if residual(q, model, x, gamma)[1] >= theta:
+            out[n] = x
+            n += 1
+    return out[:n]
+
+
+def inconsistent_pairs(q: np.ndarray, model: ModelArrays, gamma: float, theta: float) -> np.ndarray:
+    """Flat pairs s * A + a of ``model`` whose expected backup differs from Q by >= ``theta``.
+
+    Q learned by sampled updates (Q-learning's step size, an exploration that stopped visiting a
+    region) is not the recorded model's fixed point: away from the learned route its values lag
+    the model. A propagation that starts only from the changed pairs leaves those lagging values,
+    and a detour through them looks worse than it is; starting from these pairs as well makes Q the
+    newest model's values. One compiled pass over the pairs (O(|S| x |A| x K)).
+    """
+    _check_arguments(q, model, np.zeros(0, np.int64), float(gamma), float(theta), 1)
+    return _inconsistent(q, model, float(gamma), float(theta))
+
+
 def _check_arguments(q: np.ndarray, model: ModelArrays, changed: np.ndarray, gamma, theta, max_backups) -> np.ndarray:
     """Refuse, before compiled code, what would write out of bounds or never stop."""
     if not isinstance(q, np.ndarray) or q.dtype != np.float64 or q.ndim != 2 or not q.flags.c_contiguous:

@@ -40,7 +40,18 @@ from typing import Any, NamedTuple
 import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 
-from sb3_incrl.adapt import ChangeTest, ExactTest, Local, Neighbourhood, NoDetector, Remeasure, Route, Strategy, Sweep
+from sb3_incrl.adapt import (
+    AutoTest,
+    ChangeTest,
+    ExactTest,
+    Local,
+    Neighbourhood,
+    NoDetector,
+    Remeasure,
+    Route,
+    Strategy,
+    Sweep,
+)
 from sb3_incrl.algorithm import TabularQ
 from sb3_incrl.callbacks import IncrementalAdapt
 from sb3_incrl.core.qlearning import EXPLORATIONS
@@ -173,6 +184,15 @@ METHODS: dict[str, Method] = {
         _none,
         _adapt(Strategy(ExactTest(), Local(1) >> Route(), Sweep())),
         cells="deterministic",
+    ),
+    "incremental-auto-route-sweep": Method(
+        "IncrementalAdapt auto, route, Sweep()", TabularQ, _none, _adapt(Strategy(AutoTest(), Route(), Sweep()))
+    ),
+    "incremental-auto-local-route-sweep": Method(
+        "IncrementalAdapt auto, local-route, Sweep()",
+        TabularQ,
+        _none,
+        _adapt(Strategy(AutoTest(), Local(1) >> Route(), Sweep())),
     ),
     "incremental-statistical": Method(
         "IncrementalAdapt statistical, remeasure",
