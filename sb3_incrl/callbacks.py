@@ -187,6 +187,9 @@ class IncrementalAdapt(BaseCallback):
         self._written: dict[int, tuple[dict[str, Any], int]] = {}
         #: stochastic pairs to re-plan at the next step (once the model holds their new outcome), by record
         self._replan: list[tuple[dict[str, Any], int]] = []
+        self._new_pairs: list[int] = []
+        #: pairs written by a continual update between changes (``Sweep(continual=True)``)
+        self.planning_backups = 0
 
     #: see the class docstring: a pair that departs again within this many of its visits is stochastic
     stochastic_visits = STOCHASTIC_VISITS
@@ -235,6 +238,9 @@ class IncrementalAdapt(BaseCallback):
         self._index, self._changed = graph_index(arrays), []  # kept while the model changes: O(pairs) once
         self._scratch(arrays)
         self._edges = np.full(self.training_env.num_envs, -1, np.int64)
+        self._new_pairs = []
+        if self.strategy.update.continual:  # Q swept to the loaded record's values before the first step
+            self._plan(None)
         if isinstance(self.strategy.test, AutoTest) and self._monitor is None and record_varies(arrays):
             self._monitor = self._new_monitor()
 
@@ -290,9 +296,24 @@ class IncrementalAdapt(BaseCallback):
         next_obs, terminals = self.model.true_successors(loc["new_obs"], loc["dones"], loc["infos"])
         return loc["obs"], loc["actions"], loc["rewards"], next_obs, terminals
 
+    def _plan(self, pairs: np.ndarray | None) -> None:
+        """A continual update between changes: the record's new pairs (None: every lagging pair) propagated."""
+        written = self.strategy.update.keep_consistent(
+            self.model.q_table,
+            self.model.env_model.arrays,
+            self.model.gamma,
+            pairs,
+            self._index,
+            np.asarray(self._changed, np.int64),
+        )
+        self.planning_backups += written
+
     def _on_step(self) -> bool:
         if self._replan:
             self._replan_stochastic()
+        if self._new_pairs:  # recorded after the last step's callback: propagated now
+            self._plan(np.asarray(self._new_pairs, np.int64))
+            self._new_pairs = []
         if self._monitor is not None:
             return self._statistical_step(self._observed_step())
         loc = self.locals
@@ -316,7 +337,10 @@ class IncrementalAdapt(BaseCallback):
         """A step that departs, varies or adds an edge: the index told, then the change test (the automatic
         test, once the world shows it varies) or the scheme; whether this step is done with."""
         if code & NEW_EDGES:
-            self._track_edges(self._edges[self._edges >= 0])
+            gained = self._edges[self._edges >= 0]
+            self._track_edges(gained)
+            if self.strategy.update.continual:
+                self._new_pairs.extend(gained.tolist())
         if code & DEPARTED and self._written:
             repeats = self._repeats(step)
             if repeats.any():
@@ -732,6 +756,9 @@ class IncrementalAdapt(BaseCallback):
 
     def _on_training_end(self) -> None:
         # rl-zoo3 calls on_training_end twice: writing the same history twice is harmless.
+        if self._new_pairs:
+            self._plan(np.asarray(self._new_pairs, np.int64))
+            self._new_pairs = []
         if self.history_path is not None:
             self.save_history(self.history_path)
 

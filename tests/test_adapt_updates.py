@@ -12,6 +12,7 @@ from sb3_incrl.adapt import ExactTest, Neighbourhood, NoDetector, Sweep
 from sb3_incrl.envs import DriftSchedule, greedy_path
 from sb3_incrl.envs.detour import closing, corridor_layout, corridor_with_detour
 from sb3_incrl.envs.grid_maze import GridMaze
+from sb3_incrl.core.propagation import inconsistent_pairs
 from sb3_incrl.envs.large import model_of_table, solve_table
 
 GAMMA = 0.95
@@ -25,14 +26,15 @@ def greedy_steps(q: np.ndarray, closed: bool) -> int | None:
 
 def corridor_learner() -> TabularQ:
     """Q* and a complete model of the open corridor (30 steps); the corridor closes at the first step, unannounced."""
-    env = DriftSchedule(gym.wrappers.TimeLimit(GridMaze(layout=corridor_layout()), 2_000),
-                        [{"at_timestep": 1, "kind": "add_obstacle", "cell": list(closing())}])
+    env = DriftSchedule(
+        gym.wrappers.TimeLimit(GridMaze(layout=corridor_layout()), 2_000),
+        [{"at_timestep": 1, "kind": "add_obstacle", "cell": list(closing())}],
+    )
     model = TabularQ("TabularPolicy", env, gamma=GAMMA, exploration_initial_eps=0.0, exploration_final_eps=0.0, seed=0)
     table = corridor_with_detour()
     model.q_table[:] = solve_table(table, GAMMA)[0]
     model.env_model.arrays = model_of_table(table)
     return model
-
 
 
 @pytest.mark.parametrize("update, steps", [(Sweep(theta=1e-6), 56), (Neighbourhood(m=12, theta=1e-6), None)])
@@ -84,3 +86,37 @@ def test_a_sweep_from_the_model_repairs_values_that_lag_it(seeds, steps) -> None
 def test_sweep_seeds_are_checked() -> None:
     with pytest.raises(ValueError, match=r"seeds='all'.*\['model', 'changed'\]"):
         Sweep(seeds="all")
+
+
+@pytest.mark.parametrize("continual", [True, False])
+def test_a_continual_sweep_keeps_q_the_records_values_between_changes(continual) -> None:
+    """A learner that explores a maze from an empty record: with ``continual=True`` every pair it records is
+    propagated, so after ``learn`` no recorded pair's value lags the record (Q-learning alone leaves dozens)."""
+    env = gym.wrappers.TimeLimit(GridMaze(layout=corridor_layout()), 200)
+    model = TabularQ("TabularPolicy", env, gamma=GAMMA, exploration_initial_eps=1.0, exploration_final_eps=1.0, seed=3)
+    adapt = IncrementalAdapt(test=ExactTest(), detector=NoDetector(), update=Sweep(theta=1e-6, continual=continual))
+    model.learn(3_000, callback=adapt)
+    arrays = model.env_model.arrays
+    lagging = inconsistent_pairs(model.q_table, arrays, GAMMA, 1e-4)
+    assert model.env_model.n_pairs > 120 and not adapt.history  # a stationary maze, explored
+    if continual:
+        assert lagging.size == 0 and adapt.planning_backups > 0
+    else:
+        assert lagging.size > 30 and adapt.planning_backups == 0
+
+
+def test_a_continual_sweep_makes_a_loaded_q_the_records_values_before_the_first_step() -> None:
+    model = lagging_learner()
+    assert inconsistent_pairs(model.q_table, model.env_model.arrays, GAMMA, 1e-4).size > 50
+    adapt = IncrementalAdapt(detector=NoDetector(), update=Sweep(theta=1e-6, continual=True))
+    adapt.init_callback(model)  # what learn does before its first step
+    q_star = solve_table(corridor_with_detour(), GAMMA)[0]  # the loaded record is the open corridor, complete
+    assert np.abs(model.q_table - q_star).max() < 1e-6 / (1 - GAMMA) and adapt.planning_backups > 50
+
+
+def test_the_batch_engine_refuses_a_continual_update() -> None:
+    from sb3_incrl.adapt import AutoTest, Route, Strategy
+    from sb3_incrl.experiments.surprise import check_table_strategy
+
+    with pytest.raises(ValueError, match=r"continual=True.*model\.learn"):
+        check_table_strategy(Strategy(AutoTest(), Route(), Sweep(continual=True)))

@@ -53,6 +53,24 @@ class Update:
         """Whether a statistical change makes every other record be re-measured."""
         return False
 
+    def keep_consistent(
+        self,
+        q: np.ndarray,
+        model: ModelArrays,
+        gamma: float,
+        pairs: np.ndarray | None,
+        index: GraphIndex,
+        changed: np.ndarray,
+    ) -> int:
+        """Between changes (an update that plans continually): propagate the new ``pairs`` of the record, or with
+        ``pairs=None`` every pair Q lags the model at; returns the pairs written. Default: nothing."""
+        return 0
+
+    @property
+    def continual(self) -> bool:
+        """Whether the update also plans between changes (:meth:`keep_consistent`)."""
+        return False
+
 
 @dataclass(frozen=True)
 class Neighbourhood(Update):
@@ -87,15 +105,23 @@ class Sweep(Update):
 
     ``seeds="model"`` starts from the changed pairs and from every pair whose value is not yet the newest
     model's (:func:`~sb3_incrl.core.propagation.inconsistent_pairs`: what Q-learning left lagging), so Q
-    becomes the newest model's values; ``seeds="changed"`` starts from the changed pairs only."""
+    becomes the newest model's values; ``seeds="changed"`` starts from the changed pairs only.
+
+    ``continual=True`` also plans between changes: when learning starts, Q is swept to the recorded
+    model's values, and each pair the record gains (a pair taken for the first time, a new successor)
+    is propagated at the next step, so what the learner finds reaches Q at once, as in prioritized
+    sweeping, while a pair already recorded costs nothing."""
 
     theta: float = 1e-3
     max_backups: int = 1_000_000
     seeds: str = "model"
+    continual: bool = False
 
     def __post_init__(self) -> None:
         check_number("theta", self.theta, POSITIVE)
         check_count("max_backups", self.max_backups)
+        if not isinstance(self.continual, bool):
+            raise TypeError(f"Sweep(continual={self.continual!r}) must be True or False")
         if self.seeds not in SWEEP_SEEDS:
             raise ValueError(f"Sweep(seeds={self.seeds!r}) is unknown; allowed: {list(SWEEP_SEEDS)}")
 
@@ -105,6 +131,11 @@ class Sweep(Update):
         seeds = taken if self.seeds == "changed" else np.union1d(taken, inconsistent_pairs(q, model, gamma, self.theta))
         s = propagate_changes(q, model, seeds, gamma, self.theta, self.max_backups, index, since)
         return UpdateResult(model, s.backups, s.sweeps, s.backups, s.delta_max, s.converged)
+
+    def keep_consistent(self, q, model, gamma, pairs, index, changed):
+        if pairs is None:
+            pairs = inconsistent_pairs(q, model, gamma, self.theta)
+        return propagate_changes(q, model, pairs, gamma, self.theta, self.max_backups, index, changed).backups
 
     def __str__(self) -> str:
         return "sweep"

@@ -194,6 +194,12 @@ METHODS: dict[str, Method] = {
         _none,
         _adapt(Strategy(AutoTest(), Local(1) >> Route(), Sweep())),
     ),
+    "incremental-auto-route-continual": Method(
+        "IncrementalAdapt auto, route, Sweep(continual)",
+        TabularQ,
+        _none,
+        _adapt(Strategy(AutoTest(), Route(), Sweep(continual=True))),
+    ),
     "incremental-statistical": Method(
         "IncrementalAdapt statistical, remeasure",
         TabularQ,
@@ -398,7 +404,9 @@ def after_drift(
         until.reached = None
     seconds = time.perf_counter() - started
     history = model.adaptation_history
-    backups = getattr(model, "planning_backups", 0) + sum(int(h.get("sweep_backups", 0)) for h in history)
+    backups = sum(int(getattr(c, "planning_backups", 0)) for c in (model, *callbacks)) + sum(
+        int(h.get("sweep_backups", 0)) for h in history
+    )
     return {
         "method": method,
         "optimal": until.reached is not None,

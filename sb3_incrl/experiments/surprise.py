@@ -95,6 +95,11 @@ def check_table_strategy(strategy: Strategy) -> None:
             f"the batch engine steps deterministic tables with the exact test; test={strategy.test!r} runs "
             "through model.learn only"
         )
+    if strategy.update.continual:
+        raise ValueError(
+            f"update={strategy.update!r}: a continual update (continual=True) plans at every step that records a new "
+            "pair, which the batch engine's compiled episodes do not stop for; it runs through model.learn only"
+        )
 
 
 def check_evidence(model: ModelArrays, strategy: Strategy) -> None:
