@@ -11,9 +11,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-from sb3_incrl.adapt.detectors import Detector, Local, NoDetector, Route, Uniform, as_detector
+from sb3_incrl.adapt.detectors import Detector, NoDetector, Route, Uniform, as_detector
 from sb3_incrl.adapt.tests import AutoTest, ExactTest, Test, as_test
-from sb3_incrl.adapt.updates import Neighbourhood, Update, as_update
+from sb3_incrl.adapt.updates import Neighbourhood, Sweep, Update, as_update
 from sb3_incrl.validation import check_count
 
 
@@ -95,6 +95,6 @@ class Strategy:
         return {"test": str(self.test), "detector": str(self.detector), "update": str(self.update)}
 
 
-#: ``IncrementalAdapt()``: the automatic test, the local detector (radius 1) then the route check, and the
-#: neighbourhood of every pair that reaches a drift pair swept to convergence (docs/adaptation.md says why)
-DEFAULT = Strategy(AutoTest(), Local(1) >> Route(), Neighbourhood(m=None))
+#: ``IncrementalAdapt()``: the automatic test, the route check after a surprise, and a sweep that makes Q the
+#: newest model's values at each change and keeps it so between changes (docs/adaptation.md says why)
+DEFAULT = Strategy(AutoTest(), Route(), Sweep(continual=True))
