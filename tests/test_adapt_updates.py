@@ -6,13 +6,12 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 import pytest
-
 from sb3_incrl import IncrementalAdapt, TabularQ
 from sb3_incrl.adapt import ExactTest, Neighbourhood, NoDetector, Sweep
+from sb3_incrl.core.propagation import inconsistent_pairs
 from sb3_incrl.envs import DriftSchedule, greedy_path
 from sb3_incrl.envs.detour import closing, corridor_layout, corridor_with_detour
 from sb3_incrl.envs.grid_maze import GridMaze
-from sb3_incrl.core.propagation import inconsistent_pairs
 from sb3_incrl.envs.large import model_of_table, solve_table
 
 GAMMA = 0.95
@@ -114,9 +113,9 @@ def test_a_continual_sweep_makes_a_loaded_q_the_records_values_before_the_first_
     assert np.abs(model.q_table - q_star).max() < 1e-6 / (1 - GAMMA) and adapt.planning_backups > 50
 
 
-def test_the_batch_engine_refuses_a_continual_update() -> None:
+def test_a_method_adapting_once_at_the_drift_refuses_a_continual_update() -> None:
     from sb3_incrl.adapt import AutoTest, Route, Strategy
-    from sb3_incrl.experiments.surprise import check_table_strategy
+    from sb3_incrl.experiments.surprise import scheme_method
 
-    with pytest.raises(ValueError, match=r"continual=True.*model\.learn"):
-        check_table_strategy(Strategy(AutoTest(), Route(), Sweep(continual=True)))
+    with pytest.raises(ValueError, match=r"plans between changes.*at='surprise'"):
+        scheme_method("x", "x", Strategy(AutoTest(), Route(), Sweep(continual=True)), "drift", "")

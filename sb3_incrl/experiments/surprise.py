@@ -29,6 +29,7 @@ from sb3_incrl.adapt.updates import Neighbourhood, UpdateResult
 from sb3_incrl.core.detection import DetectionResult
 from sb3_incrl.core.local_detection import detect_online
 from sb3_incrl.core.model import DEPARTS, SLOTS_FULL, ModelArrays, drift_test, record_transition
+from sb3_incrl.core.neighbourhood import graph_index
 from sb3_incrl.core.qlearning import EXPLORATIONS, q_update, select_action
 from sb3_incrl.core.table import TransitionTable
 from sb3_incrl.experiments.engine import OptimalTracker, copy_model, greedy_route_is_optimal, stage_record
@@ -46,6 +47,7 @@ from sb3_incrl.experiments.registry import (
 #: ``steps_until_surprise`` outcomes
 ENDED = 0
 SURPRISED = 1
+NEW_PAIR = 2
 
 
 @nb.njit(cache=True)
@@ -63,11 +65,14 @@ def steps_until_surprise(
     rng: np.ndarray,
     tolerance: float,
     step: np.ndarray,
+    stop_at_new: bool = False,
 ) -> int:
     """Q-learning steps of one episode from state ``s``, its ``t``-th step, until it ends or surprises.
 
     ENDED: ``step[0]`` = the episode's length. SURPRISED: ``step`` = (t, s, a, s_next, terminal)
     of the first step whose outcome departs from the model; that step is not recorded nor learned.
+    NEW_PAIR (only with ``stop_at_new``): ``step`` as for SURPRISED, of a step that took a pair the
+    model had never recorded; that step is recorded and learned.
     """
     next_state, reward, terminal, _ = table
     while t < max_episode_steps:
@@ -76,9 +81,13 @@ def steps_until_surprise(
         if drift_test(model, s, a, r, s_next, done, tolerance) == DEPARTS:
             step[0], step[1], step[2], step[3], step[4] = t, s, a, s_next, done
             return SURPRISED
+        new = model.count[s, a] == 0
         if record_transition(model, s, a, r, s_next, done) == SLOTS_FULL:
             raise ValueError("the model has too few successor slots for this table")
         q_update(q, s, a, r, s_next, done, alpha, gamma)
+        if new and stop_at_new:
+            step[0], step[1], step[2], step[3], step[4] = t, s, a, s_next, done
+            return NEW_PAIR
         t += 1
         s = s_next
         if done:
@@ -94,11 +103,6 @@ def check_table_strategy(strategy: Strategy) -> None:
         raise ValueError(
             f"the batch engine steps deterministic tables with the exact test; test={strategy.test!r} runs "
             "through model.learn only"
-        )
-    if strategy.update.continual:
-        raise ValueError(
-            f"update={strategy.update!r}: a continual update (continual=True) plans at every step that records a new "
-            "pair, which the batch engine's compiled episodes do not stop for; it runs through model.learn only"
         )
 
 
@@ -167,21 +171,47 @@ def learn_on_surprise(
         "sweep_backups": 0,
         "first_surprise_episode": -1,
     }
+    continual = strategy.update.continual
+    index, changed = graph_index(model), []
+    if continual:  # as IncrementalAdapt when learning starts: Q made the record's values
+        scheme["sweep_backups"] += strategy.update.keep_consistent(q, model, p.gamma, None, index, _flat(changed))
     for e, param in enumerate(params):
         s, t = table.start, 0
-        while (
-            steps_until_surprise(
-                q, model, table, s, t, code, param, p.alpha, p.gamma, p.max_episode_steps, rng, tolerance, step
+        while True:
+            outcome = steps_until_surprise(
+                q,
+                model,
+                table,
+                s,
+                t,
+                code,
+                param,
+                p.alpha,
+                p.gamma,
+                p.max_episode_steps,
+                rng,
+                tolerance,
+                step,
+                continual,
             )
-            == SURPRISED
-        ):
+            if outcome == ENDED:
+                break
             t, s, a, s_next, done = (int(x) for x in step)
-            surprise = (s, a, float(table.reward[s, a]), s_next, bool(done))
-            model = _adapt(q, model, world, surprise, strategy, p.gamma, scheme)
-            if scheme["first_surprise_episode"] < 0:
-                scheme["first_surprise_episode"] = e + 1
-            record_transition(model, s, a, table.reward[s, a], s_next, bool(done))
-            q_update(q, s, a, table.reward[s, a], s_next, bool(done), p.alpha, p.gamma)
+            if outcome == NEW_PAIR:  # recorded and learned: its value propagated before the next action
+                changed.append(s * q.shape[1] + a)
+                pair = np.array([changed[-1]], np.int64)
+                scheme["sweep_backups"] += strategy.update.keep_consistent(
+                    q, model, p.gamma, pair, index, _flat(changed)
+                )
+            else:
+                surprise = (s, a, float(table.reward[s, a]), s_next, bool(done))
+                model = _adapt(q, model, world, surprise, strategy, p.gamma, scheme)
+                index, changed = graph_index(model), []
+                if scheme["first_surprise_episode"] < 0:
+                    scheme["first_surprise_episode"] = e + 1
+                record_transition(model, s, a, table.reward[s, a], s_next, bool(done))
+                q_update(q, s, a, table.reward[s, a], s_next, bool(done), p.alpha, p.gamma)
+                changed.append(s * q.shape[1] + a)
             t, s = t + 1, s_next
             if done or t >= p.max_episode_steps:
                 step[0] = t
@@ -192,6 +222,10 @@ def learn_on_surprise(
     record.update(scheme)
     record["planning_backups"] = scheme["sweep_backups"]
     return record
+
+
+def _flat(pairs: list[int]) -> np.ndarray:
+    return np.asarray(pairs, np.int64)
 
 
 def _adapt(
@@ -222,6 +256,11 @@ def _adapt(
 def start_at_drift(strategy: Strategy) -> StartFn:
     """A method's ``start``: the strategy at the drift on copies of the old Q and model (the detector's stream)."""
     check_table_strategy(strategy)
+    if strategy.update.continual:
+        raise ValueError(
+            f"update={strategy.update!r} plans between changes, which a method that adapts once at the drift and "
+            "then runs plain Q-learning would ignore: run it at each surprise (at='surprise')"
+        )
 
     def start(ctx: AfterDrift) -> Start:
         q, model = ctx.q_old.copy(), copy_model(ctx.model_old)
