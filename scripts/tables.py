@@ -41,6 +41,7 @@ SOURCES: dict[str, tuple[str, str]] = {
     "nsgym_eval": ("docs/results/nsgym/nsgym_eval.json", "sb3_incrl.experiments.nsgym_eval:table_rows"),
     "soak": ("docs/results/soak/soak.json", "benchmarks/bench_soak.py:table_rows"),
     "soak_drifts": ("docs/results/soak/soak.json", "benchmarks/bench_soak.py:drift_rows"),
+    "default_update": ("docs/results/default_update/summary.json", "sb3_incrl.experiments.results:matrix_rows"),
 }
 
 BLOCK = re.compile(r"^<!-- table: (?P<name>[A-Za-z0-9_.-]+) -->\n(?P<body>.*?)^<!-- /table -->$", re.M | re.S)

@@ -42,7 +42,7 @@ OBSTACLES = ([7, 4], [8, 4])
 #: the arguments and the values enumerated for each (None: left out, the default)
 CHOICES = {
     "test": (None, ExactTest(), ChangeTest(), AutoTest()),
-    "detector": (None, NoDetector(), Uniform(max_steps=300), Route()),  # Local: in the default chain
+    "detector": (None, NoDetector(), Uniform(max_steps=300), Local(1) >> Route()),  # Route: the default
     "update": (None, Neighbourhood(m=4), Remeasure()),
     "check": (None, Periodic(150, Uniform(max_steps=200))),
     "notice_key": (None, "drift"),
@@ -133,9 +133,9 @@ ACCEPTED = [kwargs for kwargs in combinations() if accepted(kwargs)]
 
 def test_the_enumeration_refuses_some_combinations_and_accepts_others() -> None:
     assert 40 < len(ACCEPTED) < len(combinations())
-    assert Local(1) >> Route() == DEFAULT.detector  # the local detector is enumerated as the default's part
+    assert Route() == DEFAULT.detector  # the route detector is enumerated as the default
     refused = [kwargs for kwargs in combinations() if not accepted(kwargs)]
-    assert {"test": ChangeTest(), "detector": Route()} in refused  # the change test runs no detector
+    assert {"test": ChangeTest(), "detector": Local(1) >> Route()} in refused  # the change test runs no detector
     assert {"test": ExactTest(), "update": Remeasure()} in refused  # re-measuring needs a statistical change
 
 

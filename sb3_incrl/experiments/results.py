@@ -211,3 +211,34 @@ def parts_table(summaries: Mapping[str, Mapping[str, Any]], part_name: str = "dr
     return "\n".join(
         lines + [f"| {part} | {row}" for part, summary in summaries.items() for row in _table_rows(summary)]
     )
+
+
+def matrix_rows(summary: Mapping[str, Any]) -> list[list[str]]:
+    """A ``sb3-incrl benchmark`` run's ``summary.json`` as a table, header first (what ``scripts/tables.py``
+    publishes): one row per problem, exploration and method, in the run's order."""
+    header = [
+        "problem",
+        "exploration",
+        "method",
+        "runs",
+        "total interaction",
+        "/ limit",
+        "never optimal",
+        "detector steps",
+        "planning backups",
+    ]
+    rows = [
+        [
+            c["problem"],
+            c["exploration"],
+            c["label"],
+            str(c["runs"]),
+            f"{c['total_steps']:,.0f} +- {c['total_steps_se']:,.0f}",
+            f"{c['ratio_to_limit']:.3f}",
+            str(c["runs_never_optimal"]),
+            f"{c['detector_steps']:,.0f}",
+            f"{c['planning_backups']:,.0f}",
+        ]
+        for c in summary["cells"]
+    ]
+    return [header, *rows]
