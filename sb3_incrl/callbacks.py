@@ -187,7 +187,8 @@ class IncrementalAdapt(BaseCallback):
         self._written: dict[int, tuple[dict[str, Any], int]] = {}
         #: stochastic pairs to re-plan at the next step (once the model holds their new outcome), by record
         self._replan: list[tuple[dict[str, Any], int]] = []
-        self._new_pairs: list[int] = []
+        self._new_pairs: list[int] = []  # pairs the record gained at the last step: propagated at the next
+        self._swept = False  # whether a continual update has made this model's Q its record's values
         #: pairs written by a continual update between changes (``Sweep(continual=True)``)
         self.planning_backups = 0
 
@@ -238,9 +239,9 @@ class IncrementalAdapt(BaseCallback):
         self._index, self._changed = graph_index(arrays), []  # kept while the model changes: O(pairs) once
         self._scratch(arrays)
         self._edges = np.full(self.training_env.num_envs, -1, np.int64)
-        self._new_pairs = []
-        if self.strategy.update.continual:  # Q swept to the loaded record's values before the first step
+        if self.strategy.update.continual and not self._swept:  # Q made the record's values, once per model
             self._plan(None)
+            self._swept = True
         if isinstance(self.strategy.test, AutoTest) and self._monitor is None and record_varies(arrays):
             self._monitor = self._new_monitor()
 
@@ -254,6 +255,8 @@ class IncrementalAdapt(BaseCallback):
             "next_check": self._next_check if self.strategy.check is not None else None,
             "changes": self._changes,
             "monitor": None if self._monitor is None else self._monitor.state(),
+            "swept": self._swept,
+            "new_pairs": list(self._new_pairs),
         }
 
     def _keeps_state_of(self, model: TabularQ) -> bool:
@@ -275,6 +278,11 @@ class IncrementalAdapt(BaseCallback):
                 raise ValueError(f"detector_rng={rng!r} is not a uint64 array of shape (1,)")
             self._next_check = int(state.get("next_check") or 0)
             self._changes = int(state.get("changes", 0))
+            self._swept = bool(state.get("swept", False))
+            new_pairs = [int(x) for x in state.get("new_pairs", [])]
+            if any(not 0 <= x < self.model.q_table.size for x in new_pairs):
+                raise ValueError(f"new_pairs={new_pairs!r} holds pairs outside [0, {self.model.q_table.size})")
+            self._new_pairs = new_pairs
             self._monitor = None
             if state.get("monitor") is not None and self.strategy.test.statistical:
                 self._monitor = self._new_monitor()
@@ -756,9 +764,7 @@ class IncrementalAdapt(BaseCallback):
 
     def _on_training_end(self) -> None:
         # rl-zoo3 calls on_training_end twice: writing the same history twice is harmless.
-        if self._new_pairs:
-            self._plan(np.asarray(self._new_pairs, np.int64))
-            self._new_pairs = []
+        # (pairs recorded at the last step stay queued, saved with the model, for the next step, as without a stop)
         if self.history_path is not None:
             self.save_history(self.history_path)
 

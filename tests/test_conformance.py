@@ -22,7 +22,7 @@ from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.monitor import Monitor
 
 from sb3_incrl import IncrementalAdapt, TabularQ
-from sb3_incrl.adapt import ChangeTest, ExactTest, Local, NoDetector, Periodic, Remeasure, Route, Uniform
+from sb3_incrl.adapt import ChangeTest, ExactTest, Local, Neighbourhood, NoDetector, Periodic, Remeasure, Route, Uniform
 from sb3_incrl.adapt.updates import Sweep
 from sb3_incrl.envs import DriftSchedule
 from sb3_incrl.planners import PRQL, DynaQ, DynaQPlus, PrioritizedSweepingQ
@@ -271,13 +271,14 @@ def test_sb3_check_env(make_env: Callable[[], gym.Env], expected: list[str]) -> 
 #: every adaptation strategy, as the objects IncrementalAdapt runs: name -> a new callback running it
 STRATEGIES: dict[str, Callable[[], IncrementalAdapt]] = {
     "paper": IncrementalAdapt.paper,  # ExactTest, Uniform (rho 0.95), Neighbourhood (m 12)
-    "default": IncrementalAdapt.default,  # AutoTest, Local(1) >> Route(), Neighbourhood
+    "default": IncrementalAdapt.default,  # AutoTest, Route(), Sweep(continual=True)
     "local": lambda: IncrementalAdapt(test=ExactTest(), detector=Local(3)),
     "none": lambda: IncrementalAdapt(test=ExactTest(), detector=NoDetector()),
     "route": lambda: IncrementalAdapt(test=ExactTest(), detector=Route()),
     "sweep": lambda: IncrementalAdapt(test=ExactTest(), detector=Local(1) >> Route(), update=Sweep()),
     "periodic": lambda: IncrementalAdapt.paper(check=Periodic(250, Uniform(max_steps=2_000))),
-    "statistical": lambda: IncrementalAdapt(test=ChangeTest()),
+    # the whole neighbourhood: with the default's continual sweep the maze's first change is found after step 300
+    "statistical": lambda: IncrementalAdapt(test=ChangeTest(), update=Neighbourhood(m=None)),
     "remeasure": lambda: IncrementalAdapt(test=ChangeTest(), update=Remeasure()),
 }
 STATISTICAL = ("statistical", "remeasure")

@@ -59,7 +59,7 @@ class Update:
         model: ModelArrays,
         gamma: float,
         pairs: np.ndarray | None,
-        index: GraphIndex,
+        index: GraphIndex | None,
         changed: np.ndarray,
     ) -> int:
         """Between changes (an update that plans continually): propagate the new ``pairs`` of the record, or with

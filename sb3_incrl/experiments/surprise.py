@@ -172,7 +172,7 @@ def learn_on_surprise(
         "first_surprise_episode": -1,
     }
     continual = strategy.update.continual
-    index, changed = graph_index(model), []
+    index, changed = graph_index(model), list[int]()
     if continual:  # as IncrementalAdapt when learning starts: Q made the record's values
         scheme["sweep_backups"] += strategy.update.keep_consistent(q, model, p.gamma, None, index, _flat(changed))
     for e, param in enumerate(params):
