@@ -11,7 +11,7 @@ import pytest
 from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_incrl import IncrementalAdapt, TabularQ
-from sb3_incrl.adapt import ChangeTest
+from sb3_incrl.adapt import ChangeTest, Neighbourhood
 from sb3_incrl.core.model import DEPARTS, SAME, VARIES, drift_test, empty_model, newest_model, record_transition
 from sb3_incrl.envs import DriftSchedule
 from sb3_incrl.envs.toy_text import ToyTextDrifts
@@ -156,7 +156,8 @@ def test_new_hole_with_the_same_reward_is_found_and_avoided(change_test: str) ->
     drifted = DriftSchedule(lake(), [{"at_episode": 0, "kind": "add_hole", "cell": list(cell), "reward": 0.0}])
     model.set_env(drifted)
     model.exploration_schedule = lambda _: 0.05
-    adapt = IncrementalAdapt(test=change_test)
+    # the update named: the timing below is the tests' (the default's continual sweep re-plans the route at the start)
+    adapt = IncrementalAdapt(test=change_test, update=Neighbourhood(m=None))
     watch = RouteWatch(drifted, hole)
     model.learn(3_000, callback=[adapt, watch], reset_num_timesteps=False)
     first = adapt.history[0]

@@ -237,7 +237,7 @@ def _holding(command: str, out: Path, config: dict[str, Any], backend: str) -> I
     """Steps 1 and 2: refuse a folder that cannot hold this run, lock it, write ``config.json``, clear
     the temporary files of killed writers; the folder stays locked while the block runs."""
     why = _why_refused(out, config, command, backend)
-    if why:
+    if why and not (out / LOCK_NAME).is_file():  # with a lock there, its owner may be writing: the lock decides
         raise Refused(why)
     with folder_lock(out, command) as stale:
         if stale is not None:
@@ -245,7 +245,7 @@ def _holding(command: str, out: Path, config: dict[str, Any], backend: str) -> I
                 f"{command}: note: took over the lock of {describe(stale)}, which ended without releasing it",
                 file=sys.stderr,
             )
-        why = check_resumable(out, config, command)  # again: another run may have begun it meanwhile
+        why = _why_refused(out, config, command, backend)  # again: another run may have begun it meanwhile
         if why:
             raise Refused(why)
         write_json_atomic(out / "config.json", config)

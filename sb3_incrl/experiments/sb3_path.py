@@ -201,10 +201,11 @@ def _planner_options(method: str, protocol: Protocol, model_old: ModelArrays) ->
     return options
 
 
-def _scheme_record(history: list[dict[str, Any]]) -> dict[str, Any]:
-    """What the engine records of the scheme, from ``model.adaptation_history``."""
+def _scheme_record(history: list[dict[str, Any]], between_changes: int = 0) -> dict[str, Any]:
+    """What the engine records of the scheme, from ``model.adaptation_history`` and the backups a continual
+    update wrote between changes."""
     first = history[0] if history else {}
-    backups = int(sum(h["sweep_backups"] for h in history))
+    backups = int(sum(h["sweep_backups"] for h in history)) + int(between_changes)
     return {
         "detector_episodes": int(sum(h["detector_episodes"] for h in history)),
         "detector_coverage": float(first.get("detector_coverage", 0.0)),
@@ -264,12 +265,13 @@ def after_drift_sb3(
         model.q_table[:] = q_old
         model.env_model.arrays = copy_model(model_old)
     strategy = METHODS[method].strategy
-    extra: list[BaseCallback] = [] if strategy is None else [IncrementalAdapt.of(strategy)]
+    adapt = None if strategy is None else IncrementalAdapt.of(strategy)
+    extra: list[BaseCallback] = [] if adapt is None else [adapt]
     tracker = _learn(model, problem, protocol, exploration, True, extra)
     record = tracker.record()
     record["detector_steps"] = int(model.detector_timesteps)
-    if strategy is not None:
-        record.update(_scheme_record(model.adaptation_history))
+    if adapt is not None:  # a continual update's backups between changes count as the engine counts them
+        record.update(_scheme_record(model.adaptation_history, adapt.planning_backups))
     if isinstance(model, DynaQ | DynaQPlus | PrioritizedSweepingQ):  # the methods of PLANNERS
         record.update(planning_backups=model.planning_backups, priority_evaluations=model.priority_evaluations)
     record["total_steps"] = record["learning_steps"] + record["detector_steps"]
