@@ -60,7 +60,7 @@ def _learner(cls: type[TabularQ], callback: Callable[[], BaseCallback] | None = 
     return make
 
 
-def _prql_after(model: BaseAlgorithm, callback: BaseCallback | None, settings: LoCASettings):
+def _prql_after(model: TabularQ, callback: BaseCallback | None, settings: LoCASettings):
     """PRQL reuses the policy phase 1 learned: a new PRQL learner with the pre-trained Q as its old policy."""
     prql = PRQL(
         "TabularPolicy",
@@ -85,7 +85,7 @@ class LoCAMethod(NamedTuple):
     detects: bool = False
 
 
-_PLANNING = {"planning_steps": BASELINES.planning_steps}
+_PLANNING: dict[str, Any] = {"planning_steps": BASELINES.planning_steps}
 METHODS: dict[str, LoCAMethod] = {
     "tabular-q": LoCAMethod("TabularQ", _learner(TabularQ)),
     "dyna-q": LoCAMethod("DynaQ", _learner(DynaQ, **_PLANNING)),
@@ -242,7 +242,7 @@ def write_csv(path: Path, header: list[str], rows: list[list[str]]) -> None:
 def report_rows(report: dict[str, Any]) -> list[list[str]]:
     """The table of a ``<name>.json`` report (its methods and the reference agents it holds), header first:
     what ``scripts/tables.py`` writes ``docs/results/loca.csv`` and ``loca2.csv`` from."""
-    fields = {k: tuple(v) if isinstance(v, list) else v for k, v in report["settings"].items()}
+    fields: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v for k, v in report["settings"].items()}
     header, rows = table_rows(report["methods"], report.get("references", []), LoCASettings(**fields))
     return [header, *rows]
 
