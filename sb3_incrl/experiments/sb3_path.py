@@ -235,32 +235,20 @@ def after_drift_sb3(
     if method not in SB3_METHODS:
         raise ValueError(f"method {method!r} has no SB3 path; allowed: {list(SB3_METHODS)}")
     stage = stage_seed(seed, run_index, exploration, method)
+    cls: type[TabularQ] = TabularQ
+    options: dict[str, Any] = {}
     if method in PLANNERS:
-        model = _model(
-            problem,
-            protocol,
-            exploration,
-            True,
-            stage,
-            PLANNERS[method],
-            **_planner_options(method, protocol, model_old),
-        )
+        cls, options = PLANNERS[method], _planner_options(method, protocol, model_old)
     elif method == "prql":
-        model = _model(
-            problem,
-            protocol,
-            exploration,
-            True,
-            stage,
-            PRQL,
-            old_q_table=q_old,
-            psi=BASELINES.psi,
-            nu=BASELINES.nu,
-            upsilon=BASELINES.upsilon,
-            delta_tau=BASELINES.delta_tau,
-        )
-    else:
-        model = _model(problem, protocol, exploration, True, stage)
+        cls = PRQL
+        options = {
+            "old_q_table": q_old,
+            "psi": BASELINES.psi,
+            "nu": BASELINES.nu,
+            "upsilon": BASELINES.upsilon,
+            "delta_tau": BASELINES.delta_tau,
+        }
+    model = _model(problem, protocol, exploration, True, stage, cls, **options)
     if method not in ("without", "prql"):  # PRQL learns a new Q, reusing the old one as a policy
         model.q_table[:] = q_old
         model.env_model.arrays = copy_model(model_old)
