@@ -1,6 +1,7 @@
 """IncrementalAdapt's detector modes through ``model.learn``: the paper's maze drifts, unannounced.
 
     python benchmarks/bench_detectors.py [--problem maze|simple-maze] [--episodes 200] [--seeds 3]
+    python benchmarks/bench_detectors.py --episodes 1000 --seeds 5 --publish   # both problems, the docs' table
 
 Each run starts from the authors' pre-training schedule (compiled, on the table), then learns
 with TabularQ and IncrementalAdapt(test="exact", detector=...) for ``--episodes`` episodes in the drifted maze
@@ -8,25 +9,35 @@ at epsilon 0.1; the drift (the paper's obstacle) is applied before the first epi
 announced, so the scheme starts at the learner's first surprise. Rows: adaptations, detector
 steps, learning steps, their total (the interaction), and mean steps per episode after the drift
 (the optimum is 43 on Maze-v0, 11 on SimpleMaze-v0).
+
+``--publish`` runs both problems and writes every run to
+``docs/results/detector_modes/detector_modes.json`` and the table (:func:`table_rows`, the means over the
+seeds) to ``docs/results/detector_modes.csv``; ``scripts/tables.py`` writes that CSV from the JSON too.
 """
 
 from __future__ import annotations
 
 import argparse
 import time
+from pathlib import Path
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
-from stable_baselines3.common.callbacks import BaseCallback
-
 import sb3_incrl.envs  # noqa: F401  (registers the mazes)
 from sb3_incrl import IncrementalAdapt, TabularQ
+from sb3_incrl.adapt.detectors import DETECTOR_ALIASES
 from sb3_incrl.core.model import empty_model
 from sb3_incrl.core.qlearning import EPSILON_GREEDY, run_episodes
 from sb3_incrl.core.rng import make_rng
 from sb3_incrl.core.table import TransitionTable
-from sb3_incrl.adapt.detectors import DETECTOR_ALIASES
 from sb3_incrl.envs import DriftSchedule
+from sb3_incrl.experiments.results import publish_table
+from sb3_incrl.jsonio import write_json_atomic
+from stable_baselines3.common.callbacks import BaseCallback
+
+ROOT = Path(__file__).resolve().parent.parent
+RAW = ROOT / "docs" / "results" / "detector_modes" / "detector_modes.json"
 
 #: the paper's drift of each maze (the journal version's for SimpleMaze), applied before the first episode
 PROBLEMS = {
@@ -48,6 +59,7 @@ class StopAfter(BaseCallback):
 
 
 def run(problem: str, detector: str, seed: int, episodes: int) -> dict[str, float]:
+    """One run: adaptations, detector and learning steps, mean steps per episode (first 10, all), seconds."""
     env_id, drifts = PROBLEMS[problem]
     env = gym.make(env_id).unwrapped
     next_state, reward, terminal = env.transition_table()
@@ -63,9 +75,24 @@ def run(problem: str, detector: str, seed: int, episodes: int) -> dict[str, floa
     started = time.perf_counter()
     model.learn(10**8, callback=[adapt, StopAfter(episodes)])
     lengths = model.get_env().envs[0].get_episode_lengths()
-    return {"adaptations": len(adapt.history), "detector": model.detector_timesteps, "learning": sum(lengths),
+    return {"adaptations": len(adapt.history), "detector_steps": int(model.detector_timesteps), "learning_steps": int(sum(lengths)),
             "first10": float(np.mean(lengths[:10])), "per_episode": float(np.mean(lengths)),
             "seconds": time.perf_counter() - started}
+
+
+def table_rows(raw: dict[str, Any]) -> list[list[str]]:
+    """The published table (``docs/results/detector_modes.csv``) from the raw runs: means over the seeds."""
+    rows = [["problem", "detector", "adaptations", "detector steps", "learning steps", "total interaction",
+             "steps/episode, first 10"]]
+    for problem in raw["problems"]:
+        for detector in raw["detectors"]:
+            runs = [r for r in raw["runs"] if r["problem"] == problem and r["detector"] == detector]
+            mean = {key: float(np.mean([r[key] for r in runs])) for key in ("adaptations", "detector_steps",
+                                                                             "learning_steps", "first10")}
+            rows.append([PROBLEMS[problem][0].split("/")[-1], detector, f"{mean['adaptations']:.1f}",
+                         f"{mean['detector_steps']:,.0f}", f"{mean['learning_steps']:,.0f}",
+                         f"{mean['detector_steps'] + mean['learning_steps']:,.0f}", f"{mean['first10']:.1f}"])
+    return rows
 
 
 def main() -> None:
@@ -73,16 +100,35 @@ def main() -> None:
     parser.add_argument("--problem", choices=sorted(PROBLEMS), default="maze")
     parser.add_argument("--episodes", type=int, default=200)
     parser.add_argument("--seeds", type=int, default=3)
+    parser.add_argument("--publish", action="store_true", help="both problems; write the raw runs and the docs' table")
     args = parser.parse_args()
-    print(f"{PROBLEMS[args.problem][0]}, paper's drift, {args.episodes} episodes at epsilon 0.1, mean of {args.seeds} seeds")
-    print(f"{'detector':9} {'adaptations':>11} {'detector steps':>14} {'learning steps':>14} {'total':>9} "
+    problems = sorted(PROBLEMS) if args.publish else [args.problem]
+    runs = []
+    for problem in problems:
+        runs.extend(report(problem, args.episodes, args.seeds))
+    if args.publish:
+        raw = {"episodes": args.episodes, "seeds": args.seeds, "epsilon": 0.1, "problems": problems,
+               "detectors": list(DETECTOR_ALIASES), "runs": runs}
+        RAW.parent.mkdir(parents=True, exist_ok=True)
+        write_json_atomic(RAW, raw, indent=1)
+        print(f"wrote {RAW.relative_to(ROOT)} and {publish_table('detector_modes', table_rows(raw), RAW.parent.parent)}")
+
+
+def report(problem: str, episodes: int, seeds: int) -> list[dict[str, Any]]:
+    """Every detector's runs on one problem (printed: the means over the seeds)."""
+    print(f"{PROBLEMS[problem][0]}, paper's drift, {episodes} episodes at epsilon 0.1, mean of {seeds} seeds")
+    print(f"{'detector':11} {'adaptations':>11} {'detector steps':>14} {'learning steps':>14} {'total':>9} "
           f"{'steps/ep 1-10':>13} {'steps/ep':>8} {'seconds':>7}")
+    runs = []
     for detector in DETECTOR_ALIASES:
-        rows = [run(args.problem, detector, seed, args.episodes) for seed in range(args.seeds)]
-        mean = {key: np.mean([row[key] for row in rows]) for key in rows[0]}
-        print(f"{detector:9} {mean['adaptations']:11.1f} {mean['detector']:14.0f} {mean['learning']:14.0f} "
-              f"{mean['detector'] + mean['learning']:9.0f} {mean['first10']:13.1f} {mean['per_episode']:8.1f} "
+        rows = [{"problem": problem, "detector": detector, "seed": seed, **run(problem, detector, seed, episodes)}
+                for seed in range(seeds)]
+        runs.extend(rows)
+        mean = {key: np.mean([row[key] for row in rows]) for key in rows[0] if key not in ("problem", "detector")}
+        print(f"{detector:11} {mean['adaptations']:11.1f} {mean['detector_steps']:14.0f} {mean['learning_steps']:14.0f} "
+              f"{mean['detector_steps'] + mean['learning_steps']:9.0f} {mean['first10']:13.1f} {mean['per_episode']:8.1f} "
               f"{mean['seconds']:7.1f}")
+    return runs
 
 
 if __name__ == "__main__":
