@@ -86,7 +86,7 @@ def local_search(n_states: int, n_actions: int) -> LocalSearch:
     )
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, _nrt=False)  # a per-pair leaf: no reference counting
 def predicted_step(original: ModelArrays, observed: ModelArrays, s: int, a: int) -> tuple[int, bool]:
     """Where (s, a) leads by the newest knowledge: the most seen successor and whether it ends the episode.
 
@@ -112,7 +112,7 @@ def _untaken_target(original: ModelArrays, observed: ModelArrays, s: int, termin
     return -1
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, _nrt=False)  # a per-pair leaf: no reference counting
 def begin_search(search: LocalSearch, origin: int) -> int:
     """Start a breadth-first search at ``origin`` (queue slot 0, depth 0); returns the search's mark."""
     search.size[2] += 1
@@ -136,7 +136,7 @@ def trace_route(search: LocalSearch, current: int, goal: int) -> int:
     return length
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, _nrt=False)  # a per-pair leaf: no reference counting
 def enqueue_successors(
     original: ModelArrays, observed: ModelArrays, search: LocalSearch, x: int, mark: int, tail: int
 ) -> int:

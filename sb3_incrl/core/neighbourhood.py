@@ -76,7 +76,7 @@ def graph_index(model: ModelArrays) -> GraphIndex:
     return GraphIndex(indptr, pairs, np.zeros(n_states, np.bool_), np.zeros(n_states * n_actions, np.bool_))
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, _nrt=False)  # a per-pair leaf: no reference counting
 def leads_to(model: ModelArrays, s: int, a: int, x: int) -> bool:
     for k in range(model.successor.shape[2]):
         if model.successor[s, a, k] == x:

@@ -29,6 +29,7 @@ import numpy as np
 
 from sb3_incrl.core.model import ModelArrays
 from sb3_incrl.core.neighbourhood import GraphIndex, changed_edges, graph_index, leads_to
+from sb3_incrl.core.qlearning import row_max
 from sb3_incrl.core.sweeping import SweepResult, expected_backup
 
 
@@ -76,7 +77,7 @@ def heap_pop(priority: np.ndarray, pair: np.ndarray, size: int) -> int:
     return top
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, _nrt=False)  # a per-pair leaf: no reference counting
 def residual(q: np.ndarray, model: ModelArrays, x: int, gamma: float) -> tuple[float, float]:
     """(expected backup of flat pair x, |backup - Q(x)|); (Q(x), 0) for a pair the model never recorded."""
     n_actions = q.shape[1]
@@ -126,10 +127,10 @@ def _propagate(q, model, index, seeds, to, via, gamma, theta, max_backups):
             left = max(left, change)
             continue
         s = x // n_actions
-        before = q[s].max()
+        before = row_max(q, s)
         q[s, x % n_actions] = value
         written += 1
-        if q[s].max() == before:
+        if row_max(q, s) == before:
             continue  # V(s) did not move: no predecessor's backup changed
         lo = np.searchsorted(to, s)
         hi = np.searchsorted(to, s, side="right")

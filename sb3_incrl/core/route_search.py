@@ -56,14 +56,14 @@ def goal_reward(model: ModelArrays) -> float:
     return float((model.reward_sum[ends] / model.count[ends]).max())
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, _nrt=False)  # a per-pair leaf: no reference counting
 def newest_reward(original: ModelArrays, observed: ModelArrays, s: int, a: int) -> float:
     """The pair's mean reward by the newest knowledge (the detector's observation wins)."""
     model = observed if observed.count[s, a] > 0 else original
     return model.reward_sum[s, a] / model.count[s, a]
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, _nrt=False)  # a per-pair leaf: no reference counting
 def is_candidate(original: ModelArrays, observed: ModelArrays, s: int, a: int) -> bool:
     """A pair to re-verify: not taken since the surprise, and either never tried or recorded as a
     deterministic self-loop (it blocked: the move stayed in ``s``)."""
@@ -79,7 +79,7 @@ def is_candidate(original: ModelArrays, observed: ModelArrays, s: int, a: int) -
 GOAL_TRANSITION, CANDIDATE = 0, 1
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, _nrt=False)  # a per-pair leaf: no reference counting
 def is_target(
     original: ModelArrays, observed: ModelArrays, x: int, a: int, target: int, goal: float, tolerance: float
 ) -> bool:

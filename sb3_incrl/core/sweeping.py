@@ -8,6 +8,7 @@ import numba as nb
 import numpy as np
 
 from sb3_incrl.core.model import ModelArrays
+from sb3_incrl.core.qlearning import row_max
 
 
 class SweepResult(NamedTuple):
@@ -26,7 +27,7 @@ class SweepResult(NamedTuple):
     backups_computed: int = 0
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, _nrt=False)  # a per-pair leaf: no reference counting
 def expected_backup(q: np.ndarray, model: ModelArrays, s: int, a: int, gamma: float) -> float:
     """sum_s' p(s'|s,a) [r(s,a) + gamma max_a' Q(s',a')], with no bootstrap past a terminal s'."""
     total = model.count[s, a]
@@ -34,7 +35,7 @@ def expected_backup(q: np.ndarray, model: ModelArrays, s: int, a: int, gamma: fl
     for k in range(model.successor.shape[2]):
         n = model.successor_count[s, a, k]
         if n > 0 and not model.successor_terminal[s, a, k]:
-            value += gamma * (n / total) * q[model.successor[s, a, k]].max()
+            value += gamma * (n / total) * row_max(q, model.successor[s, a, k])
     return value
 
 
