@@ -12,25 +12,42 @@ functions of ``TabularQ.learn`` plus ``change_test``) and counts the change test
   learns ``--steps`` stationary steps, then the drift: whether it is found (an alarm on a pair
   whose outcome the obstacle changed) and how many steps after the drift.
 
-Prints one table row per world and false-alarm rate; run ``python benchmarks/bench_false_drift.py``.
+Prints one table row per world and false-alarm rate; run ``python benchmarks/bench_false_drift.py [--publish]``
+(``--publish``: every world's counts to ``docs/results/false_drift/false_drift.json`` and the table,
+:func:`table_rows`, to ``docs/results/false_drift.csv``, which ``scripts/tables.py`` also writes from the JSON).
 """
 
 from __future__ import annotations
 
 import argparse
 import time
+from pathlib import Path
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
-
 import sb3_incrl.envs  # noqa: F401  (registers Maze-v0)
 from sb3_incrl.core.change_test import DEFAULT_FALSE_ALARM_RATE, empty_stats, threshold
 from sb3_incrl.core.model import empty_model
 from sb3_incrl.core.qlearning import EPSILON_GREEDY
 from sb3_incrl.core.rng import make_rng
 from sb3_incrl.core.stochastic import (
-    StochasticTable, from_deterministic, learn_steps, new_cursor, optimal_values, table_from_env,
+    StochasticTable,
+    from_deterministic,
+    learn_steps,
+    new_cursor,
+    optimal_values,
+    table_from_env,
 )
+from sb3_incrl.experiments.results import publish_table
+from sb3_incrl.jsonio import write_json_atomic
+
+ROOT = Path(__file__).resolve().parent.parent
+RAW = ROOT / "docs" / "results" / "false_drift" / "false_drift.json"
+DRIFT_WORLD = "Maze-v0 sd 10, from Q*, + paper's drift"
+DRIFT_STEPS = 200_000
+HEADER = ["world", "false_alarm_rate", "seeds", "steps per seed", "false drifts per seed", "drift found",
+          "steps to find (mean)", "s"]
 
 ALPHA, EPSILON = 0.1, 0.1
 
@@ -72,41 +89,72 @@ def fresh(table):
     return np.zeros((S, A)), empty_model(S, A, K + 2), empty_stats(S, A, K + 2)
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--seeds", type=int, default=10)
-    parser.add_argument("--steps", type=int, default=1_000_000)
-    parser.add_argument("--rates", type=float, nargs="+", default=[1e-6, DEFAULT_FALSE_ALARM_RATE])
-    args = parser.parse_args()
-    print("| world | false_alarm_rate | seeds | steps per seed | false drifts per seed | drift found | steps to find (mean) | s |")
+def table_rows(raw: dict[str, Any]) -> list[list[str]]:
+    """The published table (``docs/results/false_drift.csv``) from the raw counts, header first."""
+    rows = [HEADER]
+    for r in raw["rows"]:
+        row = [r["world"], f"{r['rate']:g}", str(len(r["counts"])), f"{r['steps']:,}", str(r["counts"]), "", "",
+               f"{r['seconds']:.0f}"]
+        if "found" in r:  # the drift: found in how many seeds, and how many steps after it (mean over those)
+            row[3] += f" then {r['drift_steps']:,}"
+            row[4] += " before the drift"
+            row[5] = f"{sum(r['found'])}/{len(r['found'])}"
+            row[6] = f"{np.mean(r['delays']):,.0f}" if r["delays"] else "-"
+        rows.append(row)
+    return rows
+
+
+def measure(rates: list[float], seeds: int, steps: int) -> list[dict[str, Any]]:
+    """Every world's false drifts per seed at each rate (and the drift row's finds), printed as table rows."""
+    out: list[dict[str, Any]] = []
+
+    def show(record: dict[str, Any]) -> None:
+        out.append(record)
+        print("| " + " | ".join(table_rows({"rows": [record]})[1]) + " |", flush=True)
+
+    print("| " + " | ".join(HEADER) + " |")
     print("|---|---:|---:|---:|---|---|---:|---:|")
-    for rate in args.rates:
+    for rate in rates:
         h = threshold(rate)
         worlds = (("slippery FrozenLake 8x8", frozen_lake), ("slippery CliffWalking 4x12", cliff_walking),
                   ("Maze-v0, reward sd 10", lambda: maze(False)))
         for name, build in worlds:
             table, gamma, cap = build()
             started = time.perf_counter()
-            counts = [len(alarms(table, gamma, cap, h, args.steps, seed, *fresh(table))) for seed in range(args.seeds)]
-            print(f"| {name} | {rate:g} | {args.seeds} | {args.steps:,} | {counts} | | | {time.perf_counter() - started:.0f} |")
+            counts = [len(alarms(table, gamma, cap, h, steps, seed, *fresh(table))) for seed in range(seeds)]
+            show({"world": name, "rate": rate, "steps": steps, "counts": counts,
+                  "seconds": time.perf_counter() - started})
         before, gamma, cap = maze(False)
         after, _, _ = maze(True)
         changed = (after.next_state != before.next_state) | (after.reward != before.reward)
         found, delays, false_before = [], [], []
         started = time.perf_counter()
-        for seed in range(args.seeds):
+        for seed in range(seeds):
             q, model, stats = fresh(before)
             q[:] = optimal_values(before, gamma)[0]
-            false_before.append(len(alarms(before, gamma, cap, h, args.steps, seed, q, model, stats)))
-            hits = alarms(after, gamma, cap, h, 200_000, seed + 1000, q, model, stats)
+            false_before.append(len(alarms(before, gamma, cap, h, steps, seed, q, model, stats)))
+            hits = alarms(after, gamma, cap, h, DRIFT_STEPS, seed + 1000, q, model, stats)
             true_hits = [step for s, a, step in hits if changed[s, a].any()]
             found.append(bool(true_hits))
             if true_hits:
                 delays.append(true_hits[0])
-        mean_delay = f"{np.mean(delays):,.0f}" if delays else "-"
-        print(f"| Maze-v0 sd 10, from Q*, + paper's drift | {rate:g} | {args.seeds} | {args.steps:,} then 200,000 | "
-              f"{false_before} before the drift | {sum(found)}/{args.seeds} | {mean_delay} | "
-              f"{time.perf_counter() - started:.0f} |")
+        show({"world": DRIFT_WORLD, "rate": rate, "steps": steps, "counts": false_before, "drift_steps": DRIFT_STEPS,
+              "found": found, "delays": delays, "seconds": time.perf_counter() - started})
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seeds", type=int, default=10)
+    parser.add_argument("--steps", type=int, default=1_000_000)
+    parser.add_argument("--rates", type=float, nargs="+", default=[1e-6, DEFAULT_FALSE_ALARM_RATE])
+    parser.add_argument("--publish", action="store_true", help="write the raw counts and the docs' table")
+    args = parser.parse_args()
+    raw = {"epsilon": EPSILON, "alpha": ALPHA, "rows": measure(args.rates, args.seeds, args.steps)}
+    if args.publish:
+        RAW.parent.mkdir(parents=True, exist_ok=True)
+        write_json_atomic(RAW, raw, indent=1)
+        print(f"wrote {RAW.relative_to(ROOT)} and {publish_table('false_drift', table_rows(raw), RAW.parent.parent)}")
 
 
 if __name__ == "__main__":

@@ -43,6 +43,7 @@ SOURCES: dict[str, tuple[str, str]] = {
     "soak_drifts": ("docs/results/soak/soak.json", "benchmarks/bench_soak.py:drift_rows"),
     "default_update": ("docs/results/default_update/summary.json", "sb3_incrl.experiments.results:matrix_rows"),
     "detector_modes": ("docs/results/detector_modes/detector_modes.json", "benchmarks/bench_detectors.py:table_rows"),
+    "false_drift": ("docs/results/false_drift/false_drift.json", "benchmarks/bench_false_drift.py:table_rows"),
 }
 
 BLOCK = re.compile(r"^<!-- table: (?P<name>[A-Za-z0-9_.-]+) -->\n(?P<body>.*?)^<!-- /table -->$", re.M | re.S)
