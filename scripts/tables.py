@@ -44,6 +44,10 @@ SOURCES: dict[str, tuple[str, str]] = {
     "default_update": ("docs/results/default_update/summary.json", "sb3_incrl.experiments.results:matrix_rows"),
     "detector_modes": ("docs/results/detector_modes/detector_modes.json", "benchmarks/bench_detectors.py:table_rows"),
     "false_drift": ("docs/results/false_drift/false_drift.json", "benchmarks/bench_false_drift.py:table_rows"),
+    "drift_tests_reward_modes": (
+        "docs/results/drift_tests_reward_modes/drift_tests_reward_modes.json",
+        "benchmarks/bench_reward_modes.py:table_rows",
+    ),
 }
 
 BLOCK = re.compile(r"^<!-- table: (?P<name>[A-Za-z0-9_.-]+) -->\n(?P<body>.*?)^<!-- /table -->$", re.M | re.S)
