@@ -12,6 +12,11 @@ value is evaluated exactly on the true new P (``policy_values``) every ``--check
 a table per change (both directions by default); run:
 ``python benchmarks/bench_slip_change.py [--seeds 10] [--publish]`` (``--publish``: the two default
 changes' tables into ``docs/results/slip_change_to_uniform.csv`` / ``slip_change_from_uniform.csv``).
+
+``--after-alarm`` compares what to do after an alarm (:data:`AFTER_ALARM`) on the change 1/3 -> 0.8
+(and the longest doubling also on 0.8 -> 1/3); with ``--publish`` its steps per seed go to
+``docs/results/slip_change/after_alarm.json`` and its table (:func:`after_alarm_rows`) to
+``docs/results/slip_change_after_alarm.csv``, which ``scripts/tables.py`` also writes from the JSON.
 """
 
 from __future__ import annotations
@@ -19,6 +24,7 @@ from __future__ import annotations
 import argparse
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -31,8 +37,11 @@ from sb3_incrl.core.rng import make_rng
 from sb3_incrl.core.stochastic import (
     adapt_after_change, greedy_policy, learn_steps, new_cursor, optimal_values, policy_values, remeasure_after_change,
 )
+from sb3_incrl.core.neighbourhood import OUTSIDE
+from sb3_incrl.core.sweeping import sweep_in_place
 from sb3_incrl.envs.nsgym import slip_change_tables
 from sb3_incrl.experiments.results import publish_table
+from sb3_incrl.jsonio import write_json_atomic
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -43,6 +52,20 @@ PEAKED, UNIFORM = [0.8, 0.1, 0.1], [1 / 3, 1 / 3, 1 / 3]
 METHODS = {"scratch": None, "continue": None, "adapted": "adapted", "re-measured": "re-measured"}
 #: the published table of each default change
 TABLES = {(tuple(PEAKED), tuple(UNIFORM)): "slip_change_to_uniform", (tuple(UNIFORM), tuple(PEAKED)): "slip_change_from_uniform"}
+#: ``--after-alarm``: what each variant does after an alarm (the row labels of its table); "flagged" backs up
+#: only the pairs of the alarm's m-neighbourhood that the test has flagged (re-measured) so far, "forget" forgets every other record as
+#: "re-measured" does but re-plans at later alarms only, "re-measured-1024" doubles up to 1024 outcomes
+AFTER_ALARM = {
+    "adapted": "adapted (sweep the neighbourhood, stale records included)",
+    "flagged": "sweep only the pairs the test re-measured",
+    "forget": "forget every other record, sweep at later alarms only",
+    "re-measured": "forget every other record, re-plan when a record's count doubles, up to {window}",
+    "re-measured-1024": "the same, doubling up to 1024",
+    "continue": "continue (no adaptation)",
+}
+AFTER_ALARM_RAW = ROOT / "docs" / "results" / "slip_change" / "after_alarm.json"
+#: the re-measuring variants: how far a record's count doubles into re-plans (None: the test's window)
+MEASURE_UNTIL = {"re-measured": None, "re-measured-1024": 1024, "forget": 0}
 
 
 def run(table, q, model, stats, h, steps, rng, target, check, method):
@@ -54,7 +77,8 @@ def run(table, q, model, stats, h, steps, rng, target, check, method):
     """
     cursor = new_cursor(table)
     alarms, replans, reached, remeasuring = 0, 0, -1, False
-    until = estimator_window(h)
+    until = estimator_window(h) if MEASURE_UNTIL.get(method) is None else MEASURE_UNTIL[method]
+    flagged: list[int] = []
     while cursor[3] < steps:
         chunk = min(check - cursor[3] % check, steps - cursor[3])
         verdict, s, a = learn_steps(q, model, stats, table, EPSILON_GREEDY, EPSILON, ALPHA, GAMMA, EPISODE_STEPS, h,
@@ -64,10 +88,15 @@ def run(table, q, model, stats, h, steps, rng, target, check, method):
             replans += verdict == REMEASURED
             if method == "adapted":
                 adaptation = adapt_after_change(q, model, s, a, M, GAMMA, THETA, 10_000)
-            elif method == "re-measured":
+            elif method in MEASURE_UNTIL:
                 adaptation = remeasure_after_change(q, model, stats, verdict, s, a, M, GAMMA, THETA, 10_000)
                 remeasuring = True
-            if method is not None:
+            elif method == "flagged":  # the neighbourhood's flagged pairs alone, swept in its order (NEI)
+                flagged += [] if s * q.shape[1] + a in flagged else [s * q.shape[1] + a]
+                nei = adapt_after_change(q, model, s, a, M, GAMMA, THETA, 10_000).nei.reshape(-1)
+                order = [i for i in np.argsort(nei, kind="stable") if nei[i] != OUTSIDE and i in flagged]
+                sweep_in_place(q, model, np.array(order, np.int64), GAMMA, THETA, 10_000)
+            if method is not None and method != "flagged":
                 q[:] = adaptation.q
                 model = adaptation.model
         if cursor[3] % check == 0 and reached < 0 and target is not None:
@@ -88,8 +117,21 @@ def main() -> None:
     parser.add_argument("--old", type=float, nargs=3, help="one change old -> new (default: both below)")
     parser.add_argument("--new", type=float, nargs=3)
     parser.add_argument("--publish", action="store_true", help="write the default changes' tables to docs/results")
+    parser.add_argument("--after-alarm", action="store_true", help="compare what to do after an alarm (1/3 -> 0.8)")
     args = parser.parse_args()
     globals()["M"] = args.m
+    if args.after_alarm:
+        raw = {"seeds": args.seeds, "m": M, "window": int(estimator_window(threshold(args.rate))),
+               "up": compare(args, UNIFORM, PEAKED, list(AFTER_ALARM), steps_only=True),
+               "down": compare(args, PEAKED, UNIFORM, ["re-measured-1024"], steps_only=True)}
+        for row in after_alarm_rows(raw):
+            print(" | ".join(row))
+        if args.publish:
+            AFTER_ALARM_RAW.parent.mkdir(parents=True, exist_ok=True)
+            write_json_atomic(AFTER_ALARM_RAW, raw, indent=1)
+            print(f"wrote {AFTER_ALARM_RAW.relative_to(ROOT)} and "
+                  f"{publish_table('slip_change_after_alarm', after_alarm_rows(raw), ROOT / 'docs' / 'results')}")
+        return
     changes = [(args.old, args.new)] if args.old and args.new else [(PEAKED, UNIFORM), (UNIFORM, PEAKED)]
     for old, new in changes:
         rows = compare(args, old, new)
@@ -98,9 +140,31 @@ def main() -> None:
             print(f"wrote {publish_table(name, rows, ROOT / 'docs' / 'results')}; python scripts/tables.py publishes it")
 
 
-def compare(args: argparse.Namespace, old: list[float], new: list[float]) -> list[list[str]]:
+def after_alarm_rows(raw: dict[str, Any]) -> list[list[str]]:
+    """The after-an-alarm table (``docs/results/slip_change_after_alarm.csv``) from its steps per seed: mean and
+    median steps to 95 % on 1/3 -> 0.8 per variant (bold: the re-measuring default), header first."""
+    rows = [["after an alarm", "mean", "median"]]
+    for name, label in AFTER_ALARM.items():
+        values = raw["up"][name]
+        mean, median = f"{np.mean(values):,.0f}", f"{np.median(values):,.0f}"
+        label = label.format(window=raw["window"])
+        if name == "re-measured":
+            mean, median = f"**{mean}**", f"**{median}**"
+        if name == "re-measured-1024":
+            down = raw["down"][name]
+            label += (f" (0.8 -> 1/3: {np.mean(down):,.0f} / {np.median(down):,.0f}, its slowest seed "
+                      f"{max(down):,})")
+        rows.append([label, mean, median])
+    return rows
+
+
+def compare(
+    args: argparse.Namespace, old: list[float], new: list[float], methods: list[str] | None = None,
+    steps_only: bool = False,
+) -> Any:
     """The table of one slip change: steps to 95 % of the new optimum per method, over the seeds (printed, and
-    returned as rows, header first)."""
+    returned as rows, header first; ``steps_only``: the steps per method and seed). ``methods``: the
+    :data:`METHODS` by default."""
     before, after = slip_change_tables("frozen_lake", old, new)
     _, v_new = optimal_values(after, GAMMA)
     _, v_old = optimal_values(before, GAMMA)
@@ -108,7 +172,8 @@ def compare(args: argparse.Namespace, old: list[float], new: list[float]) -> lis
     print(f"V*(start): old {v_old[before.start]:.4f}, new {v_new[after.start]:.4f}; target {target:.4f}")
     h = threshold(args.rate)
     S, A, K = after.next_state.shape
-    steps: dict[str, list[int]] = {name: [] for name in METHODS}
+    methods = list(METHODS) if methods is None else methods
+    steps: dict[str, list[int]] = {name: [] for name in methods}
     for seed in range(args.seeds):
         rng = make_rng(seed)
         q0 = np.zeros((S, A)); m0 = empty_model(S, A, K + 2); s0 = empty_stats(S, A, K + 2)
@@ -116,7 +181,8 @@ def compare(args: argparse.Namespace, old: list[float], new: list[float]) -> lis
         v_old_greedy = policy_values(after, greedy_policy(q0), GAMMA)[after.start]
         print(f"seed {seed}: {pre_alarms} false drifts in pre-training; old greedy policy at "
               f"{v_old_greedy / v_new[after.start]:.2f} of the new optimum")
-        for name, method in METHODS.items():
+        for name in methods:
+            method = METHODS.get(name, name)
             t0 = time.perf_counter()
             if name == "scratch":
                 q, m, st = np.zeros((S, A)), empty_model(S, A, K + 2), empty_stats(S, A, K + 2)
@@ -127,6 +193,8 @@ def compare(args: argparse.Namespace, old: list[float], new: list[float]) -> lis
             steps[name].append(reached if reached >= 0 else args.budget)
             print(f"  {name}: {reached:,} steps ({alarms} changes found, {replans} re-plans, "
                   f"{time.perf_counter() - t0:.1f} s)")
+    if steps_only:
+        return steps
     return print_table(f"slip {fmt(old)} -> {fmt(new)}, m = {M}", steps)
 
 

@@ -48,6 +48,10 @@ SOURCES: dict[str, tuple[str, str]] = {
         "docs/results/drift_tests_reward_modes/drift_tests_reward_modes.json",
         "benchmarks/bench_reward_modes.py:table_rows",
     ),
+    "slip_change_after_alarm": (
+        "docs/results/slip_change/after_alarm.json",
+        "benchmarks/bench_slip_change.py:after_alarm_rows",
+    ),
 }
 
 BLOCK = re.compile(r"^<!-- table: (?P<name>[A-Za-z0-9_.-]+) -->\n(?P<body>.*?)^<!-- /table -->$", re.M | re.S)
