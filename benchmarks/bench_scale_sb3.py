@@ -9,9 +9,13 @@ pair: ``solve_table``, ``model_of_table``; its route's Q-values raised by one ul
 among equally short routes do not move it), greedy (epsilon 0); an obstacle appears in the middle
 of its route at step 1, so its first step into it is the surprise. ``IncrementalAdapt`` with the
 exact test (the model records each pair once, so the automatic test would read the departure as
-a sign of a stochastic world), each detector (``none``, ``local-route``), and the neighbourhood
-update (gamma 0.99, theta 1e-12, as in ``bench_scale.py``) adapts in place with its kept
-predecessor index; the detector explores a second env with the same drift (``detector_env``).
+a sign of a stochastic world) and three strategies: no detector and ``local-route``, each with the
+neighbourhood update (gamma 0.99, theta 1e-12, as in ``bench_scale.py``), and ``default``, the
+detector and update of ``IncrementalAdapt()`` as they come (``Route()``, ``Sweep(continual=True)``:
+theta 1e-3, Q swept to the record's values when learning starts, not counted in the change's time), and
+the same with theta 1e-12 (rewards 100 and gamma 0.99 make values far from the goal smaller than 1e-3).
+Each adapts in place with its kept predecessor index; a detector explores a second env with the same
+drift (``detector_env``).
 Per size: the change's ``adapt_seconds`` (what ``IncrementalAdapt.adapt`` spent: detection,
 newest model, neighbourhood, sweep), its pairs and backups, whether the greedy route is optimal
 afterwards, and the process's peak RSS up to the end of ``learn`` (the check afterwards solves the
@@ -34,14 +38,20 @@ import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_incrl import IncrementalAdapt, TabularQ
-from sb3_incrl.adapt import ExactTest, Local, Neighbourhood, NoDetector, Route
+from sb3_incrl.adapt import ExactTest, Local, Neighbourhood, NoDetector, Route, Strategy, Sweep
 from sb3_incrl.envs import greedy_path
 from sb3_incrl.envs.large import LargeGrid, model_of_table, solve_table
 from sb3_incrl.jsonio import write_json_atomic
 
 ROOT = Path(__file__).resolve().parent.parent
 GAMMA, THETA = 0.99, 1e-12
-DETECTORS = {"none": NoDetector(), "local-route": Local(1) >> Route(max_steps=10_000)}
+#: (detector, update) per row; "default" is IncrementalAdapt()'s (Route(), Sweep(continual=True)) as it comes
+STRATEGIES = {
+    "none": (NoDetector(), Neighbourhood(theta=THETA)),
+    "local-route": (Local(1) >> Route(max_steps=10_000), Neighbourhood(theta=THETA)),
+    "default": (Strategy.default().detector, Strategy.default().update),
+    "default, theta 1e-12": (Strategy.default().detector, Sweep(theta=THETA, continual=True)),
+}
 
 
 class StopAfterChange(BaseCallback):
@@ -90,8 +100,8 @@ def measure(size: int, detector: str) -> dict:
     if detector != "none":
         detector_env = LargeGrid(size=size, seed=0)
         detector_env.add_obstacle(cell)
-    adapt = IncrementalAdapt(test=ExactTest(), detector=DETECTORS[detector],
-                             update=Neighbourhood(theta=THETA), detector_env=detector_env)
+    detector_of, update = STRATEGIES[detector]
+    adapt = IncrementalAdapt(test=ExactTest(), detector=detector_of, update=update, detector_env=detector_env)
     started = time.perf_counter()
     model.learn(4 * size * size, callback=[adapt, StopAfterChange(adapt)])
     seconds = time.perf_counter() - started
@@ -120,7 +130,7 @@ def main() -> None:
         return
     results = []
     for size in args.sizes:
-        for detector in DETECTORS:
+        for detector in STRATEGIES:
             out = subprocess.run([sys.executable, __file__, "--one", str(size), detector], check=True,
                                  capture_output=True, text=True)
             results.append(json.loads(out.stdout.splitlines()[-1]))
