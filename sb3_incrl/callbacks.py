@@ -31,7 +31,7 @@ from sb3_incrl.core.model import (
     empty_model,
     with_more_slots,
 )
-from sb3_incrl.core.neighbourhood import GraphIndex, graph_index
+from sb3_incrl.core.neighbourhood import GraphIndex, PairLog, graph_index
 from sb3_incrl.core.rng import make_rng
 from sb3_incrl.core.step_test import DEPARTED, ENDED, NEW_EDGES, VARIED, judge_steps
 from sb3_incrl.jsonio import write_json_atomic
@@ -178,7 +178,7 @@ class IncrementalAdapt(BaseCallback):
         self._rng = make_rng(None)
         self._attached: TabularQ | None = None  # the model whose adaptation_state this callback keeps
         self._index: GraphIndex | None = None
-        self._changed: list[int] = []
+        self._changed = PairLog()
         self._edges = np.full(1, -1, np.int64)
         self._observed: ModelArrays | None = None
         self._shown_deterministic = False
@@ -236,7 +236,7 @@ class IncrementalAdapt(BaseCallback):
         check, now = self.strategy.check, self.model.num_timesteps
         if check is not None and not now < self._next_check <= now + check.every:  # none yet, or counters reset
             self._next_check = now + check.every
-        self._index, self._changed = graph_index(arrays), []  # kept while the model changes: O(pairs) once
+        self._index, self._changed = graph_index(arrays), PairLog()  # kept while the model changes: O(pairs) once
         self._scratch(arrays)
         self._edges = np.full(self.training_env.num_envs, -1, np.int64)
         if self.strategy.update.continual and not self._swept:  # Q made the record's values, once per model
@@ -312,7 +312,7 @@ class IncrementalAdapt(BaseCallback):
             self.model.gamma,
             pairs,
             self._index,
-            np.asarray(self._changed, np.int64),
+            self._changed.pairs,
         )
         self.planning_backups += written
 
@@ -491,9 +491,9 @@ class IncrementalAdapt(BaseCallback):
 
     def _track_edges(self, pairs: np.ndarray) -> None:
         """Pairs that gain a successor the kept index lacks; past an eighth of all pairs, the index is rebuilt."""
-        self._changed.extend(pairs.tolist())
+        self._changed.extend(pairs)
         if len(self._changed) > max(1024, self.model.q_table.size // 8):
-            self._index, self._changed = graph_index(self.model.env_model.arrays), list(pairs.tolist())
+            self._index, self._changed = graph_index(self.model.env_model.arrays), PairLog(pairs)
 
     def _statistical_step(self, step: Step) -> bool:
         """The statistical change test: the pairs it found changed at the last step (their records now replaced
@@ -686,7 +686,7 @@ class IncrementalAdapt(BaseCallback):
     def _update(self, detection: DetectionResult) -> UpdateResult:
         """The update in place on the model's Q and record, with the kept index; the detector's steps counted."""
         taken = detection.taken if detection.taken is not None else np.flatnonzero(detection.observed.count)
-        changed = np.concatenate([np.asarray(self._changed, np.int64), taken])
+        changed = np.concatenate([self._changed.pairs, taken])
         result = self.strategy.update.apply(
             self.model.q_table, self.model.env_model.arrays, detection, self.model.gamma, self._index, changed
         )

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from sb3_incrl.core.model import ModelArrays, empty_model, record_transition, update_newest_model
-from sb3_incrl.core.neighbourhood import OUTSIDE, graph_index, m_degree_neighbourhood, neighbourhood
+from sb3_incrl.core.neighbourhood import OUTSIDE, PairLog, graph_index, m_degree_neighbourhood, neighbourhood
 
 
 def random_model(rng: np.random.Generator, n_states: int = 40, n_actions: int = 3) -> ModelArrays:
@@ -66,3 +66,13 @@ def test_a_kept_index_with_the_changed_pairs_gives_the_fresh_result(seed: int) -
     assert np.array_equal(fresh.pairs, kept.pairs) and np.array_equal(fresh.nei, kept.nei)
     assert fresh.pairs.size > drift_pairs.size  # the search did reach beyond the drift pairs
     assert not index.reached.any() and not index.listed.any()  # marks left clean for the next search
+
+
+def test_pair_log_keeps_every_pair_in_order_as_it_grows():
+    log, expected = PairLog(np.array([7, 3], np.int64)), [7, 3]
+    for chunk in (np.arange(10), np.array([], np.int64), np.arange(100, 140), np.array([5])):
+        log.extend(chunk.astype(np.int64))
+        expected += chunk.tolist()
+    assert len(log) == 53
+    assert log.pairs.tolist() == expected
+    assert log.pairs.dtype == np.int64

@@ -69,6 +69,35 @@ def predecessor_index(model: ModelArrays) -> tuple[np.ndarray, np.ndarray]:
     return indptr, pairs
 
 
+class PairLog:
+    """The flat pairs changed since an index was built, in one growing array: reading them at every new pair
+    costs nothing (a list turned into an array there would cost O(pairs) each time)."""
+
+    def __init__(self, pairs: np.ndarray | None = None) -> None:
+        self._data = np.empty(16, np.int64)
+        self._size = 0
+        if pairs is not None:
+            self.extend(pairs)
+
+    def extend(self, pairs: np.ndarray) -> None:
+        """Append ``pairs`` (doubling the array when full: amortized O(1) a pair)."""
+        end = self._size + pairs.size
+        if end > self._data.size:
+            grown = np.empty(max(end, 2 * self._data.size), np.int64)
+            grown[: self._size] = self._data[: self._size]
+            self._data = grown
+        self._data[self._size : end] = pairs
+        self._size = end
+
+    @property
+    def pairs(self) -> np.ndarray:
+        """The pairs so far (a view: valid until the next ``extend``)."""
+        return self._data[: self._size]
+
+    def __len__(self) -> int:
+        return self._size
+
+
 def graph_index(model: ModelArrays) -> GraphIndex:
     """The index of ``model`` (O(|S| x |A|) once); valid for later models given the pairs changed since."""
     indptr, pairs = predecessor_index(model)

@@ -29,7 +29,7 @@ from sb3_incrl.adapt.updates import Neighbourhood, UpdateResult
 from sb3_incrl.core.detection import DetectionResult
 from sb3_incrl.core.local_detection import detect_online
 from sb3_incrl.core.model import DEPARTS, SLOTS_FULL, ModelArrays, drift_test, record_transition
-from sb3_incrl.core.neighbourhood import graph_index
+from sb3_incrl.core.neighbourhood import PairLog, graph_index
 from sb3_incrl.core.qlearning import EXPLORATIONS, q_update, select_action
 from sb3_incrl.core.table import TransitionTable
 from sb3_incrl.experiments.engine import OptimalTracker, copy_model, greedy_route_is_optimal, stage_record
@@ -172,9 +172,9 @@ def learn_on_surprise(
         "first_surprise_episode": -1,
     }
     continual = strategy.update.continual
-    index, changed = graph_index(model), list[int]()
+    index, changed = graph_index(model), PairLog()
     if continual:  # as IncrementalAdapt when learning starts: Q made the record's values
-        scheme["sweep_backups"] += strategy.update.keep_consistent(q, model, p.gamma, None, index, _flat(changed))
+        scheme["sweep_backups"] += strategy.update.keep_consistent(q, model, p.gamma, None, index, changed.pairs)
     for e, param in enumerate(params):
         s, t = table.start, 0
         while True:
@@ -198,20 +198,20 @@ def learn_on_surprise(
                 break
             t, s, a, s_next, done = (int(x) for x in step)
             if outcome == NEW_PAIR:  # recorded and learned: its value propagated before the next action
-                changed.append(s * q.shape[1] + a)
-                pair = np.array([changed[-1]], np.int64)
+                pair = np.array([s * q.shape[1] + a], np.int64)
+                changed.extend(pair)
                 scheme["sweep_backups"] += strategy.update.keep_consistent(
-                    q, model, p.gamma, pair, index, _flat(changed)
+                    q, model, p.gamma, pair, index, changed.pairs
                 )
             else:
                 surprise = (s, a, float(table.reward[s, a]), s_next, bool(done))
                 model = _adapt(q, model, world, surprise, strategy, p.gamma, scheme)
-                index, changed = graph_index(model), []
+                index, changed = graph_index(model), PairLog()
                 if scheme["first_surprise_episode"] < 0:
                     scheme["first_surprise_episode"] = e + 1
                 record_transition(model, s, a, table.reward[s, a], s_next, bool(done))
                 q_update(q, s, a, table.reward[s, a], s_next, bool(done), p.alpha, p.gamma)
-                changed.append(s * q.shape[1] + a)
+                changed.extend(np.array([s * q.shape[1] + a], np.int64))
             t, s = t + 1, s_next
             if done or t >= p.max_episode_steps:
                 step[0] = t
@@ -222,10 +222,6 @@ def learn_on_surprise(
     record.update(scheme)
     record["planning_backups"] = scheme["sweep_backups"]
     return record
-
-
-def _flat(pairs: list[int]) -> np.ndarray:
-    return np.asarray(pairs, np.int64)
 
 
 def _adapt(
