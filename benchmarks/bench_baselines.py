@@ -1,6 +1,7 @@
 """The baselines after a drift, from the same pre-trained Q and model, as a table (docs/guide/tabular_q.md shows it).
 
     python benchmarks/bench_baselines.py --problem maze --runs 6
+    python benchmarks/bench_baselines.py --publish    # the docs' table: maze, 6 runs, RL with pi*_old first
     python benchmarks/bench_baselines.py --problem shortcut-maze-book --episodes 300 --kappa 1e-3 \
         --methods dyna-q,dyna-q+,prioritized-sweeping,incremental
 
@@ -8,20 +9,67 @@ Per method (mean over runs, epsilon-greedy, the protocol's post-drift schedule):
 over the first 100 episodes, total interaction (learning + detector), planning backups (compute),
 the episode after which the greedy route is first optimal (-1: never) with the real steps until then,
 how many runs got there, and wall seconds.
+
+``--publish`` (Maze-v0, every method of :data:`PUBLISHED`) writes every run's numbers to
+``docs/results/baselines/baselines_maze.json`` and the table (:func:`table_rows`) to
+``docs/results/baselines_maze.csv``, which ``scripts/tables.py`` also writes from the JSON.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+from pathlib import Path
+from typing import Any
 
 import numpy as np
-
 from sb3_incrl.experiments import baselines
 from sb3_incrl.experiments.engine import Protocol, pretrain, stage_rng
 from sb3_incrl.experiments.methods import after_drift
-from sb3_incrl.experiments.registry import METHODS, Method
 from sb3_incrl.experiments.problems import PROBLEMS
+from sb3_incrl.experiments.registry import METHODS, Method
+from sb3_incrl.experiments.results import publish_table
+from sb3_incrl.jsonio import write_json_atomic
+
+ROOT = Path(__file__).resolve().parent.parent
+RAW = ROOT / "docs" / "results" / "baselines" / "baselines_maze.json"
+#: the methods of the published table (docs/guide/tabular_q.md), in its order
+PUBLISHED = "with,incremental,replan,dyna-q,dyna-q+,prioritized-sweeping,prql"
+#: the per-run numbers, in the order of a run's tuple
+FIELDS = ("steps_first_100", "total_steps", "planning_backups", "episodes_to_optimal", "steps_until_optimal",
+          "seconds")
+
+
+def label(method: str, kappa: float) -> str:
+    """A method's row label in the published table."""
+    if method == "incremental":
+        return f"{METHODS[method].label} (m = 12)"
+    if method == "dyna-q+":
+        said = f"{kappa:.0e}".replace("e-0", "e-") if kappa < 0.01 else f"{kappa:g}"  # 1e-3, 0.1
+        return f"{METHODS[method].label} (kappa {said})"
+    return METHODS[method].label
+
+
+def table_rows(raw: dict[str, Any]) -> list[list[str]]:
+    """The published table (``docs/results/baselines_maze.csv``) from every run's numbers, header first: means over
+    the runs; the episode after which the greedy route is first optimal over the runs that got there (and how many
+    never did); bold, the least total interaction."""
+    header = ["method", "mean steps, first 100 episodes",
+              f"total interaction, {raw['episodes']} episodes (learning + detector)", "planning backups",
+              "greedy route optimal after episode"]
+    totals = {m: float(np.mean([r["total_steps"] for r in runs])) for m, runs in raw["methods"].items()}
+    rows = [header]
+    for m, runs in raw["methods"].items():
+        reached = [r["episodes_to_optimal"] for r in runs if r["episodes_to_optimal"] >= 0]
+        first = f"{np.mean(reached):.1f}" if reached else "never"
+        first = "0" if first == "0.0" else first
+        if len(reached) < len(runs):
+            first += f" ({len(runs) - len(reached)}/{len(runs)} never)"
+        total = f"{totals[m]:,.0f}"
+        rows.append([label(m, raw["kappa"]), f"{np.mean([r['steps_first_100'] for r in runs]):,.1f}",
+                     f"**{total}**" if totals[m] == min(totals.values()) else total,
+                     f"{np.mean([r['planning_backups'] for r in runs]):,.0f}", first])
+    return rows
 
 
 def main() -> None:
@@ -32,7 +80,11 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=Protocol.episodes)
     parser.add_argument("--kappa", type=float, default=baselines.DEFAULTS.kappa, help="Dyna-Q+'s bonus weight")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--publish", action="store_true", help="Maze-v0, the published methods; write the raw runs "
+                        "and the docs' table")
     args = parser.parse_args()
+    if args.publish:
+        args.problem, args.methods = "maze", PUBLISHED
     options = dataclasses.replace(baselines.DEFAULTS, kappa=args.kappa)
     METHODS["dyna-q+"] = Method("dyna-q+", "Dyna-Q+", baselines.start_from_old,
                                 baselines.planning_learner("dyna_q_plus", options))
@@ -61,6 +113,14 @@ def main() -> None:
         until = f"{np.nanmean(a[:, 4]):,.0f}" if reached.any() else "-"
         print(f"| {METHODS[m].label} | {a[:, 0].mean():.1f} | {a[:, 1].mean():,.0f} | {a[:, 2].mean():,.0f} | "
               f"{first} | {until} | {int(reached.sum())}/{len(a)} | {a[:, 5].mean():.1f} |")
+    if args.publish:
+        raw = {"problem": args.problem, "runs": args.runs, "episodes": args.episodes, "kappa": args.kappa,
+               "seed": args.seed, "exploration": "epsilon_greedy",
+               "methods": {m: [dict(zip(FIELDS, (None if np.isnan(x) else float(x) for x in run))) for run in rows[m]]
+                           for m in methods}}
+        RAW.parent.mkdir(parents=True, exist_ok=True)
+        write_json_atomic(RAW, raw, indent=1)
+        print(f"wrote {RAW.relative_to(ROOT)} and {publish_table('baselines_maze', table_rows(raw), RAW.parent.parent)}")
 
 
 if __name__ == "__main__":

@@ -198,14 +198,25 @@ def compare(
     return print_table(f"slip {fmt(old)} -> {fmt(new)}, m = {M}", steps)
 
 
-def print_table(title: str, steps: dict[str, list[int]]) -> list[list[str]]:
-    """Mean and median steps per method, and in how many seeds re-measuring was faster; the rows, header first."""
+def summary_rows(title: str, steps: dict[str, list[int]], budget: int | None = None) -> list[list[str]]:
+    """Mean and median steps per method, and in how many seeds re-measuring was faster; the rows, header first.
+    ``budget``: the steps a run that did not reach 95 % counts as, said beside the mean when a run did not."""
     rows = [[title, "mean steps to 95 %", "median", "seeds re-measured is faster (ties)"]]
     for name, values in steps.items():
         wins = sum(r < v for v, r in zip(values, steps["re-measured"]))
         ties = sum(r == v for v, r in zip(values, steps["re-measured"]))
         versus = f"{wins}/{len(values)} ({ties})" if name != "re-measured" else ""
-        rows.append([name, f"{np.mean(values):,.0f}", f"{np.median(values):,.0f}", versus])
+        mean = f"{np.mean(values):,.0f}"
+        missed = 0 if budget is None else sum(v >= budget for v in values)
+        if missed:
+            mean += " (one seed not reached)" if missed == 1 else f" ({missed} seeds not reached)"
+        rows.append([name, mean, f"{np.median(values):,.0f}", versus])
+    return rows
+
+
+def print_table(title: str, steps: dict[str, list[int]], budget: int | None = None) -> list[list[str]]:
+    """:func:`summary_rows`, printed as a Markdown table; the rows, header first."""
+    rows = summary_rows(title, steps, budget)
     print(f"\n| {' | '.join(rows[0])} |")
     print("|---|---:|---:|---:|")
     for row in rows[1:]:

@@ -7,24 +7,35 @@ statistical change test (a false drift there stops the run), then the slip chang
 runs learn on from the same Q and model: continue (no callback), adapted
 (``IncrementalAdapt(test=ChangeTest())``) and re-measured (``update=Remeasure()``). theta is
 1e-4 (the rewards are 0 / 1). The greedy value is evaluated exactly on the new P every 1000
-steps. Prints a table per change; run ``python benchmarks/bench_slip_change_sb3.py [--seeds 5]``.
+steps. Prints a table per change; run ``python benchmarks/bench_slip_change_sb3.py [--seeds 5] [--publish]``
+(``--publish``: the steps per seed to ``docs/results/slip_change_sb3/slip_change_sb3.json`` and the two tables,
+:func:`up_rows` and :func:`down_rows`, to ``docs/results/slip_change_sb3_up.csv`` / ``_down.csv``, which
+``scripts/tables.py`` also writes from the JSON).
 """
 
 from __future__ import annotations
 
 import argparse
 import time
+from fractions import Fraction
+from pathlib import Path
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 
-from bench_slip_change import print_table
+from bench_slip_change import print_table, summary_rows
 from sb3_incrl import IncrementalAdapt, TabularQ
 from sb3_incrl.adapt import ChangeTest, Neighbourhood, Remeasure
 from sb3_incrl.core.model import ModelArrays
 from sb3_incrl.core.stochastic import StochasticTable, greedy_policy, optimal_values, policy_values, table_from_env
 from sb3_incrl.envs.toy_text import ToyTextDrifts
+from sb3_incrl.experiments.results import publish_table
+from sb3_incrl.jsonio import write_json_atomic
+
+ROOT = Path(__file__).resolve().parent.parent
+RAW = ROOT / "docs" / "results" / "slip_change_sb3" / "slip_change_sb3.json"
 
 GAMMA, THETA, CHECK = 0.99, 1e-4, 1000
 UNIFORM, PEAKED = 2 / 3, 0.2
@@ -48,8 +59,9 @@ class StopAtTarget(BaseCallback):
         return True
 
 
-def compare(old: float, new: float, seeds: int, pretrain: int, budget: int) -> None:
-    """One table: steps to 95 % of V* per method over the seeds (the budget when not reached)."""
+def compare(old: float, new: float, seeds: int, pretrain: int, budget: int) -> dict[str, list[int]]:
+    """One table: steps to 95 % of V* per method over the seeds (the budget when not reached); printed, and the
+    steps per method and seed returned."""
     steps: dict[str, list[int]] = {"continue": [], "adapted": [], "re-measured": []}
     plan = Neighbourhood(theta=THETA)
     for seed in range(seeds):
@@ -75,7 +87,34 @@ def compare(old: float, new: float, seeds: int, pretrain: int, budget: int) -> N
             model.learn(budget, callback=CallbackList(adapt + [stop]), reset_num_timesteps=False)
             steps[name].append(budget if stop.reached is None else stop.reached)
             print(f"seed {seed} {name}: {steps[name][-1]:,} steps ({time.perf_counter() - started:.1f} s)", flush=True)
-    print_table(f"SB3 loop, slip p {old:.2g} -> {new:.2g}", steps)
+    print_table(title(old, new), steps, budget)
+    return steps
+
+
+def title(old: float, new: float) -> str:
+    """A table's title: the slip change, p as ``set_slip`` takes it (a decimal, or a fraction such as 2/3)."""
+
+    def said(p: float) -> str:
+        fraction = Fraction(p).limit_denominator(10)
+        return f"{p:g}" if 10 % fraction.denominator == 0 else str(fraction)
+
+    return f"SB3 loop, slip p {said(old)} -> {said(new)}"
+
+
+def change_rows(raw: dict[str, Any], old: float, new: float) -> list[list[str]]:
+    """The table of one change from the raw steps, header first."""
+    (change,) = [c for c in raw["changes"] if (c["old"], c["new"]) == (old, new)]
+    return summary_rows(title(old, new), change["steps"], raw["budget"])
+
+
+def up_rows(raw: dict[str, Any]) -> list[list[str]]:
+    """``docs/results/slip_change_sb3_up.csv``: towards the uniform slip (p 0.2 -> 2/3)."""
+    return change_rows(raw, PEAKED, UNIFORM)
+
+
+def down_rows(raw: dict[str, Any]) -> list[list[str]]:
+    """``docs/results/slip_change_sb3_down.csv``: from the uniform slip (p 2/3 -> 0.2)."""
+    return change_rows(raw, UNIFORM, PEAKED)
 
 
 def main() -> None:
@@ -83,9 +122,17 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, default=5)
     parser.add_argument("--pretrain", type=int, default=300_000)
     parser.add_argument("--budget", type=int, default=100_000)
+    parser.add_argument("--publish", action="store_true", help="write the raw steps and the docs' two tables")
     args = parser.parse_args()
-    for old, new in ((PEAKED, UNIFORM), (UNIFORM, PEAKED)):
-        compare(old, new, args.seeds, args.pretrain, args.budget)
+    changes = [{"old": old, "new": new, "steps": compare(old, new, args.seeds, args.pretrain, args.budget)}
+               for old, new in ((PEAKED, UNIFORM), (UNIFORM, PEAKED))]
+    if args.publish:
+        raw = {"seeds": args.seeds, "pretrain": args.pretrain, "budget": args.budget, "changes": changes}
+        RAW.parent.mkdir(parents=True, exist_ok=True)
+        write_json_atomic(RAW, raw, indent=1)
+        folder = RAW.parent.parent
+        print(f"wrote {RAW.relative_to(ROOT)}, {publish_table('slip_change_sb3_up', up_rows(raw), folder)} and "
+              f"{publish_table('slip_change_sb3_down', down_rows(raw), folder)}")
 
 
 if __name__ == "__main__":

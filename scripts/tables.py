@@ -7,7 +7,7 @@ from its CSV. A column is right-aligned when most of its cells read as numbers.
 
 Some CSVs are themselves written from raw results by a function: :data:`SOURCES` names, per
 table, the raw results file and the function (``path/to/module.py:function``) that turns its JSON
-into the table's rows. Those CSVs are rewritten first. A CSV without an entry there is the
+(or a raw CSV's rows) into the table's rows. Those CSVs are rewritten first. A CSV without an entry there is the
 committed results file itself (written by the benchmark that measured it).
 
     python scripts/tables.py            # rewrite the CSVs from their sources, then every block
@@ -30,7 +30,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 
 #: table name -> (raw results file from the root, ``package.module:function`` or ``script.py:function`` turning
-#: its JSON into the rows). Re-measure, copy the raw file here, run this script: the table changes everywhere.
+#: its JSON (or a raw CSV's rows, a dict per row) into the rows). Re-measure, copy the raw file here, run this
+#: script: the table changes everywhere.
 SOURCES: dict[str, tuple[str, str]] = {
     "scale": ("docs/figures/scale.json", "benchmarks/bench_scale.py:table_rows"),
     "reproduce_maze": ("docs/results/reproduce_maze.json", "sb3_incrl.experiments.results:report_rows"),
@@ -51,6 +52,15 @@ SOURCES: dict[str, tuple[str, str]] = {
     "slip_change_after_alarm": (
         "docs/results/slip_change/after_alarm.json",
         "benchmarks/bench_slip_change.py:after_alarm_rows",
+    ),
+    "baselines_maze": ("docs/results/baselines/baselines_maze.json", "benchmarks/bench_baselines.py:table_rows"),
+    "slip_change_sb3_up": (
+        "docs/results/slip_change_sb3/slip_change_sb3.json",
+        "benchmarks/bench_slip_change_sb3.py:up_rows",
+    ),
+    "slip_change_sb3_down": (
+        "docs/results/slip_change_sb3/slip_change_sb3.json",
+        "benchmarks/bench_slip_change_sb3.py:down_rows",
     ),
 }
 
@@ -123,7 +133,12 @@ def load_function(root: Path, spec: str) -> Callable[[object], Rows]:
     module_spec = importlib.util.spec_from_file_location(f"_tables_{Path(where).stem}", root / where)
     assert module_spec is not None and module_spec.loader is not None, spec
     module = importlib.util.module_from_spec(module_spec)
-    module_spec.loader.exec_module(module)
+    folder = str((root / where).parent)  # as running the script would: its folder first (its sibling imports)
+    sys.path.insert(0, folder)
+    try:
+        module_spec.loader.exec_module(module)
+    finally:
+        sys.path.remove(folder)
     return getattr(module, name)
 
 
@@ -132,7 +147,10 @@ def source_rows(root: Path, name: str) -> Rows | None:
     raw, spec = SOURCES[name]
     if not (root / raw).is_file():
         return None
-    rows = load_function(root, spec)(json.loads((root / raw).read_text(encoding="utf-8")))
+    text = (root / raw).read_text(encoding="utf-8")
+    # a raw CSV (e.g. a benchmark's matrix.csv) is given as its rows, a dict per row; JSON as it reads
+    data = list(csv.DictReader(io.StringIO(text))) if raw.endswith(".csv") else json.loads(text)
+    rows = load_function(root, spec)(data)
     return [[str(cell) for cell in row] for row in rows]
 
 
