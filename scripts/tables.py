@@ -54,6 +54,7 @@ SOURCES: dict[str, tuple[str, str]] = {
         "benchmarks/bench_slip_change.py:after_alarm_rows",
     ),
     "baselines_maze": ("docs/results/baselines/baselines_maze.json", "benchmarks/bench_baselines.py:table_rows"),
+    "warehouse_budget": ("docs/results/warehouse/warehouse_budget.json", "benchmarks/bench_warehouse.py:table_rows"),
     "slip_change_sb3_up": (
         "docs/results/slip_change_sb3/slip_change_sb3.json",
         "benchmarks/bench_slip_change_sb3.py:up_rows",
