@@ -2,7 +2,7 @@
 
 The world is Maze-v0 (the paper's maze, 22 x 22 cells) with a drift every ``--period`` learner
 steps, cycling through the three kinds users meet: an obstacle on the route (the paper's
-(13, 10)), a slip change (each move slips to a perpendicular one with p = 0.1, then back to 0),
+(13, 10)), a slip change (each move slips to a perpendicular one with p = 0.01, then back to 0),
 and a reward change (the goal moves from (1, 19) to (1, 20), then back). Each strategy of
 :func:`strategies` (``IncrementalAdapt()``, ``.paper()``, a ``Sweep`` update, ``NoDetector``, the exact
 test with no detector, and TabularQ alone) learns through the whole schedule with one ``model.learn``
@@ -49,15 +49,23 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
 ENV_ID, GAMMA = "sb3_incrl/Maze-v0", 0.95
+#: the slip of the slip drift. With the maze's -100 for a move into a wall, a slip of 0.1 makes V*(start) negative
+#: (-28.2): the optimal policy never goes for the goal but hides on two cells where no slip hits a wall, so the
+#: goal and obstacle drifts under it changed nothing, and once the slip was undone every learner's Q (negative
+#: everywhere) made a two-cell loop of reward 0 its greedy policy (gap 100 %). With 0.01 the goal stays worth
+#: reaching in every world of the cycle (V*(start) 3.6 to 15.8; :func:`check_cycle`).
+SLIP = 0.01
 #: the cycle of drifts (obstacle, slip, reward; then each undone)
 CYCLE = (
     {"kind": "add_obstacle", "cell": [13, 10]},
-    {"kind": "set_slip", "p": 0.1},
+    {"kind": "set_slip", "p": SLIP},
     {"kind": "move_goal", "cell": [1, 20]},
     {"kind": "remove_obstacle", "cell": [13, 10]},
     {"kind": "set_slip", "p": 0.0},
     {"kind": "move_goal", "cell": [1, 19]},
 )
+#: the cycle of the runs that did not record theirs (a slip of 0.1)
+OLD_CYCLE = tuple({**d, "p": 0.1} if d["kind"] == "set_slip" and d["p"] > 0 else d for d in CYCLE)
 #: a drift is adapted to once the greedy policy's value is within this fraction of V*(start)
 GAP = 0.05
 
@@ -74,6 +82,21 @@ def strategies() -> dict[str, Callable[[], IncrementalAdapt | None]]:
         "no-detector": lambda: IncrementalAdapt(detector=NoDetector()),
         "exact-no-detector": lambda: IncrementalAdapt(test=ExactTest(), detector=NoDetector()),
     }
+
+
+def check_cycle() -> list[float]:
+    """V*(start) in each world of the cycle (after each drift, in order); raises if one is <= 0 (a world where the
+    optimal policy does not go for the goal, so that "adapted to" would mean learning to avoid it)."""
+    world = gym.make(ENV_ID).unwrapped
+    values = []
+    for drift in CYCLE:
+        kwargs = {k: v for k, v in drift.items() if k != "kind"}
+        getattr(world, drift["kind"])(**kwargs)
+        table = world.stochastic_table()
+        values.append(float(optimal_values(table, GAMMA)[1][table.start]))
+    if min(values) <= 0:
+        raise ValueError(f"V*(start) after each drift of the cycle: {values}; every one must be > 0")
+    return values
 
 
 def schedule(steps: int, period: int, n_envs: int) -> list[dict[str, Any]]:
@@ -125,6 +148,7 @@ class Probe(BaseCallback):
         self.drift_at = [k * period for k in range(1, drifts + 1)]
         self.adapted_after: list[int | None] = [None] * drifts
         self.last_gap: list[float | None] = [None] * drifts
+        self.gaps: list[tuple[int, float]] = []  # (step, gap) of every check after the first drift
         self.periods: list[dict[str, Any]] = []
         self.warnings: list[warnings.WarningMessage] = []
         self.started = time.perf_counter()
@@ -147,6 +171,7 @@ class Probe(BaseCallback):
             return
         gap = greedy_gap(self._world(), self.model.q_table)
         self.last_gap[last] = gap
+        self.gaps.append((t, round(gap, 4)))
         if self.adapted_after[last] is None and gap <= GAP:
             self.adapted_after[last] = t - self.drift_at[last]
 
@@ -201,7 +226,9 @@ def soak(
             "drifts": len(drifts),
             "adapted_after": probe.adapted_after,
             "last_gap": probe.last_gap,
+            "gaps": probe.gaps,
             "kinds": [d["kind"] for d in drifts],
+            "cycle": list(CYCLE),
             "warnings": len(probe.warnings),
             "warning_texts": sorted({str(w.message)[:200] for w in probe.warnings}),
             "history": [
@@ -276,6 +303,7 @@ def drift_rows(raw: dict[str, Any]) -> list[list[str]]:
     within 5 % of V*(start), and the gap at the last check before the next drift."""
     rows = [["strategy", "envs", "drift", "at step", "kind", "adapted after (steps)", "gap at the last check"]]
     for r in raw["runs"]:
+        cycle = r.get("cycle", OLD_CYCLE)
         for k in _reached(r):
             after, gap = r["adapted_after"][k], r["last_gap"][k]
             rows.append(
@@ -284,7 +312,7 @@ def drift_rows(raw: dict[str, Any]) -> list[list[str]]:
                     str(r["n_envs"]),
                     str(k + 1),
                     f"{(k + 1) * r['period']:,}",
-                    r["kinds"][k] + (f" {CYCLE[k % len(CYCLE)].get('p', '')}" if "slip" in r["kinds"][k] else ""),
+                    r["kinds"][k] + (f" {cycle[k % len(cycle)]['p']}" if "slip" in r["kinds"][k] else ""),
                     "no" if after is None else f"{after:,}",
                     "-" if gap is None else f"{100 * gap:.1f} %",
                 ]
@@ -306,6 +334,7 @@ def main() -> None:
     args = parser.parse_args()
     if args.full:
         args.steps, args.period, args.check = args.steps if args.steps != 300_000 else 10_000_000, 1_000_000, 10_000
+    print("V*(start) after each drift of the cycle:", ", ".join(f"{v:.2f}" for v in check_cycle()), flush=True)
     chosen = strategies() if args.strategies == "all" else {n: strategies()[n] for n in args.strategies.split(",")}
     raw_path = args.out / "soak" / "soak.json"
     raw_path.parent.mkdir(parents=True, exist_ok=True)
