@@ -15,8 +15,9 @@ logger's keys, the model's record and the warnings so far are recorded, and the 
 (an interrupted run keeps its periods, marked unfinished).
 
 Writes ``docs/results/soak/soak.json`` (every run, per period; a run replaces the earlier one of its
-strategy and env count) and the tables ``docs/results/soak.csv`` and ``docs/results/soak_drifts.csv``
-(:func:`table_rows`, :func:`drift_rows`: ``scripts/tables.py`` makes the same from the JSON). Run one
+strategy and env count) and the tables ``docs/results/soak.csv``, ``docs/results/soak_drifts.csv`` and
+``docs/results/soak_rss.csv`` (:func:`table_rows`, :func:`drift_rows`, :func:`rss_rows`: ``scripts/tables.py``
+makes the same from the JSON). Run one
 strategy per process, so that each peak RSS is its own. ``--full`` is the issue's size: 10^7 steps, a
 drift every 10^6.
 
@@ -64,8 +65,6 @@ CYCLE = (
     {"kind": "set_slip", "p": 0.0},
     {"kind": "move_goal", "cell": [1, 19]},
 )
-#: the cycle of the runs that did not record theirs (a slip of 0.1)
-OLD_CYCLE = tuple({**d, "p": 0.1} if d["kind"] == "set_slip" and d["p"] > 0 else d for d in CYCLE)
 #: a drift is adapted to once the greedy policy's value is within this fraction of V*(start)
 GAP = 0.05
 
@@ -257,6 +256,7 @@ TABLE_HEADER = (
     "peak RSS after period 1 (MiB)",
     "after period 4 (MiB)",
     "at the end (MiB)",
+    "growth from period 1",
     "growth from period 4",
     "drifts adapted to",
     "median steps to adapt",
@@ -270,6 +270,15 @@ def _reached(r: dict[str, Any]) -> list[int]:
     return [k for k in range(r["drifts"]) if (k + 1) * r["period"] < r["steps"]]
 
 
+#: the commit that made IncrementalAdapt() AutoTest(), Route(), Sweep(continual=True); runs that recorded no
+#: cycle were measured before it, with a slip of 0.1
+FORMER = "5f3a845"
+
+
+def _label(r: dict[str, Any]) -> str:
+    return r["strategy"] + ("" if "cycle" in r else f" (before {FORMER}, slip 0.1)")
+
+
 def table_rows(raw: dict[str, Any]) -> list[list[str]]:
     """The soak table (``docs/results/soak.csv``) from ``docs/results/soak/soak.json``."""
     rows = [list(TABLE_HEADER)]
@@ -281,13 +290,14 @@ def table_rows(raw: dict[str, Any]) -> list[list[str]]:
         steps = f"{r['steps']:,}" + ("" if r["finished"] else f" of {r['target_steps']:,} (stopped)")
         rows.append(
             [
-                r["strategy"],
+                _label(r),
                 str(r["n_envs"]),
                 steps,
                 f"{last['steps'] / last['seconds']:,.0f}",
                 f"{first['peak_rss_mib']:.0f}",
                 f"{fourth['peak_rss_mib']:.0f}",
                 f"{last['peak_rss_mib']:.0f}",
+                f"{100 * (last['peak_rss_mib'] / first['peak_rss_mib'] - 1):+.1f} %",
                 f"{100 * (last['peak_rss_mib'] / fourth['peak_rss_mib'] - 1):+.1f} %",
                 f"{len(delays)} / {len(reached)}",
                 f"{int(np.median(delays)):,}" if delays else "-",
@@ -299,22 +309,70 @@ def table_rows(raw: dict[str, Any]) -> list[list[str]]:
 
 
 def drift_rows(raw: dict[str, Any]) -> list[list[str]]:
-    """Per drift of each run (``docs/results/soak_drifts.csv``): its kind, whether and when the greedy policy came
-    within 5 % of V*(start), and the gap at the last check before the next drift."""
-    rows = [["strategy", "envs", "drift", "at step", "kind", "adapted after (steps)", "gap at the last check"]]
+    """Per drift of each run that recorded its cycle (``docs/results/soak_drifts.csv``): its kind, whether and when the greedy policy came
+    within 5 % of V*(start), the gap at the last check before the next drift, and (runs that recorded every check)
+    how many checks of the period's second half were within 5 %, and the largest gap there: whether it stayed."""
+    header = ["strategy", "envs", "drift", "at step", "kind", "adapted after (steps)", "gap at the last check"]
+    rows = [[*header, "checks within 5 % in the period's second half", "largest gap there"]]
     for r in raw["runs"]:
-        cycle = r.get("cycle", OLD_CYCLE)
+        if "cycle" not in r:  # measured with a slip of 0.1, under which the drifts were degenerate (see SLIP)
+            continue
+        cycle = r["cycle"]
         for k in _reached(r):
             after, gap = r["adapted_after"][k], r["last_gap"][k]
+            # the checks of the drift's second half period (runs that recorded every check)
+            start, end = (k + 1) * r["period"], (k + 2) * r["period"]
+            late = [g for t, g in r.get("gaps", ()) if start + (end - start) // 2 <= t < end]
             rows.append(
                 [
-                    r["strategy"],
+                    _label(r),
                     str(r["n_envs"]),
                     str(k + 1),
                     f"{(k + 1) * r['period']:,}",
                     r["kinds"][k] + (f" {cycle[k % len(cycle)]['p']}" if "slip" in r["kinds"][k] else ""),
                     "no" if after is None else f"{after:,}",
                     "-" if gap is None else f"{100 * gap:.1f} %",
+                    f"{sum(g <= GAP for g in late)} / {len(late)}" if late else "-",
+                    f"{100 * max(late):.1f} %" if late else "-",
+                ]
+            )
+    return rows
+
+
+def rss_rows(raw: dict[str, Any]) -> list[list[str]]:
+    """Per period of each run of the issue's size (a drift every 10^6 steps or more; ``docs/results/soak_rss.csv``):
+    peak and current resident memory, the history, the model's record, the logger's keys and the warnings so far."""
+    rows = [
+        [
+            "strategy",
+            "envs",
+            "steps",
+            "peak RSS (MiB)",
+            "RSS now (MiB)",
+            "peak RSS vs period 1",
+            "history records",
+            "model record (KiB)",
+            "logger keys",
+            "warnings",
+        ]
+    ]
+    for r in raw["runs"]:
+        if r["period"] < 1_000_000:
+            continue
+        first = r["periods"][0]["peak_rss_mib"]
+        for p in r["periods"]:
+            rows.append(
+                [
+                    _label(r),
+                    str(r["n_envs"]),
+                    f"{p['steps']:,}",
+                    f"{p['peak_rss_mib']:.1f}",
+                    f"{p['rss_mib']:.1f}",
+                    f"{100 * (p['peak_rss_mib'] / first - 1):+.1f} %",
+                    str(p["history"]),
+                    f"{p['model_record_bytes'] / 1024:.0f}",
+                    str(p["logger_keys"]),
+                    str(p["warnings"]),
                 ]
             )
     return rows
@@ -355,7 +413,7 @@ def main() -> None:
 def write_results(out: Path, raw: dict[str, Any]) -> None:
     """The raw runs (``soak/soak.json``) and the two tables made from them (as ``scripts/tables.py`` makes them)."""
     write_json_atomic(out / "soak" / "soak.json", raw, indent=1)
-    for name, rows in (("soak", table_rows(raw)), ("soak_drifts", drift_rows(raw))):
+    for name, rows in (("soak", table_rows(raw)), ("soak_drifts", drift_rows(raw)), ("soak_rss", rss_rows(raw))):
         text = io.StringIO(newline="")
         csv.writer(text, lineterminator="\n").writerows(rows)
         write_text_atomic(out / f"{name}.csv", text.getvalue())

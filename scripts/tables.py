@@ -42,6 +42,7 @@ SOURCES: dict[str, tuple[str, str]] = {
     "nsgym_eval": ("docs/results/nsgym/nsgym_eval.json", "sb3_incrl.experiments.nsgym_eval:table_rows"),
     "soak": ("docs/results/soak/soak.json", "benchmarks/bench_soak.py:table_rows"),
     "soak_drifts": ("docs/results/soak/soak.json", "benchmarks/bench_soak.py:drift_rows"),
+    "soak_rss": ("docs/results/soak/soak.json", "benchmarks/bench_soak.py:rss_rows"),
     "default_update": ("docs/results/default_update/summary.json", "sb3_incrl.experiments.results:matrix_rows"),
     "detector_modes": ("docs/results/detector_modes/detector_modes.json", "benchmarks/bench_detectors.py:table_rows"),
     "false_drift": ("docs/results/false_drift/false_drift.json", "benchmarks/bench_false_drift.py:table_rows"),
