@@ -9,9 +9,12 @@ the alarms in ``--steps`` outcomes per seed, at ``--rate`` (the default false-al
 
     python benchmarks/bench_reward_modes.py [--seeds 5] [--steps 1000000] [--publish]
 
+It also measures how many visits a deterministic reward change takes to be found: a record of N
+rewards -1, then -100 at every visit (:data:`RECORDS`, at most ``LIMIT`` visits).
+
 ``--publish`` writes the counts to ``docs/results/drift_tests_reward_modes/drift_tests_reward_modes.json``
-and the table (:func:`table_rows`) to ``docs/results/drift_tests_reward_modes.csv``, which
-``scripts/tables.py`` also writes from the JSON.
+and the two tables (:func:`table_rows`, :func:`record_rows`) to ``docs/results/drift_tests_reward_modes.csv``
+and ``drift_tests_record_visits.csv``, which ``scripts/tables.py`` also writes from the JSON.
 """
 
 from __future__ import annotations
@@ -66,6 +69,35 @@ def count_alarms(model, stats, p_rare, noise, n, h, rng):
     return alarms, stats.reward_varied[0, 0, 0]
 
 
+#: the record lengths N of the visits-until-found measurement, and its most visits
+RECORDS = (2, 5, 10, 20, 50, 100, 1000, 10000)
+LIMIT = 100_000
+
+
+@nb.njit(cache=True)
+def visits_until_found(model, stats, record, limit, h):
+    """Visits of -100 until the alarm after a record of ``record`` rewards -1 (-1: none in ``limit`` visits)."""
+    for _ in range(record):
+        change_test(model, stats, 0, 0, -1.0, 0, False, h)
+        record_transition(model, 0, 0, -1.0, 0, False)
+    for visit in range(limit):
+        verdict = change_test(model, stats, 0, 0, -100.0, 0, False, h)
+        record_transition(model, 0, 0, -100.0, 0, False)
+        if verdict != NO_CHANGE:
+            return visit + 1
+    return -1
+
+
+def record_rows(raw: dict[str, Any]) -> list[list[str]]:
+    """The visits-until-found table (one row of record lengths, one of visits), header first."""
+    found = raw["record_visits"]
+    never = f"none in 10^{len(str(raw['record_limit'])) - 1}"
+    return [
+        ["record N", *(str(n) for n in found["records"])],
+        ["visits of -100 until the alarm", *(never if v < 0 else str(v) for v in found["visits"])],
+    ]
+
+
 def measure(seeds: int, steps: int, rate: float) -> list[dict[str, Any]]:
     """One row per case: its alarms per seed and the test that judged the slot."""
     h = threshold(rate)
@@ -118,12 +150,21 @@ def main() -> None:
         "false_alarm_rate": args.rate,
         "rows": measure(args.seeds, args.steps, args.rate),
     }
+    h = threshold(args.rate)
+    visits = [int(visits_until_found(empty_model(1, 1, 4), empty_stats(1, 1, 4), n, LIMIT, h)) for n in RECORDS]
+    raw["record_limit"] = LIMIT
+    raw["record_visits"] = {"records": list(RECORDS), "visits": visits}
+    for row in record_rows(raw):
+        print(" | ".join(row))
     for row in table_rows(raw):
         print(" | ".join(row))
     if args.publish:
         RAW.parent.mkdir(parents=True, exist_ok=True)
         write_json_atomic(RAW, raw, indent=1)
-        print(f"wrote {RAW.relative_to(ROOT)} and {publish_table(NAME, table_rows(raw), RAW.parent.parent)}")
+        record_csv = publish_table("drift_tests_record_visits", record_rows(raw), RAW.parent.parent)
+        print(
+            f"wrote {RAW.relative_to(ROOT)}, {publish_table(NAME, table_rows(raw), RAW.parent.parent)} and {record_csv}"
+        )
 
 
 if __name__ == "__main__":

@@ -50,12 +50,38 @@ SOURCES: dict[str, tuple[str, str]] = {
         "docs/results/drift_tests_reward_modes/drift_tests_reward_modes.json",
         "benchmarks/bench_reward_modes.py:table_rows",
     ),
+    "drift_tests_record_visits": (
+        "docs/results/drift_tests_reward_modes/drift_tests_reward_modes.json",
+        "benchmarks/bench_reward_modes.py:record_rows",
+    ),
     "slip_change_after_alarm": (
         "docs/results/slip_change/after_alarm.json",
         "benchmarks/bench_slip_change.py:after_alarm_rows",
     ),
     "baselines_maze": ("docs/results/baselines/baselines_maze.json", "benchmarks/bench_baselines.py:table_rows"),
     "warehouse_budget": ("docs/results/warehouse/warehouse_budget.json", "benchmarks/bench_warehouse.py:table_rows"),
+    # `sb3-incrl benchmark` runs: their matrix.csv (cells with their seconds) and summary.json (the limits)
+    "benchmark_matrix_example": (
+        "docs/results/benchmark/matrix_example/matrix.csv",
+        "sb3_incrl.experiments.benchmark:published_matrix",
+    ),
+    "benchmark_matrix": (
+        "docs/results/benchmark/matrix/matrix.csv",
+        "sb3_incrl.experiments.benchmark:published_matrix",
+    ),
+    "benchmark_limits": (
+        "docs/results/benchmark/matrix/summary.json",
+        "sb3_incrl.experiments.benchmark:published_limits",
+    ),
+    "benchmark_stochastic": (
+        "docs/results/benchmark/stochastic/matrix.csv",
+        "sb3_incrl.experiments.benchmark:published_stochastic",
+    ),
+    "benchmark_stochastic_limit": (
+        "docs/results/benchmark/stochastic/summary.json",
+        "sb3_incrl.experiments.benchmark:published_stochastic_limit",
+    ),
+    "minigrid_distshift": ("docs/results/minigrid/minigrid_distshift.json", "benchmarks/bench_minigrid.py:table_rows"),
     "slip_change_sb3_up": (
         "docs/results/slip_change_sb3/slip_change_sb3.json",
         "benchmarks/bench_slip_change_sb3.py:up_rows",

@@ -62,6 +62,27 @@ def test_one_number_edited_by_hand_fails_the_check_and_the_generator_restores_it
     assert tables.main(["--check", "--root", str(root)]) == 0
 
 
+def test_a_number_edited_by_hand_in_a_measured_csv_and_its_page_alike_fails_the_check(
+    tmp_path: pathlib.Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A table with raw results is checked against them too: editing its CSV and page together is caught."""
+    root = copy_of_repository(tmp_path)
+    csv_path, page = root / "docs" / "results" / "false_drift.csv", root / "docs" / "drift_tests.md"
+    for path, cell in ((csv_path, '"{}"'), (page, "| {} |")):  # the mean delay of the drift row at 1e-8
+        text = path.read_text()
+        assert text.count(cell.format("3,082")) == 1, path
+        path.write_text(text.replace(cell.format("3,082"), cell.format("3,083")))
+
+    assert tables.main(["--check", "--root", str(root)]) == 1
+    _, err = capsys.readouterr()
+    assert err == (
+        "docs/results/false_drift.csv differs from what docs/results/false_drift/false_drift.json gives\n"
+        "docs/drift_tests.md: table 'false_drift' differs from docs/results/false_drift.csv\n"
+    )
+    assert tables.main(["--root", str(root)]) == 0
+    assert '"3,082"' in csv_path.read_text() and "| 3,083 |" not in page.read_text()
+
+
 def test_a_changed_raw_result_reaches_its_csv_and_every_page(tmp_path: pathlib.Path) -> None:
     pytest.importorskip("numba")
     root = copy_of_repository(tmp_path)

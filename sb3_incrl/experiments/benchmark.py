@@ -326,60 +326,164 @@ def _fmt(value: float | None, digits: int = 0) -> str:
     return "never" if value is None else f"{value:,.{digits}f}"
 
 
-def matrix_table(cells: Sequence[Mapping[str, Any]]) -> str:
-    """The matrix as Markdown (printed, pasted in docs/benchmark.md)."""
-    lines = [
-        "| problem | exploration | method | steps/episode, first 100 | total interaction | / limit "
-        "| episodes to optimal | detector steps | planning backups | seconds |",
-        "|---|---|---|---:|---:|---:|---:|---:|---:|---:|",
+def _markdown(rows: Sequence[Sequence[str]], text_columns: int) -> str:
+    """Rows (header first) as a Markdown table, the first ``text_columns`` left-aligned, the others right."""
+    rule = "|" + "|".join(["---"] * text_columns + ["---:"] * (len(rows[0]) - text_columns)) + "|"
+    lines = ["| " + " | ".join(row) + " |" for row in rows]
+    return "\n".join([lines[0], rule, *lines[1:]])
+
+
+def matrix_table_rows(cells: Sequence[Mapping[str, Any]]) -> list[list[str]]:
+    """The matrix's table, header first: one row per cell (what ``docs/benchmark.md``'s matrices show)."""
+    rows = [
+        [
+            "problem",
+            "exploration",
+            "method",
+            "steps/episode, first 100",
+            "total interaction",
+            "/ limit",
+            "episodes to optimal",
+            "detector steps",
+            "planning backups",
+            "seconds",
+        ]
     ]
     for c in cells:
         reach = _fmt(c["episodes_to_optimal"], 1)
         if c["runs_never_optimal"]:
             reach += f" ({c['runs_never_optimal']}/{c['runs']} never)"
-        lines.append(
-            f"| {c['problem']} | {c['exploration']} | {c['method']} | {_fmt(c['mean_steps_early'], 1)} "
-            f"| {_fmt(c['total_steps'])} "
-            f"+- {_fmt(c['total_steps_se'])} | {c['ratio_to_limit']:.3f} | {reach} "
-            f"| {_fmt(c['detector_steps'])} | {_fmt(c['planning_backups'])} | {c['seconds']:.3f} |"
+        rows.append(
+            [
+                c["problem"],
+                c["exploration"],
+                c["method"],
+                _fmt(c["mean_steps_early"], 1),
+                f"{_fmt(c['total_steps'])} +- {_fmt(c['total_steps_se'])}",
+                f"{c['ratio_to_limit']:.3f}",
+                reach,
+                _fmt(c["detector_steps"]),
+                _fmt(c["planning_backups"]),
+                f"{c['seconds']:.3f}",
+            ]
         )
-    return "\n".join(lines)
+    return rows
+
+
+def matrix_table(cells: Sequence[Mapping[str, Any]]) -> str:
+    """The matrix as Markdown (printed; ``docs/benchmark.md`` publishes it from ``matrix.csv``)."""
+    return _markdown(matrix_table_rows(cells), 3)
+
+
+def limits_table_rows(limits: Mapping[tuple[str, str], Mapping[str, Any]]) -> list[list[str]]:
+    """The physical limits, header first: per problem and exploration, random and first-index ties (a stochastic
+    problem's "optimal route" is the greedy Q* policy's expected episode length)."""
+    rows = [["problem", "exploration", "optimal route", "limit (random ties)", "limit (first-index ties)"]]
+    for (problem, exploration), lim in limits.items():
+        first, route = lim.get("total_first_index_ties"), lim["optimal_steps"]
+        rows.append(
+            [
+                problem,
+                exploration,
+                str(route) if isinstance(route, int) else f"{route:.1f}",
+                f"{lim['total']:,.1f}",
+                "-" if first is None else f"{first:,.1f}",
+            ]
+        )
+    return rows
 
 
 def limits_table(limits: Mapping[tuple[str, str], Mapping[str, Any]]) -> str:
-    """The physical limits as Markdown: per problem and exploration, random and first-index ties
-    (a stochastic problem's "optimal route" is the greedy Q* policy's expected episode length)."""
-    lines = [
-        "| problem | exploration | optimal route | limit (random ties) | limit (first-index ties) |",
-        "|---|---|---:|---:|---:|",
-    ]
-    for (problem, exploration), lim in limits.items():
-        first, route = lim.get("total_first_index_ties"), lim["optimal_steps"]
-        lines.append(
-            f"| {problem} | {exploration} | {route if isinstance(route, int) else f'{route:.1f}'} "
-            f"| {lim['total']:,.1f} | {'-' if first is None else f'{first:,.1f}'} |"
-        )
-    return "\n".join(lines)
+    """The physical limits as Markdown (:func:`limits_table_rows`)."""
+    return _markdown(limits_table_rows(limits), 2)
 
 
-def stochastic_table(cells: Sequence[Mapping[str, Any]]) -> str:
-    """The stochastic problems' cells as Markdown: steps until the greedy policy is within 5 % of V*(start) first."""
-    lines = [
-        "| problem | method | episodes to optimal | steps to optimal | steps/episode, first 100 | total interaction "
-        "| / limit | last greedy policy's gap to V* | changes found | planning backups | seconds |",
-        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+def stochastic_table_rows(cells: Sequence[Mapping[str, Any]]) -> list[list[str]]:
+    """The stochastic problems' cells, header first: steps until the greedy policy is within 5 % of V*(start)."""
+    rows = [
+        [
+            "problem",
+            "method",
+            "episodes to optimal",
+            "steps to optimal",
+            "steps/episode, first 100",
+            "total interaction",
+            "/ limit",
+            "last greedy policy's gap to V*",
+            "changes found",
+            "planning backups",
+            "seconds",
+        ]
     ]
     for c in cells:
         never = f" ({c['runs_never_optimal']}/{c['runs']} never)" if c["runs_never_optimal"] else ""
         reached_se = "" if c["steps_to_optimal"] is None else f" +- {_fmt(c['steps_to_optimal_se'])}"
-        lines.append(
-            f"| {c['problem']} | {c['method']} | {_fmt(c['episodes_to_optimal'], 1)}{never} "
-            f"| {_fmt(c['steps_to_optimal'])}{reached_se} "
-            f"| {_fmt(c['mean_steps_early'], 1)} | {_fmt(c['total_steps'])} +- {_fmt(c['total_steps_se'])} "
-            f"| {c['ratio_to_limit']:.3f} | {100 * c['final_value_gap']:.1f} % | {c['changes_found']:.1f} "
-            f"| {_fmt(c['planning_backups'])} | {c['seconds']:.3f} |"
+        rows.append(
+            [
+                c["problem"],
+                c["method"],
+                f"{_fmt(c['episodes_to_optimal'], 1)}{never}",
+                f"{_fmt(c['steps_to_optimal'])}{reached_se}",
+                _fmt(c["mean_steps_early"], 1),
+                f"{_fmt(c['total_steps'])} +- {_fmt(c['total_steps_se'])}",
+                f"{c['ratio_to_limit']:.3f}",
+                f"{100 * c['final_value_gap']:.1f} %",
+                f"{c['changes_found']:.1f}",
+                _fmt(c["planning_backups"]),
+                f"{c['seconds']:.3f}",
+            ]
         )
-    return "\n".join(lines)
+    return rows
+
+
+def stochastic_table(cells: Sequence[Mapping[str, Any]]) -> str:
+    """The stochastic problems' cells as Markdown (:func:`stochastic_table_rows`)."""
+    return _markdown(stochastic_table_rows(cells), 2)
+
+
+#: ``matrix.csv``'s columns that are counts (the others but the names are numbers, "" where a cell has none)
+_COUNT_COLUMNS = ("runs", "runs_never_optimal")
+_NAME_COLUMNS = ("problem", "exploration", "kind", "method")
+
+
+def cells_from_matrix_csv(rows: Sequence[Mapping[str, str]]) -> list[dict[str, Any]]:
+    """``matrix.csv``'s rows (as ``csv.DictReader`` reads them) back as the cells it was written from."""
+
+    def value(column: str, text: str) -> Any:
+        if column in _NAME_COLUMNS:
+            return text
+        if text == "":
+            return None
+        return int(text) if column in _COUNT_COLUMNS else float(text)
+
+    return [{column: value(column, text) for column, text in row.items()} for row in rows]
+
+
+def published_matrix(rows: Sequence[Mapping[str, str]]) -> list[list[str]]:
+    """A published matrix (``scripts/tables.py``'s source) from a run's ``matrix.csv``."""
+    return matrix_table_rows(cells_from_matrix_csv(rows))
+
+
+def published_stochastic(rows: Sequence[Mapping[str, str]]) -> list[list[str]]:
+    """The published stochastic table from a run's ``matrix.csv`` (its stochastic cells)."""
+    return stochastic_table_rows([c for c in cells_from_matrix_csv(rows) if c["kind"] == STOCHASTIC.name])
+
+
+def published_stochastic_limit(summary: Mapping[str, Any]) -> list[list[str]]:
+    """The stochastic problems' limits from a run's ``summary.json``: per episode (a constant epsilon gives every
+    episode the same expected length) and over the run's episodes."""
+    protocol = summary["config"]["stochastic_protocol"]
+    episodes = protocol["episodes"]
+    rows = [[f"limit ({episodes} episodes, epsilon {protocol['epsilon']:g})", "per episode", "total"]]
+    for key, lim in summary["limits"].items():
+        rows.append([key.split("/")[0], f"{lim['total'] / episodes:.2f}", f"{lim['total']:,.1f}"])
+    return rows
+
+
+def published_limits(summary: Mapping[str, Any]) -> list[list[str]]:
+    """The published limits from a run's ``summary.json``."""
+    limits = {tuple(key.split("/")): lim for key, lim in summary["limits"].items()}
+    return limits_table_rows(limits)
 
 
 def _union(per_problem: Mapping[str, list[str]], problems: Sequence[str]) -> list[str]:
