@@ -28,8 +28,7 @@ from sb3_incrl.experiments.engine import Protocol, pretrain, stage_rng
 from sb3_incrl.experiments.methods import after_drift
 from sb3_incrl.experiments.problems import PROBLEMS
 from sb3_incrl.experiments.registry import METHODS, Method
-from sb3_incrl.experiments.results import publish_table
-from sb3_incrl.jsonio import write_json_atomic
+from sb3_incrl.experiments.results import publish_results
 
 ROOT = Path(__file__).resolve().parent.parent
 RAW = ROOT / "docs" / "results" / "baselines" / "baselines_maze.json"
@@ -118,9 +117,8 @@ def main() -> None:
                "seed": args.seed, "exploration": "epsilon_greedy",
                "methods": {m: [dict(zip(FIELDS, (None if np.isnan(x) else float(x) for x in run))) for run in rows[m]]
                            for m in methods}}
-        RAW.parent.mkdir(parents=True, exist_ok=True)
-        write_json_atomic(RAW, raw, indent=1)
-        print(f"wrote {RAW.relative_to(ROOT)} and {publish_table('baselines_maze', table_rows(raw), RAW.parent.parent)}")
+        written = publish_results(RAW, raw, {"baselines_maze": table_rows(raw)})
+        print("wrote " + ", ".join(str(path.relative_to(ROOT)) for path in written))
 
 
 if __name__ == "__main__":

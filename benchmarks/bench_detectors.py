@@ -32,8 +32,7 @@ from sb3_incrl.core.qlearning import EPSILON_GREEDY, run_episodes
 from sb3_incrl.core.rng import make_rng
 from sb3_incrl.core.table import TransitionTable
 from sb3_incrl.envs import DriftSchedule
-from sb3_incrl.experiments.results import publish_table
-from sb3_incrl.jsonio import write_json_atomic
+from sb3_incrl.experiments.results import publish_results
 from stable_baselines3.common.callbacks import BaseCallback
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -109,9 +108,8 @@ def main() -> None:
     if args.publish:
         raw = {"episodes": args.episodes, "seeds": args.seeds, "epsilon": 0.1, "problems": problems,
                "detectors": list(DETECTOR_ALIASES), "runs": runs}
-        RAW.parent.mkdir(parents=True, exist_ok=True)
-        write_json_atomic(RAW, raw, indent=1)
-        print(f"wrote {RAW.relative_to(ROOT)} and {publish_table('detector_modes', table_rows(raw), RAW.parent.parent)}")
+        written = publish_results(RAW, raw, {"detector_modes": table_rows(raw)})
+        print("wrote " + ", ".join(str(path.relative_to(ROOT)) for path in written))
 
 
 def report(problem: str, episodes: int, seeds: int) -> list[dict[str, Any]]:

@@ -39,8 +39,7 @@ from sb3_incrl.core.stochastic import (
     optimal_values,
     table_from_env,
 )
-from sb3_incrl.experiments.results import publish_table
-from sb3_incrl.jsonio import write_json_atomic
+from sb3_incrl.experiments.results import publish_results
 
 ROOT = Path(__file__).resolve().parent.parent
 RAW = ROOT / "docs" / "results" / "false_drift" / "false_drift.json"
@@ -152,9 +151,8 @@ def main() -> None:
     args = parser.parse_args()
     raw = {"epsilon": EPSILON, "alpha": ALPHA, "rows": measure(args.rates, args.seeds, args.steps)}
     if args.publish:
-        RAW.parent.mkdir(parents=True, exist_ok=True)
-        write_json_atomic(RAW, raw, indent=1)
-        print(f"wrote {RAW.relative_to(ROOT)} and {publish_table('false_drift', table_rows(raw), RAW.parent.parent)}")
+        written = publish_results(RAW, raw, {"false_drift": table_rows(raw)})
+        print("wrote " + ", ".join(str(path.relative_to(ROOT)) for path in written))
 
 
 if __name__ == "__main__":

@@ -44,8 +44,7 @@ def main() -> None:
     example = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(example)
 
-    from sb3_incrl.experiments.results import publish_table
-    from sb3_incrl.jsonio import write_json_atomic
+    from sb3_incrl.experiments.results import publish_results
 
     seeds = []
     for seed in range(args.seeds):
@@ -67,11 +66,8 @@ def main() -> None:
     for row in table_rows(raw):
         print(" | ".join(row))
     if args.publish:
-        RAW.parent.mkdir(parents=True, exist_ok=True)
-        write_json_atomic(RAW, raw, indent=1)
-        print(
-            f"wrote {RAW.relative_to(ROOT)} and {publish_table('minigrid_distshift', table_rows(raw), RAW.parent.parent)}"
-        )
+        written = publish_results(RAW, raw, {"minigrid_distshift": table_rows(raw)})
+        print("wrote " + ", ".join(str(path.relative_to(ROOT)) for path in written))
 
 
 if __name__ == "__main__":

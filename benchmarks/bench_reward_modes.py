@@ -37,8 +37,7 @@ from sb3_incrl.core.change_test import (
 from sb3_incrl.core.model import empty_model, record_transition
 from sb3_incrl.core.rng import make_rng, random_uniform
 from sb3_incrl.core.stochastic import gaussian
-from sb3_incrl.experiments.results import publish_table
-from sb3_incrl.jsonio import write_json_atomic
+from sb3_incrl.experiments.results import publish_results
 
 ROOT = Path(__file__).resolve().parent.parent
 NAME = "drift_tests_reward_modes"
@@ -159,12 +158,8 @@ def main() -> None:
     for row in table_rows(raw):
         print(" | ".join(row))
     if args.publish:
-        RAW.parent.mkdir(parents=True, exist_ok=True)
-        write_json_atomic(RAW, raw, indent=1)
-        record_csv = publish_table("drift_tests_record_visits", record_rows(raw), RAW.parent.parent)
-        print(
-            f"wrote {RAW.relative_to(ROOT)}, {publish_table(NAME, table_rows(raw), RAW.parent.parent)} and {record_csv}"
-        )
+        written = publish_results(RAW, raw, {NAME: table_rows(raw), "drift_tests_record_visits": record_rows(raw)})
+        print("wrote " + ", ".join(str(path.relative_to(ROOT)) for path in written))
 
 
 if __name__ == "__main__":

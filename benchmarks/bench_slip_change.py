@@ -40,8 +40,7 @@ from sb3_incrl.core.stochastic import (
 from sb3_incrl.core.neighbourhood import OUTSIDE
 from sb3_incrl.core.sweeping import sweep_in_place
 from sb3_incrl.envs.nsgym import slip_change_tables
-from sb3_incrl.experiments.results import publish_table
-from sb3_incrl.jsonio import write_json_atomic
+from sb3_incrl.experiments.results import publish_results, publish_table
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -127,10 +126,8 @@ def main() -> None:
         for row in after_alarm_rows(raw):
             print(" | ".join(row))
         if args.publish:
-            AFTER_ALARM_RAW.parent.mkdir(parents=True, exist_ok=True)
-            write_json_atomic(AFTER_ALARM_RAW, raw, indent=1)
-            print(f"wrote {AFTER_ALARM_RAW.relative_to(ROOT)} and "
-                  f"{publish_table('slip_change_after_alarm', after_alarm_rows(raw), ROOT / 'docs' / 'results')}")
+            written = publish_results(AFTER_ALARM_RAW, raw, {"slip_change_after_alarm": after_alarm_rows(raw)})
+            print("wrote " + ", ".join(str(path.relative_to(ROOT)) for path in written))
         return
     changes = [(args.old, args.new)] if args.old and args.new else [(PEAKED, UNIFORM), (UNIFORM, PEAKED)]
     for old, new in changes:

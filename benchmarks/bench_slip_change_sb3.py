@@ -22,17 +22,15 @@ from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
-import numpy as np
-from stable_baselines3.common.callbacks import BaseCallback, CallbackList
-
-from bench_slip_change import print_table, summary_rows
 from sb3_incrl import IncrementalAdapt, TabularQ
 from sb3_incrl.adapt import ChangeTest, Neighbourhood, Remeasure
 from sb3_incrl.core.model import ModelArrays
 from sb3_incrl.core.stochastic import StochasticTable, greedy_policy, optimal_values, policy_values, table_from_env
 from sb3_incrl.envs.toy_text import ToyTextDrifts
-from sb3_incrl.experiments.results import publish_table
-from sb3_incrl.jsonio import write_json_atomic
+from sb3_incrl.experiments.results import publish_results
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList
+
+from bench_slip_change import print_table, summary_rows
 
 ROOT = Path(__file__).resolve().parent.parent
 RAW = ROOT / "docs" / "results" / "slip_change_sb3" / "slip_change_sb3.json"
@@ -128,11 +126,8 @@ def main() -> None:
                for old, new in ((PEAKED, UNIFORM), (UNIFORM, PEAKED))]
     if args.publish:
         raw = {"seeds": args.seeds, "pretrain": args.pretrain, "budget": args.budget, "changes": changes}
-        RAW.parent.mkdir(parents=True, exist_ok=True)
-        write_json_atomic(RAW, raw, indent=1)
-        folder = RAW.parent.parent
-        print(f"wrote {RAW.relative_to(ROOT)}, {publish_table('slip_change_sb3_up', up_rows(raw), folder)} and "
-              f"{publish_table('slip_change_sb3_down', down_rows(raw), folder)}")
+        written = publish_results(RAW, raw, {"slip_change_sb3_up": up_rows(raw), "slip_change_sb3_down": down_rows(raw)})
+        print("wrote " + ", ".join(str(path.relative_to(ROOT)) for path in written))
 
 
 if __name__ == "__main__":

@@ -56,8 +56,7 @@ def main() -> None:
     parser.add_argument("--publish", action="store_true", help="write the raw means and the docs' table")
     args = parser.parse_args()
     sys.path.insert(0, str(ROOT / "tests"))  # the test module holds the measurement (and its conftest schedule)
-    from sb3_incrl.experiments.results import publish_table
-    from sb3_incrl.jsonio import write_json_atomic
+    from sb3_incrl.experiments.results import publish_results
 
     import test_warehouse
 
@@ -70,11 +69,8 @@ def main() -> None:
     for row in table_rows(raw):
         print(" | ".join(row))
     if args.publish:
-        RAW.parent.mkdir(parents=True, exist_ok=True)
-        write_json_atomic(RAW, raw, indent=1)
-        print(
-            f"wrote {RAW.relative_to(ROOT)} and {publish_table('warehouse_budget', table_rows(raw), RAW.parent.parent)}"
-        )
+        written = publish_results(RAW, raw, {"warehouse_budget": table_rows(raw)})
+        print("wrote " + ", ".join(str(path.relative_to(ROOT)) for path in written))
 
 
 if __name__ == "__main__":

@@ -129,3 +129,15 @@ def test_a_table_a_benchmark_publishes_reaches_its_page(tmp_path: pathlib.Path) 
     assert page.read_text() == (
         "# Speed\n\n<!-- table: speed -->\n| env | steps/s |\n|---|---:|\n| Maze-v0 | 66,964/s |\n<!-- /table -->\n\nMeasured.\n"
     )
+
+
+def test_a_benchmark_publishes_its_raw_results_and_the_tables_written_from_them(tmp_path: pathlib.Path) -> None:
+    from sb3_incrl.experiments.results import publish_results
+
+    raw = {"runs": [{"steps": 1234}, {"steps": 1236}]}
+    rows = [["method", "mean steps"], ["a", "1,235"]]
+    written = publish_results(tmp_path / "docs" / "results" / "topic" / "topic.json", raw, {"topic": rows})
+    assert written == [tmp_path / "docs" / "results" / "topic" / "topic.json", tmp_path / "docs" / "results" / "topic.csv"]
+    assert json.loads(written[0].read_text()) == raw
+    assert tables.read_rows(written[1]) == rows
+

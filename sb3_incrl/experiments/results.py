@@ -32,7 +32,7 @@ import numpy as np
 
 from sb3_incrl.experiments.methods import PAPER_METHODS
 from sb3_incrl.experiments.registry import method_label
-from sb3_incrl.jsonio import write_text_atomic
+from sb3_incrl.jsonio import write_json_atomic, write_text_atomic
 
 #: episodes after the drift averaged in the summary's first column (the paper's early phase)
 EARLY_EPISODES = 100
@@ -87,6 +87,17 @@ def publish_table(name: str, rows: Iterable[Sequence[Any]], folder: str | os.Pat
     path.parent.mkdir(parents=True, exist_ok=True)
     write_csv_atomic(path, rows, lineterminator="\n")  # as scripts/tables.py writes every results CSV
     return path
+
+
+def publish_results(raw_path: str | os.PathLike, raw: Any, tables: Mapping[str, Iterable[Sequence[Any]]]) -> list[Path]:
+    """Write a benchmark's raw results as JSON at ``raw_path`` (``docs/results/<topic>/<name>.json``) and each
+    table written from them with :func:`publish_table` into ``docs/results`` (``raw_path``'s grandparent),
+    where ``scripts/tables.py``'s ``SOURCES`` names the function that writes it from that raw file; the
+    paths written, the raw file first."""
+    raw_path = Path(raw_path)
+    raw_path.parent.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(raw_path, raw, indent=1)
+    return [raw_path, *(publish_table(name, rows, raw_path.parent.parent) for name, rows in tables.items())]
 
 
 def _mean(values: Iterable[float]) -> float | None:
