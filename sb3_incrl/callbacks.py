@@ -130,7 +130,8 @@ class IncrementalAdapt(BaseCallback):
     ``stochastic_visits`` of its own visits is stochastic: the model keeps both outcomes (so the exact test no
     longer judges it; ``AutoTest`` hands over to the change test), it is re-planned at the next step, and the
     re-plan is counted inside that change's record (``replans``, ``stochastic_pairs``). Such a record, and a
-    change the statistical test found, stays open for ``merge_window`` learner steps after its last detection:
+    change the statistical test found, stays open for ``merge_window`` learner steps after its last detection
+    (for the statistical test's next detection, for as long as the record has been open if that is longer):
     a surprise or a statistical change within them counts inside it too (``merged``, its pairs added to
     ``drift_pair_list``, its detector steps and sweeps added), so a slip change writes a handful of records,
     not one per slipping step. Records of a deterministic world (an obstacle, a moved goal) are unchanged.
@@ -414,12 +415,17 @@ class IncrementalAdapt(BaseCallback):
             self._count_replan(record, result, time.perf_counter() - started)
             arrays = self.model.env_model.arrays
 
-    def _open_now(self) -> dict[str, Any] | None:
-        """The latest record, if it is a stochastic change whose last detection is within ``merge_window`` steps."""
+    def _open_now(self, statistical: bool) -> dict[str, Any] | None:
+        """The latest record, if it is a stochastic change whose last detection is within ``merge_window`` steps;
+        for a detection of the statistical test, also within as many steps as the record has been open: it finds
+        a change's rarely visited pairs ever later, so the gaps between one change's detections grow with its age."""
         if not self.history:
             return None
         last = self.history[-1]
-        recent = self.model.num_timesteps - last["last_timestep"] <= self.merge_window
+        window = self.merge_window
+        if statistical:
+            window = max(window, last["last_timestep"] - last["timestep"])
+        recent = self.model.num_timesteps - last["last_timestep"] <= window
         return last if last["stochastic"] and recent else None
 
     def _shows_stochastic(self) -> None:
@@ -516,7 +522,7 @@ class IncrementalAdapt(BaseCallback):
                 record = self._history_record([], detection, result, seconds)
                 record.update(cause=monitor.cause, detector="none")
                 record["stochastic"] = True  # the change test's changes: stochastic outcomes
-                open_record = self._open_now()
+                open_record = self._open_now(statistical=True)
                 if open_record is not None:
                     self._merge(open_record, record)
                 else:
@@ -612,7 +618,7 @@ class IncrementalAdapt(BaseCallback):
         record.update(cause=cause, detector=str(detector))
         if surprises is not None and surprises.taken is not None:
             self._clear_scratch(surprises.taken)
-        open_record = self._open_now() if cause == "surprise" else None
+        open_record = self._open_now(statistical=False) if cause == "surprise" else None
         if open_record is not None:
             self._merge(open_record, record)
         else:

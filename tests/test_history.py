@@ -56,6 +56,18 @@ def test_a_slip_change_is_one_record_with_its_replans_inside(name: str) -> None:
     assert np.isfinite(model.q_table).all()
 
 
+def test_the_change_tests_later_detections_of_a_change_stay_inside_its_record() -> None:
+    # the test finds a change's rarely visited pairs ever later: gaps longer than merge_window, but shorter than the
+    # record has been open, still count inside it (with a 500-step window: 3 records before, measured)
+    adapt = IncrementalAdapt(test=AutoTest(), detector=NoDetector())
+    adapt.merge_window = 500
+    slip_change(adapt, 8_000)
+    assert len(adapt.history) <= 2
+    first = adapt.history[0]
+    assert first["stochastic"] and first["merged"] >= 1
+    assert first["last_timestep"] - first["timestep"] > adapt.merge_window
+
+
 def test_the_exact_test_counts_a_slipping_pair_inside_its_change() -> None:
     adapt = STRATEGIES["exact, no detector"]()
     slip_change(adapt, 8_000)
