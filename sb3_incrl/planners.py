@@ -13,7 +13,7 @@ is kept as plain numpy attributes, so ``save`` writes it as JSON and ``load`` re
 
 from __future__ import annotations
 
-from typing import Any, ClassVar
+from typing import Any, ClassVar, cast
 
 import numpy as np
 
@@ -32,6 +32,18 @@ from sb3_incrl.validation import NON_NEGATIVE, UNIT, check_count, check_number
 
 _PLANNER_ARRAYS = tuple(
     name for name in Planner._fields if name not in ("method", "steps", "kappa", "theta", "tolerance")
+)
+# _Planning.planner passes them in this order
+assert _PLANNER_ARRAYS == (
+    "known",
+    "position",
+    "counters",
+    "last_tried",
+    "heap_pair",
+    "heap_priority",
+    "heap_where",
+    "indptr",
+    "predecessors",
 )
 _REUSE_ARRAYS = tuple(name for name in Reuse._fields if name not in ("nu", "upsilon", "delta_tau"))
 
@@ -104,7 +116,21 @@ class _Planning(TabularQ):
             self.kappa,
             self.theta,
             self.reward_tolerance,
-            *(getattr(self, f"planner_{name}") for name in _PLANNER_ARRAYS),
+            # every real step builds this: the attributes by name, not by getattr(f"planner_{name}")
+            *cast(
+                tuple[np.ndarray, ...],
+                (
+                    self.planner_known,
+                    self.planner_position,
+                    self.planner_counters,
+                    self.planner_last_tried,
+                    self.planner_heap_pair,
+                    self.planner_heap_priority,
+                    self.planner_heap_where,
+                    self.planner_indptr,
+                    self.planner_predecessors,
+                ),
+            ),
         )
         arrays = self.env_model.arrays
         if planner.predecessors.shape[0] < arrays.successor.size:  # the model grew more slots: room for them

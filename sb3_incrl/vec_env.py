@@ -15,7 +15,6 @@ buffer) is refused. Everything else (auto-reset, ``terminal_observation``, ``Tim
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Any
 
 import gymnasium as gym
 from gymnasium import spaces
@@ -26,10 +25,14 @@ from sb3_incrl.validation import check_integer_observation
 
 
 class _ShallowCopiedInfos(list):
-    """The info buffer: ``DummyVecEnv.step_wait`` deep-copies it; this makes that a shallow copy."""
+    """The info buffer: ``DummyVecEnv.step_wait`` deep-copies it; this makes that a shallow copy.
 
-    def __deepcopy__(self, memo: dict) -> list[dict[str, Any]]:
-        return [dict(info) for info in self]
+    The copy is of this class too, so that a deep copy of the whole env (``copy.deepcopy(model)``)
+    keeps the shallow copies per step (a plain list there made every later step deep-copy its infos).
+    """
+
+    def __deepcopy__(self, memo: dict) -> _ShallowCopiedInfos:
+        return _ShallowCopiedInfos(dict(info) for info in self)
 
 
 class TabularVecEnv(DummyVecEnv):

@@ -289,3 +289,15 @@ def test_single_env_is_wrapped_in_tabular_vec_env() -> None:
     assert isinstance(model.get_env().envs[0], Monitor)
     with pytest.raises(ValueError, match="Discrete observation space"):
         TabularVecEnv([lambda: gym.make("CartPole-v1")])
+
+
+def test_a_deep_copy_of_the_model_keeps_shallow_info_copies() -> None:
+    # copy.deepcopy(model) (LoCA's shared phase 1) once turned the info buffer into a plain list, so that
+    # every later step deep-copied its infos in DummyVecEnv.step_wait
+    import copy
+
+    model = TabularQ("TabularPolicy", gym.make("sb3_incrl/SimpleMaze-v0"), seed=0)
+    model.learn(20)
+    clone = copy.deepcopy(model)
+    assert type(clone.get_env().buf_infos) is type(model.get_env().buf_infos)
+    clone.learn(20, reset_num_timesteps=False)
