@@ -47,7 +47,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=positive_int,
         default=None,
         help="independent runs per exploration (default 100; loca, loca2: every method's and reference agent's "
-        "runs, default a budget per method: TabularQ and reference Q-learning 10, mb_vi 2, the others 3 (loca2: 5); "
+        "runs, default a budget per method: TabularQ and reference Q-learning 10, mb_vi 2, Sarsa(lambda) and mb_su 5, "
+        "the others 3 (loca2: TabularQ 5, the others 3); "
         "nsgym: episodes per cell, default 100 (MCTS 5))",
     )
     parser.add_argument(
