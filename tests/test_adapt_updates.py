@@ -36,7 +36,13 @@ def corridor_learner() -> TabularQ:
     return model
 
 
-@pytest.mark.parametrize("update, steps", [(Sweep(theta=1e-6), 56), (Neighbourhood(m=12, theta=1e-6), None)])
+@pytest.mark.parametrize(
+    "update, steps",
+    [  # the Sweep case takes ~50 s from a cold numba cache: CI's slow tier
+        pytest.param(Sweep(theta=1e-6), 56, marks=pytest.mark.slow),
+        (Neighbourhood(m=12, theta=1e-6), None),
+    ],
+)
 def test_a_closed_corridor_is_adapted_to_by_propagation_not_by_a_radius_of_12(update, steps) -> None:
     model = corridor_learner()
     q_before = model.q_table

@@ -13,6 +13,7 @@ KEYS = {"steps", "learning_steps", "detector_steps", "total_steps", "planning_ba
         "episodes_to_optimal", "route"}
 
 
+@pytest.mark.slow  # every method of the registry, ~30 s: CI's slow tier
 def test_every_method_records_interaction_compute_and_time() -> None:
     problem = PROBLEMS["simple-maze"]
     protocol = Protocol(episodes=15, pretrain_episodes=50)
