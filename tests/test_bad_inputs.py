@@ -399,7 +399,10 @@ def test_ctrl_c_during_an_atomic_write_leaves_no_temporary_file(tmp_path) -> Non
         print("ready", flush=True)
         write_json_atomic({str(tmp_path / "big.json")!r}, ["abcdefghij"] * 3_000_000)
     """)
-    proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
+    # a shell's background job ignores SIGINT and its children inherit that (Python then installs no Ctrl-C
+    # handler): the child takes SIGINT's default back, as a process started from a terminal has it
+    proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     assert proc.stdout.readline().strip() == "ready"
     deadline = time.monotonic() + 60
     while not list(tmp_path.glob(".big.tmp*")) and time.monotonic() < deadline:

@@ -54,7 +54,8 @@ def test_an_interrupted_reproduction_resumes_without_losing_or_repeating_runs(tm
     args = ["reproduce", "maze", "--runs", "8", "--episodes", "200", "--exploration", "softmax", "--jobs", "1",
             "--out", str(tmp_path), "--no-progress"]
     proc = subprocess.Popen([sys.executable, "-m", "sb3_incrl", *args], stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL)
+                            stderr=subprocess.DEVNULL,  # SIGINT's default, even under a background job (which ignores it)
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     deadline = time.monotonic() + 120
     while len(_run_files(tmp_path) if (tmp_path / "runs").exists() else {}) < 2 and time.monotonic() < deadline:
         time.sleep(0.01)
