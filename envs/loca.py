@@ -42,6 +42,8 @@ ACTION_NAMES = ("up", "right", "down", "left")
 PHASE_TASKS = {"train": "A", "transition": "B", "test": "B", "eval": "B"}
 #: the reference's rewards as (left terminal, right terminal)
 TASK_REWARDS = {"A": (2.0, 4.0), "B": (2.0, 1.0)}
+#: the reference's grid (columns, rows)
+REFERENCE_WIDTH, REFERENCE_HEIGHT = 25, 4
 #: the reference's evaluation columns (LoCA; LoCA2 evaluates from every state: ``eval_columns=None``)
 EVAL_COLUMNS = (10, 11, 12, 13, 14)
 #: the reference's episode cap while learning
@@ -59,7 +61,8 @@ class LoCATable(NamedTuple):
     side: np.ndarray
 
 
-def _check_size(name: str, value: Any, least: int) -> int:
+def check_size(name: str, value: Any, least: int) -> int:
+    """``value`` as an int, or a ValueError naming ``name`` and ``value`` unless it is an integer >= ``least``."""
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < least:
         raise ValueError(f"{name}={value!r} must be an integer >= {least}")
     return int(value)
@@ -75,7 +78,7 @@ def _check_rewards(task: str, rewards: Any) -> tuple[float, float]:
     return left, right
 
 
-def _check_columns(name: str, columns: Any, width: int) -> tuple[int, ...] | None:
+def check_columns(name: str, columns: Any, width: int) -> tuple[int, ...] | None:
     """``None`` (every column) or a non-empty tuple of columns in ``0..width-1``."""
     if columns is None:
         return None
@@ -83,6 +86,14 @@ def _check_columns(name: str, columns: Any, width: int) -> tuple[int, ...] | Non
     if not cols or any(isinstance(c, bool) or not isinstance(c, (int, np.integer)) or not 0 <= c < width for c in cols):
         raise ValueError(f"{name}={columns!r} must be None (every column) or columns in 0..{width - 1}")
     return tuple(int(c) for c in cols)
+
+
+def middle_columns(width: int) -> tuple[int, ...]:
+    """The reference's evaluation band at any width: columns ``2 * width // 5`` to ``3 * width // 5 - 1``
+    (10-14 of 25, the middle fifth), at least one column."""
+    width = check_size("width", width, 2)
+    start = 2 * width // 5
+    return tuple(range(start, max(3 * width // 5, start + 1)))
 
 
 def loca_table(width: int, height: int, rewards: tuple[float, float]) -> LoCATable:
@@ -131,8 +142,8 @@ class LoCA(gymnasium.Env):
         phase: str = "train",
         render_mode: str | None = None,
     ) -> None:
-        self.width = _check_size("width", width, 2)
-        self.height = _check_size("height", height, 1)
+        self.width = check_size("width", width, 2)
+        self.height = check_size("height", height, 1)
         if isinstance(stochasticity, bool) or not isinstance(stochasticity, (int, float, np.number)):
             raise ValueError(f"stochasticity={stochasticity!r} must be a probability in [0, 1]")
         if not 0.0 <= float(stochasticity) <= 1.0:
@@ -146,9 +157,9 @@ class LoCA(gymnasium.Env):
         last = (self.width - 1,)
         self.phase_columns: dict[str, tuple[int, ...] | None] = {
             "train": None,
-            "transition": _check_columns("transition_columns", transition_columns, self.width) or last,
+            "transition": check_columns("transition_columns", transition_columns, self.width) or last,
             "test": None,
-            "eval": _check_columns("eval_columns", eval_columns, self.width),
+            "eval": check_columns("eval_columns", eval_columns, self.width),
         }
         self.observation_space = spaces.Discrete(self.width * self.height)
         self.action_space = spaces.Discrete(4)

@@ -5,7 +5,8 @@ from __future__ import annotations
 import csv
 import json
 import os
-from dataclasses import replace
+from dataclasses import asdict, replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -17,6 +18,7 @@ from sb3_incrl.experiments.loca import (
     LOCA,
     LOCA2,
     LoCAEvaluation,
+    LoCASettings,
     evaluate,
     learn_phase,
     loca_regret,
@@ -24,10 +26,13 @@ from sb3_incrl.experiments.loca import (
     run_loca,
 )
 from sb3_incrl.experiments.loca_reference import run_reference_agent
-from sb3_incrl.experiments.loca_report import METHODS, reference_hyperparameters
+from sb3_incrl.envs.loca import EVAL_COLUMNS
+from sb3_incrl.experiments.loca_report import METHODS, _saved, parse_sizes, reference_hyperparameters, size_rows
+from sb3_incrl.jsonio import jsonable
 from stable_baselines3.common.callbacks import CallbackList
 
 SMALL = replace(LOCA, steps=(4000, 1000, 2000))
+ROOT = Path(__file__).resolve().parent.parent
 
 
 def test_evaluation_schedules_are_the_references() -> None:
@@ -142,3 +147,85 @@ def test_detector_share_is_shown_for_the_adapting_methods_only(tmp_path) -> None
     report = json.loads((tmp_path / "loca.json").read_text())
     steps = report["methods"][1]["runs"][0]["detector_steps"]
     assert float(incremental[column].rstrip(" %")) == pytest.approx(100 * steps / (steps + 1500), abs=0.05)
+
+
+def test_size_dependent_settings_follow_the_width() -> None:
+    assert (LOCA.width, LOCA.height, LOCA.columns, LOCA.eval_steps, LOCA.episode_steps) == (25, 4, EVAL_COLUMNS, 40, 100)
+    narrow = replace(LOCA, width=15)  # replace keeps them following the width
+    assert (narrow.columns, narrow.eval_steps, narrow.episode_steps) == ((6, 7, 8), 24, 60)
+    wide = LoCASettings(width=40, height=6)
+    assert (wide.columns, wide.eval_steps, wide.episode_steps) == (tuple(range(16, 24)), 64, 160)
+    env = wide.env()
+    assert env.unwrapped.observation_space.n == 240 and env.spec.max_episode_steps == 160
+    assert wide.resolved().eval_columns == tuple(range(16, 24)) and wide.resolved() == wide.resolved().resolved()
+    assert LOCA2.columns is None and replace(LOCA2, width=40).eval_steps == 64
+    assert LoCASettings(width=40, eval_columns=(3,), eval_max_steps=7).columns == (3,)
+
+
+@pytest.mark.parametrize(
+    ("fields", "message"),
+    [
+        ({"width": 1}, "width=1 must be an integer >= 2"),
+        ({"width": 2.5}, "width=2.5 must be an integer >= 2"),
+        ({"height": 0}, "height=0 must be an integer >= 1"),
+        ({"height": True}, "height=True must be an integer >= 1"),
+        ({"width": 8}, None),  # the default columns follow the width
+        ({"width": 8, "eval_columns": (10,)}, r"eval_columns=\(10,\) must be None \(every column\) or columns in 0..7"),
+        ({"eval_columns": "centre"}, "eval_columns='centre'; allowed: 'middle'"),
+        ({"eval_max_steps": 0}, "eval_max_steps=0 must be an integer >= 1"),
+        ({"max_episode_steps": -5}, "max_episode_steps=-5 must be an integer >= 1"),
+    ],
+)
+def test_bad_sizes_are_refused_naming_the_value(fields, message) -> None:
+    if message is None:
+        assert LoCASettings(**fields).columns == (3,)
+        return
+    with pytest.raises(ValueError, match=message):
+        LoCASettings(**fields)
+
+
+@pytest.mark.parametrize(("height", "width"), [(4, 15), (12, 25), (6, 40), (8, 60), (3, 6)])
+def test_the_loca_premise_holds_on_other_grids(height, width) -> None:
+    settings = LoCASettings(width=width, height=height)
+    env = settings.env()
+    env.unwrapped.set_phase("eval")
+    # from the evaluation columns task B's optimum reaches the left terminal within the cap, task A's the right one
+    assert optimal_return(settings, "test") == 1.0
+    assert evaluate(_optimal_q("B", settings), env, settings, make_rng(0)) == 1.0
+    assert evaluate(_optimal_q("A", settings), env, settings, make_rng(0)) == 0.0
+
+
+def test_sizes_are_parsed_or_refused() -> None:
+    assert parse_sizes("4x15,6X40") == [(4, 15), (6, 40)]
+    for text, message in [("4x", "size '4x' is not ROWSxCOLUMNS"), ("4x1", "width=1"), ("4x15,4x15", "twice")]:
+        with pytest.raises(ValueError, match=message):
+            parse_sizes(text)
+
+
+def test_a_committed_loca_run_is_reused_by_the_settings_it_was_run_with() -> None:
+    # written before the grid's size was a setting: the same experiment once its values are resolved
+    key = {"settings": jsonable(asdict(LOCA.resolved())), "n": 3, "seed": 0}
+    assert _saved(ROOT / "docs/results/loca_runs/dyna-q.json", key) is not None
+    assert _saved(ROOT / "docs/results/loca_runs/dyna-q.json", {**key, "n": 2}) is None
+
+
+def test_reproduce_loca_sizes_writes_every_grid(tmp_path, capsys) -> None:
+    args = ["reproduce", "loca-sizes", "--runs", "1", "--phase-steps", "2000", "500", "1000", "--jobs", "1"]
+    methods = ["--methods", "tabular-q,incremental", "--out", str(tmp_path)]
+    assert main([*args, "--sizes", "4x15,3x6", *methods]) == 0
+    with open(tmp_path / "loca_sizes.csv") as handle:
+        header, *rows = list(csv.reader(handle))
+    assert header[:4] == ["Grid (rows x columns)", "Evaluated from", "Method", "LoCA regret (± s.e.)"]
+    assert [row[:7] for row in rows] == [  # 2 evaluations: TabularQ misses both, the default neither
+        ["4 x 15", "columns 6-8, <= 24 steps", "TabularQ", "1,000 ± 0", "1", "-", "-"],
+        ["4 x 15", "columns 6-8, <= 24 steps", "TabularQ + IncrementalAdapt()", "0 ± 0", "1", "9", "0.596 %"],
+        ["3 x 6", "column 2, <= 10 steps", "TabularQ", "1,000 ± 0", "1", "-", "-"],
+        ["3 x 6", "column 2, <= 10 steps", "TabularQ + IncrementalAdapt()", "0 ± 0", "1", "8", "0.531 %"],
+    ]
+    report = json.loads((tmp_path / "loca_sizes.json").read_text())
+    assert [s["settings"]["width"] for s in report["sizes"]] == [15, 6]
+    assert size_rows(report) == [header, *rows]
+    assert main([*args, "--sizes", "3x6", *methods]) == 0  # reused
+    assert json.loads((tmp_path / "loca_sizes.json").read_text())["computed"] == []
+    assert main([*args, "--sizes", "4x1", *methods]) == 2
+    assert "width=1 must be an integer >= 2" in capsys.readouterr().err

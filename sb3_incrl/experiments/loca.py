@@ -24,7 +24,7 @@ from __future__ import annotations
 import copy
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, cast
 
 import gymnasium as gym
@@ -36,27 +36,60 @@ from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 from sb3_incrl.algorithm import TabularQ
 from sb3_incrl.core.qlearning import greedy_action, uniform_action
 from sb3_incrl.core.rng import make_rng, random_uniform
-from sb3_incrl.envs.loca import LoCA
+from sb3_incrl.envs.loca import (
+    MAX_EPISODE_STEPS,
+    REFERENCE_HEIGHT,
+    REFERENCE_WIDTH,
+    LoCA,
+    check_columns,
+    check_size,
+    middle_columns,
+)
 
 PHASES = ("train", "transition", "test")
+
+
+#: ``LoCASettings.eval_columns``'s default: the middle fifth of the width (:func:`middle_columns`)
+MIDDLE = "middle"
+
+
+def scaled_to_width(reference: int, width: int) -> int:
+    """``reference`` (a step count of the 25-column grid) in proportion to ``width``, rounded, at least 1."""
+    return max(1, (2 * reference * width + REFERENCE_WIDTH) // (2 * REFERENCE_WIDTH))
+
+
+def _check_count(name: str, value: Any) -> None:
+    if value is not None:
+        check_size(name, value, 1)
 
 
 @dataclass(frozen=True)
 class LoCASettings:
     """One LoCA experiment (defaults: the reference ``LoCA_tabular/main.py``).
 
+    ``width`` x ``height`` is the grid (the reference's 25 x 4). What depends on the width follows it
+    unless given: ``eval_columns`` ``"middle"`` are the middle fifth of the columns (10-14 of 25; None:
+    every state, LoCA2), ``eval_max_steps`` None is 40 steps per 25 columns (evaluation episodes),
+    ``max_episode_steps`` None is 100 per 25 columns (learning episodes). ``dataclasses.replace`` with
+    another width keeps them following; the resolved values are :attr:`columns`, :attr:`eval_steps`,
+    :attr:`episode_steps` (and :meth:`resolved`, what results files record).
+
     ``metric`` is ``"success"`` (fraction ending in the better terminal; LoCA) or ``"return"``
     (discounted return; LoCA2). ``evaluated`` are the phases evaluated; ``eval_at_start`` adds an
     evaluation before a phase's first step and drops the one after its last (LoCA2's schedule).
+    The phases' ``steps`` do not follow the size.
     """
 
+    width: int = REFERENCE_WIDTH
+    height: int = REFERENCE_HEIGHT
     stochasticity: float = 0.0
     steps: tuple[int, int, int] = (1_000_000, 50_000, 100_000)
     gamma: float = 0.97
     eval_every: int = 500
     eval_episodes: int = 10
-    eval_max_steps: int = 40
-    eval_columns: tuple[int, ...] | None = (10, 11, 12, 13, 14)
+    eval_max_steps: int | None = None
+    eval_columns: tuple[int, ...] | str | None = MIDDLE
+    max_episode_steps: int | None = None
     metric: str = "success"
     evaluated: tuple[str, ...] = ("test",)
     eval_at_start: bool = False
@@ -64,6 +97,15 @@ class LoCASettings:
     q_init: float = 4.0
 
     def __post_init__(self) -> None:
+        check_size("width", self.width, 2)
+        check_size("height", self.height, 1)
+        if isinstance(self.eval_columns, str):
+            if self.eval_columns != MIDDLE:
+                raise ValueError(f"eval_columns={self.eval_columns!r}; allowed: {MIDDLE!r}, None or columns")
+        else:
+            check_columns("eval_columns", self.eval_columns, self.width)
+        _check_count("eval_max_steps", self.eval_max_steps)
+        _check_count("max_episode_steps", self.max_episode_steps)
         if self.metric not in ("success", "return"):
             raise ValueError(f"metric={self.metric!r}; allowed: 'success', 'return'")
         if len(self.steps) != 3 or any(int(s) < 1 for s in self.steps):
@@ -72,6 +114,31 @@ class LoCASettings:
             raise ValueError(f"eval_every={self.eval_every!r} must divide the steps of every evaluated phase")
         if not set(self.evaluated) <= set(PHASES):
             raise ValueError(f"evaluated={self.evaluated!r}; allowed phases: {PHASES}")
+
+    @property
+    def columns(self) -> tuple[int, ...] | None:
+        """The columns evaluation episodes start in (None: every state)."""
+        if isinstance(self.eval_columns, str):
+            return middle_columns(self.width)
+        return None if self.eval_columns is None else tuple(int(c) for c in self.eval_columns)
+
+    @property
+    def eval_steps(self) -> int:
+        """The cap of an evaluation episode."""
+        return scaled_to_width(40, self.width) if self.eval_max_steps is None else int(self.eval_max_steps)
+
+    @property
+    def episode_steps(self) -> int:
+        """The cap of a learning episode."""
+        return (
+            scaled_to_width(MAX_EPISODE_STEPS, self.width) if self.max_episode_steps is None else self.max_episode_steps
+        )
+
+    def resolved(self) -> LoCASettings:
+        """The same experiment with every size-dependent value explicit."""
+        return replace(
+            self, eval_columns=self.columns, eval_max_steps=self.eval_steps, max_episode_steps=self.episode_steps
+        )
 
     def evaluation_points(self, phase: str) -> tuple[int, ...]:
         """The numbers of updates after which ``phase`` is evaluated."""
@@ -82,11 +149,14 @@ class LoCASettings:
         return tuple(range(first, steps - self.eval_every + 1 if self.eval_at_start else steps + 1, self.eval_every))
 
     def env(self) -> gym.Env:
-        """``sb3_incrl/LoCA-v0`` with these settings' stochasticity and evaluation columns."""
+        """``sb3_incrl/LoCA-v0`` with these settings' size, stochasticity, evaluation columns and episode cap."""
         return gym.make(
             "sb3_incrl/LoCA-v0",
+            width=self.width,
+            height=self.height,
             stochasticity=self.stochasticity,
-            eval_columns=self.eval_columns,
+            eval_columns=self.columns,
+            max_episode_steps=self.episode_steps,
             disable_env_checker=True,  # checked by tests/test_loca_env.py; a wrapper less per step
         )
 
@@ -163,9 +233,9 @@ def evaluate(q: np.ndarray, env: gym.Env, settings: LoCASettings, rng: np.ndarra
         evaluation_rewards(env, settings.metric),
         table.terminal,
         loca.stochasticity,
-        loca.start_states("eval" if settings.eval_columns is not None else "train"),
+        loca.start_states("eval" if settings.columns is not None else "train"),
         settings.eval_episodes,
-        settings.eval_max_steps,
+        settings.eval_steps,
         gamma,
         rng,
     )
@@ -352,8 +422,8 @@ def optimal_return(settings: LoCASettings, phase: str) -> float:
     policy = best / best.sum(axis=1, keepdims=True)  # pi(a | s), ties shared
     scored = evaluation_rewards(env, settings.metric)
     step_value = np.zeros_like(v)  # expected score of the remaining k steps, k = 0 .. eval_max_steps
-    for _ in range(settings.eval_max_steps):
+    for _ in range(settings.eval_steps):
         per_action = (scored + gamma * np.where(table.terminal, 0.0, step_value[table.next_state])) @ outcome.T
         step_value = (policy * per_action).sum(axis=1)
-    start = loca.start_states("eval" if settings.eval_columns is not None else "train")
+    start = loca.start_states("eval" if settings.columns is not None else "train")
     return float(step_value[start].mean())

@@ -1,4 +1,5 @@
-"""``sb3-incrl reproduce loca|loca2``: every method of the package through the LoCA protocol, its table and figure.
+"""``sb3-incrl reproduce loca|loca2|loca-sizes``: every method of the package through the LoCA protocol, its table
+and figure; ``loca-sizes``: LoCA on grids of other sizes (:func:`run_sizes`).
 
 Each method is a small entry of :data:`METHODS` (its model and callback, all with the reference
 agents' settings: alpha 0.2, epsilon 0.1, gamma 0.97, q_init 4 (LoCA) or 8 (LoCA2)); the
@@ -19,7 +20,7 @@ import time
 from collections.abc import Callable
 from dataclasses import asdict, replace
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, cast
 
 import gymnasium as gym
 import numpy as np
@@ -239,11 +240,16 @@ def write_csv(path: Path, header: list[str], rows: list[list[str]]) -> None:
         writer.writerows(rows)
 
 
+def settings_of(fields: dict[str, Any]) -> LoCASettings:
+    """The settings a results file records (JSON lists as tuples; a field it lacks takes its default)."""
+    values: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v for k, v in fields.items()}
+    return LoCASettings(**values)
+
+
 def report_rows(report: dict[str, Any]) -> list[list[str]]:
     """The table of a ``<name>.json`` report (its methods and the reference agents it holds), header first:
     what ``scripts/tables.py`` writes ``docs/results/loca.csv`` and ``loca2.csv`` from."""
-    fields: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v for k, v in report["settings"].items()}
-    header, rows = table_rows(report["methods"], report.get("references", []), LoCASettings(**fields))
+    header, rows = table_rows(report["methods"], report.get("references", []), settings_of(report["settings"]))
     return [header, *rows]
 
 
@@ -296,14 +302,21 @@ def _method_path(out: Path, name: str, task: str) -> Path:
     return out / f"{name}_runs" / f"{task}.json"
 
 
-def _saved_method(out: Path, name: str, method: str, key: dict[str, Any]) -> dict[str, Any] | None:
-    """A method's result saved by an earlier call with the same settings, runs and seed (else None: recompute)."""
-    path = _method_path(out, name, method)
+def _saved(path: Path, key: dict[str, Any]) -> dict[str, Any] | None:
+    """A result saved at ``path`` by an earlier call with the same settings (as resolved), runs and seed
+    (else None: recompute)."""
     try:
         saved = json.loads(path.read_text())
-    except (OSError, ValueError):
+        same = saved.get("n") == key["n"] and saved.get("seed") == key["seed"]
+        same = same and settings_of(saved["settings"]).resolved() == settings_of(key["settings"]).resolved()
+    except (OSError, ValueError, TypeError, KeyError, AttributeError):
         return None
-    return saved if isinstance(saved, dict) and all(saved.get(k) == v for k, v in key.items()) else None
+    return saved if same else None
+
+
+def _recorded(settings: LoCASettings) -> dict[str, Any]:
+    """What a results file records of ``settings``: every size-dependent value explicit."""
+    return cast(dict[str, Any], jsonable(asdict(settings.resolved())))
 
 
 def _runs_of(name: str, task: str, runs: int | None) -> int:
@@ -335,7 +348,10 @@ def _write_references(out: Path, name: str, references: list[dict[str, Any]]) ->
 
 def run(args: argparse.Namespace) -> int:
     """``reproduce loca|loca2``: every method (or ``--methods``) through the protocol, then JSON, CSV, figure;
-    with ``--reference-code`` (LoCA only) the reference agents too, by the reference code."""
+    with ``--reference-code`` (LoCA only) the reference agents too, by the reference code.
+    ``reproduce loca-sizes`` is :func:`run_sizes`."""
+    if args.problem == "loca-sizes":
+        return run_sizes(args)
     name = args.problem
     settings = EXPERIMENTS[name]
     if getattr(args, "phase_steps", None):
@@ -369,9 +385,9 @@ def run(args: argparse.Namespace) -> int:
     tasks = [*methods, *(f"reference:{a}" for a in agents)]
 
     def key(task: str) -> dict[str, Any]:
-        return {"settings": jsonable(asdict(settings)), "n": _runs_of(name, task, args.runs), "seed": args.seed}
+        return {"settings": _recorded(settings), "n": _runs_of(name, task, args.runs), "seed": args.seed}
 
-    done = {t: saved for t in tasks if (saved := _saved_method(out, name, t, key(t))) is not None}
+    done = {t: saved for t in tasks if (saved := _saved(_method_path(out, name, t), key(t))) is not None}
     todo = [(t, settings, _runs_of(name, t, args.runs), args.seed, code) for t in _order(tasks) if t not in done]
     for result in run_tasks(run_task, todo, args.jobs):
         write_json_atomic(_method_path(out, name, result["task"]), jsonable({**key(result["task"]), **result}))
@@ -380,7 +396,7 @@ def run(args: argparse.Namespace) -> int:
     if agents:
         _write_references(out, name, [done[f"reference:{a}"] for a in agents])
     report = {
-        "settings": asdict(settings),
+        "settings": _recorded(settings),
         "runs": {t: _runs_of(name, t, args.runs) for t in tasks},
         "seed": args.seed,
         "jobs": args.jobs,
@@ -400,4 +416,110 @@ def run(args: argparse.Namespace) -> int:
     for row in rows:
         print(" | ".join(row))
     print(f"\n{len(tasks)} methods and agents ({len(todo)} computed) in {report['seconds']:.0f} s; results in {out}/")
+    return 0
+
+
+#: ``reproduce loca-sizes``: the grids (rows, columns) and the methods it runs by default
+SIZES = ((4, 15), (12, 25), (6, 40), (8, 60))
+SIZE_METHODS = ("tabular-q", "dyna-q", "dyna-q+", "prioritized-sweeping", "incremental")
+SIZES_NAME = "loca_sizes"
+
+
+def parse_sizes(text: str) -> list[tuple[int, int]]:
+    """``"4x15,6x40"`` (rows x columns) as [(4, 15), (6, 40)]; a ValueError names a bad item."""
+    sizes = []
+    for item in text.split(","):
+        try:
+            rows, columns = (int(part) for part in item.lower().split("x"))
+        except ValueError:
+            raise ValueError(f"size {item!r} is not ROWSxCOLUMNS (e.g. 4x15)") from None
+        LoCASettings(width=columns, height=rows)  # refuses a grid LoCA cannot have
+        sizes.append((rows, columns))
+    if len(set(sizes)) != len(sizes):
+        raise ValueError(f"sizes {text!r} name a grid twice")
+    return sizes
+
+
+def size_label(settings: LoCASettings) -> str:
+    return f"{settings.height}x{settings.width}"
+
+
+def run_sized(task: str, settings: LoCASettings, runs: int, seed: int) -> dict[str, Any]:
+    """A method of :data:`METHODS` on the grid of ``settings``, labelled with its size."""
+    return {"size": size_label(settings), **run_task(task, settings, runs, seed, None)}
+
+
+def _evaluated_from(settings: LoCASettings) -> str:
+    columns = settings.columns
+    if columns is None:
+        where = "every state"
+    else:
+        where = f"column {columns[0]}" if len(columns) == 1 else f"columns {columns[0]}-{columns[-1]}"
+    return f"{where}, <= {settings.eval_steps} steps"
+
+
+def size_rows(report: dict[str, Any]) -> list[list[str]]:
+    """The table of a ``loca_sizes.json`` report, header first: per grid, its methods' LoCA rows (as in the
+    LoCA table, without the Code column) after the grid and where evaluation episodes start."""
+    out: list[list[str]] = []
+    for entry in report["sizes"]:
+        settings = settings_of(entry["settings"])
+        header, rows = table_rows(entry["methods"], [], settings)
+        grid = f"{settings.height} x {settings.width}"
+        out += [[grid, _evaluated_from(settings), row[0], *row[2:]] for row in rows]
+    return [["Grid (rows x columns)", "Evaluated from", header[0], *header[2:]], *out]
+
+
+def run_sizes(args: argparse.Namespace) -> int:
+    """``reproduce loca-sizes``: LoCA (the reference's phases) on other grids, every size-dependent value
+    following the width; writes ``loca_sizes_runs/<rows>x<columns>/<method>.json`` as each finishes (reused
+    by a later call with the same settings, runs and seed), ``loca_sizes.json`` and ``loca_sizes.csv``."""
+    methods = args.methods.split(",") if getattr(args, "methods", None) else list(SIZE_METHODS)
+    unknown = [m for m in methods if m not in METHODS]
+    if unknown:
+        print(f"sb3-incrl reproduce: error: unknown methods {unknown}; allowed: {list(METHODS)}", file=sys.stderr)
+        return 2
+    if getattr(args, "reference_code", None) is not None:
+        print("sb3-incrl reproduce: error: --reference-code runs the reference's 4 x 25 grid only", file=sys.stderr)
+        return 2
+    try:
+        sizes = parse_sizes(args.sizes) if getattr(args, "sizes", None) else list(SIZES)
+    except ValueError as err:
+        print(f"sb3-incrl reproduce: error: {err}", file=sys.stderr)
+        return 2
+    base = replace(LOCA, steps=tuple(args.phase_steps)) if getattr(args, "phase_steps", None) else LOCA
+    grids = {f"{r}x{c}": replace(base, width=c, height=r) for r, c in sizes}
+    runs = DEFAULT_RUNS if args.runs is None else args.runs
+    out = args.out if args.out is not None else Path("results") / SIZES_NAME
+    started = time.perf_counter()
+
+    def path(grid: str, method: str) -> Path:
+        return out / f"{SIZES_NAME}_runs" / grid / f"{method}.json"
+
+    def key(grid: str) -> dict[str, Any]:
+        return {"settings": _recorded(grids[grid]), "n": runs, "seed": args.seed}
+
+    tasks = [(grid, m) for grid in grids for m in methods]
+    done = {t: saved for t in tasks if (saved := _saved(path(*t), key(t[0]))) is not None}
+    todo = [(m, grids[g], runs, args.seed) for m in _order(methods) for g in grids if (g, m) not in done]
+    for result in run_tasks(run_sized, todo, args.jobs):
+        grid = result["size"]
+        path(grid, result["task"]).parent.mkdir(parents=True, exist_ok=True)
+        write_json_atomic(path(grid, result["task"]), jsonable({**key(grid), **result}))
+        done[(grid, result["task"])] = result
+    report = {
+        "runs": runs,
+        "seed": args.seed,
+        "jobs": args.jobs,
+        "computed": [f"{size_label(t[1])}:{t[0]}" for t in todo],
+        "seconds": time.perf_counter() - started,
+        "sizes": [{"settings": _recorded(s), "methods": [done[(g, m)] for m in methods]} for g, s in grids.items()],
+    }
+    write_json_atomic(out / f"{SIZES_NAME}.json", jsonable(report))
+    header, *rows = size_rows(report)
+    write_csv(out / f"{SIZES_NAME}.csv", header, rows)
+    print(" | ".join(header))
+    for row in rows:
+        print(" | ".join(row))
+    print(f"\n{len(tasks)} grid-method pairs ({len(todo)} computed) in {report['seconds']:.0f} s; results in {out}/")
     return 0

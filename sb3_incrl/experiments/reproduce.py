@@ -29,7 +29,7 @@ from sb3_incrl.experiments.run_folder import Done, Options, Stage, Task, drive, 
 from sb3_incrl.jsonio import write_json_atomic
 
 #: the LoCA benchmarks (``experiments/loca_report.py``)
-LOCA_EXPERIMENTS = ("loca", "loca2")
+LOCA_EXPERIMENTS = ("loca", "loca2", "loca-sizes")
 #: NS-Gym's own evaluation of the package's learners (``experiments/nsgym_eval.py``)
 NSGYM_EXPERIMENTS = ("nsgym",)
 #: ``--engine`` choices: both give the same record per run (see ``_runner``)
@@ -79,9 +79,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="loky: local processes; ray: a Ray cluster (pip install 'sb3-incrl[ray]')",
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
-    parser.add_argument("--methods", default=None, help="loca, loca2, nsgym: comma-separated methods (default: all)")
     parser.add_argument(
-        "--phase-steps", type=positive_int, nargs=3, default=None, help="loca, loca2: steps of phases 1, 2, 3"
+        "--methods",
+        default=None,
+        help="loca, loca2, loca-sizes, nsgym: comma-separated methods (default: all; loca-sizes: tabular-q, dyna-q, dyna-q+, prioritized-sweeping, incremental)",
+    )
+    parser.add_argument(
+        "--phase-steps",
+        type=positive_int,
+        nargs=3,
+        default=None,
+        help="loca, loca2, loca-sizes: steps of phases 1, 2, 3",
+    )
+    parser.add_argument(
+        "--sizes",
+        default=None,
+        help="loca-sizes: comma-separated grids ROWSxCOLUMNS (default 4x15,12x25,6x40,8x60; the reference's is 4x25)",
     )
     parser.add_argument(
         "--reference-code",
