@@ -46,6 +46,9 @@ STOCHASTIC_VISITS = 64
 #: learner steps a record stays open after its last detection once it is a stochastic change (it holds a
 #: stochastic pair, or the change test found it): a detection within them counts inside it
 MERGE_WINDOW = 10_000
+#: a continual update plans the pairs whose stochastic record the learner moved once this many are queued (one
+#: propagation call for a batch of steps: each step moves its pair's mean, mostly by less than theta)
+PLAN_BATCH = 32
 
 DetectorEnv = gym.Env | Callable[[], gym.Env]
 #: one vectorised step as the model records it: states, actions, rewards, next states, terminals
@@ -117,7 +120,9 @@ class IncrementalAdapt(BaseCallback):
         writes no record.
     :param notice_key: an info key (e.g. ``"drift"``, which ``DriftSchedule`` sets) that announces a drift:
         a detector runs at that step, surprise or not (:meth:`notify_drift` does the same from code). With
-        no surprise to look at, it is the strategy's first detector that needs none, else ``Uniform()``.
+        no surprise to look at, it is the strategy's first detector that needs none, else ``Uniform()``. Once
+        the change test judges (``AutoTest`` in a world that varies), a notice makes every record be forgotten
+        and re-measured from the next steps instead (one record, ``cause="notice"``).
     :param detector_env: the environment the detector explores: an env or a factory called at each drift.
         Default: a deep copy of the first training env's unwrapped env in its current (drifted) layout
         (wrappers such as ``DriftSchedule`` are not copied, so the detector never triggers a drift).
@@ -189,6 +194,7 @@ class IncrementalAdapt(BaseCallback):
         #: stochastic pairs to re-plan at the next step (once the model holds their new outcome), by record
         self._replan: list[tuple[dict[str, Any], int]] = []
         self._new_pairs: list[int] = []  # pairs the record gained at the last step: propagated at the next
+        self._moved_pairs: list[int] = []  # pairs whose varying record the learner moved: propagated in batches
         self._swept = False  # whether a continual update has made this model's Q its record's values
         #: pairs written by a continual update between changes (``Sweep(continual=True)``)
         self.planning_backups = 0
@@ -258,6 +264,7 @@ class IncrementalAdapt(BaseCallback):
             "monitor": None if self._monitor is None else self._monitor.state(),
             "swept": self._swept,
             "new_pairs": list(self._new_pairs),
+            "moved_pairs": list(self._moved_pairs),
         }
 
     def _keeps_state_of(self, model: TabularQ) -> bool:
@@ -280,10 +287,8 @@ class IncrementalAdapt(BaseCallback):
             self._next_check = int(state.get("next_check") or 0)
             self._changes = int(state.get("changes", 0))
             self._swept = bool(state.get("swept", False))
-            new_pairs = [int(x) for x in state.get("new_pairs", [])]
-            if any(not 0 <= x < self.model.q_table.size for x in new_pairs):
-                raise ValueError(f"new_pairs={new_pairs!r} holds pairs outside [0, {self.model.q_table.size})")
-            self._new_pairs = new_pairs
+            self._new_pairs = self._pairs_of(state, "new_pairs")
+            self._moved_pairs = self._pairs_of(state, "moved_pairs")
             self._monitor = None
             if state.get("monitor") is not None and self.strategy.test.statistical:
                 self._monitor = self._new_monitor()
@@ -294,6 +299,12 @@ class IncrementalAdapt(BaseCallback):
             raise ValueError(f"IncrementalAdapt: the model's adaptation_state cannot be taken up: {err}") from None
         self._attached = self.model
         self.model._adaptation_state_of = self.state
+
+    def _pairs_of(self, state: dict[str, Any], key: str) -> list[int]:
+        pairs = [int(x) for x in state.get(key, [])]
+        if any(not 0 <= x < self.model.q_table.size for x in pairs):
+            raise ValueError(f"{key}={pairs!r} holds pairs outside [0, {self.model.q_table.size})")
+        return pairs
 
     def notify_drift(self) -> None:
         """Announce a drift: the detector runs at the next step, whether the learner is surprised or not."""
@@ -320,11 +331,17 @@ class IncrementalAdapt(BaseCallback):
     def _on_step(self) -> bool:
         if self._replan:
             self._replan_stochastic()
-        if self._new_pairs:  # recorded after the last step's callback: propagated now
-            self._plan(np.asarray(self._new_pairs, np.int64))
-            self._new_pairs = []
+        if self._new_pairs or len(self._moved_pairs) >= PLAN_BATCH:  # recorded after their step's callback
+            self._plan(np.asarray(self._new_pairs + self._moved_pairs, np.int64))
+            self._new_pairs, self._moved_pairs = [], []
         if self._monitor is not None:
-            return self._statistical_step(self._observed_step())
+            step = self._observed_step()
+            if self.strategy.update.continual:
+                self._queue_moves(step, judged=False)
+            if self._notified or (self.notice_key is not None and self._noticed()):
+                self._forget_at_notice()
+            self._notified = False
+            return self._statistical_step(step)
         loc = self.locals
         tolerance, arrays = self.strategy.test.reward_tolerance, self.model.env_model.arrays
         step = (loc["obs"], loc["actions"], loc["rewards"], loc["new_obs"], loc["dones"])
@@ -366,11 +383,25 @@ class IncrementalAdapt(BaseCallback):
         if code & VARIED:
             self._warn_varies(step)
             self._shows_stochastic()
+            if self.strategy.update.continual:
+                self._queue_moves(step, judged=True)
         if code & DEPARTED:
             self.adapt(*step)
             self._notified = False
             return True
         return False
+
+    def _queue_moves(self, step: Step, judged: bool) -> None:
+        """A continual update in a world that varies: the step's pairs are queued for a plan (recording a step
+        moves a varying record's mean, so Q lags it); a step not ``judged`` yet tells the index its new edges."""
+        n_actions = self.model.q_table.shape[1]
+        self._moved_pairs.extend((np.asarray(step[0]) * n_actions + np.asarray(step[1])).tolist())
+        if judged:
+            return
+        if judge_steps(*self.model.env_model.arrays, *step, 0.0, False, self._edges) & NEW_EDGES:
+            gained = self._edges[self._edges >= 0]
+            self._track_edges(gained)
+            self._new_pairs.extend(gained.tolist())
 
     def _departs(self, step: Step) -> bool:
         arrays, tolerance = self.model.env_model.arrays, self._tolerance()
@@ -514,6 +545,7 @@ class IncrementalAdapt(BaseCallback):
             detection = DetectionResult(drift, _no_observation(arrays), 0, 0, 0, 0, 1.0, True, taken=pairs)
             result = self.strategy.update.apply(self.model.q_table, arrays, detection, self.model.gamma)
             self.model.env_model.arrays = result.model
+            self._track_edges(pairs)  # their records replaced: new successors for the kept index
             seconds = time.perf_counter() - started
             history = self.model.adaptation_history
             if monitor.cause == "remeasure" and history and history[-1]["cause"] == "change":
@@ -531,6 +563,17 @@ class IncrementalAdapt(BaseCallback):
             self.model.env_model.arrays, *step, grow=lambda m: with_more_slots(m, 2 * m.successor.shape[2])
         )
         return True
+
+    def _forget_at_notice(self) -> None:
+        """A notice while the change test judges (a stochastic world, where no detector can tell a drift from
+        chance): the records are forgotten and re-measured from the learner's next steps; one history record."""
+        assert self._monitor is not None  # the change test runs
+        arrays = self.model.env_model.arrays
+        recorded = self._monitor.forget_all(arrays)
+        detection = DetectionResult(recorded, _no_observation(arrays), 0, 0, 0, 0, 1.0, True)
+        record = self._history_record([], detection, UpdateResult(arrays, 0, 0, 0, 0.0, True), 0.0)
+        record.update(cause="notice", detector="none", stochastic=True)
+        self._publish(record)
 
     @staticmethod
     def _count_replan(record: dict[str, Any], result: UpdateResult, seconds: float) -> None:

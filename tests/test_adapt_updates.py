@@ -110,6 +110,35 @@ def test_a_continual_sweep_keeps_q_the_records_values_between_changes(continual)
         assert lagging.size > 30 and adapt.planning_backups == 0
 
 
+def record_optimum(arrays, gamma: float, iterations: int = 2_000) -> np.ndarray:
+    """Q* of the recorded model by plain value iteration in numpy (unrecorded pairs kept at 0)."""
+    count = np.maximum(arrays.count, 1)[..., None]
+    p = arrays.successor_count / count
+    bootstrap = np.where(arrays.successor_terminal | (arrays.successor < 0), 0.0, p)
+    q = np.zeros(arrays.count.shape)
+    for _ in range(iterations):
+        q = arrays.reward_sum / count[..., 0] + gamma * (bootstrap * q.max(1)[np.maximum(arrays.successor, 0)]).sum(-1)
+    return np.where(arrays.count > 0, q, 0.0)
+
+
+@pytest.mark.parametrize("continual", [True, False])
+def test_a_continual_sweep_keeps_q_the_records_values_in_a_stochastic_world(continual) -> None:
+    """Slippery FrozenLake: ``AutoTest`` hands over to the change test, whose records vary; each step moves its
+    pair's mean, so a continual sweep plans the pairs the learner moved (in batches) and Q stays the record's
+    values, where Q-learning alone is tenths away from them."""
+    env = gym.make("FrozenLake-v1", map_name="4x4", is_slippery=True)
+    model = TabularQ("TabularPolicy", env, gamma=GAMMA, exploration_fraction=0.2, seed=1)
+    adapt = IncrementalAdapt(update=Sweep(continual=continual))
+    model.learn(20_000, callback=adapt)
+    arrays = model.env_model.arrays
+    gap = np.abs(model.q_table - record_optimum(arrays, GAMMA))[arrays.count > 0].max()
+    assert adapt._monitor is not None and not adapt.history  # statistical from the first varying record, no alarm
+    if continual:
+        assert gap < 0.02 and adapt.planning_backups > 10_000
+    else:
+        assert gap > 0.2 and adapt.planning_backups == 0
+
+
 def test_a_continual_sweep_makes_a_loaded_q_the_records_values_before_the_first_step() -> None:
     model = lagging_learner()
     assert inconsistent_pairs(model.q_table, model.env_model.arrays, GAMMA, 1e-4).size > 50

@@ -91,6 +91,38 @@ def test_notify_drift_runs_the_detector_at_the_next_step() -> None:
     assert greedy_steps(model.q_table, after(SIMPLE, SHORTCUT)) == 5
 
 
+def lake_value_after_a_notice(notice: bool) -> tuple[float, IncrementalAdapt, TabularQ]:
+    """A learner of the slippery 4x4 lake (the automatic test turns statistical), put on the deterministic lake and
+    learning 500 steps, told of the drift or not: the greedy value there over V*(start)."""
+    from sb3_incrl.core.stochastic import greedy_policy, optimal_values, policy_values, table_from_env
+
+    lake = gym.make("FrozenLake-v1", map_name="4x4", is_slippery=True)
+    model = TabularQ("TabularPolicy", lake, gamma=0.95, exploration_fraction=0.2, seed=1)
+    adapt = IncrementalAdapt()
+    model.learn(20_000, callback=adapt)
+    assert adapt._monitor is not None and adapt.history == []
+    deterministic = gym.make("FrozenLake-v1", map_name="4x4", is_slippery=False)
+    model.set_env(deterministic)
+    if notice:
+        adapt.notify_drift()
+    model.learn(500, callback=adapt, reset_num_timesteps=False)
+    table = table_from_env(deterministic)
+    value = policy_values(table, greedy_policy(model.q_table), 0.95)[table.start]
+    return float(value / optimal_values(table, 0.95)[1][table.start]), adapt, model
+
+
+def test_a_notice_in_a_stochastic_world_forgets_the_records_and_re_measures_them() -> None:
+    """No detector can tell a drift from chance there: a notice makes every record be re-measured, so 500 steps
+    of the new world are the whole record, and its greedy route is optimal, where the change test alone has not
+    yet found the change."""
+    value, adapt, model = lake_value_after_a_notice(notice=True)
+    (record,) = adapt.history
+    assert record["cause"] == "notice" and record["timestep"] == 20_001 and record["drift_pairs"] == 44
+    assert model.env_model.arrays.count.sum() == 500 and value == 1.0
+    value, adapt, _ = lake_value_after_a_notice(notice=False)
+    assert value == 0.0 and [r["cause"] for r in adapt.history] == ["change"]
+
+
 def test_periodic_check_finds_a_shortcut_within_its_budget() -> None:
     model, adapt = shortcut_run(0.0, 2_000, check=Periodic(500, Uniform(max_steps=5_000)))
     (record,) = adapt.history

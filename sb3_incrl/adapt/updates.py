@@ -110,7 +110,9 @@ class Sweep(Update):
     ``continual=True`` also plans between changes: when learning starts, Q is swept to the recorded
     model's values, and each pair the record gains (a pair taken for the first time, a new successor)
     is propagated at the next step, so what the learner finds reaches Q at once, as in prioritized
-    sweeping, while a pair already recorded costs nothing."""
+    sweeping, while a deterministic pair already recorded costs nothing; a step at a pair whose record
+    varies (a stochastic world) moves its mean, and such pairs are propagated in batches of
+    ``PLAN_BATCH`` steps (:mod:`sb3_incrl.callbacks`)."""
 
     theta: float = 1e-3
     max_backups: int = 1_000_000
