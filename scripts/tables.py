@@ -7,7 +7,8 @@ from its CSV. A column is right-aligned when most of its cells read as numbers.
 
 Some CSVs are themselves written from raw results by a function: :data:`SOURCES` names, per
 table, the raw results file and the function (``path/to/module.py:function``) that turns its JSON
-(or a raw CSV's rows) into the table's rows. Those CSVs are rewritten first. A CSV without an entry there is the
+(or a raw CSV's rows) into the table's rows; a table pooling several runs names a tuple of files,
+and its function is given the list of what they read as. Those CSVs are rewritten first. A CSV without an entry there is the
 committed results file itself (written by the benchmark that measured it).
 
     python scripts/tables.py            # rewrite the CSVs from their sources, then every block
@@ -30,9 +31,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 
 #: table name -> (raw results file from the root, ``package.module:function`` or ``script.py:function`` turning
-#: its JSON (or a raw CSV's rows, a dict per row) into the rows). Re-measure, copy the raw file here, run this
-#: script: the table changes everywhere.
-SOURCES: dict[str, tuple[str, str]] = {
+#: its JSON (or a raw CSV's rows, a dict per row) into the rows; a tuple of files: the list of what each gives).
+#: Re-measure, copy the raw file here, run this script: the table changes everywhere.
+SOURCES: dict[str, tuple[str | tuple[str, ...], str]] = {
     "scale": ("docs/figures/scale.json", "benchmarks/bench_scale.py:table_rows"),
     "reproduce_maze": ("docs/results/reproduce_maze.json", "sb3_incrl.experiments.results:report_rows"),
     "reproduce_simple_maze": ("docs/results/reproduce_simple_maze.json", "sb3_incrl.experiments.results:report_rows"),
@@ -81,6 +82,29 @@ SOURCES: dict[str, tuple[str, str]] = {
         "docs/results/benchmark/stochastic/summary.json",
         "sb3_incrl.experiments.benchmark:published_stochastic_limit",
     ),
+    # every method at 100 runs (epsilon-greedy): the benchmark's summary.json, and bench_kappa's cells (Dyna-Q+'s
+    # kappa, dyna-q+-scaled among them; its dyna-q+ cells equal the benchmark's, which the pooling checks)
+    "benchmark_ratio_epsilon_greedy": (
+        ("docs/results/benchmark/every_epsilon/summary.json", "docs/results/kappa/kappa.json"),
+        "sb3_incrl.experiments.benchmark:published_ratio_epsilon_greedy",
+    ),
+    "benchmark_summary_epsilon_greedy": (
+        ("docs/results/benchmark/every_epsilon/summary.json", "docs/results/kappa/kappa.json"),
+        "sb3_incrl.experiments.benchmark:published_summary_epsilon_greedy",
+    ),
+    "benchmark_backups": (
+        "docs/results/benchmark/every_epsilon/summary.json",
+        "sb3_incrl.experiments.benchmark:published_backups",
+    ),
+    "benchmark_detector_steps": (
+        "docs/results/benchmark/every_epsilon/summary.json",
+        "sb3_incrl.experiments.benchmark:published_detector_steps",
+    ),
+    "benchmark_shortcut": (
+        ("docs/results/benchmark/every_epsilon/summary.json", "docs/results/kappa/kappa.json"),
+        "sb3_incrl.experiments.benchmark:published_shortcut",
+    ),
+    "benchmark_kappa": ("docs/results/kappa/kappa.json", "benchmarks/bench_kappa.py:table_rows"),
     "minigrid_distshift": ("docs/results/minigrid/minigrid_distshift.json", "benchmarks/bench_minigrid.py:table_rows"),
     "slip_change_sb3_up": (
         "docs/results/slip_change_sb3/slip_change_sb3.json",
@@ -170,14 +194,25 @@ def load_function(root: Path, spec: str) -> Callable[[object], Rows]:
     return getattr(module, name)
 
 
+def raw_files(raw: str | tuple[str, ...]) -> tuple[str, ...]:
+    """The raw results files of a :data:`SOURCES` entry (one, or the tuple a pooled table names)."""
+    return (raw,) if isinstance(raw, str) else raw
+
+
+def read_raw(path: Path) -> object:
+    """A raw results file as its function is given it: a raw CSV (e.g. a benchmark's matrix.csv) as its
+    rows, a dict per row; JSON as it reads."""
+    text = path.read_text(encoding="utf-8")
+    return list(csv.DictReader(io.StringIO(text))) if path.suffix == ".csv" else json.loads(text)
+
+
 def source_rows(root: Path, name: str) -> Rows | None:
-    """The rows a table's raw results give (None when its raw results file is absent)."""
+    """The rows a table's raw results give (None when one of its raw results files is absent)."""
     raw, spec = SOURCES[name]
-    if not (root / raw).is_file():
+    paths = [root / where for where in raw_files(raw)]
+    if not all(path.is_file() for path in paths):
         return None
-    text = (root / raw).read_text(encoding="utf-8")
-    # a raw CSV (e.g. a benchmark's matrix.csv) is given as its rows, a dict per row; JSON as it reads
-    data = list(csv.DictReader(io.StringIO(text))) if raw.endswith(".csv") else json.loads(text)
+    data = read_raw(paths[0]) if isinstance(raw, str) else [read_raw(path) for path in paths]
     rows = load_function(root, spec)(data)
     return [[str(cell) for cell in row] for row in rows]
 
@@ -197,7 +232,7 @@ def updates(root: Path) -> tuple[dict[Path, str], list[str]]:
         path = results / f"{name}.csv"
         if rows is not None and (not path.is_file() or path.read_text(encoding="utf-8") != csv_text(rows)):
             new[path] = csv_text(rows)
-            why.append(f"{path.relative_to(root)} differs from what {SOURCES[name][0]} gives")
+            why.append(f"{path.relative_to(root)} differs from what {' + '.join(raw_files(SOURCES[name][0]))} gives")
 
     def tables(name: str) -> Rows:
         path = results / f"{name}.csv"

@@ -87,3 +87,28 @@ def test_a_damaged_run_file_is_named_and_recomputed_with_resume(tmp_path: Path, 
     again = _benchmark(tmp_path, "--runs", "1", "--resume")
     assert again["computed_runs"] == 1
     assert [c["total_steps"] for c in again["cells"]] == [c["total_steps"] for c in first["cells"]]
+
+
+def test_the_published_pivots_pool_runs_show_their_cells_and_refuse_two_runs_that_disagree(tmp_path: Path) -> None:
+    from sb3_incrl.experiments import benchmark
+
+    three = _benchmark(tmp_path / "three", "--runs", "3")
+    one = json.loads(json.dumps(three))
+    one["cells"] = [{**c, "method": "without", "runs": 1, "runs_never_optimal": 1} for c in three["cells"][:1]]
+    cells = benchmark.pooled_cells([three, three, one])  # the same cell twice is one measurement
+    rows = benchmark.pivot(cells, "epsilon_greedy", [("incremental", "inc"), ("without", "scratch"), ("dyna-q", "dq")],
+                           ["simple-maze"], benchmark.ratio_cell)
+    incremental = cells["simple-maze", "epsilon_greedy", "incremental"]
+    assert incremental["ratio_to_limit"] == pytest.approx(5.675, abs=5e-4)  # 3 decimals below 10, 1 above
+    assert rows == [["method", "SimpleMaze-v0"], ["inc", "5.675"], ["scratch", "128.4 (1 of 1 never)"], ["dq", "-"]]
+    protocol = Protocol(episodes=40)
+    records = [run_one(PROBLEMS["simple-maze"], protocol, "epsilon_greedy", 0, i, ["incremental"]) for i in range(3)]
+    before = [int(np.sum(r["methods"]["incremental"]["steps"][: r["methods"]["incremental"]["episodes_to_optimal"]]))
+              + r["methods"]["incremental"]["detector_steps"] for r in records]
+    assert incremental["runs_never_optimal"] == 0 and incremental["steps_to_optimal_median"] == np.median(before)
+    assert benchmark.steps_to_optimal_text(incremental) == f"{np.mean(before):,.0f}, {np.median(before):,.0f}"
+
+    edited = json.loads(json.dumps(three))
+    edited["cells"][1]["total_steps"] += 1
+    with pytest.raises(ValueError, match="two pooled runs disagree on the cell simple-maze/epsilon_greedy/incremental"):
+        benchmark.pooled_cells([three, edited])

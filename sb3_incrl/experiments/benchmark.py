@@ -243,8 +243,8 @@ def cell_summary(
 ) -> dict[str, Any]:
     """One cell of the matrix: means over runs (standard error of the total), ratios to the limit.
 
-    ``steps_to_optimal``: the steps of the episodes before the greedy policy was first optimal (over
-    the runs where it was), the stochastic problems' headline (``bench_slip_change``'s number);
+    ``steps_to_optimal`` (and its median): the steps of the episodes before the greedy policy was first optimal
+    (over the runs where it was), the stochastic problems' headline (``bench_slip_change``'s number);
     ``final_value_gap``: how far the last greedy policy's exact value falls short of V*(start), as a
     fraction of |V*(start)| (stochastic problems; "optimal" is a gap <= 5 %).
     """
@@ -269,6 +269,7 @@ def cell_summary(
         "episodes_to_optimal": float(np.mean(reached)) if reached else None,
         "steps_to_optimal": float(np.mean(before)) if before else None,
         "steps_to_optimal_se": float(np.std(before, ddof=1) / np.sqrt(len(before))) if len(before) > 1 else 0.0,
+        "steps_to_optimal_median": float(np.median(before)) if before else None,
         "runs_never_optimal": len(items) - len(reached),
     }
     if "changes_found" in items[0]:  # a stochastic problem: the change test's alarms, the last greedy policy's value
@@ -307,6 +308,7 @@ _MATRIX_COLUMNS = (
     "episodes_to_optimal",
     "steps_to_optimal",
     "steps_to_optimal_se",
+    "steps_to_optimal_median",
     "runs_never_optimal",
     "changes_found",
     "final_value_gap",
@@ -484,6 +486,222 @@ def published_limits(summary: Mapping[str, Any]) -> list[list[str]]:
     """The published limits from a run's ``summary.json``."""
     limits = {tuple(key.split("/")): lim for key, lim in summary["limits"].items()}
     return limits_table_rows(limits)
+
+
+#: the published pivots' columns: a problem's column header
+PROBLEM_COLUMNS = {
+    "maze": "Maze-v0",
+    "simple-maze": "SimpleMaze-v0",
+    "blocking-maze": "blocking maze",
+    "shortcut-maze": "shortcut maze",
+    "warehouse-pod-r0": "warehouse pod",
+    "warehouse-aisle-r0": "warehouse aisle",
+}
+#: the problems whose drift blocks the old route (every default problem but the shortcut maze)
+BLOCKING_PROBLEMS = ("maze", "simple-maze", "blocking-maze", "warehouse-pod-r0", "warehouse-aisle-r0")
+#: the project's goal: total interaction within this ratio of the limit (bold in the pivots)
+GOAL = 1.02
+
+#: a pivot's rows: (method, the row's label)
+Rows = Sequence[tuple[str, str]]
+#: cells by (problem, exploration, method)
+Cells = dict[tuple[str, str, str], Mapping[str, Any]]
+
+#: every method of the ratio tables (docs/benchmark.md), in their order
+RATIO_ROWS: Rows = (
+    ("incremental", "`incremental` (paper, detector at the drift)"),
+    ("incremental-surprise", "`incremental-surprise`"),
+    ("incremental-online", "`incremental-online`"),
+    ("incremental-local", "`incremental-local`"),
+    ("incremental-route", "`incremental-route`"),
+    ("incremental-local-route", "`incremental-local-route`"),
+    ("incremental-default", "`incremental-default` (`IncrementalAdapt()`)"),
+    ("replan", "`replan` (m = infinity, detector at the drift)"),
+    ("dyna-q", "Dyna-Q"),
+    ("dyna-q+", "Dyna-Q+ (kappa 1e-3)"),
+    ("dyna-q+-scaled", "Dyna-Q+ scaled (kappa 0.1)"),
+    ("prioritized-sweeping", "prioritized sweeping"),
+    ("prql", "PRQ-learning"),
+)
+#: the summary of the guide (docs/guide/adaptation.md)
+SUMMARY_ROWS: Rows = (
+    ("incremental", "paper's scheme, detector at the drift (`incremental`)"),
+    ("incremental-surprise", "paper's scheme at the first surprise (`incremental-surprise`)"),
+    ("incremental-online", "scheme without detector (`incremental-online`)"),
+    ("incremental-local-route", "local + route detectors (`incremental-local-route`)"),
+    ("incremental-default", "the default, `IncrementalAdapt()` (`incremental-default`)"),
+    ("replan", "replan (m = infinity)"),
+    ("dyna-q", "Dyna-Q, 50 backups per step"),
+    ("dyna-q+", "Dyna-Q+ (kappa 1e-3)"),
+    ("dyna-q+-scaled", "Dyna-Q+ scaled (kappa 0.1)"),
+    ("prioritized-sweeping", "prioritized sweeping"),
+    ("prql", "PRQ-learning"),
+)
+#: the blocking drifts' compute table
+BACKUP_ROWS: Rows = (
+    ("incremental", "paper's scheme (`incremental`, detector at the drift)"),
+    ("incremental-online", "scheme without detector (`incremental-online`)"),
+    ("incremental-local", "local detector at each surprise (`incremental-local`, radius 3)"),
+    ("incremental-route", "route detector at each surprise (`incremental-route`)"),
+    ("incremental-local-route", "local (radius 1) + route detectors (`incremental-local-route`)"),
+    ("incremental-default", "the default (`incremental-default`: `IncrementalAdapt()`)"),
+    ("dyna-q", "Dyna-Q, 50 backups per step"),
+    ("dyna-q+", "Dyna-Q+ (kappa 1e-3)"),
+    ("prioritized-sweeping", "prioritized sweeping, 50 per step"),
+)
+#: the surprise-started schemes' detector table
+DETECTOR_ROWS: Rows = tuple(
+    (m, f"`{m}`")
+    for m in (
+        "incremental-online",
+        "incremental-local",
+        "incremental-route",
+        "incremental-local-route",
+        "incremental-default",
+    )
+)
+#: the shortcut maze's table: the Dyna-Q+ variants against the schemes
+SHORTCUT_ROWS: Rows = (
+    ("dyna-q", "Dyna-Q"),
+    ("dyna-q+", "Dyna-Q+ (kappa 1e-3)"),
+    ("dyna-q+-scaled", "Dyna-Q+ scaled (kappa 0.1)"),
+    ("incremental-local-route", "`incremental-local-route`"),
+    ("incremental-default", "`incremental-default` (`IncrementalAdapt()`)"),
+)
+
+
+def pooled_cells(summaries: Sequence[Mapping[str, Any]]) -> Cells:
+    """The cells of several runs' ``summary.json`` by (problem, exploration, method); ValueError naming a cell
+    that two of them give different numbers (one source for every number)."""
+    cells: Cells = {}
+    for summary in summaries:
+        for c in summary["cells"]:
+            key = (c["problem"], c["exploration"], c["method"])
+            if key in cells and cells[key] != c:
+                raise ValueError(f"two pooled runs disagree on the cell {'/'.join(key)}")
+            cells[key] = c
+    return cells
+
+
+def ratio_text(c: Mapping[str, Any]) -> str:
+    """A cell's ratio to the limit (3 decimals below 10), bold within :data:`GOAL`."""
+    ratio = c["ratio_to_limit"]
+    text = f"{ratio:.3f}" if ratio < 10 else f"{ratio:,.1f}"
+    return f"**{text}**" if ratio <= GOAL else text
+
+
+def total_text(c: Mapping[str, Any]) -> str:
+    """A cell's mean total interaction with its ratio to the limit: ``17,035 (1.012)``."""
+    return f"{c['total_steps']:,.0f} ({c['ratio_to_limit']:.3f})"
+
+
+def optimal_runs_text(c: Mapping[str, Any]) -> str:
+    """In how many runs the greedy policy became optimal: ``74/100``."""
+    return f"{c['runs'] - c['runs_never_optimal']}/{c['runs']}"
+
+
+def steps_to_optimal_text(c: Mapping[str, Any]) -> str:
+    """The steps until the greedy policy was optimal (mean, median over the runs that got there)."""
+    reached = c["runs"] - c["runs_never_optimal"]
+    if reached == 0:
+        return "-"
+    if reached == 1:
+        return f"{c['steps_to_optimal']:,.0f} (one run)"
+    return f"{c['steps_to_optimal']:,.0f}, {c['steps_to_optimal_median']:,.0f}"
+
+
+def _runs_note(c: Mapping[str, Any], runs: int) -> str:
+    """`` (3 never)`` where runs never reached the optimum; the cell's runs too where they are not the table's."""
+    never = c["runs_never_optimal"]
+    if c["runs"] != runs:
+        runs_said = "1 run" if c["runs"] == 1 else f"{c['runs']} runs"
+        return f" ({never} of {c['runs']} never)" if never else f" ({runs_said})"
+    return f" ({never} never)" if never else ""
+
+
+def pivot(
+    cells: Cells,
+    exploration: str,
+    rows: Rows,
+    problems: Sequence[str],
+    text: Callable[[Mapping[str, Any], int], str],
+    missing: str = "-",
+) -> list[list[str]]:
+    """Methods x problems, header first: ``text(cell, the table's runs)`` per cell, ``missing`` where no run
+    has the cell; the table's runs are the most common of its cells' (the most runs among as common ones)."""
+    found = {(m, p): cells[p, exploration, m] for m, _ in rows for p in problems if (p, exploration, m) in cells}
+    if not found:
+        raise ValueError(f"no cell of the table's methods and problems under {exploration}")
+    counts = [c["runs"] for c in found.values()]
+    runs = max(set(counts), key=lambda n: (counts.count(n), n))
+    body = [[label, *(text(found[m, p], runs) if (m, p) in found else missing for p in problems)] for m, label in rows]
+    return [["method", *(PROBLEM_COLUMNS[p] for p in problems)], *body]
+
+
+def ratio_cell(c: Mapping[str, Any], runs: int) -> str:
+    """Ratio to the limit, runs never optimal."""
+    return ratio_text(c) + _runs_note(c, runs)
+
+
+def backups_cell(c: Mapping[str, Any], runs: int) -> str:
+    """Ratio to the limit (planning backups per run)."""
+    return f"{ratio_text(c)} ({c['planning_backups']:,.0f})" + _runs_note(c, runs)
+
+
+def detector_cell(c: Mapping[str, Any], runs: int) -> str:
+    """Episodes until the greedy policy is optimal (detector steps per run)."""
+    reach = _fmt(c["episodes_to_optimal"], 1)
+    return f"{reach} ({c['detector_steps']:,.0f})" + _runs_note(c, runs)
+
+
+def published_ratio_epsilon_greedy(summaries: Sequence[Mapping[str, Any]]) -> list[list[str]]:
+    """Every method's ratio to the limit on the six problems, epsilon-greedy (docs/benchmark.md)."""
+    return pivot(pooled_cells(summaries), "epsilon_greedy", RATIO_ROWS, DEFAULT_PROBLEMS, ratio_cell)
+
+
+def published_ratio_softmax(summaries: Sequence[Mapping[str, Any]]) -> list[list[str]]:
+    """Every method's ratio to the limit on the six problems, softmax ("not run" where no run has it)."""
+    return pivot(pooled_cells(summaries), "softmax", RATIO_ROWS, DEFAULT_PROBLEMS, ratio_cell, "not run")
+
+
+def published_summary_epsilon_greedy(summaries: Sequence[Mapping[str, Any]]) -> list[list[str]]:
+    """The guide's summary (docs/guide/adaptation.md): the main methods' ratios, epsilon-greedy."""
+    return pivot(pooled_cells(summaries), "epsilon_greedy", SUMMARY_ROWS, DEFAULT_PROBLEMS, ratio_cell)
+
+
+def published_backups(summary: Mapping[str, Any]) -> list[list[str]]:
+    """The blocking drifts' ratios with each method's planning backups, epsilon-greedy."""
+    return pivot(pooled_cells([summary]), "epsilon_greedy", BACKUP_ROWS, BLOCKING_PROBLEMS, backups_cell)
+
+
+def published_detector_steps(summary: Mapping[str, Any]) -> list[list[str]]:
+    """The surprise-started schemes on the blocking drifts: episodes to optimal (detector steps), epsilon-greedy."""
+    return pivot(pooled_cells([summary]), "epsilon_greedy", DETECTOR_ROWS, BLOCKING_PROBLEMS, detector_cell)
+
+
+def published_shortcut(summaries: Sequence[Mapping[str, Any]]) -> list[list[str]]:
+    """The blocking and shortcut mazes: total (ratio) on both, and how the shortcut's greedy policy got optimal."""
+    cells = pooled_cells(summaries)
+    header = [
+        "method",
+        "blocking maze",
+        "shortcut maze",
+        "shortcut: greedy optimal (runs)",
+        "shortcut: steps until the greedy policy is optimal (mean, median)",
+    ]
+    rows = [header]
+    for method, label in SHORTCUT_ROWS:
+        blocking, shortcut = (cells[p, "epsilon_greedy", method] for p in ("blocking-maze", "shortcut-maze"))
+        rows.append(
+            [
+                label,
+                total_text(blocking),
+                total_text(shortcut),
+                optimal_runs_text(shortcut),
+                steps_to_optimal_text(shortcut),
+            ]
+        )
+    return rows
 
 
 def _union(per_problem: Mapping[str, list[str]], problems: Sequence[str]) -> list[str]:
