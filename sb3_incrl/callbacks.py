@@ -121,8 +121,8 @@ class IncrementalAdapt(BaseCallback):
     :param notice_key: an info key (e.g. ``"drift"``, which ``DriftSchedule`` sets) that announces a drift:
         a detector runs at that step, surprise or not (:meth:`notify_drift` does the same from code). With
         no surprise to look at, it is the strategy's first detector that needs none, else ``Uniform()``. Once
-        the change test judges (``AutoTest`` in a world that varies), a notice makes every record be forgotten
-        and re-measured from the next steps instead (one record, ``cause="notice"``).
+        the change test judges (``AutoTest`` in a world that varies), a notice is not acted on (a warning
+        says so, once): the change test finds the changed pairs.
     :param detector_env: the environment the detector explores: an env or a factory called at each drift.
         Default: a deep copy of the first training env's unwrapped env in its current (drifted) layout
         (wrappers such as ``DriftSchedule`` are not copied, so the detector never triggers a drift).
@@ -178,6 +178,7 @@ class IncrementalAdapt(BaseCallback):
         self.history: list[dict[str, Any]] = []
         self._monitor = self._new_monitor() if not self.strategy.test.exact else None
         self._warned_varies = False
+        self._warned_notice = False
         self._notified = False
         self._next_check = 0
         self._changes = 0  # changes adapted to (history records), which seed the detector's env per change
@@ -339,7 +340,7 @@ class IncrementalAdapt(BaseCallback):
             if self.strategy.update.continual:
                 self._queue_moves(step, judged=False)
             if self._notified or (self.notice_key is not None and self._noticed()):
-                self._forget_at_notice()
+                self._warn_notice()
             self._notified = False
             return self._statistical_step(step)
         loc = self.locals
@@ -564,16 +565,17 @@ class IncrementalAdapt(BaseCallback):
         )
         return True
 
-    def _forget_at_notice(self) -> None:
-        """A notice while the change test judges (a stochastic world, where no detector can tell a drift from
-        chance): the records are forgotten and re-measured from the learner's next steps; one history record."""
-        assert self._monitor is not None  # the change test runs
-        arrays = self.model.env_model.arrays
-        recorded = self._monitor.forget_all(arrays)
-        detection = DetectionResult(recorded, _no_observation(arrays), 0, 0, 0, 0, 1.0, True)
-        record = self._history_record([], detection, UpdateResult(arrays, 0, 0, 0, 0.0, True), 0.0)
-        record.update(cause="notice", detector="none", stochastic=True)
-        self._publish(record)
+    def _warn_notice(self) -> None:
+        """Once: a notice came while the change test judges; no detector can tell a drift from chance in a world
+        that varies, and forgetting the records at each notice measured worse (docs/nsgym_eval.md), so the
+        change test alone finds the changed pairs."""
+        if not self._warned_notice:
+            self._warned_notice = True
+            warnings.warn(
+                "IncrementalAdapt: a drift notice came while the change test judges (the world varies): it is not "
+                "acted on; the change test finds the changed pairs from the learner's steps",
+                stacklevel=2,
+            )
 
     @staticmethod
     def _count_replan(record: dict[str, Any], result: UpdateResult, seconds: float) -> None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import gymnasium as gym
+import numpy as np
 import pytest
 
 from sb3_incrl import IncrementalAdapt, TabularQ
@@ -91,36 +92,29 @@ def test_notify_drift_runs_the_detector_at_the_next_step() -> None:
     assert greedy_steps(model.q_table, after(SIMPLE, SHORTCUT)) == 5
 
 
-def lake_value_after_a_notice(notice: bool) -> tuple[float, IncrementalAdapt, TabularQ]:
+def lake_after_a_notice(notice: bool) -> tuple[IncrementalAdapt, TabularQ]:
     """A learner of the slippery 4x4 lake (the automatic test turns statistical), put on the deterministic lake and
-    learning 500 steps, told of the drift or not: the greedy value there over V*(start)."""
-    from sb3_incrl.core.stochastic import greedy_policy, optimal_values, policy_values, table_from_env
-
-    lake = gym.make("FrozenLake-v1", map_name="4x4", is_slippery=True)
-    model = TabularQ("TabularPolicy", lake, gamma=0.95, exploration_fraction=0.2, seed=1)
+    learning 500 steps, told of the drift or not."""
+    model = TabularQ("TabularPolicy", gym.make("FrozenLake-v1", map_name="4x4", is_slippery=True), gamma=0.95,
+                     exploration_fraction=0.2, seed=1)
     adapt = IncrementalAdapt()
     model.learn(20_000, callback=adapt)
     assert adapt._monitor is not None and adapt.history == []
-    deterministic = gym.make("FrozenLake-v1", map_name="4x4", is_slippery=False)
-    model.set_env(deterministic)
+    model.set_env(gym.make("FrozenLake-v1", map_name="4x4", is_slippery=False))
     if notice:
         adapt.notify_drift()
     model.learn(500, callback=adapt, reset_num_timesteps=False)
-    table = table_from_env(deterministic)
-    value = policy_values(table, greedy_policy(model.q_table), 0.95)[table.start]
-    return float(value / optimal_values(table, 0.95)[1][table.start]), adapt, model
+    return adapt, model
 
 
-def test_a_notice_in_a_stochastic_world_forgets_the_records_and_re_measures_them() -> None:
-    """No detector can tell a drift from chance there: a notice makes every record be re-measured, so 500 steps
-    of the new world are the whole record, and its greedy route is optimal, where the change test alone has not
-    yet found the change."""
-    value, adapt, model = lake_value_after_a_notice(notice=True)
-    (record,) = adapt.history
-    assert record["cause"] == "notice" and record["timestep"] == 20_001 and record["drift_pairs"] == 44
-    assert model.env_model.arrays.count.sum() == 500 and value == 1.0
-    value, adapt, _ = lake_value_after_a_notice(notice=False)
-    assert value == 0.0 and [r["cause"] for r in adapt.history] == ["change"]
+def test_a_notice_while_the_change_test_judges_is_not_acted_on_and_says_so() -> None:
+    """A stochastic world: no detector can tell a drift from chance, so the change test alone finds the change;
+    the notice leaves the run as it would be without it, with one warning."""
+    with pytest.warns(UserWarning, match="notice came while the change test judges"):
+        adapt, model = lake_after_a_notice(notice=True)
+    quiet, unnotified = lake_after_a_notice(notice=False)
+    assert [r["cause"] for r in adapt.history] == [r["cause"] for r in quiet.history] == ["change"]
+    assert np.array_equal(model.q_table, unnotified.q_table)
 
 
 def test_periodic_check_finds_a_shortcut_within_its_budget() -> None:

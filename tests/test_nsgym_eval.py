@@ -76,3 +76,25 @@ def test_the_world_slips_on_schedule_and_the_frozen_world_keeps_its_slip():
 def test_random_baseline_in_run_experiment(tmp_path):
     returns = evaluate(RandomAgent(4, np.random.default_rng(0)), "FrozenLake", Schedule(), False, 2, 0, tmp_path, "r")
     assert len(returns) == 2
+
+
+@pytest.mark.slow  # pre-trains TabularQ (20,000 steps) and runs 12 NS-Gym cells
+def test_a_call_with_methods_re_measures_its_rows_and_keeps_the_others(tmp_path):
+    """``reproduce nsgym --methods`` adds rows to the table of an earlier call, in the table's order."""
+    import argparse
+    import csv
+    import json
+
+    from sb3_incrl.experiments.nsgym_eval import run
+
+    def call(methods: str) -> list[list[str]]:
+        assert run(argparse.Namespace(methods=methods, runs=2, seed=0, out=tmp_path)) == 0
+        with open(tmp_path / "nsgym_eval.csv") as handle:
+            return list(csv.reader(handle))
+
+    first = call("random")
+    rows = call("tabular-q")
+    assert [row[0] for row in rows[1:]] == ["TabularQ", "uniform random actions"]
+    assert rows[2] == first[1]  # the earlier row, kept as it was
+    report = json.loads((tmp_path / "nsgym" / "nsgym_eval.json").read_text())
+    assert report["methods"] == ["tabular-q", "random"] and len(report["cells"]) == 12

@@ -470,16 +470,6 @@ class ChangeMonitor:
         self._last_pairs = None
         return drift if drift.any() else None
 
-    def forget_all(self, model: ModelArrays) -> np.ndarray:
-        """A drift announced (a notice): every record is of the world before it, so all are forgotten and
-        re-measured from the next steps (re-planned as their evidence doubles, with ``remeasure``). Returns the
-        (S, A) mask of the pairs that had a record."""
-        recorded = model.count > 0
-        forget_records(model, self._fit(model), np.zeros(model.count.shape, np.bool_))
-        self._pending.clear()
-        self.remeasuring = self.remeasure
-        return recorded
-
     def observe(
         self,
         model: ModelArrays,

@@ -399,6 +399,9 @@ BASELINES_RUN: dict[str, tuple[str, bool]] = {
     "random": ("uniform random actions", False),
 }
 
+#: every method of the table, in its order
+ALL_METHODS = [*LEARNERS, "random", "mcts"]
+
 
 @dataclass(frozen=True)
 class Settings:
@@ -500,6 +503,14 @@ def table_rows(report: dict[str, Any]) -> list[list[str]]:
     return rows
 
 
+def _report(key: dict[str, Any], methods: list[str], done: dict[tuple[str, bool, str], Any]) -> dict[str, Any]:
+    """The results file's content; its methods are those run now and those whose cells an earlier call kept, in
+    the table's order (a call with ``--methods`` measures its rows and keeps the others)."""
+    present = set(methods) | {method for _, _, method in done}
+    listed = [m for m in ALL_METHODS if m in present]
+    return {**key, "worlds": list(WORLDS), "methods": listed, "cells": list(done.values())}
+
+
 def run(args: argparse.Namespace) -> int:
     """``sb3-incrl reproduce nsgym``: every method and baseline on the three worlds, with and without
     change notification; ``<out>/nsgym/nsgym_eval.json`` (every episode's return) and ``<out>/nsgym_eval.csv``."""
@@ -511,7 +522,7 @@ def run(args: argparse.Namespace) -> int:
     settings = Settings(seed=args.seed)
     if args.runs is not None:
         settings = Settings(episodes=args.runs, planner_episodes=min(args.runs, 5), seed=args.seed)
-    methods = args.methods.split(",") if getattr(args, "methods", None) else [*LEARNERS, "random", "mcts"]
+    methods = args.methods.split(",") if getattr(args, "methods", None) else ALL_METHODS
     unknown = [m for m in methods if m not in LEARNERS and m not in BASELINES_RUN]
     if unknown:
         print(f"sb3-incrl reproduce nsgym: error: unknown methods {unknown}", file=sys.stderr)
@@ -536,10 +547,10 @@ def run(args: argparse.Namespace) -> int:
                 cell = run_cell(world, notify, method, settings)
                 done[(world, notify, method)] = cell
                 print(f"{method} {world} notify={notify}: {_cell(cell['returns'])} ({cell['seconds']:.0f} s)")
-                report = {**key, "worlds": list(WORLDS), "methods": methods, "cells": list(done.values())}
-                write_json_atomic(raw, jsonable(report))
-    report = {**key, "worlds": list(WORLDS), "methods": methods, "cells": list(done.values())}
-    write_json_atomic(raw, jsonable({**report, "seconds": time.perf_counter() - started}))
+                write_json_atomic(raw, jsonable(_report(key, methods, done)))
+    report = _report(key, methods, done)
+    seconds = time.perf_counter() - started + (previous.get("seconds", 0.0) if kept else 0.0)
+    write_json_atomic(raw, jsonable({**report, "seconds": seconds}))
     rows = table_rows(report)
     with open(out / "nsgym_eval.csv", "w", newline="") as handle:
         csv.writer(handle, lineterminator="\n").writerows(rows)
