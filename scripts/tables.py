@@ -104,6 +104,15 @@ SOURCES: dict[str, tuple[str | tuple[str, ...], str]] = {
         ("docs/results/benchmark/every_epsilon/summary.json", "docs/results/kappa/kappa.json"),
         "sb3_incrl.experiments.benchmark:published_shortcut",
     ),
+    # every method at 30 runs (softmax): the five problems, the blocking maze's fast methods, its planners' few runs
+    "benchmark_ratio_softmax": (
+        (
+            "docs/results/benchmark/every_softmax/summary.json",
+            "docs/results/benchmark/every_softmax_blocking/summary.json",
+            "docs/results/benchmark/softmax_blocking_planners/summary.json",
+        ),
+        "sb3_incrl.experiments.benchmark:published_ratio_softmax",
+    ),
     "benchmark_kappa": ("docs/results/kappa/kappa.json", "benchmarks/bench_kappa.py:table_rows"),
     "minigrid_distshift": ("docs/results/minigrid/minigrid_distshift.json", "benchmarks/bench_minigrid.py:table_rows"),
     "slip_change_sb3_up": (

@@ -523,6 +523,8 @@ RATIO_ROWS: Rows = (
     ("prioritized-sweeping", "prioritized sweeping"),
     ("prql", "PRQ-learning"),
 )
+#: the softmax ratio table: every method but Dyna-Q+ scaled (which no softmax run has)
+SOFTMAX_ROWS: Rows = tuple(row for row in RATIO_ROWS if row[0] != "dyna-q+-scaled")
 #: the summary of the guide (docs/guide/adaptation.md)
 SUMMARY_ROWS: Rows = (
     ("incremental", "paper's scheme, detector at the drift (`incremental`)"),
@@ -661,7 +663,7 @@ def published_ratio_epsilon_greedy(summaries: Sequence[Mapping[str, Any]]) -> li
 
 def published_ratio_softmax(summaries: Sequence[Mapping[str, Any]]) -> list[list[str]]:
     """Every method's ratio to the limit on the six problems, softmax ("not run" where no run has it)."""
-    return pivot(pooled_cells(summaries), "softmax", RATIO_ROWS, DEFAULT_PROBLEMS, ratio_cell, "not run")
+    return pivot(pooled_cells(summaries), "softmax", SOFTMAX_ROWS, DEFAULT_PROBLEMS, ratio_cell, "not run")
 
 
 def published_summary_epsilon_greedy(summaries: Sequence[Mapping[str, Any]]) -> list[list[str]]:
