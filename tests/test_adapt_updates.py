@@ -91,6 +91,11 @@ def test_a_sweep_from_the_model_repairs_values_that_lag_it(seeds, steps) -> None
 def test_sweep_seeds_are_checked() -> None:
     with pytest.raises(ValueError, match=r"seeds='all'.*\['model', 'changed'\]"):
         Sweep(seeds="all")
+    with pytest.raises(ValueError, match="rtol"):
+        Sweep(rtol=0.0)
+    with pytest.raises(ValueError, match="atol"):
+        Sweep(atol=-1e-12)
+    assert Sweep(rtol=float("inf")).rtol == float("inf")  # theta alone
 
 
 @pytest.mark.parametrize("continual", [True, False])
@@ -154,3 +159,5 @@ def test_a_method_adapting_once_at_the_drift_refuses_a_continual_update() -> Non
 
     with pytest.raises(ValueError, match=r"plans between changes.*at='surprise'"):
         scheme_method("x", "x", Strategy(AutoTest(), Route(), Sweep(continual=True)), "drift", "")
+
+

@@ -244,3 +244,35 @@ def test_pairs_the_model_never_recorded_are_skipped(corridor: Change) -> None:
     q = corridor.q_old.copy()
     result = propagate_changes(q, corridor.model, unrecorded, GAMMA, THETA, 100)
     assert result.converged and result.backups == 0 and np.array_equal(q, corridor.q_old)
+
+
+def chain(n: int, goal_reward: float) -> TransitionTable:
+    """n states in a row, one action: a step right, the last one to the goal (terminal, ``goal_reward``)."""
+    next_state = np.minimum(np.arange(n) + 1, n - 1).reshape(n, 1)
+    reward = np.zeros((n, 1))
+    reward[-1, 0] = goal_reward
+    terminal = np.zeros((n, 1), np.bool_)
+    terminal[-1, 0] = True
+    return TransitionTable(next_state, reward, terminal, 0)
+
+
+@pytest.mark.parametrize("rtol, reached", [(1e-3, True), (np.inf, False)])
+def test_a_relative_threshold_follows_a_change_where_values_are_smaller_than_theta(rtol, reached) -> None:
+    """The goal's reward halves at the end of a 1,500-step chain (gamma 0.99): 1,000 steps away the change is
+    50 x 0.99^1000 = 2e-3, at the start 1e-5, below theta 1e-3, yet half the value. Relative to the value it
+    reaches the start; theta alone stops short of it."""
+    n, gamma = 1500, 0.99
+    change = Change(chain(n, 100.0), chain(n, 50.0), gamma)
+    q = change.q_old.copy()
+    result = propagate_changes(q, change.model, change.changed, gamma, 1e-3, 10**6, rtol=rtol, atol=1e-12)
+    assert result.converged
+    assert np.isclose(q[0, 0], (change.q_star if reached else change.q_old)[0, 0], rtol=1e-9)
+    assert result.backups == (n if reached else 1 + int(np.log(1e-3 / 50) / np.log(gamma)))
+
+
+def test_tolerances_are_checked(corridor: Change) -> None:
+    q, model, changed = corridor.q_old.copy(), corridor.model, corridor.changed
+    with pytest.raises(ValueError, match="rtol"):
+        propagate_changes(q, model, changed, GAMMA, THETA, 10, rtol=0.0)
+    with pytest.raises(ValueError, match="atol"):
+        propagate_changes(q, model, changed, GAMMA, THETA, 10, rtol=1e-3, atol=-1.0)

@@ -8,6 +8,7 @@ The same object runs in the batch engine and in ``IncrementalAdapt``.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, NamedTuple
@@ -19,7 +20,7 @@ from sb3_incrl.core.model import ModelArrays
 from sb3_incrl.core.neighbourhood import GraphIndex
 from sb3_incrl.core.propagation import inconsistent_pairs, propagate_changes
 from sb3_incrl.core.scheme import adapt_in_place, install_detection
-from sb3_incrl.validation import POSITIVE, check_count, check_number
+from sb3_incrl.validation import NON_NEGATIVE, POSITIVE, check_count, check_number
 
 
 class UpdateResult(NamedTuple):
@@ -100,8 +101,12 @@ class Neighbourhood(Update):
 @dataclass(frozen=True)
 class Sweep(Update):
     """Propagation as far as values move: prioritized sweeping over the newest model (Moore & Atkeson), each
-    backup queueing the predecessors it moves by >= ``theta``, at most ``max_backups`` pairs written (no radius:
-    :func:`~sb3_incrl.core.propagation.propagate_changes`).
+    backup queueing the predecessors it moves by more than is negligible, at most ``max_backups`` pairs written (no
+    radius: :func:`~sb3_incrl.core.propagation.propagate_changes`). A change is negligible below ``theta``, or
+    below ``rtol`` x |Q| where that is smaller, never below ``atol``
+    (:func:`~sb3_incrl.core.propagation.negligible`): values far from the reward are small (100 x 0.99^1000 is
+    4e-3), and a change of them is followed as far as it is a fraction ``rtol`` of them; where |Q| >= theta / rtol
+    the threshold is ``theta``. ``rtol=inf``: ``theta`` alone.
 
     ``seeds="model"`` starts from the changed pairs and from every pair whose value is not yet the newest
     model's (:func:`~sb3_incrl.core.propagation.inconsistent_pairs`: what Q-learning left lagging), so Q
@@ -118,9 +123,14 @@ class Sweep(Update):
     max_backups: int = 1_000_000
     seeds: str = "model"
     continual: bool = False
+    rtol: float = 1e-3
+    atol: float = 1e-12
 
     def __post_init__(self) -> None:
         check_number("theta", self.theta, POSITIVE)
+        if self.rtol != math.inf:  # inf: theta alone
+            check_number("rtol", self.rtol, POSITIVE)
+        check_number("atol", self.atol, NON_NEGATIVE)
         check_count("max_backups", self.max_backups)
         if not isinstance(self.continual, bool):
             raise TypeError(f"Sweep(continual={self.continual!r}) must be True or False")
@@ -130,14 +140,22 @@ class Sweep(Update):
     def apply(self, q, model, detection, gamma, index=None, changed=None):
         model, taken, _ = install_detection(model, detection)
         since = None if index is None else (taken if changed is None else changed)
-        seeds = taken if self.seeds == "changed" else np.union1d(taken, inconsistent_pairs(q, model, gamma, self.theta))
-        s = propagate_changes(q, model, seeds, gamma, self.theta, self.max_backups, index, since)
+        seeds = taken if self.seeds == "changed" else np.union1d(taken, self._lagging(q, model, gamma))
+        s = self._propagate(q, model, seeds, gamma, index, since)
         return UpdateResult(model, s.backups, s.sweeps, s.backups, s.delta_max, s.converged)
 
     def keep_consistent(self, q, model, gamma, pairs, index, changed):
         if pairs is None:
-            pairs = inconsistent_pairs(q, model, gamma, self.theta)
-        return propagate_changes(q, model, pairs, gamma, self.theta, self.max_backups, index, changed).backups
+            pairs = self._lagging(q, model, gamma)
+        return self._propagate(q, model, pairs, gamma, index, changed).backups
+
+    def _lagging(self, q: np.ndarray, model: ModelArrays, gamma: float) -> np.ndarray:
+        return inconsistent_pairs(q, model, gamma, self.theta, self.rtol, self.atol)
+
+    def _propagate(self, q, model, seeds, gamma, index, since):
+        return propagate_changes(
+            q, model, seeds, gamma, self.theta, self.max_backups, index, since, self.rtol, self.atol
+        )
 
     def __str__(self) -> str:
         return "sweep"

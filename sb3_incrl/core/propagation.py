@@ -6,15 +6,21 @@ longer than m leaves stale values just outside it, and a far reward change needs
 as the distance to the agent. Here there is no radius: Moore & Atkeson's prioritized sweeping
 over the newest model, started from the pairs whose record changed.
 
-1. Seed: each changed pair whose expected backup differs from its Q by >= theta is queued,
-   its priority that difference.
+1. Seed: each changed pair whose expected backup differs from its Q by more than is
+   :func:`negligible` is queued, its priority that difference.
 2. Back up the top pair (:func:`~sb3_incrl.core.sweeping.expected_backup`), written in place.
 3. If that moved V(s) = max_a Q(s, a), each predecessor pair of s (from a kept
    :class:`~sb3_incrl.core.neighbourhood.GraphIndex`) is checked: its backup is computed and, if
-   it would move by >= theta, it is queued with that change as priority.
-4. Until the queue is empty (every pair's Bellman residual < theta: Q is within theta / (1 - gamma)
-   of the newest model's optimum, given an old Q that was a fixed point elsewhere) or
-   ``max_backups`` pairs were written (``converged = False``).
+   its change is not negligible, it is queued with that change as priority.
+4. Until the queue is empty (every pair's Bellman residual negligible: with an absolute theta, Q is
+   within theta / (1 - gamma) of the newest model's optimum, given an old Q that was a fixed point
+   elsewhere) or ``max_backups`` pairs were written (``converged = False``).
+
+Negligible is below ``theta`` (absolute), or with ``rtol`` below that fraction of the value where
+that is smaller, never below ``atol``. An absolute theta stops a change where the values are
+small, far from the reward (100 x 0.99^1000 = 4e-3): there the change itself is smaller than
+theta while it still decides the greedy route. A change relative to its value keeps its size as
+it propagates, so a relative threshold follows it as far as it matters, at any distance.
 
 The cost is the pairs written and their predecessors: a pair whose value does not move is never
 written, a state whose value does not move queues nothing, and nothing is allocated or touched in
@@ -88,14 +94,24 @@ def residual(q: np.ndarray, model: ModelArrays, x: int, gamma: float) -> tuple[f
     return value, abs(value - q[s, a])
 
 
+@nb.njit(cache=True, _nrt=False)  # a per-pair leaf: no reference counting
+def negligible(change: float, value: float, old: float, theta: float, rtol: float, atol: float) -> bool:
+    """Whether a backup that moves a value from ``old`` to ``value`` by ``change`` is below the threshold:
+    ``theta``, or ``rtol`` x the larger |value| where that is smaller (values far from the reward), never below
+    ``atol``. A relative change keeps its size as it propagates (a value and its change both shrink by gamma per
+    step), so a relative threshold follows a change as far as it moves a greedy choice, at any distance."""
+    return change < max(atol, min(theta, rtol * max(abs(value), abs(old))))
+
+
 @nb.njit(cache=True)
-def check_and_queue(q, model, index, priority, pair, size, x, gamma, theta):
-    """Compute the backup of flat pair x; queue x (marked in ``index.listed``) if it would move by >= theta.
+def check_and_queue(q, model, index, priority, pair, size, x, gamma, theta, rtol, atol):
+    """Compute the backup of flat pair x; queue x (marked in ``index.listed``) if its change is not
+    :func:`negligible`.
 
     Returns (priority, pair, heap size, the change left behind: 0 if queued).
     """
-    _, change = residual(q, model, x, gamma)
-    if change < theta:
+    value, change = residual(q, model, x, gamma)
+    if negligible(change, value, q[x // q.shape[1], x % q.shape[1]], theta, rtol, atol):
         return priority, pair, size, change
     index.listed[x] = True
     priority, pair = heap_push(priority, pair, size, change, x)
@@ -103,7 +119,7 @@ def check_and_queue(q, model, index, priority, pair, size, x, gamma, theta):
 
 
 @nb.njit(cache=True)
-def _propagate(q, model, index, seeds, to, via, gamma, theta, max_backups):
+def _propagate(q, model, index, seeds, to, via, gamma, theta, rtol, atol, max_backups):
     """The queue loop; returns (pairs written, backups computed, largest residual left, converged)."""
     n_actions = q.shape[1]
     priority = np.empty(max(16, 2 * seeds.size), np.float64)
@@ -112,7 +128,9 @@ def _propagate(q, model, index, seeds, to, via, gamma, theta, max_backups):
     left = 0.0  # the largest residual below theta seen by a check (what is left behind)
     for x in seeds:
         if not index.listed[x]:
-            priority, pair, size, change = check_and_queue(q, model, index, priority, pair, size, x, gamma, theta)
+            priority, pair, size, change = check_and_queue(
+                q, model, index, priority, pair, size, x, gamma, theta, rtol, atol
+            )
             computed += 1
             left = max(left, change)
     while size > 0 and written < max_backups:
@@ -123,10 +141,10 @@ def _propagate(q, model, index, seeds, to, via, gamma, theta, max_backups):
         index.listed[x] = False
         value, change = residual(q, model, x, gamma)
         computed += 1
-        if change < theta:
+        s = x // n_actions
+        if negligible(change, value, q[s, x % n_actions], theta, rtol, atol):
             left = max(left, change)
             continue
-        s = x // n_actions
         before = row_max(q, s)
         q[s, x % n_actions] = value
         written += 1
@@ -137,7 +155,9 @@ def _propagate(q, model, index, seeds, to, via, gamma, theta, max_backups):
         for j in range(index.indptr[s], index.indptr[s + 1] + hi - lo):
             p = index.pairs[j] if j < index.indptr[s + 1] else via[lo + j - index.indptr[s + 1]]
             if not index.listed[p] and leads_to(model, p // n_actions, p % n_actions, s):
-                priority, pair, size, change = check_and_queue(q, model, index, priority, pair, size, p, gamma, theta)
+                priority, pair, size, change = check_and_queue(
+                    q, model, index, priority, pair, size, p, gamma, theta, rtol, atol
+                )
                 computed += 1
                 left = max(left, change)
     converged = True
@@ -150,18 +170,24 @@ def _propagate(q, model, index, seeds, to, via, gamma, theta, max_backups):
 
 
 @nb.njit(cache=True)
-def _inconsistent(q: np.ndarray, model: ModelArrays, gamma: float, theta: float) -> np.ndarray:
+def _inconsistent(
+    q: np.ndarray, model: ModelArrays, gamma: float, theta: float, rtol: float, atol: float
+) -> np.ndarray:
     out = np.empty(q.size, np.int64)
     n = 0
     for x in range(q.size):
-        if residual(q, model, x, gamma)[1] >= theta:
+        value, change = residual(q, model, x, gamma)
+        if not negligible(change, value, q[x // q.shape[1], x % q.shape[1]], theta, rtol, atol):
             out[n] = x
             n += 1
     return out[:n]
 
 
-def inconsistent_pairs(q: np.ndarray, model: ModelArrays, gamma: float, theta: float) -> np.ndarray:
-    """Flat pairs s * A + a of ``model`` whose expected backup differs from Q by >= ``theta``.
+def inconsistent_pairs(
+    q: np.ndarray, model: ModelArrays, gamma: float, theta: float, rtol: float = np.inf, atol: float = 0.0
+) -> np.ndarray:
+    """Flat pairs s * A + a of ``model`` whose expected backup differs from Q by more than is
+    :func:`negligible` (``theta``; with ``rtol``, relative to the value where that is smaller, at least ``atol``).
 
     Q learned by sampled updates (Q-learning's step size, an exploration that stopped visiting a
     region) is not the recorded model's fixed point: away from the learned route its values lag
@@ -170,7 +196,16 @@ def inconsistent_pairs(q: np.ndarray, model: ModelArrays, gamma: float, theta: f
     newest model's values. One compiled pass over the pairs (O(|S| x |A| x K)).
     """
     _check_arguments(q, model, np.zeros(0, np.int64), float(gamma), float(theta), 1)
-    return _inconsistent(q, model, float(gamma), float(theta))
+    _check_tolerances(rtol, atol)
+    return _inconsistent(q, model, float(gamma), float(theta), float(rtol), float(atol))
+
+
+def _check_tolerances(rtol: float, atol: float) -> None:
+    """Refuse a relative threshold that would queue every change (rtol <= 0) or a negative floor."""
+    if not rtol > 0.0:
+        raise ValueError(f"rtol={rtol!r} must be > 0 (inf: no relative threshold)")
+    if not 0.0 <= atol < np.inf:
+        raise ValueError(f"atol={atol!r} must be finite and >= 0")
 
 
 def _check_arguments(q: np.ndarray, model: ModelArrays, changed: np.ndarray, gamma, theta, max_backups) -> np.ndarray:
@@ -205,8 +240,11 @@ def propagate_changes(
     max_backups: int,
     index: GraphIndex | None = None,
     since_index: np.ndarray | None = None,
+    rtol: float = np.inf,
+    atol: float = 0.0,
 ) -> SweepResult:
-    """Back up, in place on ``q``, every pair whose value the change of the ``changed`` pairs moves by >= ``theta``.
+    """Back up, in place on ``q``, every pair whose value the change of the ``changed`` pairs moves by more than is
+    :func:`negligible`: ``theta``, or with ``rtol`` that fraction of the value where it is smaller, at least ``atol``.
 
     ``changed``: flat pair indices s * A + a whose record changed in the newest ``model`` (the drift
     pairs, the pairs the detector replaced). ``index``: the predecessor index of this model or of
@@ -219,6 +257,7 @@ def propagate_changes(
     backup computed (written or checked), ``delta_max`` the largest residual left behind.
     """
     changed = _check_arguments(q, model, changed, float(gamma), float(theta), max_backups)
+    _check_tolerances(rtol, atol)
     if index is None:
         index, since_index = graph_index(model), None
     if index.listed.size != q.size or index.indptr.size != q.shape[0] + 1:
@@ -226,6 +265,6 @@ def propagate_changes(
     edges = changed if since_index is None else _check_arguments(q, model, since_index, 0.0, 1.0, 1)
     to, via = changed_edges(model, edges)
     written, computed, left, converged = _propagate(
-        q, model, index, changed, to, via, float(gamma), float(theta), int(max_backups)
+        q, model, index, changed, to, via, float(gamma), float(theta), float(rtol), float(atol), int(max_backups)
     )
     return SweepResult(q, int(written > 0), int(written), float(left), bool(converged), int(computed))
