@@ -197,6 +197,7 @@ class IncrementalAdapt(BaseCallback):
         self._new_pairs: list[int] = []  # pairs the record gained at the last step: propagated at the next
         self._moved_pairs: list[int] = []  # pairs whose varying record the learner moved: propagated in batches
         self._swept = False  # whether a continual update has made this model's Q its record's values
+        self._stochastic = False  # whether the world has shown a stochastic outcome (Q-learning's samples lag)
         #: pairs written by a continual update between changes (``Sweep(continual=True)``)
         self.planning_backups = 0
 
@@ -464,6 +465,7 @@ class IncrementalAdapt(BaseCallback):
         """The world just showed a stochastic outcome (a pair departing again, a record that varies, the switch to
         the change test): the latest records, each within ``merge_window`` steps of the next (the last one of now),
         are one stochastic change, merged into the first of them."""
+        self._stochastic = True
         if not self.history:
             return
         since, tail = self.model.num_timesteps, []
@@ -661,8 +663,10 @@ class IncrementalAdapt(BaseCallback):
         result = self._update(detection)
         record = self._history_record(trigger, detection, result, time.perf_counter() - started)
         record.update(cause=cause, detector=str(detector))
-        if surprises is not None and surprises.taken is not None:
-            self._clear_scratch(surprises.taken)
+        if surprises is not None and surprises.taken is not None:  # a detector writes on in the surprise's arrays
+            self._clear_scratch(
+                surprises.taken if detection.taken is None else np.union1d(surprises.taken, detection.taken)
+            )
         open_record = self._open_now(statistical=False) if cause == "surprise" else None
         if open_record is not None:
             self._merge(open_record, record)
@@ -676,6 +680,13 @@ class IncrementalAdapt(BaseCallback):
     def _tolerance(self) -> float:
         return self.strategy.test.reward_tolerance
 
+    def _consistent(self) -> bool:
+        """Whether Q is the record's values at every pair: a continual update made it so and keeps it so while
+        the world is deterministic and the test exact (a Q-learning step on a deterministic record moves Q to the
+        value it has), so an update need not search every pair for values that lag the record."""
+        deterministic = not self._stochastic and self._tolerance() == 0.0
+        return self.strategy.update.continual and self._swept and deterministic
+
     def _detector_for(self, surprises: DetectionResult | None, cause: str) -> Detector:
         """The strategy's detector after a surprise; with none to look at, the check's or the notice's."""
         if surprises is not None:
@@ -687,7 +698,7 @@ class IncrementalAdapt(BaseCallback):
     def _world(self) -> EnvWorld:
         """The detector's world: a copy of the new environment per detector run, seeded per change."""
         seed = None if self.model.seed is None else self.model.seed + self._changes
-        return EnvWorld(self._make_detector_env, self._rng, self._episode_cap(), seed)
+        return EnvWorld(self._make_detector_env, self._rng, self._episode_cap(), seed, self.model.q_table)
 
     def _trigger(self, step: Step) -> list[dict[str, Any]]:
         """What the learner saw on each departing pair, beside what the model had recorded."""
@@ -739,9 +750,16 @@ class IncrementalAdapt(BaseCallback):
         taken = detection.taken if detection.taken is not None else np.flatnonzero(detection.observed.count)
         changed = np.concatenate([self._changed.pairs, taken])
         result = self.strategy.update.apply(
-            self.model.q_table, self.model.env_model.arrays, detection, self.model.gamma, self._index, changed
+            self.model.q_table,
+            self.model.env_model.arrays,
+            detection,
+            self.model.gamma,
+            self._index,
+            changed,
+            self._consistent(),
         )
         self.model.env_model.arrays = result.model
+        self._swept = self._swept and result.converged
         self._track_edges(taken)
         self.model.detector_timesteps += detection.steps
         if detection.varying and not self._warned_varies:

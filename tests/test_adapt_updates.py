@@ -14,6 +14,8 @@ from sb3_incrl.envs.detour import closing, corridor_layout, corridor_with_detour
 from sb3_incrl.envs.grid_maze import GridMaze
 from sb3_incrl.envs.large import model_of_table, solve_table
 
+from conftest import pretrained
+
 GAMMA = 0.95
 
 
@@ -161,3 +163,29 @@ def test_a_method_adapting_once_at_the_drift_refuses_a_continual_update() -> Non
         scheme_method("x", "x", Strategy(AutoTest(), Route(), Sweep(continual=True)), "drift", "")
 
 
+
+class SearchingAdapt(IncrementalAdapt):
+    """``IncrementalAdapt()`` that searches every pair for lagging values at each change (the pass it skips)."""
+
+    def _consistent(self) -> bool:
+        return False
+
+
+def test_a_continual_sweep_adapts_as_if_it_searched_every_pair_for_lagging_values() -> None:
+    """On a deterministic world the continual sweep keeps Q the record's values, so at a change no pair is searched
+    for values that lag the record (a pass over every pair): the Q and records left are those of the search."""
+    runs = []
+    for make in (IncrementalAdapt, SearchingAdapt):
+        q, arrays = pretrained("sb3_incrl/SimpleMaze-v0")
+        drifts = [{"at_timestep": 20, "kind": "add_obstacle", "cell": [7, 4]}]
+        drifts += [{"at_timestep": 500, "kind": "add_obstacle", "cell": [7, 3]}]
+        env = DriftSchedule(gym.make("sb3_incrl/SimpleMaze-v0"), drifts)
+        model = TabularQ("TabularPolicy", env, exploration_initial_eps=0.1, exploration_final_eps=0.1, seed=0)
+        model.q_table[:] = q
+        model.env_model.arrays = arrays
+        adapt = make()
+        model.learn(1_500, callback=adapt)
+        runs.append((model.q_table, [(r["timestep"], r["sweep_backups"]) for r in adapt.history], adapt))
+    (q_skip, history_skip, skipping), (q_search, history_search, _) = runs
+    assert len(history_skip) >= 2 and skipping._consistent()  # it skipped the search at every change
+    assert history_skip == history_search and np.array_equal(q_skip, q_search)

@@ -100,9 +100,9 @@ def test_no_step_without_a_recorded_goal() -> None:
 def test_the_gym_driver_takes_the_same_steps_as_the_table_driver() -> None:
     _, model = pretrained_by_hand(BEFORE)
     new = table(AFTER)
-    surprise = surprise_at(model, new, state(2, 2), UP)
-    on_table = detect_route_on_table(new, model, surprise, new.start)
-    in_env = detect_route(GridMaze(layout=AFTER), model, surprise, seed=0)
+    # each driver writes on in the surprise's arrays: one surprise each
+    on_table = detect_route_on_table(new, model, surprise_at(model, new, state(2, 2), UP), new.start)
+    in_env = detect_route(GridMaze(layout=AFTER), model, surprise_at(model, new, state(2, 2), UP), seed=0)
     assert in_env.steps == on_table.steps == 7 and in_env.reached
     np.testing.assert_array_equal(in_env.drift, on_table.drift)
     np.testing.assert_array_equal(in_env.observed.count, on_table.observed.count)
@@ -193,3 +193,19 @@ def test_sb3_and_engine_agree_on_what_the_route_detector_finds_after_the_same_su
     engine = detect_route_on_table(new, arrays, surprise, new.start)
     assert first["detector_steps"] == engine.steps > 0
     assert first["drift_pair_list"] == [[int(s), int(a)] for s, a in zip(*np.nonzero(engine.drift))]
+
+
+@pytest.mark.parametrize("before, after", [(BEFORE, AFTER), (DETOUR_BEFORE, DETOUR_AFTER)])
+def test_the_learners_q_orders_the_route_check_without_changing_what_the_detector_does(before, after) -> None:
+    q_old, model = pretrained_by_hand(before)
+    new = table(after)
+    found = [
+        detect_route_on_table(new, model, surprise_at(model, new, state(2, 2), UP), state(2, 2), q=q)
+        for q in (None, q_old, np.zeros_like(q_old))
+    ]
+    for other in found[1:]:
+        assert (other.steps, other.episodes, other.reached) == (found[0].steps, found[0].episodes, found[0].reached)
+        np.testing.assert_array_equal(other.taken, found[0].taken)
+        np.testing.assert_array_equal(other.drift, found[0].drift)
+    with pytest.raises(ValueError, match="q must be"):
+        detect_route_on_table(new, model, surprise_at(model, new, state(2, 2), UP), state(2, 2), q=q_old[:-1])

@@ -29,11 +29,13 @@ from sb3_incrl.validation import NON_NEGATIVE, UNIT_OPEN_LOW, check_count, check
 
 @dataclass(frozen=True)
 class TableWorld:
-    """The new world as a deterministic transition table (the batch engine): detectors start at ``table.start``."""
+    """The new world as a deterministic transition table (the batch engine): detectors start at ``table.start``;
+    ``q``: the learner's Q, which orders the route detector's check (None: breadth-first, the same answer)."""
 
     table: TransitionTable
     rng: np.ndarray
     episode_steps: int
+    q: np.ndarray | None = None
 
     def uniform(
         self,
@@ -53,18 +55,19 @@ class TableWorld:
         )
 
     def route(self, model: ModelArrays, known: DetectionResult, max_steps: int, tolerance: float):
-        return detect_route_on_table(self.table, model, known, self.table.start, max_steps, tolerance)
+        return detect_route_on_table(self.table, model, known, self.table.start, max_steps, tolerance, self.q)
 
 
 @dataclass(frozen=True)
 class EnvWorld:
     """The new world as a gymnasium env (``IncrementalAdapt``): ``make()`` -> (env, whether to close it after),
-    a fresh one per detector run, reset with ``seed``."""
+    a fresh one per detector run, reset with ``seed``; ``q`` as :class:`TableWorld`'s."""
 
     make: Callable[[], tuple[gym.Env, bool]]
     rng: np.ndarray
     episode_steps: int
     seed: int | None
+    q: np.ndarray | None = None
 
     def _run(self, run: Callable[[gym.Env], DetectionResult]) -> DetectionResult:
         env, made = self.make()
@@ -92,7 +95,7 @@ class EnvWorld:
         return self._run(lambda env: detect_local(env, model, states, radius, max_steps, tolerance, self.seed))
 
     def route(self, model: ModelArrays, known: DetectionResult, max_steps: int, tolerance: float):
-        return self._run(lambda env: detect_route(env, model, known, max_steps, tolerance, self.seed))
+        return self._run(lambda env: detect_route(env, model, known, max_steps, tolerance, self.seed, self.q))
 
 
 World = TableWorld | EnvWorld

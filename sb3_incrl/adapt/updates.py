@@ -1,8 +1,8 @@
 """What an adaptation writes once the drift pairs are known: update objects, in place on Q and the model.
 
-``apply(q, model, detection, gamma, index, changed)`` writes the newest model (the detector's
-observations) and Q_n into the arrays given, at the cost of the pairs it touches, and returns
-the model written (a grown copy only when a pair needs more successor slots) and what it did.
+``apply(q, model, detection, gamma, index, changed, consistent)`` writes the newest model (the
+detector's observations) and Q_n into the arrays given, at the cost of the pairs it touches, and
+returns the model written (a grown copy only when a pair needs more successor slots) and what it did.
 The same object runs in the batch engine and in ``IncrementalAdapt``.
 """
 
@@ -46,7 +46,11 @@ class Update:
         gamma: float,
         index: GraphIndex | None = None,
         changed: np.ndarray | None = None,
+        consistent: bool = False,
     ) -> UpdateResult:
+        """``consistent``: Q is the record's values (up to the update's threshold) at every pair but the
+        detection's, as a continual update keeps it between changes; then no pair needs to be searched for
+        values that lag the record."""
         raise NotImplementedError
 
     @property
@@ -88,7 +92,7 @@ class Neighbourhood(Update):
         check_number("theta", self.theta, POSITIVE)
         check_count("max_sweeps", self.max_sweeps)
 
-    def apply(self, q, model, detection, gamma, index=None, changed=None):
+    def apply(self, q, model, detection, gamma, index=None, changed=None, consistent=False):
         m = q.shape[0] if self.m is None else self.m
         done = adapt_in_place(q, model, detection, m, gamma, self.theta, self.max_sweeps, index, changed)
         s = done.sweep
@@ -109,8 +113,9 @@ class Sweep(Update):
     the threshold is ``theta``. ``rtol=inf``: ``theta`` alone.
 
     ``seeds="model"`` starts from the changed pairs and from every pair whose value is not yet the newest
-    model's (:func:`~sb3_incrl.core.propagation.inconsistent_pairs`: what Q-learning left lagging), so Q
-    becomes the newest model's values; ``seeds="changed"`` starts from the changed pairs only.
+    model's (:func:`~sb3_incrl.core.propagation.inconsistent_pairs`: what Q-learning left lagging, a pass over
+    every pair, skipped when the caller knows Q is ``consistent``), so Q becomes the newest model's values;
+    ``seeds="changed"`` starts from the changed pairs only.
 
     ``continual=True`` also plans between changes: when learning starts, Q is swept to the recorded
     model's values, and each pair the record gains (a pair taken for the first time, a new successor)
@@ -137,10 +142,13 @@ class Sweep(Update):
         if self.seeds not in SWEEP_SEEDS:
             raise ValueError(f"Sweep(seeds={self.seeds!r}) is unknown; allowed: {list(SWEEP_SEEDS)}")
 
-    def apply(self, q, model, detection, gamma, index=None, changed=None):
+    def apply(self, q, model, detection, gamma, index=None, changed=None, consistent=False):
         model, taken, _ = install_detection(model, detection)
         since = None if index is None else (taken if changed is None else changed)
-        seeds = taken if self.seeds == "changed" else np.union1d(taken, self._lagging(q, model, gamma))
+        if self.seeds == "changed":
+            seeds = taken
+        else:  # a consistent Q lags nowhere: the same seeds, in the same order, as the search would give
+            seeds = np.unique(taken) if consistent else np.union1d(taken, self._lagging(q, model, gamma))
         s = self._propagate(q, model, seeds, gamma, index, since)
         return UpdateResult(model, s.backups, s.sweeps, s.backups, s.delta_max, s.converged)
 
@@ -177,8 +185,8 @@ class Remeasure(Update):
         if not isinstance(self.plan, Update) or isinstance(self.plan, Remeasure):
             raise TypeError(f"Remeasure(plan={self.plan!r}) takes an update other than Remeasure")
 
-    def apply(self, q, model, detection, gamma, index=None, changed=None):
-        return self.plan.apply(q, model, detection, gamma, index, changed)
+    def apply(self, q, model, detection, gamma, index=None, changed=None, consistent=False):
+        return self.plan.apply(q, model, detection, gamma, index, changed, consistent)
 
     @property
     def remeasures(self) -> bool:

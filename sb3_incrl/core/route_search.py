@@ -45,6 +45,8 @@ from sb3_incrl.core.local_detection import (
     walk_route_on_table,
 )
 from sb3_incrl.core.model import ModelArrays, with_more_slots
+from sb3_incrl.core.propagation import heap_pop, heap_push
+from sb3_incrl.core.qlearning import row_max
 from sb3_incrl.core.table import TransitionTable
 
 
@@ -117,10 +119,38 @@ def nearest_pair(
 
 @nb.njit(cache=True)
 def knows_goal_route(
-    original: ModelArrays, observed: ModelArrays, search: LocalSearch, start: int, goal: float, tolerance: float
+    original: ModelArrays,
+    observed: ModelArrays,
+    search: LocalSearch,
+    q: np.ndarray,
+    start: int,
+    goal: float,
+    tolerance: float,
 ) -> bool:
-    """Whether the newest knowledge has a route from ``start`` to a terminal transition paying >= ``goal``."""
-    return nearest_pair(original, observed, search, start, GOAL_TRANSITION, goal, tolerance)[0] >= 0
+    """Whether the newest knowledge has a route from ``start`` to a terminal transition paying >= ``goal``.
+
+    A best-first search, the state of the highest value max_a Q first (``q`` of shape (0, A): breadth-first):
+    the answer is the same either way (every reachable state is searched before a no), but with the learner's
+    Q it walks the learned route and searches only around a drift on it, not the whole model."""
+    if q.shape[0] == 0:
+        return nearest_pair(original, observed, search, start, GOAL_TRANSITION, goal, tolerance)[0] >= 0
+    mark = begin_search(search, start)
+    priority = np.empty(64, np.float64)
+    state = np.empty(64, np.int64)
+    priority, state = heap_push(priority, state, 0, row_max(q, start), start)
+    size = 1
+    while size > 0:
+        x = heap_pop(priority, state, size)
+        size -= 1
+        for a in range(original.count.shape[1]):
+            if is_target(original, observed, x, a, GOAL_TRANSITION, goal, tolerance):
+                return True
+            y, ends = predicted_step(original, observed, x, a)
+            if y >= 0 and not ends and search.stamp[y] != mark:
+                search.stamp[y] = mark
+                priority, state = heap_push(priority, state, size, row_max(q, y), y)
+                size += 1
+    return False
 
 
 @nb.njit(cache=True)
@@ -139,26 +169,28 @@ def plan_to_candidate(
 
 
 @nb.njit(cache=True)
-def _route_on_table(table, original, observed, drift, search, current, goal, max_steps, reward_tolerance):
+def _route_on_table(table, original, observed, drift, search, q, current, goal, max_steps, reward_tolerance):
     steps, episodes = 0, 1
-    while steps < max_steps:
-        if knows_goal_route(original, observed, search, table.start, goal, reward_tolerance):
-            return steps, episodes, True
+    found = knows_goal_route(original, observed, search, q, table.start, goal, reward_tolerance)
+    while not found and steps < max_steps:
         length, final = plan_to_candidate(original, observed, search, current)
         if length == NO_ROUTE:
-            return steps, episodes, False
+            break
         search.route[length] = final
         steps, current, ended = walk_route_on_table(
             table, original, observed, drift, search, current, length, NO_GROWTH, steps, max_steps, reward_tolerance
         )
         episodes += ended
-    return steps, episodes, knows_goal_route(original, observed, search, table.start, goal, reward_tolerance)
+        found = knows_goal_route(original, observed, search, q, table.start, goal, reward_tolerance)
+    return steps, episodes, found
 
 
 def _start_route_search(
-    original: ModelArrays, surprise: DetectionResult, max_steps: int
-) -> tuple[ModelArrays, np.ndarray, LocalSearch]:
-    """The detector's knowledge seeded with the surprise (its observation, drift marks and taken pairs)."""
+    original: ModelArrays, surprise: DetectionResult, max_steps: int, q: np.ndarray | None
+) -> tuple[ModelArrays, np.ndarray, LocalSearch, np.ndarray]:
+    """The detector's knowledge seeded with the surprise: its observation and drift marks, written on in place
+    (a copy only when the observation has fewer successor slots than the record), its taken pairs, and the Q
+    that orders the route check (shape (0, A) for none)."""
     if isinstance(max_steps, bool) or not isinstance(max_steps, (int, np.integer)) or max_steps < 1:
         raise ValueError(f"max_steps={max_steps!r} must be an integer >= 1")
     if surprise.observed.count.shape != original.count.shape:
@@ -166,14 +198,17 @@ def _start_route_search(
             f"the surprise's model is {surprise.observed.count.shape} (states, actions), "
             f"the recorded model {original.count.shape}"
         )
-    observed = with_more_slots(
-        surprise.observed, max(surprise.observed.successor.shape[2], original.successor.shape[2])
-    )
+    if q is not None and (not isinstance(q, np.ndarray) or q.dtype != np.float64 or q.shape != original.count.shape):
+        raise ValueError(f"q must be a float64 array of the model's shape {original.count.shape}, or None")
+    observed = surprise.observed
+    if observed.successor.shape[2] < original.successor.shape[2]:
+        observed = with_more_slots(observed, original.successor.shape[2])
     search = local_search(*original.count.shape)
     taken = np.flatnonzero(observed.count) if surprise.taken is None else np.asarray(surprise.taken, np.int64)
     search.taken[: taken.size] = taken
     search.size[1] = taken.size
-    return observed, surprise.drift.copy(), search
+    order = np.zeros((0, original.count.shape[1])) if q is None else q
+    return observed, surprise.drift, search, order
 
 
 def _route_result(surprise: DetectionResult, observed, drift, search, steps, episodes, found) -> DetectionResult:
@@ -199,24 +234,27 @@ def detect_route_on_table(
     start_state: int,
     max_steps: int = 10_000,
     reward_tolerance: float = 0.0,
+    q: np.ndarray | None = None,
 ) -> DetectionResult:
     """The route detector on a deterministic table, from ``start_state`` (where the learner is after the surprise).
 
     ``surprise`` is the learner's own detection (``detect_online``); the result is it plus what
-    the detector found. No step is taken when the newest knowledge already has a route from
-    ``table.start`` to the goal, or when the model recorded no terminal transition at all.
+    the detector found, written into the surprise's arrays. No step is taken when the newest
+    knowledge already has a route from ``table.start`` to the goal, or when the model recorded no
+    terminal transition at all. ``q``: the learner's Q, which orders the route check (the same
+    answer, at the cost of the pairs around the learned route).
     """
     n_states, n_actions = original.count.shape
     if table.next_state.shape != (n_states, n_actions):
         raise ValueError(f"the table is {table.next_state.shape} (states, actions), the model {(n_states, n_actions)}")
     if not 0 <= int(start_state) < n_states:
         raise ValueError(f"start_state={start_state!r} is outside the state range [0, {n_states})")
-    observed, drift, search = _start_route_search(original, surprise, max_steps)
+    observed, drift, search, order = _start_route_search(original, surprise, max_steps, q)
     goal = goal_reward(original)
     if goal == -np.inf:
         return _route_result(surprise, observed, drift, search, 0, 0, False)
     steps, episodes, found = _route_on_table(
-        table, original, observed, drift, search, int(start_state), goal, int(max_steps), float(reward_tolerance)
+        table, original, observed, drift, search, order, int(start_state), goal, int(max_steps), float(reward_tolerance)
     )
     return _route_result(surprise, observed, drift, search, steps, episodes if steps else 0, found)
 
@@ -228,6 +266,7 @@ def detect_route(
     max_steps: int = 10_000,
     reward_tolerance: float = 0.0,
     seed: int | None = None,
+    q: np.ndarray | None = None,
 ) -> DetectionResult:
     """The route detector in a gymnasium environment (Discrete spaces), started where ``env.reset`` puts it.
 
@@ -235,13 +274,14 @@ def detect_route(
     (a reset is not a step: a drift that leaves a route costs nothing here either).
     """
     n_states = original.count.shape[0]
-    observed, drift, search = _start_route_search(original, surprise, max_steps)
+    observed, drift, search, order = _start_route_search(original, surprise, max_steps, q)
     goal = goal_reward(original)
     if goal == -np.inf:
         return _route_result(surprise, observed, drift, search, 0, 0, False)
     start = checked_state(env.reset(seed=seed)[0], n_states, "reset state")
     current, steps, episodes, tolerance = start, 0, 1, float(reward_tolerance)
-    while steps < max_steps and not knows_goal_route(original, observed, search, start, goal, tolerance):
+    found = knows_goal_route(original, observed, search, order, start, goal, tolerance)
+    while not found and steps < max_steps:
         length, final = plan_to_candidate(original, observed, search, current)
         if length == NO_ROUTE:
             break
@@ -259,5 +299,5 @@ def detect_route(
             tolerance,
         )
         episodes += ended
-    found = knows_goal_route(original, observed, search, start, goal, tolerance)
+        found = knows_goal_route(original, observed, search, order, start, goal, tolerance)
     return _route_result(surprise, observed, drift, search, steps, episodes if steps else 0, found)

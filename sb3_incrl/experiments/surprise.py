@@ -157,7 +157,7 @@ def learn_on_surprise(
     """Q-learning for ``len(params)`` episodes, adapting at every surprise; the stage's record plus the scheme's."""
     check_table_strategy(strategy)
     code, p, tolerance = EXPLORATIONS[exploration], protocol, strategy.test.reward_tolerance
-    world = TableWorld(table, detector_rng, p.max_episode_steps)
+    world = TableWorld(table, detector_rng, p.max_episode_steps, q)
     steps = np.zeros(params.size, np.int64)
     step = np.zeros(5, np.int64)
     tracker = OptimalTracker(greedy_route_is_optimal(q, *table, p.gamma, optimal_return))
