@@ -9,15 +9,17 @@ pair: ``solve_table``, ``model_of_table``; its route's Q-values raised by one ul
 among equally short routes do not move it), greedy (epsilon 0); an obstacle appears in the middle
 of its route at step 1, so its first step into it is the surprise. ``IncrementalAdapt`` with the
 exact test (the model records each pair once, so the automatic test would read the departure as
-a sign of a stochastic world) and three strategies: no detector and ``local-route``, each with the
-neighbourhood update (gamma 0.99, theta 1e-12, as in ``bench_scale.py``), and ``default``, the
+a sign of a stochastic world) and four strategies: no detector and ``local-route``, each with the
+neighbourhood update (gamma 0.99, theta 1e-12, as in ``bench_scale.py``), ``default``, the
 detector and update of ``IncrementalAdapt()`` as they come (``Route()``, ``Sweep(continual=True)``:
-theta 1e-3, Q swept to the record's values when learning starts, not counted in the change's time), and
-the same with theta 1e-12 (rewards 100 and gamma 0.99 make values far from the goal smaller than 1e-3).
+theta 1e-3 or rtol 1e-3 of the value where that is smaller, Q swept to the record's values when
+learning starts, not counted in the change's time), and the same with theta 1e-3 alone (``rtol=inf``,
+the former default: rewards 100 and gamma 0.99 make values far from the goal smaller than 1e-3).
 Each adapts in place with its kept predecessor index; a detector explores a second env with the same
 drift (``detector_env``).
 Per size: the change's ``adapt_seconds`` (what ``IncrementalAdapt.adapt`` spent: detection,
-newest model, neighbourhood, sweep), its pairs and backups, whether the greedy route is optimal
+newest model, neighbourhood, sweep), the CPU time of the callback's step at the change (``adapt CPU
+ms``: the same work and the step's judgement, as CPU time), its pairs and backups, whether the greedy route is optimal
 afterwards, and the process's peak RSS up to the end of ``learn`` (the check afterwards solves the
 new table, which the SB3 path does not). Writes ``docs/results/scale_sb3.csv`` and ``.json``.
 """
@@ -50,7 +52,7 @@ STRATEGIES = {
     "none": (NoDetector(), Neighbourhood(theta=THETA)),
     "local-route": (Local(1) >> Route(max_steps=10_000), Neighbourhood(theta=THETA)),
     "default": (Strategy.default().detector, Strategy.default().update),
-    "default, theta 1e-12": (Strategy.default().detector, Sweep(theta=THETA, continual=True)),
+    "default, theta alone": (Strategy.default().detector, Sweep(rtol=float("inf"), continual=True)),
 }
 
 
@@ -63,6 +65,19 @@ class StopAfterChange(BaseCallback):
 
     def _on_step(self) -> bool:
         return not self.adapt.history
+
+
+class CpuClock(BaseCallback):
+    """The process's CPU time at each step; one before and one after ``IncrementalAdapt`` in the callback list
+    give the CPU time of its step (at the change: the adaptation), which other jobs on the machine do not inflate."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.seconds = 0.0
+
+    def _on_step(self) -> bool:
+        self.seconds = time.process_time()
+        return True
 
 
 class DriftAtFirstStep(gym.Wrapper):
@@ -102,8 +117,9 @@ def measure(size: int, detector: str) -> dict:
         detector_env.add_obstacle(cell)
     detector_of, update = STRATEGIES[detector]
     adapt = IncrementalAdapt(test=ExactTest(), detector=detector_of, update=update, detector_env=detector_env)
+    before, after = CpuClock(), CpuClock()
     started = time.perf_counter()
-    model.learn(4 * size * size, callback=[adapt, StopAfterChange(adapt)])
+    model.learn(4 * size * size, callback=[before, adapt, after, StopAfterChange(adapt)])
     seconds = time.perf_counter() - started
     rss = peak_rss_mib()  # before the check below, which solves the new table (not part of the SB3 path)
     record = adapt.history[0]
@@ -114,6 +130,7 @@ def measure(size: int, detector: str) -> dict:
     optimal = bool(new_table.terminal[last, model.q_table[last].argmax()]) and bool(
         np.isclose(100.0 * GAMMA ** (len(path) - 2), v_new[new_table.start], rtol=1e-9))
     return {"size": size, "states": size * size, "detector": detector, "adapt_seconds": record["adapt_seconds"],
+            "adapt_cpu_seconds": after.seconds - before.seconds,
             "detector_steps": record["detector_steps"], "drift_pairs": record["drift_pairs"],
             "neighbourhood_pairs": record["neighbourhood_pairs"], "sweep_backups": record["sweep_backups"],
             "route_optimal": optimal, "learn_seconds": seconds, "peak_rss_mib": rss}
@@ -136,11 +153,11 @@ def main() -> None:
             results.append(json.loads(out.stdout.splitlines()[-1]))
             print(results[-1], flush=True)
     rows = [["states", "detector", "detector steps", "drift pairs", "neighbourhood pairs", "sweep backups",
-             "adapt ms", "route optimal after", "peak RSS MiB"]]
+             "adapt ms", "adapt CPU ms", "route optimal after", "peak RSS MiB"]]
     for r in results:
         rows.append([f"{r['states']:,}", r["detector"], f"{r['detector_steps']:,}", str(r["drift_pairs"]),
                      f"{r['neighbourhood_pairs']:,}", f"{r['sweep_backups']:,}", f"{1000 * r['adapt_seconds']:.1f}",
-                     "yes" if r["route_optimal"] else "no", f"{r['peak_rss_mib']:.0f}"])
+                     f"{1000 * r['adapt_cpu_seconds']:.1f}", "yes" if r["route_optimal"] else "no", f"{r['peak_rss_mib']:.0f}"])
     print("\n".join(" | ".join(row) for row in rows))
     out = ROOT / "docs" / "results"
     out.mkdir(parents=True, exist_ok=True)
