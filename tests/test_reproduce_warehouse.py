@@ -99,6 +99,9 @@ def test_incremental_learning_beats_both_direct_methods_on_every_drift_type(repr
                 assert inc["runs_never_optimal"] <= 1 and inc["total_steps"] < m["without"]["total_steps"]
 
 
+# slow tier with the two other tests of the 'reproduction' fixture (a reproduction with two workers, the file's
+# long part); the default tier keeps test_warehouse.py's checks of the same routes on the engine
+@pytest.mark.slow
 def test_pictures_show_optimal_routes_before_and_incremental_routes_after(reproduction) -> None:
     out, _ = reproduction
     for part, problems in WAREHOUSE.parts.items():
