@@ -112,33 +112,17 @@ def test_a_slip_change_has_no_limit_and_every_pair_changes() -> None:
 @pytest.fixture(scope="module")
 def small_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("generated")
-    argv = [
-        "benchmark",
-        "--suite",
-        "generated",
-        "--set",
-        "tune",
-        "--instances",
-        "2",
-        "--families",
-        "loop-maze",
-        "--drifts",
-        "block-short",
-        "--levels",
-        "well",
-        "--exploration",
-        "epsilon_greedy",
-        "--methods",
-        "q-learning,dyna-q,incremental-local-route-mS",
-        "--budget",
-        "3000",
-        "--out",
-        str(out / "run"),
-        "--publish",
-        str(out / "results"),
-    ]
+    argv = [*SMALL_ARGV, "--out", str(out / "run"), "--publish", str(out / "results")]
     assert main(argv) == 0
     return out
+
+
+#: a small generated run (one cell, two instances, three methods)
+SMALL_ARGV = [
+    "benchmark", "--suite", "generated", "--set", "tune", "--instances", "2", "--families", "loop-maze",
+    "--drifts", "block-short", "--levels", "well", "--exploration", "epsilon_greedy",
+    "--methods", "q-learning,dyna-q,incremental-local-route-mS", "--budget", "3000",
+]
 
 
 def test_the_command_writes_a_table_whose_numbers_come_from_its_runs(small_run: Path) -> None:
@@ -160,6 +144,16 @@ def test_the_command_writes_a_table_whose_numbers_come_from_its_runs(small_run: 
     )
     assert rows[1][7] == bench.cell_text(cell["methods"]["dyna-q"])
     assert (small_run / "figures" / "generated_tune.png").is_file()
+
+
+def test_a_run_of_some_families_publishes_under_its_own_name(small_run: Path, capsys) -> None:
+    """``--publish-name`` puts a family's table beside the published one; the runs are resumed, not re-run."""
+    argv = [*SMALL_ARGV, "--out", str(small_run / "run"), "--publish", str(small_run / "results")]
+    assert main([*argv, "--publish-name", "generated_look"]) == 0
+    results = small_run / "results"
+    assert (results / "generated_look.csv").read_text() == (results / "generated_tune.csv").read_text()
+    assert main([*argv, "--publish-name", "../look"]) == 2
+    assert "--publish-name '../look' must be letters, digits and underscores" in capsys.readouterr().err
 
 
 def test_every_method_starts_from_the_same_saved_model_and_repeats_its_numbers(small_run: Path) -> None:

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import sys
 import time
 import warnings
@@ -746,9 +747,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--publish", type=Path, default=None, help="also write <dir>/generated.{json,csv} and the figure (docs/results)"
     )
+    parser.add_argument(
+        "--publish-name",
+        default=None,
+        help="the published tables' name (default generated, generated_<set> for another set): a run of some "
+        "families beside the published one, e.g. generated_lake",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.publish_name is not None and not re.fullmatch(r"[A-Za-z0-9_]+", args.publish_name):
+        print(
+            f"sb3-incrl benchmark --suite generated: error: --publish-name {args.publish_name!r} must be letters, "
+            "digits and underscores (it names docs/results/<name>.csv and a page's table block)",
+            file=sys.stderr,
+        )
+        return 2
     settings = Settings(budget=args.budget)
     try:
         plan = make_plan(
@@ -785,7 +799,7 @@ def run(args: argparse.Namespace) -> int:
     write_csv_atomic(out / "table.csv", rows)
     if args.publish is not None:
         args.publish.mkdir(parents=True, exist_ok=True)
-        name = "generated" if args.seed_set == "held-out" else f"generated_{args.seed_set}"
+        name = args.publish_name or ("generated" if args.seed_set == "held-out" else f"generated_{args.seed_set}")
         write_json_atomic(args.publish / f"{name}.json", jsonable(results))
         publish_table(name, rows, args.publish)
         if args.candidate in plan.methods:
