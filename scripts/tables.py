@@ -40,6 +40,7 @@ SOURCES: dict[str, tuple[str | tuple[str, ...], str]] = {
     "reproduce_warehouse": ("docs/results/reproduce_warehouse.json", "sb3_incrl.experiments.results:report_rows"),
     "loca": ("docs/results/loca.json", "sb3_incrl.experiments.loca_report:report_rows"),
     "loca2": ("docs/results/loca2.json", "sb3_incrl.experiments.loca_report:report_rows"),
+    "loca_sizes": ("docs/results/loca_sizes.json", "sb3_incrl.experiments.loca_report:size_rows"),
     "nsgym_eval": ("docs/results/nsgym/nsgym_eval.json", "sb3_incrl.experiments.nsgym_eval:table_rows"),
     "soak": ("docs/results/soak/soak.json", "benchmarks/bench_soak.py:table_rows"),
     "soak_drifts": ("docs/results/soak/soak.json", "benchmarks/bench_soak.py:drift_rows"),

@@ -419,8 +419,8 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-#: ``reproduce loca-sizes``: the grids (rows, columns) and the methods it runs by default
-SIZES = ((4, 15), (12, 25), (6, 40), (8, 60))
+#: ``reproduce loca-sizes``: the grids (rows, columns; the reference's among them) and the methods it runs by default
+SIZES = ((4, 15), (4, 25), (12, 25), (6, 40), (8, 60))
 SIZE_METHODS = ("tabular-q", "dyna-q", "dyna-q+", "prioritized-sweeping", "incremental")
 SIZES_NAME = "loca_sizes"
 

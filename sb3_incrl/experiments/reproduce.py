@@ -94,7 +94,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--sizes",
         default=None,
-        help="loca-sizes: comma-separated grids ROWSxCOLUMNS (default 4x15,12x25,6x40,8x60; the reference's is 4x25)",
+        help="loca-sizes: comma-separated grids ROWSxCOLUMNS (default 4x15,4x25,12x25,6x40,8x60; 4x25 is the reference's)",
     )
     parser.add_argument(
         "--reference-code",
