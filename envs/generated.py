@@ -38,19 +38,21 @@ STOCHASTIC_RTOL = 0.01
 
 @dataclass(frozen=True)
 class World:
-    """A generated grid world: GridMaze ``layout`` text, ``holes`` (cells ending an episode with 0) and ``step_reward``."""
+    """A generated grid world: GridMaze ``layout`` text, ``holes`` (cells ending an episode with ``hole_reward``)
+    and ``step_reward``."""
 
     family: str
     seed: int
     layout: str
     holes: tuple[Cell, ...] = ()
     step_reward: float = 0.0
+    hole_reward: float = 0.0
 
     def make_env(
         self, changes: Sequence[Mapping[str, Any]] = (), max_episode_steps: int | None = None
     ) -> gymnasium.Env:
         """The world as a GridMaze with its holes, then ``changes`` applied (a drifted world), under a TimeLimit."""
-        env = GridMaze(layout=self.layout, step_reward=self.step_reward)
+        env = GridMaze(layout=self.layout, step_reward=self.step_reward, hole_reward=self.hole_reward)
         for cell in self.holes:
             env.add_hole(cell)
         for change in changes:
@@ -96,6 +98,7 @@ class Instance:
             "layout": self.world.layout,
             "holes": [list(cell) for cell in self.world.holes],
             "step_reward": self.world.step_reward,
+            "hole_reward": self.world.hole_reward,
             "changes": [dict(change) for change in self.changes],
         }
 
@@ -195,7 +198,8 @@ def frozen_lake(rng: np.random.Generator) -> Grid:
 
 def cliff_world(rng: np.random.Generator) -> Grid:
     """CliffWalking-style: 4-6 rows x 10-14 columns, -1 per step (the family's step reward), the bottom row
-    between start and goal a cliff of holes, and 5 % of the other cells holes."""
+    between start and goal a cliff of holes (-100 and the episode ends: with 0, a hole would pay more than
+    any walk, and the learner would jump), and 5 % of the other cells holes."""
     rows, cols = int(rng.integers(4, 7)), int(rng.integers(10, 15))
     walls = np.zeros((rows, cols), np.bool_)
     start, goal = (rows - 1, 0), (rows - 1, cols - 1)
@@ -211,6 +215,8 @@ class Family(NamedTuple):
     step_reward: float
     drifts: tuple[str, ...]
     description: str
+    #: what entering a hole pays (the episode ends): 0 in a lake, CliffWalking's -100 at a cliff
+    hole_reward: float = 0.0
 
 
 FAMILIES: dict[str, Family] = {
@@ -221,7 +227,7 @@ FAMILIES: dict[str, Family] = {
     "rooms": Family(open_rooms, 0.0, ("block-short", "goal-moved"), "12x12 room with obstacles"),
     "warehouse": Family(warehouse_floor, 0.0, ("block-short", "route-opened"), "17x17 warehouse floor"),
     "lake": Family(frozen_lake, 0.0, ("hole-on-route", "slip-change"), "8x8 FrozenLake-style lake"),
-    "cliff": Family(cliff_world, -1.0, ("hole-on-route",), "cliff world, -1 per step"),
+    "cliff": Family(cliff_world, -1.0, ("hole-on-route",), "cliff world, -1 per step, -100 into the cliff", -100.0),
 }
 
 
@@ -238,9 +244,9 @@ def generate(family: str, seed: int) -> World | None:
     grid = FAMILIES[family].draw(_rng(family, int(seed)))
     if _distance(grid.blocked, grid.start, grid.goal) < 0:
         return None
-    return World(
-        family, int(seed), layout_text(grid.walls, grid.start, grid.goal), grid.holes, FAMILIES[family].step_reward
-    )
+    kind = FAMILIES[family]
+    layout = layout_text(grid.walls, grid.start, grid.goal)
+    return World(family, int(seed), layout, grid.holes, kind.step_reward, kind.hole_reward)
 
 
 # ---------------------------------------------------------------------------------------- drifts

@@ -151,16 +151,21 @@ def grid_table(
 
 
 def with_holes_and_doors(
-    next_state: np.ndarray, reward: np.ndarray, terminal: np.ndarray, holes: set[int], doors: dict[int, int]
+    next_state: np.ndarray,
+    reward: np.ndarray,
+    terminal: np.ndarray,
+    holes: set[int],
+    doors: dict[int, int],
+    hole_reward: float = 0.0,
 ) -> None:
-    """Add holes (entering one ends the episode with reward 0) and teleporting doors (entering
+    """Add holes (entering one ends the episode with ``hole_reward``) and teleporting doors (entering
     ``door`` puts the agent on ``doors[door]``, with the step's own reward) to a grid table, in place."""
     here = np.arange(next_state.shape[0])[:, None]
     for door, target in doors.items():
         next_state[next_state == door] = target
     for hole in holes:
         into = (next_state == hole) & (here != hole)
-        reward[into] = 0.0
+        reward[into] = hole_reward
         terminal[into] = True
         next_state[hole], reward[hole], terminal[hole] = hole, 0.0, True
 
@@ -212,6 +217,7 @@ class GridMaze(gymnasium.Env):
         wall_reward: float = -100.0,
         step_reward: float = 0.0,
         render_mode: str | None = None,
+        hole_reward: float = 0.0,
     ) -> None:
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(
@@ -221,6 +227,7 @@ class GridMaze(gymnasium.Env):
         self.goal_reward = float(goal_reward)
         self.wall_reward = float(wall_reward)
         self.step_reward = float(step_reward)
+        self.hole_reward = float(hole_reward)
         walls, start, goal = _parse_layout(*self._layout_source(layout, layout_file))
         self.rows, self.cols = (int(n) for n in walls.shape)
         self.observation_space = spaces.Discrete(self.rows * self.cols)
@@ -247,7 +254,7 @@ class GridMaze(gymnasium.Env):
         self._start = start
         self._goal = goal
         next_state, reward, terminal = grid_table(walls, goal, self.goal_reward, self.wall_reward, self.step_reward)
-        with_holes_and_doors(next_state, reward, terminal, self._holes, self._doors)
+        with_holes_and_doors(next_state, reward, terminal, self._holes, self._doors, self.hole_reward)
         self._next_state, self._reward, self._terminal = next_state, reward, terminal
         # Nested Python lists of (s', r, terminal): the fastest lookup from step().
         self._table = [list(zip(n, r, t)) for n, r, t in zip(next_state.tolist(), reward.tolist(), terminal.tolist())]
@@ -376,7 +383,8 @@ class GridMaze(gymnasium.Env):
 
     def add_hole(self, cell: Sequence[int]) -> None:
         """A free cell (not the start nor the goal) becomes a hole: entering it ends the episode with
-        reward 0, so a drift that changes no reward on the way in (with step_reward 0) is a transition drift."""
+        ``hole_reward`` (default 0, so a drift that changes no reward on the way in, with step_reward 0, is a
+        transition drift)."""
         cell = self._free_cell(cell, "add_hole")
         self._holes.add(self.cell_to_state(cell))
         self._set(self._walls, self._start, self._goal)

@@ -9,7 +9,7 @@ import pytest
 import sb3_incrl.envs  # noqa: F401
 from sb3_incrl.core.stochastic import StochasticTable, optimal_values
 from sb3_incrl.envs import DriftSchedule, value_iteration
-from sb3_incrl.envs.grid_maze import DOWN, RIGHT, UP
+from sb3_incrl.envs.grid_maze import DOWN, RIGHT, UP, GridMaze
 
 
 def _maze():
@@ -56,6 +56,37 @@ def test_a_hole_ends_the_episode_with_reward_zero_and_a_door_teleports():
     maze.reset(seed=0)
     maze._agent = above_hole
     assert maze.step(DOWN)[1:3] == (0.0, True)
+
+
+def test_a_cliff_of_the_generated_family_costs_minus_100():
+    from sb3_incrl.envs.generated import FAMILIES, generate
+
+    world = generate("cliff", 100_000)
+    assert FAMILIES["cliff"].hole_reward == world.hole_reward == -100.0
+    env = world.make_env()
+    next_state, reward, terminal = env.unwrapped.transition_table()
+    start = env.unwrapped.cell_to_state(env.unwrapped.start)
+    assert (reward[start, RIGHT], terminal[start, RIGHT]) == (-100.0, True)  # the first cliff cell
+    assert GridMaze(layout="S.G\n", hole_reward=-5.0).hole_reward == -5.0
+
+
+@pytest.mark.slow  # 100,000 learning steps
+@pytest.mark.parametrize("hole_reward, optimal", [(0.0, False), (-100.0, True)])
+def test_a_cliff_paying_0_is_jumped_into_and_one_paying_minus_100_is_learned_around(hole_reward, optimal):
+    """At -1 per step, a cliff of holes paying 0 is worth more to a learner than any walk it knows, so it learns to
+    jump (the generated cliff family's pre-training never became optimal); at CliffWalking's -100 it learns the
+    optimal route along the cliff."""
+    from sb3_incrl import TabularQ
+    from sb3_incrl.envs.generated import generate
+    from sb3_incrl.experiments.generated import Instance, Settings, optimality_check
+
+    world = generate("cliff", 100_000)
+    world = type(world)(world.family, world.seed, world.layout, world.holes, world.step_reward, hole_reward)
+    settings = Settings()
+    model = TabularQ("TabularPolicy", world.make_env((), settings.episode_steps), learning_rate=settings.alpha,
+                     gamma=settings.gamma, exploration_fraction=settings.pretrain_fraction, seed=0)
+    model.learn(100_000)
+    assert optimality_check(Instance(world, "none"), settings.gamma)(model.q_table) == optimal
 
 
 def test_drift_kinds_apply_through_drift_schedule_and_bad_values_are_refused():
