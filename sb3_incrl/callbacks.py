@@ -23,12 +23,11 @@ from sb3_incrl.core.detection import DetectionResult, merge_detections
 from sb3_incrl.core.local_detection import detect_online
 from sb3_incrl.core.model import (
     DEPARTS,
-    REWARD_ATOL,
-    REWARD_RTOL,
     VARIES,
     ModelArrays,
     drift_test,
     empty_model,
+    record_varies,
     with_more_slots,
 )
 from sb3_incrl.core.neighbourhood import GraphIndex, PairLog, graph_index
@@ -849,12 +848,3 @@ def _no_observation(arrays: ModelArrays) -> ModelArrays:
     """An empty detector model of the record's shape (the statistical test observes with the learner's steps)."""
     n_states, n_actions = arrays.count.shape
     return empty_model(n_states, n_actions, 1)
-
-
-def record_varies(arrays: ModelArrays) -> bool:
-    """Whether any pair of the record shows several successors or several rewards (the world is stochastic)."""
-    taken = arrays.count > 0
-    several = arrays.successor.shape[2] > 1 and bool((arrays.successor[:, :, 1] >= 0).any())
-    mean = np.divide(arrays.reward_sum, arrays.count, out=np.zeros_like(arrays.reward_sum), where=taken)
-    agree = np.isclose(mean, arrays.reward_last, rtol=REWARD_RTOL, atol=REWARD_ATOL)
-    return several or bool((taken & ~agree).any())

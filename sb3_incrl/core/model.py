@@ -143,6 +143,25 @@ def drift_test(model: ModelArrays, s: int, a: int, r: float, s_next: int, termin
 
 
 @nb.njit(cache=True)
+def record_varies(model: ModelArrays) -> bool:
+    """Whether any pair of the record shows several successors, or a mean reward that differs from its last one
+    (``np.isclose`` with ``REWARD_RTOL``, ``REWARD_ATOL``): the world is stochastic. One compiled pass, with
+    no (S, A) temporaries."""
+    n_states, n_actions = model.count.shape
+    for s in range(n_states):
+        for a in range(n_actions):
+            n = model.count[s, a]
+            if n == 0:
+                continue
+            if model.successor.shape[2] > 1 and model.successor[s, a, 1] >= 0:
+                return True
+            last = model.reward_last[s, a]
+            if not abs(model.reward_sum[s, a] / n - last) <= REWARD_ATOL + REWARD_RTOL * abs(last):
+                return True
+    return False
+
+
+@nb.njit(cache=True)
 def worst_verdict(
     model: ModelArrays,
     obs: np.ndarray,

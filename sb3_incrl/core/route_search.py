@@ -52,10 +52,21 @@ from sb3_incrl.core.table import TransitionTable
 
 def goal_reward(model: ModelArrays) -> float:
     """The best reward of a recorded terminal transition (-inf if the model recorded none): what "the goal" pays."""
-    ends = model.successor_terminal.any(axis=2) & (model.count > 0)
-    if not ends.any():
-        return -np.inf
-    return float((model.reward_sum[ends] / model.count[ends]).max())
+    return float(_goal_reward(model))
+
+
+@nb.njit(cache=True)
+def _goal_reward(model: ModelArrays) -> float:
+    """One compiled pass over the terminal marks, the rest read only where one is set (no (S, A) temporaries)."""
+    best = -np.inf
+    n_states, n_actions, slots = model.successor_terminal.shape
+    for s in range(n_states):
+        for a in range(n_actions):
+            for k in range(slots):
+                if model.successor_terminal[s, a, k] and model.count[s, a] > 0:
+                    best = max(best, model.reward_sum[s, a] / model.count[s, a])
+                    break
+    return best
 
 
 @nb.njit(cache=True, _nrt=False)  # a per-pair leaf: no reference counting
