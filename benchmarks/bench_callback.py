@@ -5,7 +5,9 @@
 Worlds: the paper's Maze-v0 and a 100 x 100 ``LargeGrid`` warehouse, both deterministic and
 stationary, the learner started well-learned (Q and model of the true table) and acting
 epsilon-greedy (0.1), so every step is judged and none departs: this is the callback's cost on
-every step of a run, not the cost of an adaptation. Per world, ``--repeats`` rounds of: plain
+every step of a run, not the cost of an adaptation. And the stationary slippery FrozenLake 8x8,
+learned for 100,000 steps first, where the default's automatic test is the statistical change test
+(and its continual sweep plans the varying records); the paper's exact test is not run there. Per world, ``--repeats`` rounds of: plain
 ``learn``, ``learn`` with ``IncrementalAdapt()`` (the default strategy), with
 ``IncrementalAdapt.paper()``; the fastest round of each is kept (the machine is shared), and the
 overhead is its per-step time over plain ``learn``'s, minus 1. Writes
@@ -47,15 +49,33 @@ VARIANTS = {
 }
 
 
+#: a stochastic world: its record varies, so IncrementalAdapt()'s automatic test is the change test there
+SLIPPERY = "FrozenLake 8x8, slippery"
+#: what runs on each world: the paper's exact test would take the slippery lake's outcomes for drifts
+WORLD_VARIANTS = {
+    "Maze-v0": list(VARIANTS),
+    "LargeGrid 100 x 100": list(VARIANTS),
+    SLIPPERY: [v for v in VARIANTS if v != "+ IncrementalAdapt.paper()"],
+}
+
+
 def world(name: str) -> gym.Env:
     if name == "Maze-v0":
         return gym.make("sb3_incrl/Maze-v0")
+    if name == SLIPPERY:
+        return gym.make("FrozenLake-v1", map_name="8x8", is_slippery=True)
     return gym.wrappers.TimeLimit(LargeGrid(size=100, seed=0), 10_000)
 
 
 def well_learned(name: str) -> TabularQ:
-    """A TabularQ on the world with Q* and a model of every pair, acting epsilon-greedy (0.1)."""
+    """A TabularQ on the world with Q* and a model of every pair (the slippery lake: after 100,000 steps of
+    learning with IncrementalAdapt()), acting epsilon-greedy (0.1)."""
     env = world(name)
+    if name == SLIPPERY:
+        model = TabularQ("TabularPolicy", env, gamma=GAMMA, exploration_initial_eps=0.1, exploration_final_eps=0.1,
+                         seed=0)
+        model.learn(100_000, callback=IncrementalAdapt())
+        return model
     model = TabularQ("TabularPolicy", env, gamma=GAMMA, exploration_initial_eps=0.1, exploration_final_eps=0.1,
                      seed=0)
     table = env.unwrapped.table() if name != "Maze-v0" else None
@@ -82,11 +102,12 @@ def seconds_per_step(model: TabularQ, make_callbacks, steps: int) -> float:
 def measure(name: str, steps: int, repeats: int) -> dict[str, float]:
     model = well_learned(name)
     model.learn(2_000)  # warm-up: compile and load every kernel once
-    for make in VARIANTS.values():
+    variants = {variant: VARIANTS[variant] for variant in WORLD_VARIANTS[name]}
+    for make in variants.values():
         seconds_per_step(model, make, 500)
-    best = {variant: np.inf for variant in VARIANTS}
+    best = {variant: np.inf for variant in variants}
     for _ in range(repeats):
-        for variant, make in VARIANTS.items():
+        for variant, make in variants.items():
             best[variant] = min(best[variant], seconds_per_step(model, make, steps))
     return best
 
@@ -97,7 +118,7 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=5)
     args = parser.parse_args()
     raw, rows = {}, [["world", "learn", "us per step", "overhead"]]
-    for name in ("Maze-v0", "LargeGrid 100 x 100"):
+    for name in WORLD_VARIANTS:
         best = measure(name, args.steps, args.repeats)
         raw[name] = best
         plain = best["TabularQ.learn"]

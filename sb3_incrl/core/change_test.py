@@ -453,7 +453,11 @@ class ChangeMonitor:
 
     def flush(self, model: ModelArrays) -> np.ndarray | None:
         """Replace the records of the pairs found changed at the last step (re-measuring: forget the
-        others'); the (S, A) mask of the pairs to adapt at, or None."""
+        others'); the (S, A) mask of the pairs to adapt at, or None. A step with nothing to flush allocates
+        nothing (this runs at every step)."""
+        if not self._pending and not (self.remeasuring and self._last_pairs is not None):
+            self.cause, self._last_pairs = "remeasure", None
+            return None
         drift = np.zeros(model.count.shape, np.bool_)
         for s, a, verdict, s_next, terminal in self._pending:
             replace_record(model, self._fit(model), s, a, verdict, s_next, terminal)
@@ -503,7 +507,7 @@ class ChangeMonitor:
             start += full
             model = grow(model)
         self._last_pairs = (obs, actions)
-        for i in np.flatnonzero(verdicts):
+        for i in np.flatnonzero(verdicts) if verdicts.any() else ():
             self._pending.append((int(obs[i]), int(actions[i]), int(verdicts[i]), int(next_obs[i]), bool(terminals[i])))
         return model
 
