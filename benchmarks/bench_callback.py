@@ -71,13 +71,11 @@ def well_learned(name: str) -> TabularQ:
     """A TabularQ on the world with Q* and a model of every pair (the slippery lake: after 100,000 steps of
     learning with IncrementalAdapt()), acting epsilon-greedy (0.1)."""
     env = world(name)
-    if name == SLIPPERY:
-        model = TabularQ("TabularPolicy", env, gamma=GAMMA, exploration_initial_eps=0.1, exploration_final_eps=0.1,
-                         seed=0)
-        model.learn(100_000, callback=IncrementalAdapt())
-        return model
     model = TabularQ("TabularPolicy", env, gamma=GAMMA, exploration_initial_eps=0.1, exploration_final_eps=0.1,
                      seed=0)
+    if name == SLIPPERY:
+        model.learn(100_000, callback=IncrementalAdapt())
+        return model
     table = env.unwrapped.table() if name != "Maze-v0" else None
     if table is None:
         from sb3_incrl.core.table import TransitionTable

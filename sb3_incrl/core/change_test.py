@@ -507,7 +507,7 @@ class ChangeMonitor:
             start += full
             model = grow(model)
         self._last_pairs = (obs, actions)
-        for i in np.flatnonzero(verdicts) if verdicts.any() else ():
+        for i in np.flatnonzero(verdicts):
             self._pending.append((int(obs[i]), int(actions[i]), int(verdicts[i]), int(next_obs[i]), bool(terminals[i])))
         return model
 
