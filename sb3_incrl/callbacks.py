@@ -336,13 +336,10 @@ class IncrementalAdapt(BaseCallback):
             self._plan(np.asarray(self._new_pairs + self._moved_pairs, np.int64))
             self._new_pairs, self._moved_pairs = [], []
         if self._monitor is not None:
-            step = self._observed_step()
-            if self.strategy.update.continual:
-                self._queue_moves(step, judged=False)
             if self._notified or (self.notice_key is not None and self._noticed()):
                 self._warn_notice()
             self._notified = False
-            return self._statistical_step(step)
+            return self._statistical_step(self._observed_step(), queue=self.strategy.update.continual)
         loc = self.locals
         tolerance, arrays = self.strategy.test.reward_tolerance, self.model.env_model.arrays
         step = (loc["obs"], loc["actions"], loc["rewards"], loc["new_obs"], loc["dones"])
@@ -364,10 +361,7 @@ class IncrementalAdapt(BaseCallback):
         """A step that departs, varies or adds an edge: the index told, then the change test (the automatic
         test, once the world shows it varies) or the scheme; whether this step is done with."""
         if code & NEW_EDGES:
-            gained = self._edges[self._edges >= 0]
-            self._track_edges(gained)
-            if self.strategy.update.continual:
-                self._new_pairs.extend(gained.tolist())
+            self._new_edges()
         if code & DEPARTED and self._written:
             repeats = self._repeats(step)
             if repeats.any():
@@ -379,29 +373,31 @@ class IncrementalAdapt(BaseCallback):
         if self.strategy.test.statistical and (code & VARIED or code & DEPARTED and not self._deterministic()):
             self._monitor = self._new_monitor()
             self._shows_stochastic()
-            self._statistical_step(step)
+            self._statistical_step(step, queue=False)
             return True
         if code & VARIED:
             self._warn_varies(step)
             self._shows_stochastic()
             if self.strategy.update.continual:
-                self._queue_moves(step, judged=True)
+                self._queue_moves(step)
         if code & DEPARTED:
             self.adapt(*step)
             self._notified = False
             return True
         return False
 
-    def _queue_moves(self, step: Step, judged: bool) -> None:
+    def _queue_moves(self, step: Step) -> None:
         """A continual update in a world that varies: the step's pairs are queued for a plan (recording a step
-        moves a varying record's mean, so Q lags it); a step not ``judged`` yet tells the index its new edges."""
+        moves a varying record's mean, so Q lags it)."""
         n_actions = self.model.q_table.shape[1]
-        self._moved_pairs.extend((np.asarray(step[0]) * n_actions + np.asarray(step[1])).tolist())
-        if judged:
-            return
-        if judge_steps(*self.model.env_model.arrays, *step, 0.0, False, self._edges) & NEW_EDGES:
-            gained = self._edges[self._edges >= 0]
-            self._track_edges(gained)
+        self._moved_pairs.extend([s * n_actions + a for s, a in zip(step[0].tolist(), step[1].tolist())])
+
+    def _new_edges(self) -> None:
+        """The pairs in ``_edges`` (a step's that add an edge to the record) told to the kept index, and queued to
+        be propagated at the next step by a continual update."""
+        gained = self._edges[self._edges >= 0]
+        self._track_edges(gained)
+        if self.strategy.update.continual:
             self._new_pairs.extend(gained.tolist())
 
     def _departs(self, step: Step) -> bool:
@@ -534,37 +530,51 @@ class IncrementalAdapt(BaseCallback):
         if len(self._changed) > max(1024, self.model.q_table.size // 8):
             self._index, self._changed = graph_index(self.model.env_model.arrays), PairLog(pairs)
 
-    def _statistical_step(self, step: Step) -> bool:
+    def _statistical_step(self, step: Step, queue: bool) -> bool:
         """The statistical change test: the pairs it found changed at the last step (their records now replaced
-        by their new outcomes) are the drift pairs, found from the learner's own steps (no detector-agent).
-        A re-plan while re-measuring is counted in its change's record."""
-        arrays, monitor = self.model.env_model.arrays, self._monitor
+        by their new outcomes) are the drift pairs, found from the learner's own steps (no detector-agent); then
+        this step is tested and, with ``queue`` (a continual update), its pairs and new edges are queued."""
+        monitor = self._monitor
         assert monitor is not None  # the change test runs
-        drift = monitor.flush(arrays)
-        if drift is not None:
-            started = time.perf_counter()
-            pairs = np.flatnonzero(drift)
-            detection = DetectionResult(drift, _no_observation(arrays), 0, 0, 0, 0, 1.0, True, taken=pairs)
-            result = self.strategy.update.apply(self.model.q_table, arrays, detection, self.model.gamma)
-            self.model.env_model.arrays = result.model
-            self._track_edges(pairs)  # their records replaced: new successors for the kept index
-            seconds = time.perf_counter() - started
-            history = self.model.adaptation_history
-            if monitor.cause == "remeasure" and history and history[-1]["cause"] == "change":
-                self._count_replan(history[-1], result, seconds)
-            else:
-                record = self._history_record([], detection, result, seconds)
-                record.update(cause=monitor.cause, detector="none")
-                record["stochastic"] = True  # the change test's changes: stochastic outcomes
-                open_record = self._open_now(statistical=True)
-                if open_record is not None:
-                    self._merge(open_record, record)
-                else:
-                    self._publish(record)
-        self.model.env_model.arrays = monitor.observe(
-            self.model.env_model.arrays, *step, grow=lambda m: with_more_slots(m, 2 * m.successor.shape[2])
-        )
+        drift = monitor.flush(self.model.env_model.arrays)
+        change = None if drift is None else self._adapt_to_change(drift)
+        self.model.env_model.arrays = monitor.observe(self.model.env_model.arrays, *step, _doubled, self._edges)
+        if queue:
+            self._queue_moves(step)
+            if self._edges[0] >= 0:
+                self._new_edges()
+        if change is not None:
+            self._record_change(monitor.cause, *change)
         return True
+
+    def _adapt_to_change(self, drift: np.ndarray) -> tuple[DetectionResult, UpdateResult, float]:
+        """The update at the pairs the change test found changed (an (S, A) mask), timed."""
+        started = time.perf_counter()
+        arrays = self.model.env_model.arrays
+        pairs = np.flatnonzero(drift)
+        detection = DetectionResult(drift, _no_observation(arrays), 0, 0, 0, 0, 1.0, True, taken=pairs)
+        result = self.strategy.update.apply(self.model.q_table, arrays, detection, self.model.gamma)
+        self.model.env_model.arrays = result.model
+        return detection, result, time.perf_counter() - started
+
+    def _record_change(self, cause: str, detection: DetectionResult, result: UpdateResult, seconds: float) -> None:
+        """A change the test found: its pairs told to the kept index (their records replaced: new successors),
+        after the step's own new edges, and its history record; a re-plan while re-measuring is counted in its
+        change's record."""
+        assert detection.taken is not None
+        self._track_edges(detection.taken)
+        history = self.model.adaptation_history
+        if cause == "remeasure" and history and history[-1]["cause"] == "change":
+            self._count_replan(history[-1], result, seconds)
+            return
+        record = self._history_record([], detection, result, seconds)
+        record.update(cause=cause, detector="none")
+        record["stochastic"] = True  # the change test's changes: stochastic outcomes
+        open_record = self._open_now(statistical=True)
+        if open_record is not None:
+            self._merge(open_record, record)
+        else:
+            self._publish(record)
 
     def _warn_notice(self) -> None:
         """Once: a notice came while the change test judges; no detector can tell a drift from chance in a world
@@ -842,6 +852,11 @@ def _drift_pairs(detection: DetectionResult) -> np.ndarray:
     assert detection.taken is not None
     taken = np.sort(detection.taken)
     return taken[detection.drift.reshape(-1)[taken]]
+
+
+def _doubled(arrays: ModelArrays) -> ModelArrays:
+    """The record with twice its successor slots (for a step whose new successor finds none free)."""
+    return with_more_slots(arrays, 2 * arrays.successor.shape[2])
 
 
 def _no_observation(arrays: ModelArrays) -> ModelArrays:

@@ -42,13 +42,14 @@ The statistics live in :class:`ChangeStats`, beside the model (no kernel that ta
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import Any, NamedTuple
 
 import numba as nb
 import numpy as np
 
 from sb3_incrl.core.model import ModelArrays
+from sb3_incrl.core.step_test import new_edges  # numba caches per file: edit this file with new_edges
 
 #: no change found in this step
 NO_CHANGE = 0
@@ -408,25 +409,69 @@ DEFAULT_FALSE_ALARM_RATE = 1e-8
 
 @nb.njit(cache=True)
 def change_test_batch(
-    model: ModelArrays,
-    stats: ChangeStats,
+    count: np.ndarray,
+    reward_sum: np.ndarray,
+    reward_last: np.ndarray,
+    successor: np.ndarray,
+    successor_count: np.ndarray,
+    successor_terminal: np.ndarray,
+    successor_cusum: np.ndarray,
+    cycle_total: np.ndarray,
+    cycle_count: np.ndarray,
+    reward_n: np.ndarray,
+    reward_mean: np.ndarray,
+    reward_m2: np.ndarray,
+    reward_values: np.ndarray,
+    reward_value_n: np.ndarray,
+    reward_varied: np.ndarray,
+    reward_cusum: np.ndarray,
+    cycle_rewards: np.ndarray,
+    cycle_value_n: np.ndarray,
+    cycle_reward_sum: np.ndarray,
+    cycle_reward_sq: np.ndarray,
+    cycle_residual_sum: np.ndarray,
     obs: np.ndarray,
     actions: np.ndarray,
     rewards: np.ndarray,
     next_obs: np.ndarray,
     terminals: np.ndarray,
     h: float,
+    start: int,
     verdicts: np.ndarray,
+    edges: np.ndarray,
 ) -> int:
-    """``change_test`` for each environment of a vectorised step (before the model records it).
+    """``change_test`` for environments ``start`` on of a vectorised step (before the model records it), and
+    the step's new edges into ``edges`` (:func:`~sb3_incrl.core.step_test.new_edges`), in one call.
 
-    Writes the verdicts; returns -1, or the index of the first environment whose new successor
-    finds no free slot (from there on nothing is tested: grow the model and the statistics, go on).
+    The model's arrays, then the statistics', are passed one by one (``*model, *stats``): numba types a tuple
+    of arrays in Python, microseconds a call, and this runs at every step. Writes the verdicts; returns -1,
+    or the index of the first environment whose new successor finds no free slot (from there on nothing is
+    tested: grow the model and the statistics, go on from there).
     """
-    for i in range(obs.shape[0]):
+    model = ModelArrays(count, reward_sum, reward_last, successor, successor_count, successor_terminal)
+    stats = ChangeStats(
+        successor_cusum,
+        cycle_total,
+        cycle_count,
+        reward_n,
+        reward_mean,
+        reward_m2,
+        reward_values,
+        reward_value_n,
+        reward_varied,
+        reward_cusum,
+        cycle_rewards,
+        cycle_value_n,
+        cycle_reward_sum,
+        cycle_reward_sq,
+        cycle_residual_sum,
+    )
+    new_edges(model, obs, actions, next_obs, edges)
+    for i in range(start, obs.shape[0]):
         if successor_slot(model, obs[i], actions[i], next_obs[i], terminals[i]) < 0:
             return i
-        verdicts[i] = change_test(model, stats, obs[i], actions[i], rewards[i], next_obs[i], terminals[i], h)
+        r = np.float64(rewards[i])  # a float32 reward (SB3's VecEnv) tested as the float64 it is
+        verdicts[i] = change_test(model, stats, obs[i], actions[i], r, next_obs[i], terminals[i], h)
     return -1
 
 
@@ -482,33 +527,35 @@ class ChangeMonitor:
         rewards: np.ndarray,
         next_obs: np.ndarray,
         terminals: np.ndarray,
-        grow,
+        grow: Callable[[ModelArrays], ModelArrays],
+        edges: np.ndarray | None = None,
     ) -> ModelArrays:
-        """Test one vectorised step; ``grow(model) -> model`` makes room for new successors. Returns the model."""
-        obs, actions = np.asarray(obs, np.int64), np.asarray(actions, np.int64)
-        rewards, next_obs = np.asarray(rewards, np.float64), np.asarray(next_obs, np.int64)
-        terminals = np.asarray(terminals, np.bool_)
-        verdicts = np.zeros(obs.shape[0], np.int64)
+        """Test one vectorised step (``obs``, ``actions``, ``next_obs``: int64 table indices, ``terminals`` bool,
+        as ``TabularQ.learn`` has them); ``grow(model) -> model`` makes room for new successors. Returns the
+        model. ``edges``, if given (one entry per environment), gets the flat pairs of the steps that add an
+        edge to the record, then -1, in the same compiled call."""
+        n = obs.shape[0]
+        if edges is None:
+            edges = np.empty(n, np.int64)
+        elif edges.shape != (n,) or edges.dtype != np.int64:
+            raise ValueError(f"edges must be an int64 array of shape ({n},), got {edges.dtype} {edges.shape}")
+        verdicts = np.zeros(n, np.int64)
         start = 0
         while True:
+            stats = self._fit(model)
             full = change_test_batch(
-                model,
-                self._fit(model),
-                obs[start:],
-                actions[start:],
-                rewards[start:],
-                next_obs[start:],
-                terminals[start:],
-                self.h,
-                verdicts[start:],
+                *model, *stats, obs, actions, rewards, next_obs, terminals, self.h, start, verdicts, edges
             )
             if full < 0:
                 break
-            start += full
+            start = full
             model = grow(model)
         self._last_pairs = (obs, actions)
-        for i in np.flatnonzero(verdicts):
-            self._pending.append((int(obs[i]), int(actions[i]), int(verdicts[i]), int(next_obs[i]), bool(terminals[i])))
+        if np.count_nonzero(verdicts):
+            for i in np.flatnonzero(verdicts):
+                self._pending.append(
+                    (int(obs[i]), int(actions[i]), int(verdicts[i]), int(next_obs[i]), bool(terminals[i]))
+                )
         return model
 
     def state(self) -> dict[str, Any]:

@@ -56,24 +56,31 @@ def judge_steps(
     ``dones``, whose next observations are the next episode's: judge again with the true ones).
     """
     model = ModelArrays(count, reward_sum, reward_last, successor, successor_count, successor_terminal)
-    n_actions = count.shape[1]
     if stop_at_end:
         for i in range(obs.shape[0]):
             if terminals[i]:
                 return ENDED
     code = 0
-    n_edges = 0
     for i in range(obs.shape[0]):
-        s, a = obs[i], actions[i]
-        verdict = drift_test(model, s, a, rewards[i], next_obs[i], terminals[i], tolerance)
+        verdict = drift_test(model, obs[i], actions[i], rewards[i], next_obs[i], terminals[i], tolerance)
         if verdict == VARIES:
             code |= VARIED
         elif verdict == DEPARTS:
             code |= DEPARTED
-        if adds_edge(model, s, a, next_obs[i]):
-            code |= NEW_EDGES
-            edges[n_edges] = s * n_actions + a
+    if new_edges(model, obs, actions, next_obs, edges):
+        code |= NEW_EDGES
+    return code
+
+
+@nb.njit(cache=True, _nrt=False)
+def new_edges(model: ModelArrays, obs: np.ndarray, actions: np.ndarray, next_obs: np.ndarray, edges: np.ndarray) -> int:
+    """Write into ``edges`` the flat pairs of the steps that add an edge (:func:`adds_edge`), then -1; how many."""
+    n_actions = model.count.shape[1]
+    n_edges = 0
+    for i in range(obs.shape[0]):
+        if adds_edge(model, obs[i], actions[i], next_obs[i]):
+            edges[n_edges] = obs[i] * n_actions + actions[i]
             n_edges += 1
     for j in range(n_edges, edges.shape[0]):
         edges[j] = -1
-    return code
+    return n_edges
