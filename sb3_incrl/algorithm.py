@@ -397,7 +397,7 @@ class TabularQ(BaseAlgorithm):
         (SB3's ``TimeLimit.truncated``): only then does Q-learning bootstrap. ``IncrementalAdapt``
         puts the same (s', terminal) to the drift test.
         """
-        if not dones.any():
+        if not np.count_nonzero(dones):  # (a fast C count: ndarray.any() costs a ufunc reduction, at every step)
             return new_obs, dones
         next_obs = new_obs.copy()
         terminals = dones.copy()

@@ -174,5 +174,5 @@ def test_change_monitor_tests_a_float32_reward_as_the_float64_it_is_and_writes_t
     assert stats64.cycle_reward_sq[0, 1].sum() > 0.0
     assert seen32 == seen64 and seen64[:4] == [[1, 2], [1, -1], [1, -1], [-1, -1]]  # (0, 1) to 0, 1, 2; (1, 0) to 2
     assert model.successor.shape[2] == 4  # the third successor of (0, 1) grew the record
-    with pytest.raises(ValueError, match="edges must be an int64 array of shape"):
-        monitor.observe(model, *step, None, np.zeros(3, np.int64))
+    with pytest.raises(ValueError, match="edges must be a vector of at least 2 entries"):
+        monitor.observe(model, *step, None, np.zeros(1, np.int64))

@@ -212,8 +212,11 @@ def test_bad_input_is_refused_before_compiled_code(corridor: Change) -> None:
     q, model, changed = corridor.q_old.copy(), corridor.model, corridor.changed
     with pytest.raises(ValueError, match="outside"):
         propagate_changes(q, model, np.array([q.size]), GAMMA, THETA, 10)
-    with pytest.raises(TypeError, match="flat pair indices"):
-        propagate_changes(q, model, np.array([0.5]), GAMMA, THETA, 10)
+    with pytest.raises(ValueError, match="min -1"):
+        propagate_changes(q, model, np.array([3, -1], np.int32), GAMMA, THETA, 10)
+    for not_pairs in (np.array([0.5]), np.array([True])):
+        with pytest.raises(TypeError, match="flat pair indices"):
+            propagate_changes(q, model, not_pairs, GAMMA, THETA, 10)
     with pytest.raises(ValueError, match="theta"):
         propagate_changes(q, model, changed, GAMMA, 0.0, 10)
     with pytest.raises(ValueError, match="gamma"):

@@ -493,6 +493,7 @@ class ChangeMonitor:
         self.stats: ChangeStats | None = None
         self._pending: list[tuple[int, int, int, int, bool]] = []
         self._last_pairs: tuple[np.ndarray, np.ndarray] | None = None
+        self._verdicts = np.empty(0, np.int64)  # observe's, kept: it runs at every step
         #: why the last mask :meth:`flush` returned was given: "change" (found by the test) or "remeasure"
         self.cause = "change"
 
@@ -537,9 +538,11 @@ class ChangeMonitor:
         n = obs.shape[0]
         if edges is None:
             edges = np.empty(n, np.int64)
-        elif edges.shape != (n,) or edges.dtype != np.int64:
-            raise ValueError(f"edges must be an int64 array of shape ({n},), got {edges.dtype} {edges.shape}")
-        verdicts = np.zeros(n, np.int64)
+        elif edges.shape[0] < n or edges.ndim != 1:
+            raise ValueError(f"edges must be a vector of at least {n} entries, got shape {edges.shape}")
+        if self._verdicts.shape[0] != n:
+            self._verdicts = np.empty(n, np.int64)
+        verdicts = self._verdicts  # every entry written below
         start = 0
         while True:
             stats = self._fit(model)

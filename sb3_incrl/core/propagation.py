@@ -37,6 +37,7 @@ from sb3_incrl.core.model import ModelArrays
 from sb3_incrl.core.neighbourhood import GraphIndex, changed_edges, graph_index, leads_to
 from sb3_incrl.core.qlearning import row_max
 from sb3_incrl.core.sweeping import SweepResult, expected_backup
+from sb3_incrl.validation import first_outside
 
 
 @nb.njit(cache=True)
@@ -217,10 +218,10 @@ def _check_arguments(q: np.ndarray, model: ModelArrays, changed: np.ndarray, gam
     if q.shape != model.count.shape:
         raise ValueError(f"q is {q.shape} (states, actions), the model {model.count.shape}")
     changed = np.asarray(changed).reshape(-1)
-    if changed.size and not np.issubdtype(changed.dtype, np.integer):
+    if changed.size and changed.dtype.kind not in "iu":  # (dtype.kind, not np.issubdtype: this runs at every plan)
         raise TypeError(f"changed must hold flat pair indices (integers s * A + a), got dtype {changed.dtype}")
     changed = changed.astype(np.int64, copy=False)
-    if changed.size and (changed.min() < 0 or changed.max() >= q.size):
+    if first_outside(changed, q.size) >= 0:
         raise ValueError(f"changed holds pairs outside [0, {q.size}): min {changed.min()}, max {changed.max()}")
     if not 0.0 <= gamma <= 1.0:
         raise ValueError(f"gamma={gamma!r} must be in [0, 1]")
