@@ -186,6 +186,7 @@ class IncrementalAdapt(BaseCallback):
         self._index: GraphIndex | None = None
         self._changed = PairLog()
         self._edges = np.full(1, -1, np.int64)
+        self._pairs = np.zeros(1, np.int64)
         self._observed: ModelArrays | None = None
         self._shown_deterministic = False
         self._drift = np.zeros((0, 0), np.bool_)
@@ -247,6 +248,7 @@ class IncrementalAdapt(BaseCallback):
         self._index, self._changed = graph_index(arrays), PairLog()  # kept while the model changes: O(pairs) once
         self._scratch(arrays)
         self._edges = np.full(self.training_env.num_envs, -1, np.int64)
+        self._pairs = np.zeros(self.training_env.num_envs, np.int64)  # the change test's flat pairs of a step
         if self.strategy.update.continual and not self._swept:  # Q made the record's values, once per model
             self._plan(None)
             self._swept = True
@@ -538,9 +540,10 @@ class IncrementalAdapt(BaseCallback):
         assert monitor is not None  # the change test runs
         drift = monitor.flush(self.model.env_model.arrays)
         change = None if drift is None else self._adapt_to_change(drift)
-        self.model.env_model.arrays = monitor.observe(self.model.env_model.arrays, *step, _doubled, self._edges)
+        arrays = monitor.observe(self.model.env_model.arrays, *step, _doubled, self._edges, self._pairs)
+        self.model.env_model.arrays = arrays
         if queue:
-            self._queue_moves(step)
+            self._moved_pairs.extend(self._pairs.tolist())  # see _queue_moves
             if self._edges[0] >= 0:
                 self._new_edges()
         if change is not None:

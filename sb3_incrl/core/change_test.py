@@ -439,9 +439,11 @@ def change_test_batch(
     start: int,
     verdicts: np.ndarray,
     edges: np.ndarray,
+    pairs: np.ndarray,
 ) -> int:
-    """``change_test`` for environments ``start`` on of a vectorised step (before the model records it), and
-    the step's new edges into ``edges`` (:func:`~sb3_incrl.core.step_test.new_edges`), in one call.
+    """``change_test`` for environments ``start`` on of a vectorised step (before the model records it), the
+    step's new edges into ``edges`` (:func:`~sb3_incrl.core.step_test.new_edges`) and the flat pair s * A + a of
+    each environment's step into ``pairs``, in one call.
 
     The model's arrays, then the statistics', are passed one by one (``*model, *stats``): numba types a tuple
     of arrays in Python, microseconds a call, and this runs at every step. Writes the verdicts; returns -1,
@@ -467,6 +469,8 @@ def change_test_batch(
         cycle_residual_sum,
     )
     new_edges(model, obs, actions, next_obs, edges)
+    for i in range(obs.shape[0]):
+        pairs[i] = obs[i] * count.shape[1] + actions[i]
     for i in range(start, obs.shape[0]):
         if successor_slot(model, obs[i], actions[i], next_obs[i], terminals[i]) < 0:
             return i
@@ -530,16 +534,15 @@ class ChangeMonitor:
         terminals: np.ndarray,
         grow: Callable[[ModelArrays], ModelArrays],
         edges: np.ndarray | None = None,
+        pairs: np.ndarray | None = None,
     ) -> ModelArrays:
         """Test one vectorised step (``obs``, ``actions``, ``next_obs``: int64 table indices, ``terminals`` bool,
         as ``TabularQ.learn`` has them); ``grow(model) -> model`` makes room for new successors. Returns the
-        model. ``edges``, if given (one entry per environment), gets the flat pairs of the steps that add an
-        edge to the record, then -1, in the same compiled call."""
+        model. In the same compiled call, ``edges`` gets the flat pairs of the steps that add an edge to the
+        record, then -1, and ``pairs`` the flat pair s * A + a of each environment's step (int64 vectors of an
+        entry per environment, if given)."""
         n = obs.shape[0]
-        if edges is None:
-            edges = np.empty(n, np.int64)
-        elif edges.shape[0] < n or edges.ndim != 1:
-            raise ValueError(f"edges must be a vector of at least {n} entries, got shape {edges.shape}")
+        edges, pairs = _out_vector(edges, n, "edges"), _out_vector(pairs, n, "pairs")
         if self._verdicts.shape[0] != n:
             self._verdicts = np.empty(n, np.int64)
         verdicts = self._verdicts  # every entry written below
@@ -547,7 +550,7 @@ class ChangeMonitor:
         while True:
             stats = self._fit(model)
             full = change_test_batch(
-                *model, *stats, obs, actions, rewards, next_obs, terminals, self.h, start, verdicts, edges
+                *model, *stats, obs, actions, rewards, next_obs, terminals, self.h, start, verdicts, edges, pairs
             )
             if full < 0:
                 break
@@ -597,6 +600,15 @@ class ChangeMonitor:
         elif self.stats.cycle_count.shape[2] < model.successor.shape[2]:
             self.stats = with_more_stat_slots(self.stats, model.successor.shape[2])
         return self.stats
+
+
+def _out_vector(vector: np.ndarray | None, n: int, name: str) -> np.ndarray:
+    """An output vector of ``n`` entries for compiled code (which writes them unchecked); None: a new one."""
+    if vector is None:
+        return np.empty(n, np.int64)
+    if vector.shape != (n,):
+        raise ValueError(f"{name} must be a vector of {n} entries (one per environment), got shape {vector.shape}")
+    return vector
 
 
 def _checked_stats(saved: Mapping[str, Any]) -> ChangeStats:
