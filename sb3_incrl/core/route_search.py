@@ -128,6 +128,34 @@ def nearest_pair(
     return -1, -1
 
 
+@nb.njit(cache=True, _nrt=False)  # a per-state leaf: no reference counting
+def _insert_state(slots: np.ndarray, x: int) -> bool:
+    """Put state ``x`` into the open-addressing set ``slots`` (-1: empty; a power-of-two size, never full);
+    whether it was not there yet."""
+    mask = slots.size - 1
+    i = (x * 0x9E3779B1) & mask  # a multiplicative hash; the product may wrap, the mask keeps it an index
+    while slots[i] >= 0:
+        if slots[i] == x:
+            return False
+        i = (i + 1) & mask
+    slots[i] = x
+    return True
+
+
+@nb.njit(cache=True)
+def add_state(slots: np.ndarray, size: int, x: int) -> tuple[np.ndarray, int, bool]:
+    """Add ``x`` to the state set ``slots`` holding ``size`` states (rebuilt twice as large at half full):
+    (the slots, the new size, whether ``x`` was new)."""
+    if 2 * (size + 1) > slots.size:
+        grown = np.full(2 * slots.size, -1, np.int64)
+        for y in slots:
+            if y >= 0:
+                _insert_state(grown, y)
+        slots = grown
+    new = _insert_state(slots, x)
+    return slots, size + new, new
+
+
 @nb.njit(cache=True)
 def knows_goal_route(
     original: ModelArrays,
@@ -140,12 +168,14 @@ def knows_goal_route(
 ) -> bool:
     """Whether the newest knowledge has a route from ``start`` to a terminal transition paying >= ``goal``.
 
-    A best-first search, the state of the highest value max_a Q first (``q`` of shape (0, A): breadth-first):
-    the answer is the same either way (every reachable state is searched before a no), but with the learner's
-    Q it walks the learned route and searches only around a drift on it, not the whole model."""
+    A best-first search, the state of the highest value max_a Q first (``q`` of shape (0, A): breadth-first
+    in ``search``): the answer is the same either way (every reachable state is searched before a no), but
+    with the learner's Q it walks the learned route and searches only around a drift on it, not the whole
+    model. Its marks are a set of the states it searched (:func:`add_state`), not ``search``'s |S| stamps:
+    at 10^6 states, first touching the pages of a fresh |S| array costs more than the search (docs/scale.md)."""
     if q.shape[0] == 0:
         return nearest_pair(original, observed, search, start, GOAL_TRANSITION, goal, tolerance)[0] >= 0
-    mark = begin_search(search, start)
+    seen, n_seen, _ = add_state(np.full(64, -1, np.int64), 0, start)
     priority = np.empty(64, np.float64)
     state = np.empty(64, np.int64)
     priority, state = heap_push(priority, state, 0, row_max(q, start), start)
@@ -157,10 +187,11 @@ def knows_goal_route(
             if is_target(original, observed, x, a, GOAL_TRANSITION, goal, tolerance):
                 return True
             y, ends = predicted_step(original, observed, x, a)
-            if y >= 0 and not ends and search.stamp[y] != mark:
-                search.stamp[y] = mark
-                priority, state = heap_push(priority, state, size, row_max(q, y), y)
-                size += 1
+            if y >= 0 and not ends:
+                seen, n_seen, new = add_state(seen, n_seen, y)
+                if new:
+                    priority, state = heap_push(priority, state, size, row_max(q, y), y)
+                    size += 1
     return False
 
 
