@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any, SupportsFloat
 
 import gymnasium
+import numba as nb
 import numpy as np
 from gymnasium import spaces
 from gymnasium.error import ResetNeeded
@@ -127,27 +128,35 @@ def grid_table(
 
     A move into a wall or the border gives ``wall_reward`` and stays; entering ``goal``
     gives ``goal_reward`` and ends the episode. The goal and wall rows are absorbing.
+    One compiled pass that writes the three arrays and nothing else: whole-array numpy made
+    (S, 4) temporaries, which the allocator kept resident after they were freed (docs/scale.md).
     """
+    walls = np.ascontiguousarray(walls, dtype=np.bool_)
+    goal_state = int(goal[0]) * walls.shape[1] + int(goal[1])
+    return _grid_table(walls, goal_state, float(goal_reward), float(wall_reward), float(step_reward), _MOVES)
+
+
+@nb.njit(cache=True)
+def _grid_table(walls, goal_state, goal_reward, wall_reward, step_reward, moves):
     rows, cols = walls.shape
-    r, c = np.divmod(np.arange(rows * cols), cols)
-    tr = r[:, None] + _MOVES[None, :, 0]
-    tc = c[:, None] + _MOVES[None, :, 1]
-    inside = (tr >= 0) & (tr < rows) & (tc >= 0) & (tc < cols)
-    target = np.where(inside, tr * cols + tc, 0)
-    blocked = ~inside | walls.ravel()[target]
-    here = np.arange(rows * cols)[:, None]
-    next_state = np.where(blocked, here, target)
-    goal_state = goal[0] * cols + goal[1]
-    into_goal = next_state == goal_state
-    reward = np.where(blocked, wall_reward, np.where(into_goal, goal_reward, step_reward))
-    terminal = into_goal.copy()
-    # The goal and wall cells are never left (nor, for walls, entered): absorbing rows.
-    absorbing = walls.ravel().copy()
-    absorbing[goal_state] = True
-    next_state[absorbing] = here[absorbing]
-    reward[absorbing] = 0.0
-    terminal[absorbing] = True
-    return next_state.astype(np.int64), reward.astype(np.float64), terminal
+    n = rows * cols
+    next_state = np.empty((n, 4), np.int64)
+    reward = np.empty((n, 4), np.float64)
+    terminal = np.empty((n, 4), np.bool_)
+    for s in range(n):
+        r, c = s // cols, s % cols
+        absorbing = walls[r, c] or s == goal_state
+        for a in range(4):
+            tr, tc = r + moves[a, 0], c + moves[a, 1]
+            if absorbing:
+                next_state[s, a], reward[s, a], terminal[s, a] = s, 0.0, True
+            elif tr < 0 or tr >= rows or tc < 0 or tc >= cols or walls[tr, tc]:
+                next_state[s, a], reward[s, a], terminal[s, a] = s, wall_reward, False
+            else:
+                y = tr * cols + tc
+                next_state[s, a], terminal[s, a] = y, y == goal_state
+                reward[s, a] = goal_reward if y == goal_state else step_reward
+    return next_state, reward, terminal
 
 
 def with_holes_and_doors(
