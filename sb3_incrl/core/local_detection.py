@@ -23,14 +23,16 @@ state space. Two detectors here look only where the learner was surprised:
 
 Every step goes through :func:`~sb3_incrl.core.detection.observe_detector_step`, the same
 record-and-drift-test rule as the paper's detector. Scratch arrays over the states are
-allocated with ``np.zeros`` / ``np.empty`` (pages the search never touches cost nothing), so
-a search touches memory in proportion to the states it visits.
+allocated so that pages the search never touches cost nothing (``np.empty``, and
+:func:`untouched_zeros` for marks that start at zero), so a search touches memory in
+proportion to the states it visits.
 """
 
 from __future__ import annotations
 
 # numba caches compiled code per source file, so a cached caller does not see a change to model.py's drift_test /
 # rewards_agree: this file is edited with them (last: the float32 absolute tolerance, REWARD_ATOL)
+import mmap
 from typing import NamedTuple
 
 import gymnasium as gym
@@ -70,12 +72,21 @@ class LocalSearch(NamedTuple):
     size: np.ndarray
 
 
+def untouched_zeros(size: int, dtype: type) -> np.ndarray:
+    """``size`` zeros in an anonymous memory mapping: the OS provides each page, zeroed, when it is first
+    touched. ``np.zeros`` gives that only when the C allocator maps the array afresh; one it serves from its heap
+    (below its mmap threshold, which each large array freed raises) is cleared in full, touching every page
+    (docs/scale.md)."""
+    itemsize = np.dtype(dtype).itemsize
+    return np.frombuffer(mmap.mmap(-1, max(size, 1) * itemsize), dtype, count=size)
+
+
 def local_search(n_states: int, n_actions: int) -> LocalSearch:
     """Fresh scratch arrays (lazily backed: untouched pages are never allocated by the OS)."""
     return LocalSearch(
-        in_region=np.zeros(n_states, np.bool_),
+        in_region=untouched_zeros(n_states, np.bool_),
         region=np.empty(n_states, np.int64),
-        stamp=np.zeros(n_states, np.int64),
+        stamp=untouched_zeros(n_states, np.int64),
         parent=np.empty(n_states, np.int64),
         parent_action=np.empty(n_states, np.int64),
         depth=np.empty(n_states, np.int64),
