@@ -26,6 +26,7 @@ what a long pre-training converges to; it is not what a finite one records.
 
 from __future__ import annotations
 
+import weakref
 from typing import Any, SupportsFloat
 
 import numba as nb
@@ -148,19 +149,23 @@ class LargeGrid(GridMaze):
     def _set(self, walls: np.ndarray, start: Cell, goal: Cell) -> None:
         """Install a layout; the table stays numpy arrays (a million cells as Python lists would cost GBs).
 
-        A drift that keeps the goal rebuilds only the rows around the cells it changed, on
-        copies of the arrays (the old ones may be held as a :meth:`table`).
+        A drift that keeps the goal rebuilds only the rows around the cells it changed: in the
+        arrays themselves when no :meth:`table` of them is alive, else on copies (that table
+        keeps the dynamics of when it was taken).
         """
         previous = getattr(self, "_walls", None)
         if previous is not None and goal == self._goal:
             changed = np.argwhere(previous != walls)
-            tables = (self._next_state.copy(), self._reward.copy(), self._terminal.copy())
+            tables = (self._next_state, self._reward, self._terminal)
+            if any(view() is not None for view in self._views):
+                tables = tuple(array.copy() for array in tables)
             for row, col in changed:
                 self._rebuild_around(walls, goal, tables, int(row), int(col))
         else:
             tables = grid_table(walls, goal, self.goal_reward, self.wall_reward, self.step_reward)
         self._walls, self._start, self._goal = walls, start, goal
         self._next_state, self._reward, self._terminal = tables
+        self._views: list[weakref.ref] = []
 
     def _rebuild_around(self, walls: np.ndarray, goal: Cell, tables: tuple, row: int, col: int) -> None:
         """Rows of the cells within one step of (row, col), from ``grid_table`` of a window around them.
@@ -186,16 +191,19 @@ class LargeGrid(GridMaze):
     def table(self) -> TransitionTable:
         """The current dynamics as a :class:`~sb3_incrl.core.table.TransitionTable` of read-only views, not copies.
 
-        A drift installs new arrays and never writes the old ones, so the views stay the
-        table of the moment they were taken (at 10^6 cells a copy is 68 MB).
+        While such a view (or any view of one) is alive, a drift writes new arrays and never
+        these, so the views stay the table of the moment they were taken; with none alive, a
+        drift writes the arrays in place (at 10^6 cells a copy is 68 MB).
         """
-        views = []
-        for array in (self._next_state, self._reward, self._terminal):
-            view = array.view()
-            view.flags.writeable = False
-            views.append(view)
+        views = [_read_only_view(array) for array in (self._next_state, self._reward, self._terminal)]
+        self._views = [view for view in self._views if view() is not None] + [weakref.ref(view) for view in views]
         next_state, reward, terminal = views
         return transition_table(next_state, reward, terminal, self.cell_to_state(self._start))
+
+    def __getstate__(self) -> dict[str, Any]:
+        """Copied and pickled without the weak references to live tables (a copy's arrays are its own; they
+        cannot be pickled)."""
+        return {**self.__dict__, "_views": []}
 
     def close_segment(self, cell: Any, length: int, direction: str = "right") -> None:
         """Close ``length`` cells from ``cell`` going ``direction`` ("right" or "down"); walls on the way stay."""
@@ -229,6 +237,15 @@ class LargeGrid(GridMaze):
         s = self._agent
         self._agent = int(self._next_state[s, action])
         return self._agent, float(self._reward[s, action]), bool(self._terminal[s, action]), False, {}
+
+
+def _read_only_view(array: np.ndarray) -> np.ndarray:
+    """A read-only view of ``array`` that every view of it keeps alive: its base is a memoryview (``array.data``),
+    where numpy stops collapsing a view's base to the array that owns the data, so a slice or reshape of it has
+    it as base and a weak reference to it tells whether anything still reads the array through a table."""
+    view = np.asarray(array.data)
+    view.flags.writeable = False
+    return view
 
 
 @nb.njit(cache=True)

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import copy
+import pickle
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -44,6 +47,30 @@ def test_a_drift_rebuilds_only_the_rows_around_it_and_equals_a_full_rebuild() ->
         assert all(np.array_equal(a, b) for a, b in zip(full, env.transition_table()))
         assert np.array_equal(held.next_state, before)
 
+
+
+def test_a_drift_writes_the_table_in_place_only_when_no_table_of_it_is_alive() -> None:
+    env = LargeGrid(size=41, seed=3)
+    free = [tuple(int(x) for x in c) for c in np.argwhere(~np.asarray(env.walls))][5:9]
+    array = env.transition_table()[0]  # a copy: it reads nothing of the env's arrays
+    env.add_obstacle(free[0])
+    written = env.table()
+    assert np.count_nonzero(written.next_state != array) > 0
+    row = written.next_state[10:20].T  # a view of a table's view keeps the table's arrays as they are
+    kept = row.copy()
+    del written
+    env.add_obstacle(free[1])
+    assert np.array_equal(row, kept)
+    del row
+    address = env.table().next_state.ctypes.data  # the table dropped at once: nothing but the env reads its arrays
+    env.add_obstacle(free[2])
+    assert env.table().next_state.ctypes.data == address
+    assert env.table().next_state[free[2][0] * 41 + free[2][1]].tolist() == [free[2][0] * 41 + free[2][1]] * 4
+    clone = copy.deepcopy(env)
+    held = clone.table()
+    clone.add_obstacle(free[3])
+    assert not np.shares_memory(clone.table().next_state, held.next_state)
+    assert np.array_equal(env.transition_table()[0], pickle.loads(pickle.dumps(env)).transition_table()[0])
 
 def test_solve_table_equals_synchronous_value_iteration() -> None:
     env = LargeGrid(size=41, seed=0, kind="maze")
