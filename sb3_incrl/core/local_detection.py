@@ -72,13 +72,19 @@ class LocalSearch(NamedTuple):
     size: np.ndarray
 
 
+#: below this many bytes :func:`untouched_zeros` is ``np.zeros`` (clearing it costs less than a mapping)
+UNTOUCHED_MIN_BYTES = 1 << 16
+
+
 def untouched_zeros(size: int, dtype: type) -> np.ndarray:
-    """``size`` zeros in an anonymous memory mapping: the OS provides each page, zeroed, when it is first
-    touched. ``np.zeros`` gives that only when the C allocator maps the array afresh; one it serves from its heap
-    (below its mmap threshold, which each large array freed raises) is cleared in full, touching every page
-    (docs/scale.md)."""
-    itemsize = np.dtype(dtype).itemsize
-    return np.frombuffer(mmap.mmap(-1, max(size, 1) * itemsize), dtype, count=size)
+    """``size`` zeros that cost memory only where written: from ``UNTOUCHED_MIN_BYTES`` on, an anonymous memory
+    mapping, whose pages the OS provides, zeroed, when first touched. ``np.zeros`` gives that only when the C
+    allocator maps the array afresh; one it serves from its heap (below its mmap threshold, which each large
+    array freed raises) is cleared in full, touching every page (docs/scale.md)."""
+    nbytes = size * np.dtype(dtype).itemsize
+    if nbytes < UNTOUCHED_MIN_BYTES:
+        return np.zeros(size, dtype)
+    return np.frombuffer(mmap.mmap(-1, nbytes), dtype, count=size)
 
 
 def local_search(n_states: int, n_actions: int) -> LocalSearch:
