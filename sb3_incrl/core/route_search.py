@@ -52,20 +52,21 @@ from sb3_incrl.core.table import TransitionTable
 
 def goal_reward(model: ModelArrays) -> float:
     """The best reward of a recorded terminal transition (-inf if the model recorded none): what "the goal" pays."""
-    return float(_goal_reward(model))
+    pairs = np.flatnonzero(model.successor_terminal) // model.successor_terminal.shape[2]
+    return float(_goal_reward(model, pairs))
 
 
 @nb.njit(cache=True)
-def _goal_reward(model: ModelArrays) -> float:
-    """One compiled pass over the terminal marks, the rest read only where one is set (no (S, A) temporaries)."""
+def _goal_reward(model: ModelArrays, pairs: np.ndarray) -> float:
+    """The best mean reward over the flat ``pairs`` the model recorded (a pair with several terminal slots
+    listed once per slot). The caller finds the terminal marks with ``np.flatnonzero``, which scans them
+    several times faster than a compiled loop over every pair's slots."""
     best = -np.inf
-    n_states, n_actions, slots = model.successor_terminal.shape
-    for s in range(n_states):
-        for a in range(n_actions):
-            for k in range(slots):
-                if model.successor_terminal[s, a, k] and model.count[s, a] > 0:
-                    best = max(best, model.reward_sum[s, a] / model.count[s, a])
-                    break
+    n_actions = model.count.shape[1]
+    for p in pairs:
+        s, a = p // n_actions, p % n_actions
+        if model.count[s, a] > 0:
+            best = max(best, model.reward_sum[s, a] / model.count[s, a])
     return best
 
 
