@@ -40,7 +40,7 @@ from sb3_incrl.core.sweeping import SweepResult, expected_backup
 from sb3_incrl.validation import first_outside
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline="always")
 def heap_push(priority: np.ndarray, pair: np.ndarray, size: int, p: float, x: int) -> tuple[np.ndarray, np.ndarray]:
     """Push ``x`` with priority ``p`` onto the max-heap ``priority[:size]`` / ``pair[:size]`` (grown if full);
     returns the arrays (the caller's size grows by one)."""
@@ -60,7 +60,7 @@ def heap_push(priority: np.ndarray, pair: np.ndarray, size: int, p: float, x: in
     return priority, pair
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline="always")
 def heap_pop(priority: np.ndarray, pair: np.ndarray, size: int) -> int:
     """Remove the top of the max-heap ``priority[:size]`` and return its pair (the caller's size shrinks by one)."""
     top = pair[0]
@@ -104,7 +104,7 @@ def negligible(change: float, value: float, old: float, theta: float, rtol: floa
     return change < max(atol, min(theta, rtol * max(abs(value), abs(old))))
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline="always")
 def check_and_queue(q, model, index, priority, pair, size, x, gamma, theta, rtol, atol):
     """Compute the backup of flat pair x; queue x (marked in ``index.listed``) if its change is not
     :func:`negligible`.
