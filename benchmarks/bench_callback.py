@@ -7,9 +7,10 @@ stationary, the learner started well-learned (Q and model of the true table) and
 epsilon-greedy (0.1), so every step is judged and none departs: this is the callback's cost on
 every step of a run, not the cost of an adaptation. And the stationary slippery FrozenLake 8x8,
 learned for 100,000 steps first, where the default's automatic test is the statistical change test
-(and its continual sweep plans the varying records); the paper's exact test is not run there. Per world, ``--repeats`` rounds of: plain
-``learn``, ``learn`` with ``IncrementalAdapt()`` (the default strategy), with
-``IncrementalAdapt.paper()``; the fastest round of each is kept (the machine is shared), and the
+(and its continual sweep plans the varying records); the paper's exact test is not run there, the default
+without its continual sweep (``update=Sweep()``) is, to part the change test's cost from the sweep's. Per world,
+``--repeats`` rounds of: plain ``learn``, ``learn`` with ``IncrementalAdapt()`` (the default strategy), with
+``IncrementalAdapt.paper()``; the fastest round of each (in CPU time) is kept (the machine is shared), and the
 overhead is its per-step time over plain ``learn``'s, minus 1. Writes
 ``docs/results/callback_overhead.csv`` (the table) and ``.json`` (the raw times).
 """
@@ -27,6 +28,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 
 import sb3_incrl.envs  # noqa: F401  (registers the worlds)
 from sb3_incrl import IncrementalAdapt, TabularQ
+from sb3_incrl.adapt import Sweep
 from sb3_incrl.envs.large import LargeGrid, model_of_table, solve_table
 from sb3_incrl.jsonio import write_json_atomic
 
@@ -46,15 +48,19 @@ VARIANTS = {
     "+ a callback doing nothing": lambda: [DoNothing()],
     "+ IncrementalAdapt()": lambda: [IncrementalAdapt()],
     "+ IncrementalAdapt.paper()": lambda: [IncrementalAdapt.paper()],
+    "+ IncrementalAdapt(update=Sweep())": lambda: [IncrementalAdapt(update=Sweep())],
 }
 
 
 #: a stochastic world: its record varies, so IncrementalAdapt()'s automatic test is the change test there
 SLIPPERY = "FrozenLake 8x8, slippery"
-#: what runs on each world: the paper's exact test would take the slippery lake's outcomes for drifts
+#: the default without its continual sweep (``Sweep(continual=True)``): in the slippery lake, the change test's share
+NO_SWEEP = "+ IncrementalAdapt(update=Sweep())"
+#: what runs on each world: the paper's exact test would take the slippery lake's outcomes for drifts; a continual
+#: sweep plans nothing in a deterministic world that does not change
 WORLD_VARIANTS = {
-    "Maze-v0": list(VARIANTS),
-    "LargeGrid 100 x 100": list(VARIANTS),
+    "Maze-v0": [v for v in VARIANTS if v != NO_SWEEP],
+    "LargeGrid 100 x 100": [v for v in VARIANTS if v != NO_SWEEP],
     SLIPPERY: [v for v in VARIANTS if v != "+ IncrementalAdapt.paper()"],
 }
 
@@ -90,9 +96,9 @@ def well_learned(name: str) -> TabularQ:
 
 def seconds_per_step(model: TabularQ, make_callbacks, steps: int) -> float:
     callbacks = make_callbacks()
-    started = time.perf_counter()
+    started = time.process_time()  # CPU time: on a shared machine, waiting for a core is not a cost
     model.learn(steps, callback=callbacks, reset_num_timesteps=False)
-    elapsed = time.perf_counter() - started
+    elapsed = time.process_time() - started
     assert all(not c.history for c in callbacks), "a stationary world raised a drift"
     return elapsed / steps
 
