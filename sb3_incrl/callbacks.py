@@ -186,7 +186,6 @@ class IncrementalAdapt(BaseCallback):
         self._index: GraphIndex | None = None
         self._changed = PairLog()
         self._edges = np.full(1, -1, np.int64)
-        self._pairs = np.zeros(1, np.int64)
         self._observed: ModelArrays | None = None
         self._shown_deterministic = False
         self._drift = np.zeros((0, 0), np.bool_)
@@ -248,7 +247,6 @@ class IncrementalAdapt(BaseCallback):
         self._index, self._changed = graph_index(arrays), PairLog()  # kept while the model changes: O(pairs) once
         self._scratch(arrays)
         self._edges = np.full(self.training_env.num_envs, -1, np.int64)
-        self._pairs = np.zeros(self.training_env.num_envs, np.int64)  # the change test's flat pairs of a step
         if self.strategy.update.continual and not self._swept:  # Q made the record's values, once per model
             self._plan(None)
             self._swept = True
@@ -363,7 +361,7 @@ class IncrementalAdapt(BaseCallback):
         """A step that departs, varies or adds an edge: the index told, then the change test (the automatic
         test, once the world shows it varies) or the scheme; whether this step is done with."""
         if code & NEW_EDGES:
-            self._new_edges()
+            self._new_edges(self._edges)
         if code & DEPARTED and self._written:
             repeats = self._repeats(step)
             if repeats.any():
@@ -394,10 +392,10 @@ class IncrementalAdapt(BaseCallback):
         n_actions = self.model.q_table.shape[1]
         self._moved_pairs.extend([s * n_actions + a for s, a in zip(step[0].tolist(), step[1].tolist())])
 
-    def _new_edges(self) -> None:
-        """The pairs in ``_edges`` (a step's that add an edge to the record) told to the kept index, and queued to
-        be propagated at the next step by a continual update."""
-        gained = self._edges[self._edges >= 0]
+    def _new_edges(self, edges: np.ndarray) -> None:
+        """The pairs in ``edges`` (a step's that add an edge to the record, then -1) told to the kept index, and
+        queued to be propagated at the next step by a continual update."""
+        gained = edges[edges >= 0]
         self._track_edges(gained)
         if self.strategy.update.continual:
             self._new_pairs.extend(gained.tolist())
@@ -540,12 +538,11 @@ class IncrementalAdapt(BaseCallback):
         assert monitor is not None  # the change test runs
         drift = monitor.flush(self.model.env_model.arrays)
         change = None if drift is None else self._adapt_to_change(drift)
-        arrays = monitor.observe(self.model.env_model.arrays, *step, _doubled, self._edges, self._pairs)
-        self.model.env_model.arrays = arrays
+        self.model.env_model.arrays = monitor.observe(self.model.env_model.arrays, *step, _doubled)
         if queue:
-            self._moved_pairs.extend(self._pairs.tolist())  # see _queue_moves
-            if self._edges[0] >= 0:
-                self._new_edges()
+            self._moved_pairs.extend(monitor.pairs.tolist())  # (what _queue_moves computes, written by the test)
+            if monitor.edges[0] >= 0:
+                self._new_edges(monitor.edges)
         if change is not None:
             self._record_change(monitor.cause, *change)
         return True

@@ -157,16 +157,15 @@ def test_change_monitor_tests_a_float32_reward_as_the_float64_it_is_and_writes_t
     runs = []
     for dtype in (np.float32, np.float64):
         monitor, model = ChangeMonitor(1e-8), empty_model(3, 2, 2)
-        edges, pairs = np.full(2, 7, np.int64), np.zeros(2, np.int64)
         seen = []
         for i, r in enumerate(rewards):
             s_next = i % 3
             step = (np.array([0, 1]), np.array([1, 0]), np.array([r, 1.0], dtype), np.array([s_next, 2]),
                     np.array([False, True]))
             monitor.flush(model)
-            model = monitor.observe(model, *step, lambda m: with_more_slots(m, 2 * m.successor.shape[2]), edges, pairs)
-            seen.append(edges.tolist())
-            assert pairs.tolist() == [1, 2]  # s * A + a of each environment's step
+            model = monitor.observe(model, *step, lambda m: with_more_slots(m, 2 * m.successor.shape[2]))
+            seen.append(monitor.edges.tolist())
+            assert monitor.pairs.tolist() == [1, 2]  # s * A + a of each environment's step
             for s, a, rr, s2, t in zip(*step):
                 assert record_transition(model, s, a, float(rr), s2, t) >= 0
         runs.append((monitor.stats, seen))
@@ -175,6 +174,3 @@ def test_change_monitor_tests_a_float32_reward_as_the_float64_it_is_and_writes_t
     assert stats64.cycle_reward_sq[0, 1].sum() > 0.0
     assert seen32 == seen64 and seen64[:4] == [[1, 2], [1, -1], [1, -1], [-1, -1]]  # (0, 1) to 0, 1, 2; (1, 0) to 2
     assert model.successor.shape[2] == 4  # the third successor of (0, 1) grew the record
-    for edges, pairs in ((np.zeros(1, np.int64), None), (None, np.zeros(3, np.int64))):
-        with pytest.raises(ValueError, match="must be a vector of 2 entries"):
-            monitor.observe(model, *step, None, edges, pairs)

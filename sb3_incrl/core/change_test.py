@@ -497,7 +497,12 @@ class ChangeMonitor:
         self.stats: ChangeStats | None = None
         self._pending: list[tuple[int, int, int, int, bool]] = []
         self._last_pairs: tuple[np.ndarray, np.ndarray] | None = None
-        self._verdicts = np.empty(0, np.int64)  # observe's, kept: it runs at every step
+        #: what the last :meth:`observe` wrote, per environment: the flat pairs of the steps that add an edge to
+        #: the record (then -1), and the flat pair s * A + a of each step (kept vectors: it runs at every step)
+        self.edges = np.empty(0, np.int64)
+        self.pairs = np.empty(0, np.int64)
+        self._verdicts = np.empty(0, np.int64)
+        self._fitted: tuple[ModelArrays | None, ChangeStats | None] = (None, None)  # the last model _fit checked
         #: why the last mask :meth:`flush` returned was given: "change" (found by the test) or "remeasure"
         self.cause = "change"
 
@@ -533,19 +538,14 @@ class ChangeMonitor:
         next_obs: np.ndarray,
         terminals: np.ndarray,
         grow: Callable[[ModelArrays], ModelArrays],
-        edges: np.ndarray | None = None,
-        pairs: np.ndarray | None = None,
     ) -> ModelArrays:
         """Test one vectorised step (``obs``, ``actions``, ``next_obs``: int64 table indices, ``terminals`` bool,
-        as ``TabularQ.learn`` has them); ``grow(model) -> model`` makes room for new successors. Returns the
-        model. In the same compiled call, ``edges`` gets the flat pairs of the steps that add an edge to the
-        record, then -1, and ``pairs`` the flat pair s * A + a of each environment's step (int64 vectors of an
-        entry per environment, if given)."""
+        as ``TabularQ.learn`` has them), and write :attr:`edges` and :attr:`pairs` in the same compiled call;
+        ``grow(model) -> model`` makes room for new successors. Returns the model."""
         n = obs.shape[0]
-        edges, pairs = _out_vector(edges, n, "edges"), _out_vector(pairs, n, "pairs")
         if self._verdicts.shape[0] != n:
-            self._verdicts = np.empty(n, np.int64)
-        verdicts = self._verdicts  # every entry written below
+            self._verdicts, self.edges, self.pairs = (np.empty(n, np.int64) for _ in range(3))
+        verdicts, edges, pairs = self._verdicts, self.edges, self.pairs  # every entry written below
         start = 0
         while True:
             stats = self._fit(model)
@@ -594,21 +594,17 @@ class ChangeMonitor:
         self.stats = None if state["stats"] is None else _checked_stats(state["stats"])
 
     def _fit(self, model: ModelArrays) -> ChangeStats:
-        """The statistics, made or grown to the model's shape."""
+        """The statistics, made or grown to the model's shape (checked once per model and statistics objects: a
+        record's arrays never change shape, and this runs at every step)."""
+        fitted_model, fitted_stats = self._fitted
+        if fitted_model is model and fitted_stats is self.stats and fitted_stats is not None:
+            return fitted_stats
         if self.stats is None or self.stats.cycle_count.shape[:2] != model.count.shape:
             self.stats = stats_for(model)
         elif self.stats.cycle_count.shape[2] < model.successor.shape[2]:
             self.stats = with_more_stat_slots(self.stats, model.successor.shape[2])
+        self._fitted = (model, self.stats)
         return self.stats
-
-
-def _out_vector(vector: np.ndarray | None, n: int, name: str) -> np.ndarray:
-    """An output vector of ``n`` entries for compiled code (which writes them unchecked); None: a new one."""
-    if vector is None:
-        return np.empty(n, np.int64)
-    if vector.shape != (n,):
-        raise ValueError(f"{name} must be a vector of {n} entries (one per environment), got shape {vector.shape}")
-    return vector
 
 
 def _checked_stats(saved: Mapping[str, Any]) -> ChangeStats:
