@@ -28,6 +28,8 @@ from sb3_incrl.core.model import (
     drift_test,
     empty_model,
     record_varies,
+    scratch_model,
+    untouched_zeros,
     with_more_slots,
 )
 from sb3_incrl.core.neighbourhood import GraphIndex, PairLog, graph_index
@@ -742,7 +744,7 @@ class IncrementalAdapt(BaseCallback):
         """The (observed model, drift mask) ``detect_online`` writes into, made once for the record's shape."""
         shape = (*arrays.count.shape, arrays.successor.shape[2])
         if self._observed is None or self._observed.successor.shape != shape:
-            self._observed, self._drift = empty_model(*shape), np.zeros(shape[:2], np.bool_)
+            self._observed, self._drift = scratch_model(*shape), untouched_zeros(shape[:2], np.bool_)
         return self._observed, self._drift
 
     def _clear_scratch(self, pairs: np.ndarray) -> None:

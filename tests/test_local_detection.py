@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
 
 from sb3_incrl.core.local_detection import detect_local, detect_local_on_table, detect_online
+from sb3_incrl.core.model import ModelArrays, empty_model, scratch_model, untouched_zeros
 from sb3_incrl.envs import GridMaze
 from sb3_incrl.envs.large import model_of_table
 
@@ -129,3 +132,21 @@ def test_local_detector_finds_the_papers_drift_on_maze_v0_in_a_few_steps() -> No
     found = detect_local_on_table(table, model, np.array([13 * 22 + 11]), radius=3)
     assert set(map(tuple, np.argwhere(found.drift))) == {(13 * 22 + 11, LEFT), (14 * 22 + 10, UP)}
     assert found.reached and found.steps == 81
+
+
+@pytest.mark.skipif(not hasattr(os, "fork"), reason="needs fork")
+def test_scratch_arrays_are_zeros_private_to_a_forked_child_and_equal_an_empty_model() -> None:
+    scratch, empty = scratch_model(50_000, 4, 1), empty_model(50_000, 4, 1)
+    for name, a, b in zip(ModelArrays._fields, scratch, empty):
+        assert a.dtype == b.dtype and a.shape == b.shape and np.array_equal(a, b), name
+    marks = untouched_zeros(200_000, np.int64)  # 1.6 MB: a mapping, not np.zeros
+    assert marks.base is not None and marks.flags.writeable and not marks.any()
+    assert untouched_zeros(10, np.bool_).base is None  # below UNTOUCHED_MIN_BYTES: np.zeros
+    child = os.fork()
+    if child == 0:  # the child writes, then leaves without running the parent's cleanup
+        marks[:] = 7
+        scratch.count[:] = 7
+        os._exit(0)
+    _, status = os.waitpid(child, 0)
+    assert os.waitstatus_to_exitcode(status) == 0
+    assert not marks.any() and not scratch.count.any()

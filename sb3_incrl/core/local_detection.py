@@ -32,7 +32,6 @@ from __future__ import annotations
 
 # numba caches compiled code per source file, so a cached caller does not see a change to model.py's drift_test /
 # rewards_agree: this file is edited with them (last: the float32 absolute tolerance, REWARD_ATOL)
-import mmap
 from typing import NamedTuple
 
 import gymnasium as gym
@@ -40,7 +39,7 @@ import numba as nb
 import numpy as np
 
 from sb3_incrl.core.detection import NEW_PAIR, DetectionResult, checked_state, checked_step, observe_detector_step
-from sb3_incrl.core.model import SLOTS_FULL, ModelArrays, empty_model, with_more_slots
+from sb3_incrl.core.model import SLOTS_FULL, ModelArrays, empty_model, untouched_zeros, with_more_slots
 from sb3_incrl.core.table import TransitionTable
 
 #: ``plan_route`` found no untaken pair of the neighbourhood within reach
@@ -72,33 +71,20 @@ class LocalSearch(NamedTuple):
     size: np.ndarray
 
 
-#: below this many bytes :func:`untouched_zeros` is ``np.zeros`` (clearing it costs less than a mapping)
-UNTOUCHED_MIN_BYTES = 1 << 16
-
-
-def untouched_zeros(size: int, dtype: type) -> np.ndarray:
-    """``size`` zeros that cost memory only where written: from ``UNTOUCHED_MIN_BYTES`` on, an anonymous memory
-    mapping, whose pages the OS provides, zeroed, when first touched. ``np.zeros`` gives that only when the C
-    allocator maps the array afresh; one it serves from its heap (below its mmap threshold, which each large
-    array freed raises) is cleared in full, touching every page (docs/scale.md)."""
-    nbytes = size * np.dtype(dtype).itemsize
-    if nbytes < UNTOUCHED_MIN_BYTES:
-        return np.zeros(size, dtype)
-    return np.frombuffer(mmap.mmap(-1, nbytes), dtype, count=size)
-
-
 def local_search(n_states: int, n_actions: int) -> LocalSearch:
-    """Fresh scratch arrays (lazily backed: untouched pages are never allocated by the OS)."""
+    """Fresh scratch arrays, each :func:`untouched_zeros` (lazily backed: untouched pages are never allocated by
+    the OS). Not ``np.empty``: numpy asks for huge pages for arrays of 4 MiB or more, and the first touch of one
+    can stall for a compaction (docs/scale.md)."""
     return LocalSearch(
         in_region=untouched_zeros(n_states, np.bool_),
-        region=np.empty(n_states, np.int64),
+        region=untouched_zeros(n_states, np.int64),
         stamp=untouched_zeros(n_states, np.int64),
-        parent=np.empty(n_states, np.int64),
-        parent_action=np.empty(n_states, np.int64),
-        depth=np.empty(n_states, np.int64),
-        queue=np.empty(n_states, np.int64),
-        route=np.empty(n_states, np.int64),
-        taken=np.empty(n_states * n_actions, np.int64),
+        parent=untouched_zeros(n_states, np.int64),
+        parent_action=untouched_zeros(n_states, np.int64),
+        depth=untouched_zeros(n_states, np.int64),
+        queue=untouched_zeros(n_states, np.int64),
+        route=untouched_zeros(n_states, np.int64),
+        taken=untouched_zeros(n_states * n_actions, np.int64),
         size=np.zeros(3, np.int64),
     )
 

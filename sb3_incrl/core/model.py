@@ -9,6 +9,7 @@ array would waste memory quadratically in the number of states.
 
 from __future__ import annotations
 
+import mmap
 from typing import NamedTuple
 
 import numba as nb
@@ -46,6 +47,42 @@ def empty_model(n_states: int, n_actions: int, slots: int = 2) -> ModelArrays:
         successor_count=np.zeros(shape + (slots,), np.int64),
         successor_terminal=np.zeros(shape + (slots,), np.bool_),
     )
+
+
+#: below this many bytes :func:`untouched_zeros` is ``np.zeros`` (clearing it costs less than a mapping)
+UNTOUCHED_MIN_BYTES = 1 << 16
+
+
+def untouched_zeros(shape: int | tuple[int, ...], dtype: type) -> np.ndarray:
+    """Zeros that cost memory only where written: from ``UNTOUCHED_MIN_BYTES`` on, an anonymous memory mapping,
+    whose pages the OS provides, zeroed, when first touched. ``np.zeros`` gives that only when the C allocator
+    maps the array afresh (one it serves from its heap, below its mmap threshold, which each large array freed
+    raises, is cleared in full), and numpy asks for huge pages for arrays of 4 MiB or more, whose first touch
+    can stall for a compaction (docs/scale.md)."""
+    size = int(np.prod(shape))
+    nbytes = size * np.dtype(dtype).itemsize
+    if nbytes < UNTOUCHED_MIN_BYTES or not hasattr(mmap, "MAP_PRIVATE"):  # (Windows: no such mapping)
+        return np.zeros(shape, dtype)
+    # private: a read maps the shared zero page (no memory), and a forked child's writes stay its own
+    mapping = mmap.mmap(-1, nbytes, flags=mmap.MAP_PRIVATE | mmap.MAP_ANONYMOUS)
+    return np.frombuffer(mapping, dtype, count=size).reshape(shape)
+
+
+def scratch_model(n_states: int, n_actions: int, slots: int) -> ModelArrays:
+    """An empty model that a detector writes a few pairs into and that is kept between detections: its zero arrays
+    :func:`untouched_zeros` (memory only at the pages written), its counts read once now, so that the pages a
+    search reads later are mapped (to the OS's shared zero page, which costs no memory), not a fault each."""
+    shape = (n_states, n_actions)
+    model = ModelArrays(
+        count=untouched_zeros(shape, np.int64),
+        reward_sum=untouched_zeros(shape, np.float64),
+        reward_last=untouched_zeros(shape, np.float64),
+        successor=np.full(shape + (slots,), -1, np.int64),
+        successor_count=untouched_zeros(shape + (slots,), np.int64),
+        successor_terminal=untouched_zeros(shape + (slots,), np.bool_),
+    )
+    model.count.max()  # the read that maps the pages
+    return model
 
 
 def with_more_slots(model: ModelArrays, slots: int) -> ModelArrays:
