@@ -203,3 +203,28 @@ def test_the_done_when_table_holds_the_candidate_to_the_best_peer() -> None:
         assert dict(zip(header, row))["Met"] == verdict
         assert dict(zip(header, row))["Best peer"] == bench.METHODS["dyna-q+"].label
         assert dict(zip(header, row))["Fewest never (peers)"] == "0"
+
+
+def test_a_limit_beyond_the_budget_is_unreachable_and_the_cell_shows_interaction(tmp_path: Path) -> None:
+    """A softmax learner keeps to its old route: a route opened off it is met after far more steps than any budget,
+    so the table gives no limit and no ratio, the mean interaction instead, and the figure leaves the cell out."""
+    argv = ["benchmark", "--suite", "generated", "--set", "tune", "--instances", "1", "--families", "corridor-maze"]
+    argv += ["--drifts", "route-opened", "--levels", "well", "--exploration", "softmax", "--methods", "q-learning"]
+    argv += ["--budget", "1000", "--out", str(tmp_path / "run"), "--publish", str(tmp_path / "results")]
+    assert main(argv) == 0
+    (record,) = [json.loads(p.read_text()) for p in (tmp_path / "run" / "runs").rglob("*.json")]
+    assert record["budget"] == 1000 and record["limit"] > 1e6 and bench.beyond_budget(record)
+    (cell,) = json.loads((tmp_path / "results" / "generated_tune.json").read_text())["cells"]
+    assert cell["limit_mean"] is None and cell["limit_beyond_budget"] == 1
+    stats = cell["methods"]["q-learning"]
+    assert stats["ratio_mean"] is None and stats["interaction_mean"] == record["methods"]["q-learning"]["interaction"]
+    with open(tmp_path / "results" / "generated_tune.csv") as handle:
+        (_, row) = list(csv.reader(handle))
+    assert row[5] == "1/1 > 1.0k" and row[6] == bench.cell_text(stats) and "x" not in row[6]
+    assert row[6].startswith(bench._number(stats["interaction_mean"]) + " (")
+    assert (tmp_path / "figures" / "generated_tune.png").is_file()
+    finite = {**record, "limit": 400.0}  # the same instance with a limit within the budget keeps its ratio
+    summary = bench.cell_summary(bench.Cell(*row[:4]), [finite], ["q-learning"])
+    assert summary["limit_mean"] == 400.0 and summary["methods"]["q-learning"]["ratio_mean"] == pytest.approx(
+        stats["interaction_mean"] / 400.0
+    )

@@ -18,7 +18,10 @@ Worlds come from :mod:`sb3_incrl.envs.generated` (families x drift kinds, from a
    could first know scores 1. Computed on the exact chain (:mod:`~sb3_incrl.experiments.limits`'s
    behaviour policy and chain; episodes are i.i.d., so E[steps] = E[steps of an episode until the
    drift or its end] / P(the episode meets the drift)). Not computed for a slip change: every pair
-   changes, the first step meets it.
+   changes, the first step meets it. A limit beyond the budget (a softmax learner that almost never
+   leaves its old route, for a route that opens off it) is *unreachable*: every run's interaction is
+   at most the budget, so its ratio to such a limit is below 1 whatever the method did; a cell with
+   an unreachable instance reports no limit and no ratios, its mean interaction instead.
 
 Seed sets: :data:`SETS` names a TUNE set (seeds 0..., every family but :data:`HELD_OUT_FAMILIES`)
 and a HELD-OUT set (other seeds, every family); the published table is the held-out one.
@@ -586,14 +589,22 @@ def execute(plan: Plan, settings: Settings, out: Path, n_jobs: int, backend: str
 
 
 # ------------------------------------------------------------------------------------------ summaries
+def beyond_budget(record: Mapping[str, Any]) -> bool:
+    """Whether an instance's limit (not None) is unreachable: above its budget (or not finite), where every run,
+    counted at most at the budget, would score a ratio below 1 whatever it did."""
+    return record["limit"] is not None and not record["limit"] <= record["budget"]
+
+
 def cell_summary(cell: Cell, records: Sequence[Mapping[str, Any]], methods: Sequence[str]) -> dict[str, Any]:
-    """Per method over the cell's instances: mean interaction, mean ratio to the limit, never-optimal runs,
-    mean planning backups, mean wall seconds."""
+    """Per method over the cell's instances: mean interaction, mean ratio to the limit (only if every instance
+    has a limit within its budget), never-optimal runs, mean planning backups, mean wall seconds."""
     limits = [r["limit"] for r in records]
+    beyond = sum(map(beyond_budget, records))
     summary: dict[str, Any] = {
         **cell._asdict(),
         "instances": len(records),
-        "limit_mean": float(np.mean(limits)) if records and None not in limits else None,
+        "limit_mean": float(np.mean(limits)) if records and None not in limits and not beyond else None,
+        "limit_beyond_budget": beyond,
         "budget": records[0]["budget"] if records else None,
         "methods": {},
     }
@@ -633,14 +644,21 @@ def cell_text(stats: Mapping[str, Any]) -> str:
     return f"{head} ({stats['never_optimal']}) {_number(stats['backups_mean'])}b"
 
 
+def limit_text(summary: Mapping[str, Any]) -> str:
+    """The Limit column: the cell's mean limit; "-" without one (a slip change); "k/n > budget" when k of its n
+    instances' limits are beyond the budget (unreachable: the cell shows mean interactions, no ratios)."""
+    if summary["limit_beyond_budget"]:
+        return f"{summary['limit_beyond_budget']}/{summary['instances']} > {_number(summary['budget'])}"
+    return "-" if summary["limit_mean"] is None else _number(summary["limit_mean"])
+
+
 def table_rows(summaries: Sequence[Mapping[str, Any]], methods: Sequence[str]) -> list[list[str]]:
     """The published table: a header row, then one row per cell and one column per method."""
     header = ["Family", "Drift", "Level", "Exploration", "n", "Limit", *(METHODS[m].label for m in methods)]
     rows = [header]
     for s in summaries:
-        limit = "-" if s["limit_mean"] is None else _number(s["limit_mean"])
         cells = [cell_text(s["methods"][m]) if m in s["methods"] else "" for m in methods]
-        rows.append([s["family"], s["drift"], s["level"], s["exploration"], str(s["instances"]), limit, *cells])
+        rows.append([s["family"], s["drift"], s["level"], s["exploration"], str(s["instances"]), limit_text(s), *cells])
     return rows
 
 
@@ -700,7 +718,8 @@ def done_when_rows(summaries: Sequence[Mapping[str, Any]], candidate: str) -> li
 
 
 def plot_ratios(summaries: Sequence[Mapping[str, Any]], methods: Sequence[str], path: Path) -> None:
-    """Mean interaction relative to the cell's limit (log scale), one group of bars per cell."""
+    """Mean interaction relative to the cell's limit (log scale), one group of bars per cell; the cells without a
+    limit (a slip change) or with one beyond the budget are counted in the title, not shown."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -717,6 +736,11 @@ def plot_ratios(summaries: Sequence[Mapping[str, Any]], methods: Sequence[str], 
     ax.set_xticks(np.arange(len(shown)) + 0.4 - width / 2)
     ax.set_xticklabels([f"{s['family']}\n{s['drift']}\n{s['level']} {s['exploration'][:4]}" for s in shown], fontsize=6)
     ax.set_ylabel("interaction until optimal / limit (mean)")
+    if len(shown) < len(summaries):
+        ax.set_title(
+            f"{len(summaries) - len(shown)} of {len(summaries)} cells without a limit within the budget not shown",
+            fontsize=8,
+        )
     ax.legend(fontsize=6, ncol=3)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
