@@ -18,7 +18,7 @@ from typing import Any, ClassVar, NamedTuple, TypeVar, cast
 import numpy as np
 import torch as th
 from gymnasium import spaces
-from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.base_class import BaseAlgorithm, maybe_make_env
 from stable_baselines3.common.env_util import is_wrapped
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.policies import BasePolicy
@@ -132,6 +132,9 @@ class TabularQ(BaseAlgorithm):
     policy: TabularPolicy
     observation_space: spaces.Discrete
     action_space: spaces.Discrete
+    #: a table the behaviour policy acts on instead of Q while a callback learns with it (IncrementalAdapt's
+    #: optimism: Q raised where a better route may hide), None: Q; never saved (the callback's state holds it)
+    behaviour_q: np.ndarray | None = None
     # the hyperparameters, set from checked_hyperparameters
     gamma: float
     exploration: str
@@ -373,8 +376,10 @@ class TabularQ(BaseAlgorithm):
         self._after_update(obs, actions, rewards, next_obs, terminals, dones)
 
     def _select_actions(self, obs: np.ndarray, code: int) -> np.ndarray:
-        """The behaviour policy's actions for one VecEnv step (a hook: policy reuse chooses otherwise)."""
-        return act_batch(self.q_table, obs, code, self.exploration_rate, self._rng)
+        """The behaviour policy's actions for one VecEnv step (a hook: policy reuse chooses otherwise), on
+        :attr:`behaviour_q` when a callback set one."""
+        table = self.q_table if self.behaviour_q is None else self.behaviour_q
+        return act_batch(table, obs, code, self.exploration_rate, self._rng)
 
     def _after_update(
         self,
@@ -473,6 +478,7 @@ class TabularQ(BaseAlgorithm):
             "exploration_schedule",
             "_saves_after_step",
             "_adaptation_state_of",
+            "behaviour_q",
         ]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
@@ -532,6 +538,8 @@ class TabularQ(BaseAlgorithm):
         where = file_name(path)
         data, params = read_model_zip(path, trust=trust, custom_objects=custom_objects)
         restore(where, lambda: cls._check_saved_spaces(data))
+        if isinstance(env, str):  # a gym id, as the constructor takes
+            env = maybe_make_env(env, data.get("verbose", 0))
         if env is not None:
             env = cls._wrap_env(env, data.get("verbose", 0))
             check_for_correct_spaces(env, data["observation_space"], data["action_space"])

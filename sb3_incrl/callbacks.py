@@ -33,6 +33,7 @@ from sb3_incrl.core.model import (
     with_more_slots,
 )
 from sb3_incrl.core.neighbourhood import GraphIndex, PairLog, graph_index
+from sb3_incrl.core.optimism import NO_OPTIMISM, Optimism, bonus_weight, note_taken, refresh_every
 from sb3_incrl.core.rng import make_rng
 from sb3_incrl.core.step_test import DEPARTED, ENDED, NEW_EDGES, VARIED, judge_steps
 from sb3_incrl.jsonio import write_json_atomic
@@ -199,6 +200,17 @@ class IncrementalAdapt(BaseCallback):
         self._moved_pairs: list[int] = []  # pairs whose varying record the learner moved: propagated in batches
         self._swept = False  # whether a continual update has made this model's Q its record's values
         self._stochastic = False  # whether the world has shown a stochastic outcome (Q-learning's samples lag)
+        #: an optimistic update's state (``Sweep(optimism=...)``): the table the learner acts on (Q with the bonus;
+        #: Q itself stays the record's values), the learner step each pair was last taken at, the learner's steps,
+        #: the next refresh of the bonus, the bonus weight and an untried pair's reward
+        self._q_plus: np.ndarray | None = None
+        self._last: np.ndarray | None = None
+        self._clock = 0
+        self._next_refresh = 0
+        self._bonus_at = 0  # the learner step the bonus was last raised at: it stays as then until the next raise
+        self._noted = np.empty(0, np.int64)  # the pairs a step's note asks to propagate again
+        self._kappa = 0.0
+        self._base = 0.0
         #: pairs written by a continual update between changes (``Sweep(continual=True)``)
         self.planning_backups = 0
 
@@ -249,6 +261,7 @@ class IncrementalAdapt(BaseCallback):
         self._index, self._changed = graph_index(arrays), PairLog()  # kept while the model changes: O(pairs) once
         self._scratch(arrays)
         self._edges = np.full(self.training_env.num_envs, -1, np.int64)
+        self._start_optimism(arrays)
         if self.strategy.update.continual and not self._swept:  # Q made the record's values, once per model
             self._plan(None)
             self._swept = True
@@ -268,6 +281,15 @@ class IncrementalAdapt(BaseCallback):
             "swept": self._swept,
             "new_pairs": list(self._new_pairs),
             "moved_pairs": list(self._moved_pairs),
+            "optimism": None
+            if self._last is None
+            else {
+                "behaviour_q": self._q_plus,
+                "last": self._last,
+                "clock": self._clock,
+                "next_refresh": self._next_refresh,
+                "bonus_at": self._bonus_at,
+            },
         }
 
     def _keeps_state_of(self, model: TabularQ) -> bool:
@@ -292,6 +314,7 @@ class IncrementalAdapt(BaseCallback):
             self._swept = bool(state.get("swept", False))
             self._new_pairs = self._pairs_of(state, "new_pairs")
             self._moved_pairs = self._pairs_of(state, "moved_pairs")
+            self._take_up_optimism(state.get("optimism"))
             self._monitor = None
             if state.get("monitor") is not None and self.strategy.test.statistical:
                 self._monitor = self._new_monitor()
@@ -302,6 +325,72 @@ class IncrementalAdapt(BaseCallback):
             raise ValueError(f"IncrementalAdapt: the model's adaptation_state cannot be taken up: {err}") from None
         self._attached = self.model
         self.model._adaptation_state_of = self.state
+
+    def _take_up_optimism(self, saved: Any) -> None:
+        """An optimistic update's saved state (none: it starts afresh at the next training start)."""
+        self._q_plus, self._last, self._clock, self._next_refresh, self._bonus_at = None, None, 0, 0, 0
+        if saved is None or self.strategy.update.optimism == 0:
+            return
+        last, q_plus, shape = saved["last"], saved["behaviour_q"], self.model.q_table.shape
+        if not isinstance(last, np.ndarray) or last.dtype != np.int64 or last.shape != shape:
+            raise ValueError(f"optimism.last must be an int64 array of Q's shape {shape}")
+        if not isinstance(q_plus, np.ndarray) or q_plus.dtype != np.float64 or q_plus.shape != shape:
+            raise ValueError(f"optimism.behaviour_q must be a float64 array of Q's shape {shape}")
+        if not np.isfinite(q_plus).all():
+            raise ValueError("optimism.behaviour_q holds non-finite values")
+        self._clock, self._next_refresh = int(saved["clock"]), int(saved["next_refresh"])
+        self._bonus_at = int(saved["bonus_at"])
+        if last.size and not 0 <= last.min() <= last.max() <= self._clock:
+            raise ValueError(f"optimism.last holds steps outside [0, {self._clock}] (the clock)")
+        self._last, self._q_plus = last.copy(), q_plus.copy()
+
+    def _start_optimism(self, arrays: ModelArrays) -> None:
+        """An optimistic update: its wait times and the table the learner acts on (kept, or from now: Q raised by
+        the bonus), its bonus weight and an untried pair's reward from the record (each one O(|S| x |A|) pass
+        per learn call); the model's behaviour policy acts on that table while this callback learns."""
+        if self.strategy.update.optimism == 0:
+            return
+        if not self.model.gamma < 1:
+            raise ValueError(
+                f"update={self.strategy.update!r} needs gamma < 1 (an optimistic pair that stays is worth "
+                f"c / (1 - gamma)), the model's gamma is {self.model.gamma!r}"
+            )
+        if self._last is None:
+            self._last = np.full(self.model.q_table.shape, self._clock, np.int64)
+            self._next_refresh = self._clock + refresh_every(self._last.size)
+            self._bonus_at = self._clock
+        self._kappa, self._base = bonus_weight(self.strategy.update.optimism, arrays)
+        if self._q_plus is None:
+            self._q_plus = self.model.q_table.copy()
+            self._plan_behaviour(None)
+        self.model.behaviour_q = self._q_plus
+
+    def _optimism(self) -> Optimism:
+        """The optimistic update's bonus as last raised (none without one, or before any reward is recorded): Q
+        stays its values between two raises, so a change finds no pair lagging it."""
+        if self._last is None or self._kappa == 0.0:
+            return NO_OPTIMISM
+        return Optimism(self._last, self._bonus_at, self._kappa, self._base)
+
+    def _note_step(self) -> None:
+        """An optimistic update: the step's pairs taken now; every so often the bonus raised where it has grown
+        (one pass over the pairs)."""
+        loc = self.locals
+        assert self._last is not None
+        q, arrays, actions = self._q_plus, self.model.env_model.arrays, loc["actions"]
+        assert q is not None
+        if self._noted.size < actions.size * q.shape[1]:
+            self._noted = np.empty(actions.size * q.shape[1], np.int64)
+        n = note_taken(q, arrays, self._last, loc["obs"], actions, self._clock, self.model.gamma, self._noted)
+        if n:  # propagated at the next step, once the record holds this one
+            self._new_pairs.extend(self._noted[:n].tolist())
+        self._clock += actions.size
+        if self._clock >= self._next_refresh:
+            self._next_refresh = self._clock + refresh_every(self._last.size)
+            self._bonus_at = self._clock
+            if self._kappa == 0.0:  # nothing was recorded when learning started
+                self._kappa, self._base = bonus_weight(self.strategy.update.optimism, self.model.env_model.arrays)
+            self._plan_behaviour(None)
 
     def _pairs_of(self, state: dict[str, Any], key: str) -> list[int]:
         pairs = [int(x) for x in state.get(key, [])]
@@ -320,18 +409,32 @@ class IncrementalAdapt(BaseCallback):
         return loc["obs"], loc["actions"], loc["rewards"], next_obs, terminals
 
     def _plan(self, pairs: np.ndarray | None) -> None:
-        """A continual update between changes: the record's new pairs (None: every lagging pair) propagated."""
+        """A continual update between changes: the record's new pairs (None: every lagging pair) propagated, in Q
+        and in the table the learner acts on."""
         written = self.strategy.update.keep_consistent(
-            self.model.q_table,
+            self.model.q_table, self.model.env_model.arrays, self.model.gamma, pairs, self._index, self._changed.pairs
+        )
+        self.planning_backups += written
+        self._plan_behaviour(pairs)
+
+    def _plan_behaviour(self, pairs: np.ndarray | None) -> None:
+        """An optimistic update: ``pairs`` (None: every pair it lags at) propagated in the table the learner acts
+        on, with the bonus as last raised."""
+        if self._q_plus is None:
+            return
+        self.planning_backups += self.strategy.update.keep_consistent(
+            self._q_plus,
             self.model.env_model.arrays,
             self.model.gamma,
             pairs,
             self._index,
             self._changed.pairs,
+            self._optimism(),
         )
-        self.planning_backups += written
 
     def _on_step(self) -> bool:
+        if self._last is not None:
+            self._note_step()
         if self._replan:
             self._replan_stochastic()
         if self._new_pairs or len(self._moved_pairs) >= PLAN_BATCH:  # recorded after their step's callback
@@ -557,6 +660,7 @@ class IncrementalAdapt(BaseCallback):
         detection = DetectionResult(drift, _no_observation(arrays), 0, 0, 0, 0, 1.0, True, taken=pairs)
         result = self.strategy.update.apply(self.model.q_table, arrays, detection, self.model.gamma)
         self.model.env_model.arrays = result.model
+        self._plan_behaviour(None)
         return detection, result, time.perf_counter() - started
 
     def _record_change(self, cause: str, detection: DetectionResult, result: UpdateResult, seconds: float) -> None:
@@ -770,6 +874,7 @@ class IncrementalAdapt(BaseCallback):
             self._consistent(),
         )
         self.model.env_model.arrays = result.model
+        self._plan_behaviour(taken if self._consistent() else None)
         self._swept = self._swept and result.converged
         self._track_edges(taken)
         self.model.detector_timesteps += detection.steps
@@ -843,6 +948,8 @@ class IncrementalAdapt(BaseCallback):
         write_json_atomic(path, self.history, indent=2)
 
     def _on_training_end(self) -> None:
+        if self.model.behaviour_q is self._q_plus:  # a learn call without this callback acts on Q again
+            self.model.behaviour_q = None
         # rl-zoo3 calls on_training_end twice: writing the same history twice is harmless.
         # (pairs recorded at the last step stay queued, saved with the model, for the next step, as without a stop)
         if self.history_path is not None:

@@ -97,4 +97,4 @@ class Strategy:
 
 #: ``IncrementalAdapt()``: the automatic test, the route check after a surprise, and a sweep that makes Q the
 #: newest model's values at each change and keeps it so between changes (docs/adaptation.md says why)
-DEFAULT = Strategy(AutoTest(), Route(), Sweep(continual=True))
+DEFAULT = Strategy(AutoTest(), Route(), Sweep(continual=True, optimism=1e-3))

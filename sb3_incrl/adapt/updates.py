@@ -18,6 +18,7 @@ import numpy as np
 from sb3_incrl.core.detection import DetectionResult
 from sb3_incrl.core.model import ModelArrays
 from sb3_incrl.core.neighbourhood import GraphIndex
+from sb3_incrl.core.optimism import NO_OPTIMISM, Optimism
 from sb3_incrl.core.propagation import inconsistent_pairs, propagate_changes
 from sb3_incrl.core.scheme import adapt_in_place, install_detection
 from sb3_incrl.validation import NON_NEGATIVE, POSITIVE, check_count, check_number
@@ -47,10 +48,12 @@ class Update:
         index: GraphIndex | None = None,
         changed: np.ndarray | None = None,
         consistent: bool = False,
+        optimism: Optimism = NO_OPTIMISM,
     ) -> UpdateResult:
         """``consistent``: Q is the record's values (up to the update's threshold) at every pair but the
         detection's, as a continual update keeps it between changes; then no pair needs to be searched for
-        values that lag the record."""
+        values that lag the record. ``optimism``: the bonus state of an optimistic update
+        (:attr:`optimism`), which values the pairs that may hide a better route above their record."""
         raise NotImplementedError
 
     @property
@@ -66,6 +69,7 @@ class Update:
         pairs: np.ndarray | None,
         index: GraphIndex | None,
         changed: np.ndarray,
+        optimism: Optimism = NO_OPTIMISM,
     ) -> int:
         """Between changes (an update that plans continually): propagate the new ``pairs`` of the record, or with
         ``pairs=None`` every pair Q lags the model at; returns the pairs written. Default: nothing."""
@@ -75,6 +79,11 @@ class Update:
     def continual(self) -> bool:
         """Whether the update also plans between changes (:meth:`keep_consistent`)."""
         return False
+
+    @property
+    def optimism(self) -> float:
+        """The optimism's bonus weight, in units of the largest recorded |reward| (0: none)."""
+        return 0.0
 
 
 @dataclass(frozen=True)
@@ -92,7 +101,7 @@ class Neighbourhood(Update):
         check_number("theta", self.theta, POSITIVE)
         check_count("max_sweeps", self.max_sweeps)
 
-    def apply(self, q, model, detection, gamma, index=None, changed=None, consistent=False):
+    def apply(self, q, model, detection, gamma, index=None, changed=None, consistent=False, optimism=NO_OPTIMISM):
         m = q.shape[0] if self.m is None else self.m
         done = adapt_in_place(q, model, detection, m, gamma, self.theta, self.max_sweeps, index, changed)
         s = done.sweep
@@ -122,7 +131,13 @@ class Sweep(Update):
     is propagated at the next step, so what the learner finds reaches Q at once, as in prioritized
     sweeping, while a deterministic pair already recorded costs nothing; a step at a pair whose record
     varies (a stochastic world) moves its mean, and such pairs are propagated in batches of
-    ``PLAN_BATCH`` steps (:mod:`sb3_incrl.callbacks`)."""
+    ``PLAN_BATCH`` steps (:mod:`sb3_incrl.callbacks`).
+
+    ``optimism > 0`` (needs ``continual=True``): the pairs whose record cannot tell whether a better route lies
+    behind them (untried moves at states acted from, moves recorded as bumps) are worth at least staying put
+    while paying their reward plus ``kappa * sqrt(tau)`` (:mod:`sb3_incrl.core.optimism`), with ``kappa`` =
+    ``optimism`` x the largest recorded |reward| and ``tau`` the steps since the pair was last taken, so a
+    route that opened or that the learner never tried is found without a signal from the world."""
 
     theta: float = 1e-3
     max_backups: int = 1_000_000
@@ -130,6 +145,7 @@ class Sweep(Update):
     continual: bool = False
     rtol: float = 1e-3
     atol: float = 1e-12
+    optimism: float = 0.0
 
     def __post_init__(self) -> None:
         check_number("theta", self.theta, POSITIVE)
@@ -141,28 +157,35 @@ class Sweep(Update):
             raise TypeError(f"Sweep(continual={self.continual!r}) must be True or False")
         if self.seeds not in SWEEP_SEEDS:
             raise ValueError(f"Sweep(seeds={self.seeds!r}) is unknown; allowed: {list(SWEEP_SEEDS)}")
+        check_number("optimism", self.optimism, NON_NEGATIVE)
+        if self.optimism > 0 and not self.continual:
+            raise ValueError(
+                f"Sweep(optimism={self.optimism!r}) needs continual=True: the bonus grows between changes, and only a "
+                "continual sweep plans between them"
+            )
 
-    def apply(self, q, model, detection, gamma, index=None, changed=None, consistent=False):
+    def apply(self, q, model, detection, gamma, index=None, changed=None, consistent=False, optimism=NO_OPTIMISM):
         model, taken, _ = install_detection(model, detection)
         since = None if index is None else (taken if changed is None else changed)
         if self.seeds == "changed":
             seeds = taken
         else:  # a consistent Q lags nowhere: the same seeds, in the same order, as the search would give
-            seeds = np.unique(taken) if consistent else np.union1d(taken, self._lagging(q, model, gamma))
-        s = self._propagate(q, model, seeds, gamma, index, since)
+            lagging = self._lagging(q, model, gamma, optimism)
+            seeds = np.unique(taken) if consistent else np.union1d(taken, lagging)
+        s = self._propagate(q, model, seeds, gamma, index, since, optimism)
         return UpdateResult(model, s.backups, s.sweeps, s.backups, s.delta_max, s.converged)
 
-    def keep_consistent(self, q, model, gamma, pairs, index, changed):
+    def keep_consistent(self, q, model, gamma, pairs, index, changed, optimism=NO_OPTIMISM):
         if pairs is None:
-            pairs = self._lagging(q, model, gamma)
-        return self._propagate(q, model, pairs, gamma, index, changed).backups
+            pairs = self._lagging(q, model, gamma, optimism)
+        return self._propagate(q, model, pairs, gamma, index, changed, optimism).backups
 
-    def _lagging(self, q: np.ndarray, model: ModelArrays, gamma: float) -> np.ndarray:
-        return inconsistent_pairs(q, model, gamma, self.theta, self.rtol, self.atol)
+    def _lagging(self, q: np.ndarray, model: ModelArrays, gamma: float, optimism: Optimism) -> np.ndarray:
+        return inconsistent_pairs(q, model, gamma, self.theta, self.rtol, self.atol, optimism)
 
-    def _propagate(self, q, model, seeds, gamma, index, since):
+    def _propagate(self, q, model, seeds, gamma, index, since, optimism):
         return propagate_changes(
-            q, model, seeds, gamma, self.theta, self.max_backups, index, since, self.rtol, self.atol
+            q, model, seeds, gamma, self.theta, self.max_backups, index, since, self.rtol, self.atol, optimism
         )
 
     def __str__(self) -> str:
@@ -185,8 +208,8 @@ class Remeasure(Update):
         if not isinstance(self.plan, Update) or isinstance(self.plan, Remeasure):
             raise TypeError(f"Remeasure(plan={self.plan!r}) takes an update other than Remeasure")
 
-    def apply(self, q, model, detection, gamma, index=None, changed=None, consistent=False):
-        return self.plan.apply(q, model, detection, gamma, index, changed, consistent)
+    def apply(self, q, model, detection, gamma, index=None, changed=None, consistent=False, optimism=NO_OPTIMISM):
+        return self.plan.apply(q, model, detection, gamma, index, changed, consistent, optimism)
 
     @property
     def remeasures(self) -> bool:

@@ -35,6 +35,7 @@ import numpy as np
 
 from sb3_incrl.core.model import ModelArrays
 from sb3_incrl.core.neighbourhood import GraphIndex, changed_edges, graph_index, leads_to
+from sb3_incrl.core.optimism import NO_OPTIMISM, Optimism, optimistic_value
 from sb3_incrl.core.qlearning import row_max
 from sb3_incrl.core.sweeping import SweepResult, expected_backup
 from sb3_incrl.validation import first_outside
@@ -85,13 +86,13 @@ def heap_pop(priority: np.ndarray, pair: np.ndarray, size: int) -> int:
 
 
 @nb.njit(cache=True, _nrt=False)  # a per-pair leaf: no reference counting
-def residual(q: np.ndarray, model: ModelArrays, x: int, gamma: float) -> tuple[float, float]:
-    """(expected backup of flat pair x, |backup - Q(x)|); (Q(x), 0) for a pair the model never recorded."""
+def residual(q: np.ndarray, model: ModelArrays, x: int, gamma: float, opt: Optimism) -> tuple[float, float]:
+    """(value of flat pair x, |value - Q(x)|): its expected backup, or Q(x) for a pair the model never recorded;
+    raised to its :func:`~sb3_incrl.core.optimism.optimistic_value` where that is larger."""
     n_actions = q.shape[1]
     s, a = x // n_actions, x % n_actions
-    if model.count[s, a] == 0:
-        return q[s, a], 0.0
-    value = expected_backup(q, model, s, a, gamma)
+    value = q[s, a] if model.count[s, a] == 0 else expected_backup(q, model, s, a, gamma)
+    value = max(value, optimistic_value(q, model, opt, s, a, gamma))
     return value, abs(value - q[s, a])
 
 
@@ -105,13 +106,13 @@ def negligible(change: float, value: float, old: float, theta: float, rtol: floa
 
 
 @nb.njit(cache=True, inline="always")
-def check_and_queue(q, model, index, priority, pair, size, x, gamma, theta, rtol, atol):
+def check_and_queue(q, model, index, priority, pair, size, x, gamma, theta, rtol, atol, opt):
     """Compute the backup of flat pair x; queue x (marked in ``index.listed``) if its change is not
     :func:`negligible`.
 
     Returns (priority, pair, heap size, the change left behind: 0 if queued).
     """
-    value, change = residual(q, model, x, gamma)
+    value, change = residual(q, model, x, gamma, opt)
     if negligible(change, value, q[x // q.shape[1], x % q.shape[1]], theta, rtol, atol):
         return priority, pair, size, change
     index.listed[x] = True
@@ -120,7 +121,7 @@ def check_and_queue(q, model, index, priority, pair, size, x, gamma, theta, rtol
 
 
 @nb.njit(cache=True)
-def _propagate(q, model, index, seeds, to, via, gamma, theta, rtol, atol, max_backups):
+def _propagate(q, model, index, seeds, to, via, gamma, theta, rtol, atol, max_backups, opt):
     """The queue loop; returns (pairs written, backups computed, largest residual left, converged)."""
     n_actions = q.shape[1]
     priority = np.empty(max(16, 2 * seeds.size), np.float64)
@@ -130,7 +131,7 @@ def _propagate(q, model, index, seeds, to, via, gamma, theta, rtol, atol, max_ba
     for x in seeds:
         if not index.listed[x]:
             priority, pair, size, change = check_and_queue(
-                q, model, index, priority, pair, size, x, gamma, theta, rtol, atol
+                q, model, index, priority, pair, size, x, gamma, theta, rtol, atol, opt
             )
             computed += 1
             left = max(left, change)
@@ -140,7 +141,7 @@ def _propagate(q, model, index, seeds, to, via, gamma, theta, rtol, atol, max_ba
         if not index.listed[x]:  # a stale duplicate of a pair already backed up
             continue
         index.listed[x] = False
-        value, change = residual(q, model, x, gamma)
+        value, change = residual(q, model, x, gamma, opt)
         computed += 1
         s = x // n_actions
         if negligible(change, value, q[s, x % n_actions], theta, rtol, atol):
@@ -157,7 +158,7 @@ def _propagate(q, model, index, seeds, to, via, gamma, theta, rtol, atol, max_ba
             p = index.pairs[j] if j < index.indptr[s + 1] else via[lo + j - index.indptr[s + 1]]
             if not index.listed[p] and leads_to(model, p // n_actions, p % n_actions, s):
                 priority, pair, size, change = check_and_queue(
-                    q, model, index, priority, pair, size, p, gamma, theta, rtol, atol
+                    q, model, index, priority, pair, size, p, gamma, theta, rtol, atol, opt
                 )
                 computed += 1
                 left = max(left, change)
@@ -172,12 +173,12 @@ def _propagate(q, model, index, seeds, to, via, gamma, theta, rtol, atol, max_ba
 
 @nb.njit(cache=True)
 def _inconsistent(
-    q: np.ndarray, model: ModelArrays, gamma: float, theta: float, rtol: float, atol: float
+    q: np.ndarray, model: ModelArrays, gamma: float, theta: float, rtol: float, atol: float, opt: Optimism
 ) -> np.ndarray:
     out = np.empty(q.size, np.int64)
     n = 0
     for x in range(q.size):
-        value, change = residual(q, model, x, gamma)
+        value, change = residual(q, model, x, gamma, opt)
         if not negligible(change, value, q[x // q.shape[1], x % q.shape[1]], theta, rtol, atol):
             out[n] = x
             n += 1
@@ -185,7 +186,13 @@ def _inconsistent(
 
 
 def inconsistent_pairs(
-    q: np.ndarray, model: ModelArrays, gamma: float, theta: float, rtol: float = np.inf, atol: float = 0.0
+    q: np.ndarray,
+    model: ModelArrays,
+    gamma: float,
+    theta: float,
+    rtol: float = np.inf,
+    atol: float = 0.0,
+    optimism: Optimism = NO_OPTIMISM,
 ) -> np.ndarray:
     """Flat pairs s * A + a of ``model`` whose expected backup differs from Q by more than is
     :func:`negligible` (``theta``; with ``rtol``, relative to the value where that is smaller, at least ``atol``).
@@ -194,11 +201,25 @@ def inconsistent_pairs(
     region) is not the recorded model's fixed point: away from the learned route its values lag
     the model. A propagation that starts only from the changed pairs leaves those lagging values,
     and a detour through them looks worse than it is; starting from these pairs as well makes Q the
-    newest model's values. One compiled pass over the pairs (O(|S| x |A| x K)).
+    newest model's values. One compiled pass over the pairs (O(|S| x |A| x K)). With ``optimism``, a pair's
+    value is raised to its optimistic value where that is larger (:mod:`sb3_incrl.core.optimism`).
     """
     _check_arguments(q, model, np.zeros(0, np.int64), float(gamma), float(theta), 1)
     _check_tolerances(rtol, atol)
-    return _inconsistent(q, model, float(gamma), float(theta), float(rtol), float(atol))
+    _check_optimism(optimism, q, gamma)
+    return _inconsistent(q, model, float(gamma), float(theta), float(rtol), float(atol), optimism)
+
+
+def _check_optimism(opt: Optimism, q: np.ndarray, gamma: float) -> None:
+    """Refuse an optimism whose arrays the compiled code would read out of bounds, or one it cannot value."""
+    if opt.kappa == 0.0:
+        return
+    if not (isinstance(opt.last, np.ndarray) and opt.last.dtype == np.int64 and opt.last.shape == q.shape):
+        raise ValueError(f"optimism.last must be an int64 array of Q's shape {q.shape}")
+    if not (0.0 < opt.kappa < np.inf and np.isfinite(opt.base)):
+        raise ValueError(f"optimism kappa={opt.kappa!r} must be finite and > 0, base={opt.base!r} finite")
+    if not gamma < 1.0:
+        raise ValueError(f"optimism needs gamma < 1 (a bonus that stays is worth c / (1 - gamma)), got {gamma!r}")
 
 
 def _check_tolerances(rtol: float, atol: float) -> None:
@@ -243,6 +264,7 @@ def propagate_changes(
     since_index: np.ndarray | None = None,
     rtol: float = np.inf,
     atol: float = 0.0,
+    optimism: Optimism = NO_OPTIMISM,
 ) -> SweepResult:
     """Back up, in place on ``q``, every pair whose value the change of the ``changed`` pairs moves by more than is
     :func:`negligible`: ``theta``, or with ``rtol`` that fraction of the value where it is smaller, at least ``atol``.
@@ -259,6 +281,7 @@ def propagate_changes(
     """
     changed = _check_arguments(q, model, changed, float(gamma), float(theta), max_backups)
     _check_tolerances(rtol, atol)
+    _check_optimism(optimism, q, gamma)
     if index is None:
         index, since_index = graph_index(model), None
     if index.listed.size != q.size or index.indptr.size != q.shape[0] + 1:
@@ -266,6 +289,17 @@ def propagate_changes(
     edges = changed if since_index is None else _check_arguments(q, model, since_index, 0.0, 1.0, 1)
     to, via = changed_edges(model, edges)
     written, computed, left, converged = _propagate(
-        q, model, index, changed, to, via, float(gamma), float(theta), float(rtol), float(atol), int(max_backups)
+        q,
+        model,
+        index,
+        changed,
+        to,
+        via,
+        float(gamma),
+        float(theta),
+        float(rtol),
+        float(atol),
+        int(max_backups),
+        optimism,
     )
     return SweepResult(q, int(written > 0), int(written), float(left), bool(converged), int(computed))

@@ -30,6 +30,7 @@ from sb3_incrl.core.detection import DetectionResult
 from sb3_incrl.core.local_detection import detect_online
 from sb3_incrl.core.model import DEPARTS, SLOTS_FULL, ModelArrays, drift_test, record_transition
 from sb3_incrl.core.neighbourhood import PairLog, graph_index
+from sb3_incrl.core.optimism import NO_OPTIMISM, Optimism, bonus_weight, note_pair, refresh_every
 from sb3_incrl.core.qlearning import EXPLORATIONS, q_update, select_action
 from sb3_incrl.core.table import TransitionTable
 from sb3_incrl.experiments.engine import OptimalTracker, copy_model, greedy_route_is_optimal, stage_record
@@ -48,6 +49,7 @@ from sb3_incrl.experiments.registry import (
 ENDED = 0
 SURPRISED = 1
 NEW_PAIR = 2
+REFRESH = 3
 
 
 @nb.njit(cache=True)
@@ -65,23 +67,36 @@ def steps_until_surprise(
     rng: np.ndarray,
     tolerance: float,
     step: np.ndarray,
-    stop_at_new: bool = False,
+    stop_at_new: bool,
+    behaviour: np.ndarray,
+    last: np.ndarray,
+    clock: np.ndarray,
+    refresh_at: int,
 ) -> int:
     """Q-learning steps of one episode from state ``s``, its ``t``-th step, until it ends or surprises.
 
     ENDED: ``step[0]`` = the episode's length. SURPRISED: ``step`` = (t, s, a, s_next, terminal)
     of the first step whose outcome departs from the model; that step is not recorded nor learned.
     NEW_PAIR (only with ``stop_at_new``): ``step`` as for SURPRISED, of a step that took a pair the
-    model had never recorded; that step is recorded and learned.
+    model had never recorded; that step is recorded and learned. The learner acts on ``behaviour`` (Q, or with
+    an optimistic update Q raised by its bonus); with ``refresh_at >= 0`` (an optimistic update), each step
+    taken is noted in ``last`` at the learner's step ``clock[0]``, and REFRESH returns (``step`` = (t, s))
+    before the step at which ``clock[0]`` reaches ``refresh_at``.
     """
     next_state, reward, terminal, _ = table
     while t < max_episode_steps:
-        a = select_action(q, s, exploration, param, rng)
+        if 0 <= refresh_at <= clock[0]:
+            step[0], step[1] = t, s
+            return REFRESH
+        a = select_action(behaviour, s, exploration, param, rng)
         s_next, r, done = next_state[s, a], reward[s, a], terminal[s, a]
         if drift_test(model, s, a, r, s_next, done, tolerance) == DEPARTS:
             step[0], step[1], step[2], step[3], step[4] = t, s, a, s_next, done
             return SURPRISED
         new = model.count[s, a] == 0
+        if refresh_at >= 0:  # a state acted from for the first time, or a pair valued by its bonus: propagate
+            new = note_pair(behaviour, model, last, s, a, clock[0], gamma) or new
+            clock[0] += 1
         if record_transition(model, s, a, r, s_next, done) == SLOTS_FULL:
             raise ValueError("the model has too few successor slots for this table")
         q_update(q, s, a, r, s_next, done, alpha, gamma)
@@ -173,8 +188,10 @@ def learn_on_surprise(
     }
     continual = strategy.update.continual
     index, changed = graph_index(model), PairLog()
+    bonus = _Bonus(strategy, model, q)
     if continual:  # as IncrementalAdapt when learning starts: Q made the record's values
         scheme["sweep_backups"] += strategy.update.keep_consistent(q, model, p.gamma, None, index, changed.pairs)
+        scheme["sweep_backups"] += bonus.plan(q, model, p.gamma, None, index, changed.pairs)
     for e, param in enumerate(params):
         s, t = table.start, 0
         while True:
@@ -193,20 +210,34 @@ def learn_on_surprise(
                 tolerance,
                 step,
                 continual,
+                bonus.behaviour,
+                bonus.last,
+                bonus.clock,
+                bonus.refresh_at,
             )
             if outcome == ENDED:
                 break
+            if outcome == REFRESH:  # the bonus raised where it has grown, before the step
+                t, s = int(step[0]), int(step[1])
+                scheme["sweep_backups"] += bonus.refresh(q, model, p.gamma, index, changed.pairs)
+                continue
             t, s, a, s_next, done = (int(x) for x in step)
             if outcome == NEW_PAIR:  # recorded and learned: its value propagated before the next action
-                pair = np.array([s * q.shape[1] + a], np.int64)
+                n_actions = q.shape[1]  # with optimism, every pair of s (its bonus reset, or s newly acted from)
+                pair = np.arange(s * n_actions, (s + 1) * n_actions) if bonus.on else np.array([s * n_actions + a])
                 changed.extend(pair)
                 scheme["sweep_backups"] += strategy.update.keep_consistent(
                     q, model, p.gamma, pair, index, changed.pairs
                 )
+                scheme["sweep_backups"] += bonus.plan(q, model, p.gamma, pair, index, changed.pairs)
             else:
                 surprise = (s, a, float(table.reward[s, a]), s_next, bool(done))
+                if bonus.on:  # the surprising step is taken now, though not recorded yet
+                    note_pair(bonus.behaviour, model, bonus.last, s, a, int(bonus.clock[0]), p.gamma)
+                    bonus.clock[0] += 1
                 model = _adapt(q, model, world, surprise, strategy, p.gamma, scheme)
                 index, changed = graph_index(model), PairLog()
+                scheme["sweep_backups"] += bonus.plan(q, model, p.gamma, None, index, changed.pairs)
                 if scheme["first_surprise_episode"] < 0:
                     scheme["first_surprise_episode"] = e + 1
                 record_transition(model, s, a, table.reward[s, a], s_next, bool(done))
@@ -222,6 +253,46 @@ def learn_on_surprise(
     record.update(scheme)
     record["planning_backups"] = scheme["sweep_backups"]
     return record
+
+
+class _Bonus:
+    """An optimistic update's state in the engine, as ``IncrementalAdapt`` keeps it: the table the learner acts
+    on (Q itself without optimism), each pair's last step, the learner's steps, the next refresh (-1: no
+    optimism), the bonus weight and an untried pair's reward."""
+
+    def __init__(self, strategy: Strategy, model: ModelArrays, q: np.ndarray) -> None:
+        self.strategy = strategy
+        optimistic = strategy.update.optimism > 0
+        self.behaviour = q.copy() if optimistic else q
+        self.last = np.zeros(q.shape, np.int64) if optimistic else NO_OPTIMISM.last
+        self.clock = np.zeros(1, np.int64)
+        self.refresh_at = refresh_every(self.last.size) if optimistic else -1
+        self.at = 0  # the learner step the bonus was last raised at
+        self.kappa, self.base = bonus_weight(strategy.update.optimism, model) if optimistic else (0.0, 0.0)
+
+    @property
+    def on(self) -> bool:
+        return self.refresh_at >= 0
+
+    def now(self) -> Optimism:
+        if not self.on or self.kappa == 0.0:
+            return NO_OPTIMISM
+        return Optimism(self.last, self.at, self.kappa, self.base)
+
+    def plan(self, q: np.ndarray, model: ModelArrays, gamma: float, pairs: Any, index: Any, changed: Any) -> int:
+        """``pairs`` (None: every pair it lags at) propagated in the table the learner acts on; the pairs written.
+        (``q``: Q, whose changes it follows.)"""
+        if not self.on:
+            return 0
+        return self.strategy.update.keep_consistent(self.behaviour, model, gamma, pairs, index, changed, self.now())
+
+    def refresh(self, q: np.ndarray, model: ModelArrays, gamma: float, index: Any, changed: np.ndarray) -> int:
+        """The bonus raised over every pair (one pass); the pairs written."""
+        self.at = int(self.clock[0])
+        self.refresh_at = self.at + refresh_every(self.last.size)
+        if self.kappa == 0.0:
+            self.kappa, self.base = bonus_weight(self.strategy.update.optimism, model)
+        return self.plan(q, model, gamma, None, index, changed)
 
 
 def _adapt(

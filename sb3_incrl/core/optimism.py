@@ -1,0 +1,150 @@
+"""Optimism that grows with time on the pairs that may hide a better route (Dyna-Q+'s bonus, restricted).
+
+A sweep that makes Q the recorded model's values is certainty-equivalent: a pair the learner never took
+keeps its initial value, and a move recorded as a bump is believed blocked for ever. When the better route
+runs through such a pair (an untried move off the learned route, a wall that has opened), nothing draws the
+learner back to it; only epsilon's random steps can. Sutton & Barto's Dyna-Q+ adds a bonus
+``kappa * sqrt(tau)`` to every pair untried for ``tau`` steps. Here the bonus goes only to the pairs whose
+record cannot tell whether a better route lies behind them:
+
+- an **untried** pair at a state the learner has acted from (its assumed reward: ``base``, the most common
+  recorded reward), and
+- a pair recorded as a **bump**: one outcome, back to its own state, not terminal.
+
+Such a pair is valued as staying where it is while paying its reward plus the bonus, if that is worth
+more than what its record says; ``tau`` is the steps since the pair was last taken (an untried pair: since
+its state was first acted from, or since learning started). While the learned route is worth more than
+the bonus, nothing changes; the longer a pair waits, the more it is worth, until the learner goes and
+tries it. The value is the fixed point of that self-loop: ``c / (1 - gamma)`` when staying is the state's
+best choice, else ``c + gamma * V_other`` (``c`` = reward + bonus, ``V_other`` the state's best other pair).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import numba as nb
+import numpy as np
+
+from sb3_incrl.core.model import ModelArrays
+from sb3_incrl.core.sweeping import expected_backup
+
+
+class Optimism(NamedTuple):
+    """What the bonus of a pair is computed from: ``last[s, a]``, the learner step at which each pair was
+    last taken (or its state first acted from), ``now`` the learner's step, ``kappa`` the bonus per square
+    root of a step in reward units (0: no optimism), ``base`` the reward assumed for an untried pair."""
+
+    last: np.ndarray
+    now: int
+    kappa: float
+    base: float
+
+
+#: no optimism: every value is the record's (what the paper's scheme and the batch engine's baselines use)
+NO_OPTIMISM = Optimism(np.zeros((1, 1), np.int64), 0, 0.0, 0.0)
+
+
+@nb.njit(cache=True, _nrt=False)  # a per-pair leaf: no reference counting
+def acted_from(model: ModelArrays, s: int) -> bool:
+    """Whether the learner has taken any action at ``s``."""
+    for a in range(model.count.shape[1]):
+        if model.count[s, a] > 0:
+            return True
+    return False
+
+
+@nb.njit(cache=True, _nrt=False)  # a per-pair leaf: no reference counting
+def is_bump(model: ModelArrays, s: int, a: int) -> bool:
+    """Whether the pair's record is one non-terminal outcome back to ``s`` (a move into a wall)."""
+    if model.successor[s, a, 0] != s or model.successor_terminal[s, a, 0]:
+        return False
+    for k in range(1, model.successor.shape[2]):
+        if model.successor[s, a, k] >= 0:
+            return False
+    return True
+
+
+@nb.njit(cache=True, _nrt=False)  # a per-pair leaf: no reference counting
+def optimistic_value(q: np.ndarray, model: ModelArrays, opt: Optimism, s: int, a: int, gamma: float) -> float:
+    """The pair's value as a self-loop paying its reward plus ``kappa * sqrt(tau)``; -inf where no optimism
+    applies (kappa 0, a pair whose record shows where it leads, an untried pair at a state never acted from)."""
+    if opt.kappa == 0.0:
+        return -np.inf
+    n = model.count[s, a]
+    if n == 0:
+        if not acted_from(model, s):
+            return -np.inf
+        reward = opt.base
+    elif is_bump(model, s, a):
+        reward = model.reward_sum[s, a] / n
+    else:
+        return -np.inf
+    c = reward + opt.kappa * math.sqrt(max(opt.now - opt.last[s, a], 0))
+    other = -np.inf
+    for b in range(q.shape[1]):
+        if b != a:
+            other = max(other, q[s, b])
+    stay = c / (1.0 - gamma)
+    return stay if stay >= other else c + gamma * other
+
+
+@nb.njit(cache=True, _nrt=False)
+def note_pair(q: np.ndarray, model: ModelArrays, last: np.ndarray, s: int, a: int, now: int, gamma: float) -> bool:
+    """Pair (s, a) taken at ``now``, before the record holds it; whether the values of s's pairs must be
+    propagated again: s is acted from for the first time (its untried pairs start waiting, and become
+    optimistic), or the pair was valued above its record by its bonus, which the step has just reset."""
+    first = not acted_from(model, s)
+    raised = not first and model.count[s, a] > 0 and q[s, a] > expected_backup(q, model, s, a, gamma)
+    if first:
+        for b in range(last.shape[1]):
+            last[s, b] = now
+    last[s, a] = now
+    return first or raised
+
+
+@nb.njit(cache=True, _nrt=False)
+def note_taken(
+    q: np.ndarray,
+    model: ModelArrays,
+    last: np.ndarray,
+    obs: np.ndarray,
+    actions: np.ndarray,
+    now: int,
+    gamma: float,
+    out: np.ndarray,
+) -> int:
+    """:func:`note_pair` for each environment of a VecEnv step; the pairs of the states to propagate again are
+    written to ``out`` (flat s * A + a), their number returned."""
+    n = 0
+    n_actions = q.shape[1]
+    for i in range(obs.shape[0]):
+        s = obs[i]
+        if note_pair(q, model, last, s, actions[i], now, gamma):
+            for b in range(n_actions):
+                out[n] = s * n_actions + b
+                n += 1
+    return n
+
+
+#: an optimistic update raises its pairs' bonus every max(REFRESH_STEPS, pairs / REFRESH_PAIRS) learner steps:
+#: each refresh is one pass over the pairs, so its cost per step stays that of REFRESH_PAIRS pairs
+REFRESH_STEPS = 100
+REFRESH_PAIRS = 50
+
+
+def refresh_every(n_pairs: int) -> int:
+    """Learner steps between two raises of the bonus (each one pass over the ``n_pairs`` pairs)."""
+    return max(REFRESH_STEPS, n_pairs // REFRESH_PAIRS)
+
+
+def bonus_weight(optimism: float, model: ModelArrays) -> tuple[float, float]:
+    """(kappa in reward units: ``optimism`` x the largest recorded |reward|, the most common recorded reward:
+    what an untried pair is assumed to pay); (0, 0) before anything is recorded. One pass over the pairs."""
+    seen = model.count > 0
+    if not seen.any():
+        return 0.0, 0.0
+    rewards = model.reward_sum[seen] / model.count[seen]
+    values, counts = np.unique(np.round(rewards, 9), return_counts=True)
+    return optimism * float(np.abs(rewards).max()), float(values[np.argmax(counts)])

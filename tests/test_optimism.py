@@ -1,0 +1,102 @@
+"""The optimistic sweep (``Sweep(optimism=...)``, the default's): untried moves and bumps valued by a bonus that grows
+while they wait, in the table the learner acts on; Q itself stays the record's values."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from sb3_incrl import IncrementalAdapt, TabularQ
+from sb3_incrl.adapt import AutoTest, Route, Strategy, Sweep
+from sb3_incrl.core.model import empty_model, record_transition
+from sb3_incrl.core.optimism import NO_OPTIMISM, Optimism, bonus_weight, optimistic_value, refresh_every
+from sb3_incrl.core.propagation import inconsistent_pairs
+from sb3_incrl.envs.generated import instances
+from sb3_incrl.experiments import generated as bench
+
+from conftest import pretrained
+
+GAMMA = 0.9
+
+
+def two_state_model():
+    """State 0: action 0 -> state 1 (reward 1, terminal), action 1 a bump (reward -1), action 2 untried;
+    state 1 never acted from."""
+    model = empty_model(2, 3)
+    record_transition(model, 0, 0, 1.0, 1, True)
+    record_transition(model, 0, 1, -1.0, 0, False)
+    return model
+
+
+def test_an_optimistic_pair_is_worth_staying_for_its_reward_plus_the_bonus() -> None:
+    model = two_state_model()
+    q = np.array([[1.0, -1.0 + GAMMA, 0.0], [0.0, 0.0, 0.0]])
+    last = np.zeros((2, 3), np.int64)
+    small = Optimism(last, 100, 0.01, 0.0)  # bonus 0.01 * 10 = 0.1
+    # the bump: c = -1 + 0.1, staying is worth c / (1 - gamma) = -9 < the state's other best (1): c + gamma * 1
+    assert optimistic_value(q, model, small, 0, 1, GAMMA) == pytest.approx(-0.9 + GAMMA * 1.0)
+    # the untried pair pays the assumed reward 0: c = 0.1, staying (1.0) ties the best other pair (1.0)
+    assert optimistic_value(q, model, small, 0, 2, GAMMA) == pytest.approx(0.1 / (1 - GAMMA))
+    large = Optimism(last, 10_000, 0.01, 0.0)  # bonus 1: staying (10) beats every other pair
+    assert optimistic_value(q, model, large, 0, 2, GAMMA) == pytest.approx(1.0 / (1 - GAMMA))
+    # no optimism: the recorded move, a state never acted from, kappa 0
+    assert optimistic_value(q, model, large, 0, 0, GAMMA) == -np.inf
+    assert optimistic_value(q, model, large, 1, 0, GAMMA) == -np.inf
+    assert optimistic_value(q, model, NO_OPTIMISM._replace(last=last), 0, 2, GAMMA) == -np.inf
+
+
+def test_the_bonus_weight_is_in_units_of_the_largest_reward_and_an_untried_pair_pays_the_usual_one() -> None:
+    model = empty_model(3, 2)
+    for s in range(3):
+        record_transition(model, s, 0, -1.0, (s + 1) % 3, False)
+    record_transition(model, 2, 1, -100.0, 2, True)
+    assert bonus_weight(1e-3, model) == (pytest.approx(0.1), -1.0)
+    assert bonus_weight(1e-3, empty_model(3, 2)) == (0.0, 0.0)
+    assert refresh_every(40) == 100 and refresh_every(40_000) == 800
+
+
+def test_q_stays_the_record_values_and_the_learner_acts_on_the_raised_table() -> None:
+    q, arrays = pretrained("sb3_incrl/SimpleMaze-v0")
+    model = TabularQ("TabularPolicy", "sb3_incrl/SimpleMaze-v0", exploration_initial_eps=0.1, seed=0)
+    model.q_table[:], model.env_model.arrays = q, arrays
+    adapt = IncrementalAdapt()
+    model.learn(3_000, callback=adapt)
+    record = model.env_model.arrays
+    assert inconsistent_pairs(model.q_table, record, model.gamma, 1e-3, 1e-3, 1e-12).size == 0
+    raised = adapt.state()["optimism"]["behaviour_q"]
+    assert np.all(raised >= model.q_table - 0.05)  # (both within the sweep's threshold of their fixed points)
+    assert np.any(raised > model.q_table + 1.0)  # the bumps: a wall's -100 offset by what they waited
+    assert model.behaviour_q is None  # a learn call without the callback acts on Q again
+
+
+def test_bad_optimism_is_refused_early(tmp_path) -> None:
+    with pytest.raises(ValueError, match=r"optimism=0.001\) needs continual=True"):
+        Sweep(optimism=1e-3)
+    with pytest.raises(ValueError, match="optimism"):
+        Sweep(continual=True, optimism=-1.0)
+    model = TabularQ("TabularPolicy", "sb3_incrl/SimpleMaze-v0", gamma=1.0, seed=0)
+    with pytest.raises(ValueError, match="needs gamma < 1"):
+        model.learn(10, callback=IncrementalAdapt())
+    model = TabularQ("TabularPolicy", "sb3_incrl/SimpleMaze-v0", seed=0)
+    model.learn(200, callback=IncrementalAdapt())
+    model.save(tmp_path / "model.zip")
+    loaded = TabularQ.load(tmp_path / "model.zip", env="sb3_incrl/SimpleMaze-v0")
+    assert np.array_equal(
+        loaded.adaptation_state["optimism"]["last"], model.current_adaptation_state()["optimism"]["last"]
+    )
+    loaded.adaptation_state["optimism"]["last"] = loaded.adaptation_state["optimism"]["last"][:1]
+    with pytest.raises(ValueError, match="optimism.last must be an int64 array"):
+        loaded.learn(10, callback=IncrementalAdapt())
+
+
+def test_a_detour_through_cells_the_model_never_saw_is_found_only_with_the_bonus(tmp_path) -> None:
+    """A generated loop maze (held-out seed 100033) whose obstacle makes the optimum run up a corridor the
+    well-trained model never entered: without the bonus, epsilon never takes the learner up it within the budget."""
+    (instance,) = instances("loop-maze", "block-short", [100033], 1)
+    settings = bench.Settings()
+    assert bench.pretrain(instance, "epsilon_greedy", settings, tmp_path)["well_optimal"]
+    names = ["incremental-default", "incremental-auto-route-continual"]
+    runs = bench.run_cell_instance(instance, "well", "epsilon_greedy", names, settings, tmp_path)["methods"]
+    assert bench.METHODS["incremental-auto-route-continual"].callback is not None
+    assert Strategy.default() == Strategy(AutoTest(), Route(), Sweep(continual=True, optimism=1e-3))
+    assert runs["incremental-default"]["optimal"] and runs["incremental-default"]["interaction"] < 6_000
+    assert not runs["incremental-auto-route-continual"]["optimal"]  # 10,000 steps, never optimal
