@@ -874,9 +874,9 @@ class IncrementalAdapt(BaseCallback):
             self._consistent(),
         )
         self.model.env_model.arrays = result.model
-        self._plan_behaviour(taken if self._consistent() else None)
         self._swept = self._swept and result.converged
         self._track_edges(taken)
+        self._plan_behaviour(taken if self._consistent() else None)  # (the index told of the taken pairs' edges)
         self.model.detector_timesteps += detection.steps
         if detection.varying and not self._warned_varies:
             self._warned_varies = True

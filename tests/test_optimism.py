@@ -97,6 +97,6 @@ def test_a_detour_through_cells_the_model_never_saw_is_found_only_with_the_bonus
     names = ["incremental-default", "incremental-auto-route-continual"]
     runs = bench.run_cell_instance(instance, "well", "epsilon_greedy", names, settings, tmp_path)["methods"]
     assert bench.METHODS["incremental-auto-route-continual"].callback is not None
-    assert Strategy.default() == Strategy(AutoTest(), Route(), Sweep(continual=True, optimism=1e-3))
+    assert Strategy.default() == Strategy(AutoTest(), Route(), Sweep(continual=True, optimism=3e-3))
     assert runs["incremental-default"]["optimal"] and runs["incremental-default"]["interaction"] < 6_000
     assert not runs["incremental-auto-route-continual"]["optimal"]  # 10,000 steps, never optimal

@@ -96,5 +96,7 @@ class Strategy:
 
 
 #: ``IncrementalAdapt()``: the automatic test, the route check after a surprise, and a sweep that makes Q the
-#: newest model's values at each change and keeps it so between changes (docs/adaptation.md says why)
-DEFAULT = Strategy(AutoTest(), Route(), Sweep(continual=True, optimism=1e-3))
+#: newest model's values at each change and keeps it so between changes, the learner acting on Q raised by a bonus
+#: for untried moves and bumps that have waited (optimism 3e-3, chosen on the generated worlds' tuning seeds;
+#: docs/adaptation.md says why)
+DEFAULT = Strategy(AutoTest(), Route(), Sweep(continual=True, optimism=3e-3))

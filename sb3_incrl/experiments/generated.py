@@ -199,10 +199,28 @@ METHODS: dict[str, Method] = {
         _adapt(Strategy(AutoTest(), Local(1) >> Route(), Sweep())),
     ),
     "incremental-auto-route-continual": Method(
-        "IncrementalAdapt auto, route, Sweep(continual)",
+        "IncrementalAdapt auto, route, Sweep(continual), no optimism",
         TabularQ,
         _none,
         _adapt(Strategy(AutoTest(), Route(), Sweep(continual=True))),
+    ),
+    "incremental-optimism-3e-4": Method(
+        "IncrementalAdapt() with optimism 3e-4",
+        TabularQ,
+        _none,
+        _adapt(Strategy(AutoTest(), Route(), Sweep(continual=True, optimism=3e-4))),
+    ),
+    "incremental-optimism-1e-3": Method(
+        "IncrementalAdapt() with optimism 1e-3",
+        TabularQ,
+        _none,
+        _adapt(Strategy(AutoTest(), Route(), Sweep(continual=True, optimism=1e-3))),
+    ),
+    "incremental-optimism-1e-2": Method(
+        "IncrementalAdapt() with optimism 1e-2",
+        TabularQ,
+        _none,
+        _adapt(Strategy(AutoTest(), Route(), Sweep(continual=True, optimism=1e-2))),
     ),
     "incremental-statistical": Method(
         "IncrementalAdapt statistical, remeasure",
