@@ -169,9 +169,10 @@ class Sweep(Update):
         since = None if index is None else (taken if changed is None else changed)
         if self.seeds == "changed":
             seeds = taken
-        else:  # a consistent Q lags nowhere: the same seeds, in the same order, as the search would give
-            lagging = self._lagging(q, model, gamma, optimism)
-            seeds = np.unique(taken) if consistent else np.union1d(taken, lagging)
+        elif consistent:  # a consistent Q lags nowhere: the same seeds, in the same order, as the search would give
+            seeds = np.unique(taken)
+        else:
+            seeds = np.union1d(taken, self._lagging(q, model, gamma, optimism))
         s = self._propagate(q, model, seeds, gamma, index, since, optimism)
         return UpdateResult(model, s.backups, s.sweeps, s.backups, s.delta_max, s.converged)
 
