@@ -12,7 +12,7 @@ of its route at step 1, so its first step into it is the surprise. ``Incremental
 exact test (the model records each pair once, so the automatic test would read the departure as
 a sign of a stochastic world) and four strategies: no detector and ``local-route``, each with the
 neighbourhood update (gamma 0.99, theta 1e-12, as in ``bench_scale.py``), ``default``, the
-detector and update of ``IncrementalAdapt()`` as they come (``Route()``, ``Sweep(continual=True)``:
+detector and update of ``IncrementalAdapt()`` as they come (``Route()``, ``Sweep(continual=True, optimism=3e-3)``:
 theta 1e-3 or rtol 1e-3 of the value where that is smaller, Q swept to the record's values when
 learning starts, not counted in the change's time), and the same with theta 1e-3 alone (``rtol=inf``,
 the former default: rewards 100 and gamma 0.99 make values far from the goal smaller than 1e-3).
@@ -54,7 +54,7 @@ from sb3_incrl.jsonio import write_json_atomic
 
 ROOT = Path(__file__).resolve().parent.parent
 GAMMA, THETA = 0.99, 1e-12
-#: (detector, update) per row; "default" is IncrementalAdapt()'s (Route(), Sweep(continual=True)) as it comes
+#: (detector, update) per row; "default" is IncrementalAdapt()'s (Route(), Sweep(continual=True, optimism=3e-3)) as it comes
 STRATEGIES = {
     "none": (NoDetector(), Neighbourhood(theta=THETA)),
     "local-route": (Local(1) >> Route(max_steps=10_000), Neighbourhood(theta=THETA)),
