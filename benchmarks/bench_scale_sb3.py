@@ -164,6 +164,8 @@ def arrays_alive(env: LargeGrid, detector_env: LargeGrid | None, model: TabularQ
         owners.append(("predecessor index", adapt._index._asdict()))
     if adapt._observed is not None:
         owners.append(("detector scratch model", {**adapt._observed._asdict(), "drift mask": adapt._drift}))
+    if adapt._q_plus is not None and adapt._last is not None:  # the default's optimism
+        owners.append(("optimism", {"raised Q (the learner acts on it)": adapt._q_plus, "wait times": adapt._last}))
     pairs = model.q_table.size
     return [{"owner": owner, "array": name, "dtype": str(array.dtype), "bytes_per_pair": array.nbytes / pairs,
              "mib": array.nbytes / 2**20, "resident_mib": resident_mib(array)}
