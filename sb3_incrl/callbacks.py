@@ -33,7 +33,7 @@ from sb3_incrl.core.model import (
     with_more_slots,
 )
 from sb3_incrl.core.neighbourhood import GraphIndex, PairLog, graph_index
-from sb3_incrl.core.optimism import NO_OPTIMISM, Optimism, bonus_weight, note_taken, refresh_every
+from sb3_incrl.core.optimism import NO_OPTIMISM, Optimism, bonus_weight, note_taken, optimism_cap, refresh_every
 from sb3_incrl.core.rng import make_rng
 from sb3_incrl.core.step_test import DEPARTED, ENDED, NEW_EDGES, VARIED, judge_steps
 from sb3_incrl.jsonio import write_json_atomic
@@ -211,6 +211,7 @@ class IncrementalAdapt(BaseCallback):
         self._noted = np.empty(0, np.int64)  # the pairs a step's note asks to propagate again
         self._kappa = 0.0
         self._base = 0.0
+        self._cap = 0.0  # the most an optimistic pair may be worth, as at the last raise
         #: pairs written by a continual update between changes (``Sweep(continual=True)``)
         self.planning_backups = 0
 
@@ -289,6 +290,7 @@ class IncrementalAdapt(BaseCallback):
                 "clock": self._clock,
                 "next_refresh": self._next_refresh,
                 "bonus_at": self._bonus_at,
+                "cap": self._cap,
             },
         }
 
@@ -339,7 +341,7 @@ class IncrementalAdapt(BaseCallback):
         if not np.isfinite(q_plus).all():
             raise ValueError("optimism.behaviour_q holds non-finite values")
         self._clock, self._next_refresh = int(saved["clock"]), int(saved["next_refresh"])
-        self._bonus_at = int(saved["bonus_at"])
+        self._bonus_at, self._cap = int(saved["bonus_at"]), float(saved["cap"])
         if last.size and not 0 <= last.min() <= last.max() <= self._clock:
             raise ValueError(f"optimism.last holds steps outside [0, {self._clock}] (the clock)")
         self._last, self._q_plus = last.copy(), q_plus.copy()
@@ -360,7 +362,8 @@ class IncrementalAdapt(BaseCallback):
             self._next_refresh = self._clock + refresh_every(self._last.size)
             self._bonus_at = self._clock
         self._kappa, self._base = bonus_weight(self.strategy.update.optimism, arrays)
-        if self._q_plus is None:
+        if self._q_plus is None:  # (a kept state keeps its table and the cap of its last raise)
+            self._cap = self._bonus_cap()
             self._q_plus = self.model.q_table.copy()
             self._plan_behaviour(None)
         self.model.behaviour_q = self._q_plus
@@ -370,7 +373,10 @@ class IncrementalAdapt(BaseCallback):
         stays its values between two raises, so a change finds no pair lagging it."""
         if self._last is None or self._kappa == 0.0:
             return NO_OPTIMISM
-        return Optimism(self._last, self._bonus_at, self._kappa, self._base)
+        return Optimism(self._last, self._bonus_at, self._kappa, self._base, self._cap)
+
+    def _bonus_cap(self) -> float:
+        return optimism_cap(self.model.q_table, self._kappa, self.strategy.update.optimism) if self._kappa else 0.0
 
     def _note_step(self) -> None:
         """An optimistic update: the step's pairs taken now; every so often the bonus raised where it has grown
@@ -390,6 +396,7 @@ class IncrementalAdapt(BaseCallback):
             self._bonus_at = self._clock
             if self._kappa == 0.0:  # nothing was recorded when learning started
                 self._kappa, self._base = bonus_weight(self.strategy.update.optimism, self.model.env_model.arrays)
+            self._cap = self._bonus_cap()
             self._plan_behaviour(None)
 
     def _pairs_of(self, state: dict[str, Any], key: str) -> list[int]:

@@ -8,7 +8,14 @@ import pytest
 from sb3_incrl import IncrementalAdapt, TabularQ
 from sb3_incrl.adapt import AutoTest, Route, Strategy, Sweep
 from sb3_incrl.core.model import empty_model, record_transition
-from sb3_incrl.core.optimism import NO_OPTIMISM, Optimism, bonus_weight, optimistic_value, refresh_every
+from sb3_incrl.core.optimism import (
+    NO_OPTIMISM,
+    Optimism,
+    bonus_weight,
+    optimism_cap,
+    optimistic_value,
+    refresh_every,
+)
 from sb3_incrl.core.propagation import inconsistent_pairs
 from sb3_incrl.envs.generated import instances
 from sb3_incrl.experiments import generated as bench
@@ -31,13 +38,16 @@ def test_an_optimistic_pair_is_worth_staying_for_its_reward_plus_the_bonus() -> 
     model = two_state_model()
     q = np.array([[1.0, -1.0 + GAMMA, 0.0], [0.0, 0.0, 0.0]])
     last = np.zeros((2, 3), np.int64)
-    small = Optimism(last, 100, 0.01, 0.0)  # bonus 0.01 * 10 = 0.1
+    small = Optimism(last, 100, 0.01, 0.0, np.inf)  # bonus 0.01 * 10 = 0.1
     # the bump: c = -1 + 0.1, staying is worth c / (1 - gamma) = -9 < the state's other best (1): c + gamma * 1
     assert optimistic_value(q, model, small, 0, 1, GAMMA) == pytest.approx(-0.9 + GAMMA * 1.0)
     # the untried pair pays the assumed reward 0: c = 0.1, staying (1.0) ties the best other pair (1.0)
     assert optimistic_value(q, model, small, 0, 2, GAMMA) == pytest.approx(0.1 / (1 - GAMMA))
-    large = Optimism(last, 10_000, 0.01, 0.0)  # bonus 1: staying (10) beats every other pair
+    large = Optimism(last, 10_000, 0.01, 0.0, np.inf)  # bonus 1: staying (10) beats every other pair
     assert optimistic_value(q, model, large, 0, 2, GAMMA) == pytest.approx(1.0 / (1 - GAMMA))
+    # never worth more than the cap (the most the learner has seen the world pay)
+    assert optimistic_value(q, model, large._replace(cap=1.5), 0, 2, GAMMA) == 1.5
+    assert optimism_cap(q, 0.01, 1e-2) == 1.0 and optimism_cap(q, 0.5, 1e-2) == 50.0
     # no optimism: the recorded move, a state never acted from, kappa 0
     assert optimistic_value(q, model, large, 0, 0, GAMMA) == -np.inf
     assert optimistic_value(q, model, large, 1, 0, GAMMA) == -np.inf

@@ -16,7 +16,10 @@ more than what its record says; ``tau`` is the steps since the pair was last tak
 its state was first acted from, or since learning started). While the learned route is worth more than
 the bonus, nothing changes; the longer a pair waits, the more it is worth, until the learner goes and
 tries it. The value is the fixed point of that self-loop: ``c / (1 - gamma)`` when staying is the state's
-best choice, else ``c + gamma * V_other`` (``c`` = reward + bonus, ``V_other`` the state's best other pair).
+best choice, else ``c + gamma * V_other`` (``c`` = reward + bonus, ``V_other`` the state's best other pair),
+and never more than ``cap``, the most the learner has seen the world pay (the largest of Q's values and of
+the recorded |rewards|): the bonus grows without bound, and uncapped, after a long stationary phase every
+waiting pair would outbid every route (Dyna-Q+'s failure on LoCA).
 """
 
 from __future__ import annotations
@@ -34,16 +37,18 @@ from sb3_incrl.core.sweeping import expected_backup
 class Optimism(NamedTuple):
     """What the bonus of a pair is computed from: ``last[s, a]``, the learner step at which each pair was
     last taken (or its state first acted from), ``now`` the learner's step, ``kappa`` the bonus per square
-    root of a step in reward units (0: no optimism), ``base`` the reward assumed for an untried pair."""
+    root of a step in reward units (0: no optimism), ``base`` the reward assumed for an untried pair, ``cap``
+    the most an optimistic pair may be worth."""
 
     last: np.ndarray
     now: int
     kappa: float
     base: float
+    cap: float
 
 
 #: no optimism: every value is the record's (what the paper's scheme and the batch engine's baselines use)
-NO_OPTIMISM = Optimism(np.zeros((1, 1), np.int64), 0, 0.0, 0.0)
+NO_OPTIMISM = Optimism(np.zeros((1, 1), np.int64), 0, 0.0, 0.0, np.inf)
 
 
 @nb.njit(cache=True, _nrt=False)  # a per-pair leaf: no reference counting
@@ -87,7 +92,7 @@ def optimistic_value(q: np.ndarray, model: ModelArrays, opt: Optimism, s: int, a
         if b != a:
             other = max(other, q[s, b])
     stay = c / (1.0 - gamma)
-    return stay if stay >= other else c + gamma * other
+    return min(stay if stay >= other else c + gamma * other, opt.cap)
 
 
 @nb.njit(cache=True, _nrt=False)
@@ -137,6 +142,12 @@ REFRESH_PAIRS = 50
 def refresh_every(n_pairs: int) -> int:
     """Learner steps between two raises of the bonus (each one pass over the ``n_pairs`` pairs)."""
     return max(REFRESH_STEPS, n_pairs // REFRESH_PAIRS)
+
+
+def optimism_cap(q: np.ndarray, kappa: float, optimism: float) -> float:
+    """The most an optimistic pair may be worth: the largest of Q's values and of the recorded |rewards|
+    (``kappa / optimism``). One pass over Q."""
+    return max(float(q.max()), kappa / optimism)
 
 
 def bonus_weight(optimism: float, model: ModelArrays) -> tuple[float, float]:

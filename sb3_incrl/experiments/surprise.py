@@ -30,7 +30,7 @@ from sb3_incrl.core.detection import DetectionResult
 from sb3_incrl.core.local_detection import detect_online
 from sb3_incrl.core.model import DEPARTS, SLOTS_FULL, ModelArrays, drift_test, record_transition
 from sb3_incrl.core.neighbourhood import PairLog, graph_index
-from sb3_incrl.core.optimism import NO_OPTIMISM, Optimism, bonus_weight, note_pair, refresh_every
+from sb3_incrl.core.optimism import NO_OPTIMISM, Optimism, bonus_weight, note_pair, optimism_cap, refresh_every
 from sb3_incrl.core.qlearning import EXPLORATIONS, q_update, select_action
 from sb3_incrl.core.table import TransitionTable
 from sb3_incrl.experiments.engine import OptimalTracker, copy_model, greedy_route_is_optimal, stage_record
@@ -269,6 +269,7 @@ class _Bonus:
         self.refresh_at = refresh_every(self.last.size) if optimistic else -1
         self.at = 0  # the learner step the bonus was last raised at
         self.kappa, self.base = bonus_weight(strategy.update.optimism, model) if optimistic else (0.0, 0.0)
+        self.cap = optimism_cap(q, self.kappa, strategy.update.optimism) if self.kappa else 0.0
 
     @property
     def on(self) -> bool:
@@ -277,7 +278,7 @@ class _Bonus:
     def now(self) -> Optimism:
         if not self.on or self.kappa == 0.0:
             return NO_OPTIMISM
-        return Optimism(self.last, self.at, self.kappa, self.base)
+        return Optimism(self.last, self.at, self.kappa, self.base, self.cap)
 
     def plan(self, q: np.ndarray, model: ModelArrays, gamma: float, pairs: Any, index: Any, changed: Any) -> int:
         """``pairs`` (None: every pair it lags at) propagated in the table the learner acts on; the pairs written.
@@ -292,6 +293,7 @@ class _Bonus:
         self.refresh_at = self.at + refresh_every(self.last.size)
         if self.kappa == 0.0:
             self.kappa, self.base = bonus_weight(self.strategy.update.optimism, model)
+        self.cap = optimism_cap(q, self.kappa, self.strategy.update.optimism) if self.kappa else 0.0
         return self.plan(q, model, gamma, None, index, changed)
 
 
