@@ -9,7 +9,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 from sb3_incrl import IncrementalAdapt, TabularQ
-from sb3_incrl.adapt import AutoTest, ExactTest, NoDetector
+from sb3_incrl.adapt import AutoTest, ExactTest, NoDetector, Sweep
 from sb3_incrl.callbacks import record_varies
 from sb3_incrl.core.detection import varying_pairs
 from sb3_incrl.core.model import DEPARTS, SAME, VARIES, drift_test, empty_model, record_transition
@@ -58,8 +58,9 @@ def test_a_slip_change_is_one_record_with_its_replans_inside(name: str) -> None:
 
 def test_the_change_tests_later_detections_of_a_change_stay_inside_its_record() -> None:
     # the test finds a change's rarely visited pairs ever later: gaps longer than merge_window, but shorter than the
-    # record has been open, still count inside it (with a 500-step window: 3 records before, measured)
-    adapt = IncrementalAdapt(test=AutoTest(), detector=NoDetector())
+    # record has been open, still count inside it (with a 500-step window: 3 records before, measured); the sweep
+    # without optimism, whose learner visits the pairs this run was measured on (the mechanism is the update's own)
+    adapt = IncrementalAdapt(test=AutoTest(), detector=NoDetector(), update=Sweep(continual=True))
     adapt.merge_window = 500
     slip_change(adapt, 8_000)
     assert len(adapt.history) <= 2
