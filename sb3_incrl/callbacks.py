@@ -376,7 +376,7 @@ class IncrementalAdapt(BaseCallback):
         return Optimism(self._last, self._bonus_at, self._kappa, self._base, self._cap)
 
     def _bonus_cap(self) -> float:
-        return optimism_cap(self.model.q_table, self._kappa, self.strategy.update.optimism) if self._kappa else 0.0
+        return optimism_cap(self.model.q_table, self._kappa, self.strategy.update.optimism)
 
     def _note_step(self) -> None:
         """An optimistic update: the step's pairs taken now; every so often the bonus raised where it has grown

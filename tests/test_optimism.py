@@ -48,6 +48,7 @@ def test_an_optimistic_pair_is_worth_staying_for_its_reward_plus_the_bonus() -> 
     # never worth more than the cap (the most the learner has seen the world pay)
     assert optimistic_value(q, model, large._replace(cap=1.5), 0, 2, GAMMA) == 1.5
     assert optimism_cap(q, 0.01, 1e-2) == 1.0 and optimism_cap(q, 0.5, 1e-2) == 50.0
+    assert optimism_cap(q, 0.0, 1e-2) == 0.0  # nothing recorded yet: no optimism
     # no optimism: the recorded move, a state never acted from, kappa 0
     assert optimistic_value(q, model, large, 0, 0, GAMMA) == -np.inf
     assert optimistic_value(q, model, large, 1, 0, GAMMA) == -np.inf

@@ -122,6 +122,14 @@ def record_transition(model: ModelArrays, s: int, a: int, r: float, s_next: int,
     return k
 
 
+@nb.njit(cache=True, _nrt=False)  # a per-pair leaf: no reference counting
+def is_bump(model: ModelArrays, s: int, a: int) -> bool:
+    """Whether the pair's record is one non-terminal outcome back to ``s`` (a move that blocked: into a wall).
+    Slots fill in order (:func:`record_transition`), so an empty second slot means a single outcome."""
+    single = model.successor.shape[2] == 1 or model.successor[s, a, 1] < 0
+    return single and model.successor[s, a, 0] == s and not model.successor_terminal[s, a, 0]
+
+
 #: ``drift_test`` verdicts, ordered so that the worst of several steps is their maximum
 SAME = 0  #: the step agrees with the record (or the pair was never recorded: nothing to compare)
 VARIES = 1  #: the record itself varies (several successors, or several rewards): the exact test cannot judge

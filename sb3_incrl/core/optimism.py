@@ -30,7 +30,7 @@ from typing import NamedTuple
 import numba as nb
 import numpy as np
 
-from sb3_incrl.core.model import ModelArrays
+from sb3_incrl.core.model import ModelArrays, is_bump
 from sb3_incrl.core.sweeping import expected_backup
 
 
@@ -58,17 +58,6 @@ def acted_from(model: ModelArrays, s: int) -> bool:
         if model.count[s, a] > 0:
             return True
     return False
-
-
-@nb.njit(cache=True, _nrt=False)  # a per-pair leaf: no reference counting
-def is_bump(model: ModelArrays, s: int, a: int) -> bool:
-    """Whether the pair's record is one non-terminal outcome back to ``s`` (a move into a wall)."""
-    if model.successor[s, a, 0] != s or model.successor_terminal[s, a, 0]:
-        return False
-    for k in range(1, model.successor.shape[2]):
-        if model.successor[s, a, k] >= 0:
-            return False
-    return True
 
 
 @nb.njit(cache=True, _nrt=False)  # a per-pair leaf: no reference counting
@@ -146,8 +135,8 @@ def refresh_every(n_pairs: int) -> int:
 
 def optimism_cap(q: np.ndarray, kappa: float, optimism: float) -> float:
     """The most an optimistic pair may be worth: the largest of Q's values and of the recorded |rewards|
-    (``kappa / optimism``). One pass over Q."""
-    return max(float(q.max()), kappa / optimism)
+    (``kappa / optimism``); 0 while kappa is (nothing recorded: no optimism). One pass over Q."""
+    return max(float(q.max()), kappa / optimism) if kappa else 0.0
 
 
 def bonus_weight(optimism: float, model: ModelArrays) -> tuple[float, float]:

@@ -44,7 +44,7 @@ from sb3_incrl.core.local_detection import (
     walk_route_in_env,
     walk_route_on_table,
 )
-from sb3_incrl.core.model import ModelArrays, with_more_slots
+from sb3_incrl.core.model import ModelArrays, is_bump, with_more_slots
 from sb3_incrl.core.propagation import heap_pop, heap_push
 from sb3_incrl.core.qlearning import row_max
 from sb3_incrl.core.table import TransitionTable
@@ -83,10 +83,7 @@ def is_candidate(original: ModelArrays, observed: ModelArrays, s: int, a: int) -
     deterministic self-loop (it blocked: the move stayed in ``s``)."""
     if observed.count[s, a] > 0:
         return False
-    if original.count[s, a] == 0:
-        return True
-    single = original.successor.shape[2] == 1 or original.successor[s, a, 1] < 0
-    return single and original.successor[s, a, 0] == s and not original.successor_terminal[s, a, 0]
+    return original.count[s, a] == 0 or is_bump(original, s, a)
 
 
 #: ``nearest_pair``'s targets: a transition to the goal, or a pair to re-verify

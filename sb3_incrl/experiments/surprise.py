@@ -269,7 +269,7 @@ class _Bonus:
         self.refresh_at = refresh_every(self.last.size) if optimistic else -1
         self.at = 0  # the learner step the bonus was last raised at
         self.kappa, self.base = bonus_weight(strategy.update.optimism, model) if optimistic else (0.0, 0.0)
-        self.cap = optimism_cap(q, self.kappa, strategy.update.optimism) if self.kappa else 0.0
+        self.cap = optimism_cap(q, self.kappa, strategy.update.optimism)
 
     @property
     def on(self) -> bool:
@@ -293,7 +293,7 @@ class _Bonus:
         self.refresh_at = self.at + refresh_every(self.last.size)
         if self.kappa == 0.0:
             self.kappa, self.base = bonus_weight(self.strategy.update.optimism, model)
-        self.cap = optimism_cap(q, self.kappa, self.strategy.update.optimism) if self.kappa else 0.0
+        self.cap = optimism_cap(q, self.kappa, self.strategy.update.optimism)
         return self.plan(q, model, gamma, None, index, changed)
 
 
