@@ -417,12 +417,17 @@ class IncrementalAdapt(BaseCallback):
 
     def _plan(self, pairs: np.ndarray | None) -> None:
         """A continual update between changes: the record's new pairs (None: every lagging pair) propagated, in Q
-        and in the table the learner acts on."""
-        written = self.strategy.update.keep_consistent(
-            self.model.q_table, self.model.env_model.arrays, self.model.gamma, pairs, self._index, self._changed.pairs
+        and in the table the learner acts on (in one compiled call)."""
+        self.planning_backups += self.strategy.update.keep_consistent(
+            self.model.q_table,
+            self.model.env_model.arrays,
+            self.model.gamma,
+            pairs,
+            self._index,
+            self._changed.pairs,
+            self._optimism(),
+            self._q_plus,
         )
-        self.planning_backups += written
-        self._plan_behaviour(pairs)
 
     def _plan_behaviour(self, pairs: np.ndarray | None) -> None:
         """An optimistic update: ``pairs`` (None: every pair it lags at) propagated in the table the learner acts

@@ -70,9 +70,11 @@ class Update:
         index: GraphIndex | None,
         changed: np.ndarray,
         optimism: Optimism = NO_OPTIMISM,
+        raised: np.ndarray | None = None,
     ) -> int:
         """Between changes (an update that plans continually): propagate the new ``pairs`` of the record, or with
-        ``pairs=None`` every pair Q lags the model at; returns the pairs written. Default: nothing."""
+        ``pairs=None`` every pair Q lags the model at; returns the pairs written. ``raised``: also the table an
+        optimistic learner acts on, after Q, with ``optimism`` (Q itself then without it). Default: nothing."""
         return 0
 
     @property
@@ -176,17 +178,20 @@ class Sweep(Update):
         s = self._propagate(q, model, seeds, gamma, index, since, optimism)
         return UpdateResult(model, s.backups, s.sweeps, s.backups, s.delta_max, s.converged)
 
-    def keep_consistent(self, q, model, gamma, pairs, index, changed, optimism=NO_OPTIMISM):
+    def keep_consistent(self, q, model, gamma, pairs, index, changed, optimism=NO_OPTIMISM, raised=None):
+        if pairs is None and raised is not None:  # each table's own lagging pairs
+            q_part = self.keep_consistent(q, model, gamma, None, index, changed)
+            return q_part + self.keep_consistent(raised, model, gamma, None, index, changed, optimism)
         if pairs is None:
             pairs = self._lagging(q, model, gamma, optimism)
-        return self._propagate(q, model, pairs, gamma, index, changed, optimism).backups
+        return self._propagate(q, model, pairs, gamma, index, changed, optimism, raised).backups  # (one call for both)
 
     def _lagging(self, q: np.ndarray, model: ModelArrays, gamma: float, optimism: Optimism) -> np.ndarray:
         return inconsistent_pairs(q, model, gamma, self.theta, self.rtol, self.atol, optimism)
 
-    def _propagate(self, q, model, seeds, gamma, index, since, optimism):
+    def _propagate(self, q, model, seeds, gamma, index, since, optimism, raised=None):
         return propagate_changes(
-            q, model, seeds, gamma, self.theta, self.max_backups, index, since, self.rtol, self.atol, optimism
+            q, model, seeds, gamma, self.theta, self.max_backups, index, since, self.rtol, self.atol, optimism, raised
         )
 
     def __str__(self) -> str:

@@ -30,6 +30,8 @@ entry, and a popped pair's value is recomputed, so a stale entry costs one backu
 
 from __future__ import annotations
 
+import math
+
 import numba as nb
 import numpy as np
 
@@ -172,6 +174,34 @@ def _propagate(q, model, index, seeds, to, via, gamma, theta, rtol, atol, max_ba
 
 
 @nb.njit(cache=True)
+def _propagate_arrays(
+    q, raised, count, reward_sum, reward_last, successor, successor_count, successor_terminal, indptr, pairs, reached,
+    listed, seeds, edges, gamma, theta, rtol, atol, max_backups, last, now, kappa, base, cap,
+):  # fmt: skip
+    """:func:`_propagate` with the model, the index and the optimism passed array by array (numba types a tuple of
+    arrays in Python, microseconds a call, and a continual update propagates at many steps); with a non-empty
+    ``raised``, ``q`` is propagated without the optimism, then ``raised`` with it, from the same seeds. Returns q's
+    (pairs written, backups computed, largest residual left, converged) and the pairs written in ``raised``."""
+    model = ModelArrays(count, reward_sum, reward_last, successor, successor_count, successor_terminal)
+    index = GraphIndex(indptr, pairs, reached, listed)
+    opt = Optimism(last, now, kappa, base, cap)
+    to, via = changed_edges(model, edges)
+    if raised.shape[0] == 0:
+        written, computed, left, converged = _propagate(q, model, index, seeds, to, via, gamma, theta, rtol, atol,
+                                                        max_backups, opt)  # fmt: skip
+        return written, computed, left, converged, 0
+    none = Optimism(last, 0, 0.0, 0.0, np.inf)  # (kappa 0: no pair is optimistic)
+    written, computed, left, converged = _propagate(q, model, index, seeds, to, via, gamma, theta, rtol, atol,
+                                                    max_backups, none)  # fmt: skip
+    more = _propagate(raised, model, index, seeds, to, via, gamma, theta, rtol, atol, max_backups, opt)[0]
+    return written, computed, left, converged, more
+
+
+#: ``raised`` of :func:`_propagate_arrays` when there is no raised table
+NO_RAISED = np.zeros((0, 1))
+
+
+@nb.njit(cache=True)
 def _inconsistent(
     q: np.ndarray, model: ModelArrays, gamma: float, theta: float, rtol: float, atol: float, opt: Optimism
 ) -> np.ndarray:
@@ -216,7 +246,7 @@ def _check_optimism(opt: Optimism, q: np.ndarray, gamma: float) -> None:
         return
     if not (isinstance(opt.last, np.ndarray) and opt.last.dtype == np.int64 and opt.last.shape == q.shape):
         raise ValueError(f"optimism.last must be an int64 array of Q's shape {q.shape}")
-    if not (0.0 < opt.kappa < np.inf and np.isfinite(opt.base)):
+    if not (0.0 < opt.kappa < np.inf and math.isfinite(opt.base)):
         raise ValueError(f"optimism kappa={opt.kappa!r} must be finite and > 0, base={opt.base!r} finite")
     if not gamma < 1.0:
         raise ValueError(f"optimism needs gamma < 1 (a bonus that stays is worth c / (1 - gamma)), got {gamma!r}")
@@ -232,24 +262,37 @@ def _check_tolerances(rtol: float, atol: float) -> None:
 
 def _check_arguments(q: np.ndarray, model: ModelArrays, changed: np.ndarray, gamma, theta, max_backups) -> np.ndarray:
     """Refuse, before compiled code, what would write out of bounds or never stop."""
-    if not isinstance(q, np.ndarray) or q.dtype != np.float64 or q.ndim != 2 or not q.flags.c_contiguous:
-        raise TypeError(f"q must be a C-contiguous float64 (states, actions) array, got {type(q).__name__}")
-    if not q.flags.writeable:
-        raise ValueError("q is read-only: propagate_changes writes Q in place")
-    if q.shape != model.count.shape:
-        raise ValueError(f"q is {q.shape} (states, actions), the model {model.count.shape}")
-    changed = np.asarray(changed).reshape(-1)
-    if changed.size and changed.dtype.kind not in "iu":  # (dtype.kind, not np.issubdtype: this runs at every plan)
-        raise TypeError(f"changed must hold flat pair indices (integers s * A + a), got dtype {changed.dtype}")
-    changed = changed.astype(np.int64, copy=False)
-    if first_outside(changed, q.size) >= 0:
-        raise ValueError(f"changed holds pairs outside [0, {q.size}): min {changed.min()}, max {changed.max()}")
+    _check_table(q, model, "q")
+    changed = _check_pairs(changed, q.size)
     if not 0.0 <= gamma <= 1.0:
         raise ValueError(f"gamma={gamma!r} must be in [0, 1]")
     if not theta > 0.0:
         raise ValueError(f"theta={theta!r} must be > 0 (the queue takes only changes >= theta)")
     if isinstance(max_backups, bool) or not isinstance(max_backups, (int, np.integer)) or max_backups < 1:
         raise ValueError(f"max_backups={max_backups!r} must be an integer >= 1")
+    return changed
+
+
+def _check_table(q: np.ndarray, model: ModelArrays, name: str) -> None:
+    """Refuse a table the compiled code cannot write in place: not C-contiguous float64 of the model's shape."""
+    if not isinstance(q, np.ndarray) or q.dtype != np.float64 or q.ndim != 2 or not q.flags.c_contiguous:
+        raise TypeError(f"{name} must be a C-contiguous float64 (states, actions) array, got {type(q).__name__}")
+    if not q.flags.writeable:
+        raise ValueError(f"{name} is read-only: propagate_changes writes it in place")
+    if q.shape != model.count.shape:
+        raise ValueError(f"{name} is {q.shape} (states, actions), the model {model.count.shape}")
+
+
+def _check_pairs(changed: np.ndarray, n_pairs: int) -> np.ndarray:
+    """The flat pairs as int64, refused unless they are integers in [0, n_pairs) (this runs at every plan: no
+    conversion of an array that is already one)."""
+    if not (isinstance(changed, np.ndarray) and changed.ndim == 1):
+        changed = np.asarray(changed).reshape(-1)
+    if changed.size and changed.dtype.kind not in "iu":  # (dtype.kind, not np.issubdtype: this runs at every plan)
+        raise TypeError(f"changed must hold flat pair indices (integers s * A + a), got dtype {changed.dtype}")
+    changed = changed.astype(np.int64, copy=False)
+    if first_outside(changed, n_pairs) >= 0:
+        raise ValueError(f"changed holds pairs outside [0, {n_pairs}): min {changed.min()}, max {changed.max()}")
     return changed
 
 
@@ -265,6 +308,7 @@ def propagate_changes(
     rtol: float = np.inf,
     atol: float = 0.0,
     optimism: Optimism = NO_OPTIMISM,
+    raised: np.ndarray | None = None,
 ) -> SweepResult:
     """Back up, in place on ``q``, every pair whose value the change of the ``changed`` pairs moves by more than is
     :func:`negligible`: ``theta``, or with ``rtol`` that fraction of the value where it is smaller, at least ``atol``.
@@ -278,28 +322,38 @@ def propagate_changes(
     Returns a :class:`~sb3_incrl.core.sweeping.SweepResult`: ``sweeps`` = 1 (one run of the queue,
     0 if nothing was written), ``backups`` the pairs written, ``backups_computed`` every expected
     backup computed (written or checked), ``delta_max`` the largest residual left behind.
+
+    ``raised``: the table an optimistic learner acts on (:mod:`~sb3_incrl.core.optimism`), propagated after ``q``
+    from the same pairs in the same compiled call, with ``optimism``; ``q`` is then propagated without it (Q stays
+    the record's values). The result is ``q``'s, but for ``backups``, the pairs written in both tables.
     """
     changed = _check_arguments(q, model, changed, float(gamma), float(theta), max_backups)
     _check_tolerances(rtol, atol)
     _check_optimism(optimism, q, gamma)
+    if raised is not None:
+        _check_table(raised, model, "raised")
     if index is None:
         index, since_index = graph_index(model), None
     if index.listed.size != q.size or index.indptr.size != q.shape[0] + 1:
         raise ValueError(f"the index is of a model with {index.indptr.size - 1} states, not {q.shape[0]}")
-    edges = changed if since_index is None else _check_arguments(q, model, since_index, 0.0, 1.0, 1)
-    to, via = changed_edges(model, edges)
-    written, computed, left, converged = _propagate(
+    edges = changed if since_index is None else _check_pairs(since_index, q.size)
+    written, computed, left, converged, more = _propagate_arrays(
         q,
-        model,
-        index,
+        NO_RAISED if raised is None else raised,
+        *model,
+        *index,
         changed,
-        to,
-        via,
+        edges,
         float(gamma),
         float(theta),
         float(rtol),
         float(atol),
         int(max_backups),
-        optimism,
+        optimism.last,
+        int(optimism.now),
+        float(optimism.kappa),
+        float(optimism.base),
+        float(optimism.cap),
     )
-    return SweepResult(q, int(written > 0), int(written), float(left), bool(converged), int(computed))
+    backups = int(written) + int(more)
+    return SweepResult(q, int(written > 0), backups, float(left), bool(converged), int(computed))

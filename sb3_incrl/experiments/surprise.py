@@ -227,9 +227,8 @@ def learn_on_surprise(
                 pair = np.arange(s * n_actions, (s + 1) * n_actions) if bonus.on else np.array([s * n_actions + a])
                 changed.extend(pair)
                 scheme["sweep_backups"] += strategy.update.keep_consistent(
-                    q, model, p.gamma, pair, index, changed.pairs
+                    q, model, p.gamma, pair, index, changed.pairs, bonus.now(), bonus.raised()
                 )
-                scheme["sweep_backups"] += bonus.plan(q, model, p.gamma, pair, index, changed.pairs)
             else:
                 surprise = (s, a, float(table.reward[s, a]), s_next, bool(done))
                 if bonus.on:  # the surprising step is taken now, though not recorded yet
@@ -274,6 +273,10 @@ class _Bonus:
     @property
     def on(self) -> bool:
         return self.refresh_at >= 0
+
+    def raised(self) -> np.ndarray | None:
+        """The table the learner acts on when it is not Q itself (an optimistic update), else None."""
+        return self.behaviour if self.on else None
 
     def now(self) -> Optimism:
         if not self.on or self.kappa == 0.0:
