@@ -33,7 +33,7 @@ from sb3_incrl.core.model import (
     with_more_slots,
 )
 from sb3_incrl.core.neighbourhood import GraphIndex, PairLog, graph_index
-from sb3_incrl.core.optimism import NO_OPTIMISM, Optimism, bonus_weight, note_taken, optimism_cap, refresh_every
+from sb3_incrl.core.optimism import NO_OPTIMISM, Optimism, bonus_weight, note_steps, optimism_cap, refresh_every
 from sb3_incrl.core.rng import make_rng
 from sb3_incrl.core.step_test import DEPARTED, ENDED, NEW_EDGES, VARIED, judge_steps
 from sb3_incrl.jsonio import write_json_atomic
@@ -51,6 +51,8 @@ MERGE_WINDOW = 10_000
 #: a continual update plans the pairs whose stochastic record the learner moved once this many are queued (one
 #: propagation call for a batch of steps: each step moves its pair's mean, mostly by less than theta)
 PLAN_BATCH = 32
+#: :func:`~sb3_incrl.core.step_test.judge_steps`' last arguments when it notes nothing (``now`` -1)
+NOT_NOTING = (np.zeros((1, 1)), np.zeros((1, 1), np.int64), -1, 0.0, np.zeros(1, np.int64))
 
 DetectorEnv = gym.Env | Callable[[], gym.Env]
 #: one vectorised step as the model records it: states, actions, rewards, next states, terminals
@@ -208,7 +210,7 @@ class IncrementalAdapt(BaseCallback):
         self._clock = 0
         self._next_refresh = 0
         self._bonus_at = 0  # the learner step the bonus was last raised at: it stays as then until the next raise
-        self._noted = np.empty(0, np.int64)  # the pairs a step's note asks to propagate again
+        self._noted_pairs = np.empty(1, np.int64)  # the pairs a step's note asks to propagate again, then -1
         self._kappa = 0.0
         self._base = 0.0
         self._cap = 0.0  # the most an optimistic pair may be worth, as at the last raise
@@ -379,18 +381,29 @@ class IncrementalAdapt(BaseCallback):
         return optimism_cap(self.model.q_table, self._kappa, self.strategy.update.optimism)
 
     def _note_step(self) -> None:
-        """An optimistic update: the step's pairs taken now; every so often the bonus raised where it has grown
-        (one pass over the pairs)."""
-        loc = self.locals
+        """An optimistic update, a step the exact test does not judge: the step's pairs taken now (in one compiled
+        call with the record's arrays one by one), then :meth:`_noted`."""
+        loc, arrays = self.locals, self.model.env_model.arrays
+        assert self._last is not None and self._q_plus is not None
+        note_steps(self._q_plus, *arrays, self._last, loc["obs"], loc["actions"], self._clock, self.model.gamma,
+                   self._noted_buffer())  # fmt: skip
+        self._noted()
+
+    def _noted_buffer(self) -> np.ndarray:
+        """Where a step's note writes the pairs it asks to propagate again (every pair of the step's states, -1)."""
+        size = self.locals["actions"].size * self.model.q_table.shape[1] + 1
+        if self._noted_pairs.size < size:
+            self._noted_pairs = np.empty(size, np.int64)
+        return self._noted_pairs
+
+    def _noted(self) -> None:
+        """After a step's note: the pairs it asks to propagate again queued (propagated at this step's plan), the
+        clock moved on; every so often the bonus raised where it has grown (one pass over the pairs)."""
         assert self._last is not None
-        q, arrays, actions = self._q_plus, self.model.env_model.arrays, loc["actions"]
-        assert q is not None
-        if self._noted.size < actions.size * q.shape[1]:
-            self._noted = np.empty(actions.size * q.shape[1], np.int64)
-        n = note_taken(q, arrays, self._last, loc["obs"], actions, self._clock, self.model.gamma, self._noted)
-        if n:  # propagated at the next step, once the record holds this one
-            self._new_pairs.extend(self._noted[:n].tolist())
-        self._clock += actions.size
+        noted = self._noted_pairs
+        if noted[0] >= 0:
+            self._new_pairs.extend(noted[: int(np.argmax(noted < 0))].tolist())
+        self._clock += self.locals["actions"].size
         if self._clock >= self._next_refresh:
             self._next_refresh = self._clock + refresh_every(self._last.size)
             self._bonus_at = self._clock
@@ -445,25 +458,23 @@ class IncrementalAdapt(BaseCallback):
         )
 
     def _on_step(self) -> bool:
-        if self._last is not None:
+        exact = self._monitor is None  # (the change test, once it judges, judges every later step)
+        if exact:  # judged first: an optimistic update's note is made in the same compiled call
+            step, code = self._judge(note=self._last is not None)
+        elif self._last is not None:
             self._note_step()
         if self._replan:
             self._replan_stochastic()
+            if exact:  # judged again on the record the re-plan wrote
+                step, code = self._judge(note=False)
         if self._new_pairs or len(self._moved_pairs) >= PLAN_BATCH:  # recorded after their step's callback
             self._plan(np.asarray(self._new_pairs + self._moved_pairs, np.int64))
             self._new_pairs, self._moved_pairs = [], []
-        if self._monitor is not None:
+        if not exact:
             if self._notified or (self.notice_key is not None and self._noticed()):
                 self._warn_notice()
             self._notified = False
             return self._statistical_step(self._observed_step(), queue=self.strategy.update.continual)
-        loc = self.locals
-        tolerance, arrays = self.strategy.test.reward_tolerance, self.model.env_model.arrays
-        step = (loc["obs"], loc["actions"], loc["rewards"], loc["new_obs"], loc["dones"])
-        code = judge_steps(*arrays, *step, tolerance, True, self._edges)
-        if code & ENDED:  # an episode ended: judge the true last states
-            step = self._observed_step()
-            code = judge_steps(*arrays, *step, tolerance, False, self._edges)
         if code and self._judged(step, code):
             return True
         if self._notified or (self.notice_key is not None and self._noticed()):
@@ -473,6 +484,26 @@ class IncrementalAdapt(BaseCallback):
             self.adapt(*step, cause="check")
         self._notified = False
         return True
+
+    def _judge(self, note: bool) -> tuple[Step, int]:
+        """The exact test's judgement of this step (:func:`~sb3_incrl.core.step_test.judge_steps`): the step as
+        judged and its bits; with ``note``, the optimistic update's note of the step's pairs in the same call,
+        then :meth:`_noted`."""
+        loc = self.locals
+        tolerance, arrays = self.strategy.test.reward_tolerance, self.model.env_model.arrays
+        step = (loc["obs"], loc["actions"], loc["rewards"], loc["new_obs"], loc["dones"])
+        if note:
+            assert self._q_plus is not None and self._last is not None
+            noting = (self._q_plus, self._last, self._clock, self.model.gamma, self._noted_buffer())
+        else:
+            noting = NOT_NOTING
+        code = judge_steps(*arrays, *step, tolerance, True, self._edges, *noting)
+        if code & ENDED:  # an episode ended: judge the true last states
+            step = self._observed_step()
+            code = judge_steps(*arrays, *step, tolerance, False, self._edges, *NOT_NOTING)
+        if note:
+            self._noted()
+        return step, code
 
     def _judged(self, step: Step, code: int) -> bool:
         """A step that departs, varies or adds an edge: the index told, then the change test (the automatic

@@ -110,7 +110,8 @@ def note_taken(
     out: np.ndarray,
 ) -> int:
     """:func:`note_pair` for each environment of a VecEnv step; the pairs of the states to propagate again are
-    written to ``out`` (flat s * A + a), their number returned."""
+    written to ``out`` (flat s * A + a), then -1 (``out`` holds one more than every pair of the step's states);
+    their number returned."""
     n = 0
     n_actions = q.shape[1]
     for i in range(obs.shape[0]):
@@ -119,7 +120,30 @@ def note_taken(
             for b in range(n_actions):
                 out[n] = s * n_actions + b
                 n += 1
+    out[n] = -1
     return n
+
+
+@nb.njit(cache=True, _nrt=False)
+def note_steps(
+    q: np.ndarray,
+    count: np.ndarray,
+    reward_sum: np.ndarray,
+    reward_last: np.ndarray,
+    successor: np.ndarray,
+    successor_count: np.ndarray,
+    successor_terminal: np.ndarray,
+    last: np.ndarray,
+    obs: np.ndarray,
+    actions: np.ndarray,
+    now: int,
+    gamma: float,
+    out: np.ndarray,
+) -> int:
+    """:func:`note_taken` with the record passed array by array (numba types a tuple of arrays in Python,
+    microseconds a call, and this runs at every step the exact test does not judge)."""
+    model = ModelArrays(count, reward_sum, reward_last, successor, successor_count, successor_terminal)
+    return note_taken(q, model, last, obs, actions, now, gamma, out)
 
 
 #: an optimistic update raises its pairs' bonus every max(REFRESH_STEPS, pairs / REFRESH_PAIRS) learner steps:

@@ -10,11 +10,13 @@ microseconds a call, and this runs at every step.
 from __future__ import annotations
 
 # numba caches compiled code per source file, so a cached caller does not see a change to model.py's drift_test /
-# rewards_agree: this file is edited with them (last: the float32 absolute tolerance, REWARD_ATOL)
+# rewards_agree or to optimism.py's note_taken: this file is edited with them (last: the float32 absolute
+# tolerance, REWARD_ATOL; the optimistic update's note folded into the judgement)
 import numba as nb
 import numpy as np
 
 from sb3_incrl.core.model import DEPARTS, VARIES, ModelArrays, drift_test
+from sb3_incrl.core.optimism import note_taken
 
 #: bits of :func:`judge_steps`' result: a step departs, meets a record that varies, adds an edge; an episode
 #: ended (nothing judged)
@@ -49,13 +51,23 @@ def judge_steps(
     tolerance: float,
     stop_at_end: bool,
     edges: np.ndarray,
+    behaviour: np.ndarray,
+    last: np.ndarray,
+    now: int,
+    gamma: float,
+    noted: np.ndarray,
 ) -> int:
     """The bits above for one vectorised step; ``edges`` gets the flat pairs that add an edge, then -1.
 
     ``stop_at_end``: return ``ENDED`` at once if a step ended an episode (``terminals`` are then
     ``dones``, whose next observations are the next episode's: judge again with the true ones).
+    ``now >= 0`` (an optimistic update): first the step's pairs are noted as taken at learner step ``now``
+    (:func:`~sb3_incrl.core.optimism.note_taken` on the table the learner acts on, ``behaviour``, and ``last``),
+    the pairs to propagate again written to ``noted``, then -1; so a step is one compiled call.
     """
     model = ModelArrays(count, reward_sum, reward_last, successor, successor_count, successor_terminal)
+    if now >= 0:
+        note_taken(behaviour, model, last, obs, actions, now, gamma, noted)
     if stop_at_end:
         for i in range(obs.shape[0]):
             if terminals[i]:
