@@ -122,7 +122,7 @@ def record_transition(model: ModelArrays, s: int, a: int, r: float, s_next: int,
     return k
 
 
-@nb.njit(cache=True, _nrt=False)  # a per-pair leaf: no reference counting
+@nb.njit(cache=True, _nrt=False, inline="always")  # a per-pair leaf: no reference counting, inlined
 def is_bump(model: ModelArrays, s: int, a: int) -> bool:
     """Whether the pair's record is one non-terminal outcome back to ``s`` (a move that blocked: into a wall).
     Slots fill in order (:func:`record_transition`), so an empty second slot means a single outcome."""

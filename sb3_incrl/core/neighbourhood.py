@@ -105,7 +105,7 @@ def graph_index(model: ModelArrays) -> GraphIndex:
     return GraphIndex(indptr, pairs, np.zeros(n_states, np.bool_), np.zeros(n_states * n_actions, np.bool_))
 
 
-@nb.njit(cache=True, _nrt=False)  # a per-pair leaf: no reference counting
+@nb.njit(cache=True, _nrt=False, inline="always")  # a per-pair leaf: no reference counting, inlined
 def leads_to(model: ModelArrays, s: int, a: int, x: int) -> bool:
     for k in range(model.successor.shape[2]):
         if model.successor[s, a, k] == x:
@@ -131,7 +131,7 @@ def changed_edges(model: ModelArrays, changed: np.ndarray) -> tuple[np.ndarray, 
     return to[:n][order], pair[:n][order]
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, _nrt=False)  # inlined per-pair leaves: no reference counting
 def _visit(model, index, nei_of, found, n_found, p, x, level):
     """List pair p (a predecessor of x by the index or the changed edges) at NEI ``level`` if it still leads to x."""
     n_actions = model.count.shape[1]

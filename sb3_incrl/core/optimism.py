@@ -51,7 +51,7 @@ class Optimism(NamedTuple):
 NO_OPTIMISM = Optimism(np.zeros((1, 1), np.int64), 0, 0.0, 0.0, np.inf)
 
 
-@nb.njit(cache=True, _nrt=False)  # a per-pair leaf: no reference counting
+@nb.njit(cache=True, _nrt=False, inline="always")  # a per-pair leaf: no reference counting, inlined
 def acted_from(model: ModelArrays, s: int) -> bool:
     """Whether the learner has taken any action at ``s``."""
     for a in range(model.count.shape[1]):
@@ -60,7 +60,7 @@ def acted_from(model: ModelArrays, s: int) -> bool:
     return False
 
 
-@nb.njit(cache=True, _nrt=False)  # a per-pair leaf: no reference counting
+@nb.njit(cache=True, _nrt=False, inline="always")  # a per-pair leaf: no reference counting, inlined
 def optimistic_value(q: np.ndarray, model: ModelArrays, opt: Optimism, s: int, a: int, gamma: float) -> float:
     """The pair's value as a self-loop paying its reward plus ``kappa * sqrt(tau)``; -inf where no optimism
     applies (kappa 0, a pair whose record shows where it leads, an untried pair at a state never acted from)."""

@@ -165,7 +165,7 @@ def random_known_pair(planner: Planner, rng: np.ndarray) -> int:
     return planner.known[min(int(random_uniform(rng) * n), n - 1)]
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, _nrt=False)  # inlined per-pair leaves: no reference counting
 def bonus_backup(q: np.ndarray, model: ModelArrays, s: int, a: int, gamma: float, bonus: float) -> float:
     """The full backup with ``bonus`` on the modelled reward; an untried pair returns to ``s`` with reward 0."""
     if model.count[s, a] == 0:
@@ -173,7 +173,7 @@ def bonus_backup(q: np.ndarray, model: ModelArrays, s: int, a: int, gamma: float
     return expected_backup(q, model, s, a, gamma) + bonus
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, _nrt=False)  # inlined per-pair leaves: no reference counting
 def dyna_q_step(
     q: np.ndarray, model: ModelArrays, planner: Planner, s: int, a: int, new_edge: bool, gamma: float, rng: np.ndarray
 ) -> None:
@@ -187,7 +187,7 @@ def dyna_q_step(
     planner.counters[BACKUPS] += planner.steps
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, _nrt=False)  # inlined per-pair leaves: no reference counting
 def dyna_q_plus_step(
     q: np.ndarray, model: ModelArrays, planner: Planner, s: int, a: int, new_edge: bool, gamma: float, rng: np.ndarray
 ) -> None:
@@ -253,7 +253,7 @@ def pop_top_pair(planner: Planner) -> int:
     return top
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, _nrt=False)  # inlined per-pair leaves: no reference counting
 def queue_if_urgent(q: np.ndarray, model: ModelArrays, planner: Planner, s: int, a: int, gamma: float) -> None:
     """Queue (s, a) if its backup would move Q(s, a) by more than ``theta``."""
     planner.counters[EVALUATIONS] += 1

@@ -48,8 +48,23 @@ def heap_push(priority: np.ndarray, pair: np.ndarray, size: int, p: float, x: in
     """Push ``x`` with priority ``p`` onto the max-heap ``priority[:size]`` / ``pair[:size]`` (grown if full);
     returns the arrays (the caller's size grows by one)."""
     if size == priority.size:
-        priority = np.concatenate((priority, np.empty(priority.size, np.float64)))
-        pair = np.concatenate((pair, np.empty(pair.size, np.int64)))
+        priority, pair = heap_grown(priority, pair)
+    heap_insert(priority, pair, size, p, x)
+    return priority, pair
+
+
+@nb.njit(cache=True, inline="always")
+def heap_grown(priority: np.ndarray, pair: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The heap's arrays with twice the room."""
+    return (
+        np.concatenate((priority, np.empty(priority.size, np.float64))),
+        np.concatenate((pair, np.empty(pair.size, np.int64))),
+    )
+
+
+@nb.njit(cache=True, _nrt=False, inline="always")
+def heap_insert(priority: np.ndarray, pair: np.ndarray, size: int, p: float, x: int) -> None:
+    """Push ``x`` with priority ``p`` onto the max-heap ``priority[:size]`` / ``pair[:size]``, which has room."""
     i = size
     while i > 0:
         parent = (i - 1) // 2
@@ -60,7 +75,6 @@ def heap_push(priority: np.ndarray, pair: np.ndarray, size: int, p: float, x: in
         i = parent
     priority[i] = p
     pair[i] = x
-    return priority, pair
 
 
 @nb.njit(cache=True, inline="always")
@@ -87,7 +101,7 @@ def heap_pop(priority: np.ndarray, pair: np.ndarray, size: int) -> int:
     return top
 
 
-@nb.njit(cache=True, _nrt=False)  # a per-pair leaf: no reference counting
+@nb.njit(cache=True, _nrt=False, inline="always")  # a per-pair leaf: no reference counting
 def residual(q: np.ndarray, model: ModelArrays, x: int, gamma: float, opt: Optimism) -> tuple[float, float]:
     """(value of flat pair x, |value - Q(x)|): its expected backup, or Q(x) for a pair the model never recorded;
     raised to its :func:`~sb3_incrl.core.optimism.optimistic_value` where that is larger."""
@@ -98,7 +112,7 @@ def residual(q: np.ndarray, model: ModelArrays, x: int, gamma: float, opt: Optim
     return value, abs(value - q[s, a])
 
 
-@nb.njit(cache=True, _nrt=False)  # a per-pair leaf: no reference counting
+@nb.njit(cache=True, _nrt=False, inline="always")  # a per-pair leaf: no reference counting, inlined
 def negligible(change: float, value: float, old: float, theta: float, rtol: float, atol: float) -> bool:
     """Whether a backup that moves a value from ``old`` to ``value`` by ``change`` is below the threshold:
     ``theta``, or ``rtol`` x the larger |value| where that is smaller (values far from the reward), never below
@@ -107,37 +121,77 @@ def negligible(change: float, value: float, old: float, theta: float, rtol: floa
     return change < max(atol, min(theta, rtol * max(abs(value), abs(old))))
 
 
-@nb.njit(cache=True, inline="always")
+@nb.njit(cache=True, _nrt=False, inline="always")
 def check_and_queue(q, model, index, priority, pair, size, x, gamma, theta, rtol, atol, opt):
     """Compute the backup of flat pair x; queue x (marked in ``index.listed``) if its change is not
-    :func:`negligible`.
+    :func:`negligible` (the heap has room).
 
-    Returns (priority, pair, heap size, the change left behind: 0 if queued).
+    Returns (heap size, the change left behind: 0 if queued).
     """
     value, change = residual(q, model, x, gamma, opt)
     if negligible(change, value, q[x // q.shape[1], x % q.shape[1]], theta, rtol, atol):
-        return priority, pair, size, change
+        return size, change
     index.listed[x] = True
-    priority, pair = heap_push(priority, pair, size, change, x)
-    return priority, pair, size + 1, 0.0
+    heap_insert(priority, pair, size, change, x)
+    return size + 1, 0.0
 
 
 @nb.njit(cache=True)
 def _propagate(q, model, index, seeds, to, via, gamma, theta, rtol, atol, max_backups, opt):
-    """The queue loop; returns (pairs written, backups computed, largest residual left, converged)."""
-    n_actions = q.shape[1]
-    priority = np.empty(max(16, 2 * seeds.size), np.float64)
+    """The queue loop (:func:`_queue_seeds`, :func:`_queue_loop`: no allocation, no reference counting), the heap
+    grown whenever the next backup could queue more than it has room for; returns (pairs written, backups computed,
+    largest residual left, converged)."""
+    priority = np.empty(max(16, 2 * seeds.size), np.float64)  # room for every seed
     pair = np.empty(priority.size, np.int64)
-    size = computed = written = 0
-    left = 0.0  # the largest residual below theta seen by a check (what is left behind)
+    size, computed, left = _queue_seeds(q, model, index, priority, pair, seeds, gamma, theta, rtol, atol, opt)
+    written = 0
+    while True:
+        size, computed, written, left, room = _queue_loop(
+            q, model, index, priority, pair, size, to, via, gamma, theta, rtol, atol, max_backups, opt, computed,
+            written, left,
+        )  # fmt: skip
+        if room == 0:
+            break
+        while priority.size < room:
+            priority, pair = heap_grown(priority, pair)
+    converged = True
+    for i in range(size):  # what the budget left queued; every marked pair is in the heap
+        if index.listed[pair[i]]:
+            converged = False
+            left = max(left, priority[i])
+            index.listed[pair[i]] = False  # leave the marks clean for the next search
+    return written, computed, left, converged
+
+
+@nb.njit(cache=True, _nrt=False)
+def _queue_seeds(q, model, index, priority, pair, seeds, gamma, theta, rtol, atol, opt):
+    """Step 1: each seed not yet queued checked and queued; returns (heap size, backups computed, largest change
+    left behind)."""
+    size = computed = 0
+    left = 0.0
     for x in seeds:
         if not index.listed[x]:
-            priority, pair, size, change = check_and_queue(
-                q, model, index, priority, pair, size, x, gamma, theta, rtol, atol, opt
-            )
+            size, change = check_and_queue(q, model, index, priority, pair, size, x, gamma, theta, rtol, atol, opt)
             computed += 1
             left = max(left, change)
+    return size, computed, left
+
+
+@nb.njit(cache=True, _nrt=False)
+def _queue_loop(
+    q, model, index, priority, pair, size, to, via, gamma, theta, rtol, atol, max_backups, opt, computed, written, left
+):  # fmt: skip
+    """Steps 2-4 until the queue is empty or ``max_backups`` pairs are written, or until the top pair's backup
+    could queue more pairs than the heap has room for; returns (heap size, backups computed, pairs written,
+    largest change left behind, the room needed: 0 when done)."""
+    n_actions = q.shape[1]
     while size > 0 and written < max_backups:
+        s = pair[0] // n_actions  # the top pair's state: its backup may queue each of its predecessors
+        lo = np.searchsorted(to, s)
+        hi = np.searchsorted(to, s, side="right")
+        room = size + index.indptr[s + 1] - index.indptr[s] + hi - lo
+        if room > priority.size:
+            return size, computed, written, left, room
         x = heap_pop(priority, pair, size)
         size -= 1
         if not index.listed[x]:  # a stale duplicate of a pair already backed up
@@ -145,7 +199,6 @@ def _propagate(q, model, index, seeds, to, via, gamma, theta, rtol, atol, max_ba
         index.listed[x] = False
         value, change = residual(q, model, x, gamma, opt)
         computed += 1
-        s = x // n_actions
         if negligible(change, value, q[s, x % n_actions], theta, rtol, atol):
             left = max(left, change)
             continue
@@ -154,23 +207,13 @@ def _propagate(q, model, index, seeds, to, via, gamma, theta, rtol, atol, max_ba
         written += 1
         if row_max(q, s) == before:
             continue  # V(s) did not move: no predecessor's backup changed
-        lo = np.searchsorted(to, s)
-        hi = np.searchsorted(to, s, side="right")
         for j in range(index.indptr[s], index.indptr[s + 1] + hi - lo):
             p = index.pairs[j] if j < index.indptr[s + 1] else via[lo + j - index.indptr[s + 1]]
             if not index.listed[p] and leads_to(model, p // n_actions, p % n_actions, s):
-                priority, pair, size, change = check_and_queue(
-                    q, model, index, priority, pair, size, p, gamma, theta, rtol, atol, opt
-                )
+                size, change = check_and_queue(q, model, index, priority, pair, size, p, gamma, theta, rtol, atol, opt)
                 computed += 1
                 left = max(left, change)
-    converged = True
-    for i in range(size):  # what the budget left queued; every marked pair is in the heap
-        if index.listed[pair[i]]:
-            converged = False
-            left = max(left, priority[i])
-            index.listed[pair[i]] = False  # leave the marks clean for the next search
-    return written, computed, left, converged
+    return size, computed, written, left, 0
 
 
 @nb.njit(cache=True)
@@ -206,13 +249,19 @@ def _inconsistent(
     q: np.ndarray, model: ModelArrays, gamma: float, theta: float, rtol: float, atol: float, opt: Optimism
 ) -> np.ndarray:
     out = np.empty(q.size, np.int64)
+    return out[: _lagging_into(q, model, gamma, theta, rtol, atol, opt, out)]
+
+
+@nb.njit(cache=True, _nrt=False)  # the pass over every pair: no reference counting
+def _lagging_into(q, model, gamma, theta, rtol, atol, opt, out) -> int:
+    """Write into ``out`` the pairs whose residual is not :func:`negligible`; how many."""
     n = 0
     for x in range(q.size):
         value, change = residual(q, model, x, gamma, opt)
         if not negligible(change, value, q[x // q.shape[1], x % q.shape[1]], theta, rtol, atol):
             out[n] = x
             n += 1
-    return out[:n]
+    return n
 
 
 def inconsistent_pairs(

@@ -27,7 +27,7 @@ class SweepResult(NamedTuple):
     backups_computed: int = 0
 
 
-@nb.njit(cache=True, _nrt=False)  # a per-pair leaf: no reference counting
+@nb.njit(cache=True, _nrt=False, inline="always")  # a per-pair leaf: no reference counting, inlined
 def expected_backup(q: np.ndarray, model: ModelArrays, s: int, a: int, gamma: float) -> float:
     """sum_s' p(s'|s,a) [r(s,a) + gamma max_a' Q(s',a')], with no bootstrap past a terminal s'."""
     total = model.count[s, a]
@@ -39,7 +39,7 @@ def expected_backup(q: np.ndarray, model: ModelArrays, s: int, a: int, gamma: fl
     return value
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, _nrt=False)  # inlined per-pair leaves: no reference counting
 def _sweep(q, model, order, gamma, theta, max_sweeps):
     n_actions = q.shape[1]
     sweeps = 0
