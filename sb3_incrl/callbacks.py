@@ -35,7 +35,7 @@ from sb3_incrl.core.model import (
 from sb3_incrl.core.neighbourhood import GraphIndex, PairLog, graph_index
 from sb3_incrl.core.optimism import NO_OPTIMISM, Optimism, bonus_weight, note_steps, optimism_cap, refresh_every
 from sb3_incrl.core.rng import make_rng
-from sb3_incrl.core.step_test import DEPARTED, ENDED, NEW_EDGES, VARIED, judge_steps
+from sb3_incrl.core.step_test import DEPARTED, ENDED, NEW_EDGES, NOTED, VARIED, judge_steps
 from sb3_incrl.jsonio import write_json_atomic
 from sb3_incrl.validation import check_detector_spaces
 
@@ -264,6 +264,7 @@ class IncrementalAdapt(BaseCallback):
         self._index, self._changed = graph_index(arrays), PairLog()  # kept while the model changes: O(pairs) once
         self._scratch(arrays)
         self._edges = np.full(self.training_env.num_envs, -1, np.int64)
+        self._noted_pairs = np.empty(self.training_env.num_envs * self.model.q_table.shape[1] + 1, np.int64)
         self._start_optimism(arrays)
         if self.strategy.update.continual and not self._swept:  # Q made the record's values, once per model
             self._plan(None)
@@ -385,25 +386,18 @@ class IncrementalAdapt(BaseCallback):
         call with the record's arrays one by one), then :meth:`_noted`."""
         loc, arrays = self.locals, self.model.env_model.arrays
         assert self._last is not None and self._q_plus is not None
-        note_steps(self._q_plus, *arrays, self._last, loc["obs"], loc["actions"], self._clock, self.model.gamma,
-                   self._noted_buffer())  # fmt: skip
-        self._noted()
+        n = note_steps(self._q_plus, *arrays, self._last, loc["obs"], loc["actions"], self._clock, self.model.gamma,
+                       self._noted_pairs)  # fmt: skip
+        self._noted(n > 0)
 
-    def _noted_buffer(self) -> np.ndarray:
-        """Where a step's note writes the pairs it asks to propagate again (every pair of the step's states, -1)."""
-        size = self.locals["actions"].size * self.model.q_table.shape[1] + 1
-        if self._noted_pairs.size < size:
-            self._noted_pairs = np.empty(size, np.int64)
-        return self._noted_pairs
-
-    def _noted(self) -> None:
-        """After a step's note: the pairs it asks to propagate again queued (propagated at this step's plan), the
-        clock moved on; every so often the bonus raised where it has grown (one pass over the pairs)."""
+    def _noted(self, asked: bool) -> None:
+        """After a step's note: the pairs it ``asked`` to propagate again queued (propagated at this step's plan),
+        the clock moved on; every so often the bonus raised where it has grown (one pass over the pairs)."""
         assert self._last is not None
-        noted = self._noted_pairs
-        if noted[0] >= 0:
+        if asked:
+            noted = self._noted_pairs
             self._new_pairs.extend(noted[: int(np.argmax(noted < 0))].tolist())
-        self._clock += self.locals["actions"].size
+        self._clock += self.training_env.num_envs
         if self._clock >= self._next_refresh:
             self._next_refresh = self._clock + refresh_every(self._last.size)
             self._bonus_at = self._clock
@@ -494,16 +488,17 @@ class IncrementalAdapt(BaseCallback):
         step = (loc["obs"], loc["actions"], loc["rewards"], loc["new_obs"], loc["dones"])
         if note:
             assert self._q_plus is not None and self._last is not None
-            noting = (self._q_plus, self._last, self._clock, self.model.gamma, self._noted_buffer())
+            noting = (self._q_plus, self._last, self._clock, self.model.gamma, self._noted_pairs)
         else:
             noting = NOT_NOTING
         code = judge_steps(*arrays, *step, tolerance, True, self._edges, *noting)
+        asked = bool(code & NOTED)
         if code & ENDED:  # an episode ended: judge the true last states
             step = self._observed_step()
             code = judge_steps(*arrays, *step, tolerance, False, self._edges, *NOT_NOTING)
         if note:
-            self._noted()
-        return step, code
+            self._noted(asked)
+        return step, code & ~NOTED
 
     def _judged(self, step: Step, code: int) -> bool:
         """A step that departs, varies or adds an edge: the index told, then the change test (the automatic

@@ -19,8 +19,8 @@ from sb3_incrl.core.model import DEPARTS, VARIES, ModelArrays, drift_test
 from sb3_incrl.core.optimism import note_taken
 
 #: bits of :func:`judge_steps`' result: a step departs, meets a record that varies, adds an edge; an episode
-#: ended (nothing judged)
-DEPARTED, VARIED, NEW_EDGES, ENDED = 1, 2, 4, 8
+#: ended (nothing judged); the note asks for pairs to be propagated again
+DEPARTED, VARIED, NEW_EDGES, ENDED, NOTED = 1, 2, 4, 8, 16
 
 
 @nb.njit(cache=True, _nrt=False)
@@ -63,16 +63,17 @@ def judge_steps(
     ``dones``, whose next observations are the next episode's: judge again with the true ones).
     ``now >= 0`` (an optimistic update): first the step's pairs are noted as taken at learner step ``now``
     (:func:`~sb3_incrl.core.optimism.note_taken` on the table the learner acts on, ``behaviour``, and ``last``),
-    the pairs to propagate again written to ``noted``, then -1; so a step is one compiled call.
+    the pairs to propagate again written to ``noted``, then -1 (``NOTED`` set if there are any); so a step is one
+    compiled call.
     """
     model = ModelArrays(count, reward_sum, reward_last, successor, successor_count, successor_terminal)
-    if now >= 0:
-        note_taken(behaviour, model, last, obs, actions, now, gamma, noted)
+    code = 0
+    if now >= 0 and note_taken(behaviour, model, last, obs, actions, now, gamma, noted) > 0:
+        code = NOTED
     if stop_at_end:
         for i in range(obs.shape[0]):
             if terminals[i]:
-                return ENDED
-    code = 0
+                return code | ENDED
     for i in range(obs.shape[0]):
         verdict = drift_test(model, obs[i], actions[i], rewards[i], next_obs[i], terminals[i], tolerance)
         if verdict == VARIES:
