@@ -35,7 +35,7 @@ from sb3_incrl.core.model import (
 from sb3_incrl.core.neighbourhood import GraphIndex, PairLog, graph_index
 from sb3_incrl.core.optimism import NO_OPTIMISM, Optimism, bonus_weight, note_steps, optimism_cap, refresh_every
 from sb3_incrl.core.rng import make_rng
-from sb3_incrl.core.step_test import DEPARTED, ENDED, NEW_EDGES, NOTED, VARIED, judge_steps
+from sb3_incrl.core.step_test import DEPARTED, ENDED, NEW_EDGES, NOTED, VARIED, judge_steps, note_and_judge
 from sb3_incrl.jsonio import write_json_atomic
 from sb3_incrl.validation import check_detector_spaces
 
@@ -51,8 +51,6 @@ MERGE_WINDOW = 10_000
 #: a continual update plans the pairs whose stochastic record the learner moved once this many are queued (one
 #: propagation call for a batch of steps: each step moves its pair's mean, mostly by less than theta)
 PLAN_BATCH = 32
-#: :func:`~sb3_incrl.core.step_test.judge_steps`' last arguments when it notes nothing (``now`` -1)
-NOT_NOTING = (np.zeros((1, 1)), np.zeros((1, 1), np.int64), -1, 0.0, np.zeros(1, np.int64))
 
 DetectorEnv = gym.Env | Callable[[], gym.Env]
 #: one vectorised step as the model records it: states, actions, rewards, next states, terminals
@@ -489,13 +487,13 @@ class IncrementalAdapt(BaseCallback):
         if note:
             assert self._q_plus is not None and self._last is not None
             noting = (self._q_plus, self._last, self._clock, self.model.gamma, self._noted_pairs)
+            code = note_and_judge(*arrays, *step, tolerance, True, self._edges, *noting)
         else:
-            noting = NOT_NOTING
-        code = judge_steps(*arrays, *step, tolerance, True, self._edges, *noting)
+            code = judge_steps(*arrays, *step, tolerance, True, self._edges)
         asked = bool(code & NOTED)
         if code & ENDED:  # an episode ended: judge the true last states
             step = self._observed_step()
-            code = judge_steps(*arrays, *step, tolerance, False, self._edges, *NOT_NOTING)
+            code = judge_steps(*arrays, *step, tolerance, False, self._edges)
         if note:
             self._noted(asked)
         return step, code & ~NOTED

@@ -407,7 +407,7 @@ def evidence_doubled(model: ModelArrays, s: int, a: int, measure_until: int) -> 
 DEFAULT_FALSE_ALARM_RATE = 1e-8
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, _nrt=False)  # called at every step: an entry without reference counting is cheaper to call
 def change_test_batch(
     count: np.ndarray,
     reward_sum: np.ndarray,

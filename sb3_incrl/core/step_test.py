@@ -35,8 +35,47 @@ def adds_edge(model: ModelArrays, s: int, a: int, s_next: int) -> bool:
     return True
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, _nrt=False, inline="always")  # called at every step: no reference counting (and inlined)
 def judge_steps(
+    count: np.ndarray,
+    reward_sum: np.ndarray,
+    reward_last: np.ndarray,
+    successor: np.ndarray,
+    successor_count: np.ndarray,
+    successor_terminal: np.ndarray,
+    obs: np.ndarray,
+    actions: np.ndarray,
+    rewards: np.ndarray,
+    next_obs: np.ndarray,
+    terminals: np.ndarray,
+    tolerance: float,
+    stop_at_end: bool,
+    edges: np.ndarray,
+) -> int:
+    """The bits above for one vectorised step; ``edges`` gets the flat pairs that add an edge, then -1.
+
+    ``stop_at_end``: return ``ENDED`` at once if a step ended an episode (``terminals`` are then
+    ``dones``, whose next observations are the next episode's: judge again with the true ones).
+    """
+    model = ModelArrays(count, reward_sum, reward_last, successor, successor_count, successor_terminal)
+    if stop_at_end:
+        for i in range(obs.shape[0]):
+            if terminals[i]:
+                return ENDED
+    code = 0
+    for i in range(obs.shape[0]):
+        verdict = drift_test(model, obs[i], actions[i], rewards[i], next_obs[i], terminals[i], tolerance)
+        if verdict == VARIES:
+            code |= VARIED
+        elif verdict == DEPARTS:
+            code |= DEPARTED
+    if new_edges(model, obs, actions, next_obs, edges):
+        code |= NEW_EDGES
+    return code
+
+
+@nb.njit(cache=True, _nrt=False)  # called at every step: no reference counting
+def note_and_judge(
     count: np.ndarray,
     reward_sum: np.ndarray,
     reward_last: np.ndarray,
@@ -57,32 +96,16 @@ def judge_steps(
     gamma: float,
     noted: np.ndarray,
 ) -> int:
-    """The bits above for one vectorised step; ``edges`` gets the flat pairs that add an edge, then -1.
-
-    ``stop_at_end``: return ``ENDED`` at once if a step ended an episode (``terminals`` are then
-    ``dones``, whose next observations are the next episode's: judge again with the true ones).
-    ``now >= 0`` (an optimistic update): first the step's pairs are noted as taken at learner step ``now``
-    (:func:`~sb3_incrl.core.optimism.note_taken` on the table the learner acts on, ``behaviour``, and ``last``),
-    the pairs to propagate again written to ``noted``, then -1 (``NOTED`` set if there are any); so a step is one
-    compiled call.
-    """
+    """An optimistic update's step in one compiled call: the step's pairs noted as taken at learner step ``now``
+    (:func:`~sb3_incrl.core.optimism.note_taken` on the table the learner acts on, ``behaviour``, and ``last``;
+    the pairs to propagate again written to ``noted``, then -1), then :func:`judge_steps`; its bits, with
+    ``NOTED`` if the note asked for pairs."""
     model = ModelArrays(count, reward_sum, reward_last, successor, successor_count, successor_terminal)
-    code = 0
-    if now >= 0 and note_taken(behaviour, model, last, obs, actions, now, gamma, noted) > 0:
-        code = NOTED
-    if stop_at_end:
-        for i in range(obs.shape[0]):
-            if terminals[i]:
-                return code | ENDED
-    for i in range(obs.shape[0]):
-        verdict = drift_test(model, obs[i], actions[i], rewards[i], next_obs[i], terminals[i], tolerance)
-        if verdict == VARIES:
-            code |= VARIED
-        elif verdict == DEPARTS:
-            code |= DEPARTED
-    if new_edges(model, obs, actions, next_obs, edges):
-        code |= NEW_EDGES
-    return code
+    code = NOTED if note_taken(behaviour, model, last, obs, actions, now, gamma, noted) > 0 else 0
+    return code | judge_steps(
+        count, reward_sum, reward_last, successor, successor_count, successor_terminal, obs, actions, rewards,
+        next_obs, terminals, tolerance, stop_at_end, edges,
+    )  # fmt: skip
 
 
 @nb.njit(cache=True, _nrt=False)
