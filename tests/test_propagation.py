@@ -279,3 +279,20 @@ def test_tolerances_are_checked(corridor: Change) -> None:
         propagate_changes(q, model, changed, GAMMA, THETA, 10, rtol=0.0)
     with pytest.raises(ValueError, match="atol"):
         propagate_changes(q, model, changed, GAMMA, THETA, 10, rtol=1e-3, atol=-1.0)
+
+
+def test_a_value_moved_before_the_propagation_reaches_the_predecessors() -> None:
+    """Q-learning's step on a pair the record did not hold yet (here: from its initial 4 down to 2) moves V(s)
+    outside the propagation; the seed's own backup then leaves V(s) where it is, and the predecessors must still
+    be backed up (an optimistic initial value once left Q above its record there, and LoCA's 12 x 25 grid lost
+    every evaluation)."""
+    model = empty_model(3, 2)
+    record_transition(model, 0, 0, 0.0, 1, False)  # 0 -> 1
+    record_transition(model, 1, 1, 3.0, 2, True)  # 1 -> the goal, reward 3
+    q = np.array([[GAMMA * 4.0, 0.0], [4.0, 3.0], [0.0, 0.0]])  # (1, 0) untried at its initial 4: V(1) = 4
+    q[1, 0] = 2.0  # the learner takes (1, 0), Q-learning lowers it; then the record gains it (a dead end)
+    record_transition(model, 1, 0, 0.0, 2, True)
+    result = propagate_changes(q, model, np.array([1 * 2 + 0]), GAMMA, THETA, 1000)
+    assert q[1, 0] == 0.0 and q[1, 1] == 3.0
+    assert q[0, 0] == pytest.approx(GAMMA * 3.0)  # V(1) fell from 4 to 3 before the propagation began
+    assert result.backups == 2

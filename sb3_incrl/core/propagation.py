@@ -229,6 +229,7 @@ def _propagate_arrays(
     index = GraphIndex(indptr, pairs, reached, listed)
     opt = Optimism(last, now, kappa, base, cap)
     to, via = changed_edges(model, edges)
+    seeds = with_predecessors(model, index, seeds, to, via)
     if raised.shape[0] == 0:
         written, computed, left, converged = _propagate(q, model, index, seeds, to, via, gamma, theta, rtol, atol,
                                                         max_backups, opt)  # fmt: skip
@@ -238,6 +239,25 @@ def _propagate_arrays(
                                                     max_backups, none)  # fmt: skip
     more = _propagate(raised, model, index, seeds, to, via, gamma, theta, rtol, atol, max_backups, opt)[0]
     return written, computed, left, converged, more
+
+
+@nb.njit(cache=True)
+def with_predecessors(model: ModelArrays, index: GraphIndex, seeds: np.ndarray, to: np.ndarray, via: np.ndarray):
+    """The seeds and every recorded pair that leads to a seed's state. A seed's own backup may leave V(s) where
+    it is while V(s) has already moved since its predecessors were last backed up: Q-learning's step on a pair
+    the record did not hold yet (an untried pair at its initial value, a pair whose outcome changed) moves V(s)
+    outside the propagation, which compares V(s) only before and after its own writes."""
+    n_actions = model.count.shape[1]
+    out = list(seeds)
+    for x in seeds:
+        s = x // n_actions
+        lo = np.searchsorted(to, s)
+        hi = np.searchsorted(to, s, side="right")
+        for j in range(index.indptr[s], index.indptr[s + 1] + hi - lo):
+            p = index.pairs[j] if j < index.indptr[s + 1] else via[lo + j - index.indptr[s + 1]]
+            if leads_to(model, p // n_actions, p % n_actions, s):
+                out.append(p)
+    return np.unique(np.array(out, np.int64))
 
 
 #: ``raised`` of :func:`_propagate_arrays` when there is no raised table
