@@ -343,8 +343,8 @@ class IncrementalAdapt(BaseCallback):
             raise ValueError("optimism.behaviour_q holds non-finite values")
         self._clock, self._next_refresh = int(saved["clock"]), int(saved["next_refresh"])
         self._bonus_at, self._cap = int(saved["bonus_at"]), float(saved["cap"])
-        if last.size and not 0 <= last.min() <= last.max() <= self._clock:
-            raise ValueError(f"optimism.last holds steps outside [0, {self._clock}] (the clock)")
+        if last.size and last.min() < 0:
+            raise ValueError(f"optimism.last holds a negative step ({last.min()})")
         self._last, self._q_plus = last.copy(), q_plus.copy()
 
     def _start_optimism(self, arrays: ModelArrays) -> None:

@@ -11,7 +11,9 @@ from sb3_incrl.core.model import empty_model, record_transition
 from sb3_incrl.core.optimism import (
     NO_OPTIMISM,
     Optimism,
+    BUMP_BACKOFF,
     bonus_weight,
+    note_pair,
     optimism_cap,
     optimistic_value,
     refresh_every,
@@ -19,6 +21,9 @@ from sb3_incrl.core.optimism import (
 from sb3_incrl.core.propagation import inconsistent_pairs
 from sb3_incrl.envs.generated import instances
 from sb3_incrl.experiments import generated as bench
+from sb3_incrl.experiments.engine import Protocol, pretrain, stage_rng
+from sb3_incrl.experiments.methods import after_drift
+from sb3_incrl.experiments.problems import PROBLEMS
 
 from conftest import pretrained
 
@@ -38,11 +43,15 @@ def test_an_optimistic_pair_is_worth_staying_for_its_reward_plus_the_bonus() -> 
     model = two_state_model()
     q = np.array([[1.0, -1.0 + GAMMA, 0.0], [0.0, 0.0, 0.0]])
     last = np.zeros((2, 3), np.int64)
-    small = Optimism(last, 100, 0.01, 0.0, np.inf)  # bonus 0.01 * 10 = 0.1
-    # the bump: c = -1 + 0.1, staying is worth c / (1 - gamma) = -9 < the state's other best (1): c + gamma * 1
-    assert optimistic_value(q, model, small, 0, 1, GAMMA) == pytest.approx(-0.9 + GAMMA * 1.0)
-    # the untried pair pays the assumed reward 0: c = 0.1, staying (1.0) ties the best other pair (1.0)
-    assert optimistic_value(q, model, small, 0, 2, GAMMA) == pytest.approx(0.1 / (1 - GAMMA))
+    small = Optimism(last, 25, 0.01, 0.0, np.inf)  # bonus 0.01 * 5 = 0.05
+    # a bump may have opened: it pays the usual reward (0) + the bonus; staying is worth 0.05 / (1 - gamma) = 0.5 <
+    # the state's best other pair (1), so the record's value stands (-inf: no optimism)
+    assert optimistic_value(q, model, small, 0, 1, GAMMA) == -np.inf
+    # an untried pair valued the same way is worth its reward + gamma x the best other pair
+    assert optimistic_value(q, model, small, 0, 2, GAMMA) == pytest.approx(0.05 + GAMMA * 1.0)
+    medium = small._replace(now=100)  # bonus 0.1: staying (1.0) ties the best other pair, for the bump too
+    assert optimistic_value(q, model, medium, 0, 1, GAMMA) == pytest.approx(0.1 / (1 - GAMMA))
+    assert optimistic_value(q, model, medium, 0, 2, GAMMA) == pytest.approx(0.1 / (1 - GAMMA))
     large = Optimism(last, 10_000, 0.01, 0.0, np.inf)  # bonus 1: staying (10) beats every other pair
     assert optimistic_value(q, model, large, 0, 2, GAMMA) == pytest.approx(1.0 / (1 - GAMMA))
     # never worth more than the cap (the most the learner has seen the world pay)
@@ -53,6 +62,18 @@ def test_an_optimistic_pair_is_worth_staying_for_its_reward_plus_the_bonus() -> 
     assert optimistic_value(q, model, large, 0, 0, GAMMA) == -np.inf
     assert optimistic_value(q, model, large, 1, 0, GAMMA) == -np.inf
     assert optimistic_value(q, model, NO_OPTIMISM._replace(last=last), 0, 2, GAMMA) == -np.inf
+
+
+def test_a_bump_retried_and_still_blocked_waits_backoff_times_longer() -> None:
+    model = two_state_model()
+    q = np.zeros((2, 3))
+    last = np.zeros((2, 3), np.int64)
+    note_pair(q, model, last, 0, 1, 300, GAMMA)  # the bump retried after waiting 300 steps
+    assert last[0, 1] == 300 + (BUMP_BACKOFF - 1) * 300  # its bonus grows again from then on
+    note_pair(q, model, last, 0, 1, 400, GAMMA)  # an exploring step into it meanwhile does not shorten the wait
+    assert last[0, 1] == 300 * BUMP_BACKOFF
+    note_pair(q, model, last, 0, 0, 400, GAMMA)  # a pair whose record shows where it leads: from now
+    assert last[0, 0] == 400
 
 
 def test_the_bonus_weight_is_in_units_of_the_largest_reward_and_an_untried_pair_pays_the_usual_one() -> None:
@@ -73,9 +94,10 @@ def test_q_stays_the_record_values_and_the_learner_acts_on_the_raised_table() ->
     model.learn(3_000, callback=adapt)
     record = model.env_model.arrays
     assert inconsistent_pairs(model.q_table, record, model.gamma, 1e-3, 1e-3, 1e-12).size == 0
-    raised = adapt.state()["optimism"]["behaviour_q"]
-    assert np.all(raised >= model.q_table - 0.05)  # (both within the sweep's threshold of their fixed points)
-    assert np.any(raised > model.q_table + 1.0)  # the bumps: a wall's -100 offset by what they waited
+    state = adapt.state()["optimism"]
+    assert np.all(state["behaviour_q"] >= model.q_table - 0.05)  # (both within the sweep's threshold of their fixed points)
+    # the bumps the raised table led the learner to retry (every wall within reach), still walls: their waits grew
+    assert (state["last"] > state["clock"]).sum() >= 20
     assert model.behaviour_q is None  # a learn call without the callback acts on Q again
 
 
@@ -111,3 +133,18 @@ def test_a_detour_through_cells_the_model_never_saw_is_found_only_with_the_bonus
     assert Strategy.default() == Strategy(AutoTest(), Route(), Sweep(continual=True, optimism=3e-3))
     assert runs["incremental-default"]["optimal"] and runs["incremental-default"]["interaction"] < 6_000
     assert not runs["incremental-auto-route-continual"]["optimal"]  # 10,000 steps, never optimal
+
+
+@pytest.mark.parametrize("exploration", ["epsilon_greedy", "softmax"])
+def test_a_route_that_opens_behind_a_recorded_wall_is_found_by_retrying_the_bump(exploration) -> None:
+    """The shortcut maze: the gap the model recorded as a wall (-100) opens; nothing on the old route changes, so
+    only a retried bump finds it. Without the optimism (the local + route scheme) the learner stays on the old
+    16-step route."""
+    protocol = Protocol(episodes=100)
+    problem = PROBLEMS["shortcut-maze"]
+    q, model, _ = pretrain(problem.tables(False), protocol, exploration, stage_rng(0, 0, exploration, "pretrain"))
+    drifted = problem.tables(True)
+    found = after_drift("incremental-default", q, model, drifted, protocol, exploration, 0, 0)
+    assert 0 <= found["episodes_to_optimal"] <= 60
+    stays = after_drift("incremental-local-route", q, model, drifted, protocol, exploration, 0, 0)
+    assert stays["episodes_to_optimal"] == -1

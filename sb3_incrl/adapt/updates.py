@@ -137,9 +137,10 @@ class Sweep(Update):
 
     ``optimism > 0`` (needs ``continual=True``): the pairs whose record cannot tell whether a better route lies
     behind them (untried moves at states acted from, moves recorded as bumps) are worth at least staying put
-    while paying their reward plus ``kappa * sqrt(tau)`` (:mod:`sb3_incrl.core.optimism`), with ``kappa`` =
-    ``optimism`` x the largest recorded |reward| and ``tau`` the steps since the pair was last taken, so a
-    route that opened or that the learner never tried is found without a signal from the world."""
+    while paying the usual reward plus ``kappa * sqrt(tau)`` (:mod:`sb3_incrl.core.optimism`), with ``kappa`` =
+    ``optimism`` x the largest recorded |reward| and ``tau`` the steps the pair has waited, so a route that
+    opened or that the learner never tried is found without a signal from the world; a bump retried and still
+    blocked waits ``BUMP_BACKOFF`` times longer before it is retried again."""
 
     theta: float = 1e-3
     max_backups: int = 1_000_000

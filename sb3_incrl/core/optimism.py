@@ -7,19 +7,24 @@ learner back to it; only epsilon's random steps can. Sutton & Barto's Dyna-Q+ ad
 ``kappa * sqrt(tau)`` to every pair untried for ``tau`` steps. Here the bonus goes only to the pairs whose
 record cannot tell whether a better route lies behind them:
 
-- an **untried** pair at a state the learner has acted from (its assumed reward: ``base``, the most common
-  recorded reward), and
-- a pair recorded as a **bump**: one outcome, back to its own state, not terminal.
+- an **untried** pair at a state the learner has acted from, and
+- a pair recorded as a **bump**: one outcome, back to its own state, not terminal (a wall that may have
+  opened: what it pays if it has is the usual reward, not the bump's penalty).
 
-Such a pair is valued as staying where it is while paying its reward plus the bonus, if that is worth
-more than what its record says; ``tau`` is the steps since the pair was last taken (an untried pair: since
-its state was first acted from, or since learning started). While the learned route is worth more than
-the bonus, nothing changes; the longer a pair waits, the more it is worth, until the learner goes and
-tries it. The value is the fixed point of that self-loop: ``c / (1 - gamma)`` when staying is the state's
-best choice, else ``c + gamma * V_other`` (``c`` = reward + bonus, ``V_other`` the state's best other pair),
-and never more than ``cap``, the most the learner has seen the world pay (the largest of Q's values and of
-the recorded |rewards|): the bonus grows without bound, and uncapped, after a long stationary phase every
-waiting pair would outbid every route (Dyna-Q+'s failure on LoCA).
+Each pays ``base``, the most common recorded reward, plus the bonus; it is valued as staying where it is,
+if that is worth more than what its record says; ``tau`` is the steps the pair has waited (an untried
+pair: since its state was first acted from, or since learning started). While the learned route is worth
+more than the bonus, nothing changes; the longer a pair waits, the more it is worth, until the learner
+goes and tries it. The value is the fixed point of that self-loop: ``c / (1 - gamma)`` when staying is the
+state's best choice (``c`` = base + bonus), else, for an untried pair, ``c + gamma * V_other`` (``V_other``
+the state's best other pair; a bump keeps its record's value until staying wins), and never more than
+``cap``, the most the learner has seen the world pay (the largest of Q's values and of the recorded
+|rewards|): the bonus grows without bound, and uncapped, after a long stationary phase every waiting pair
+would outbid every route (Dyna-Q+'s failure on LoCA).
+
+Every wall within reach is retried once its bonus outbids the route, which costs steps on every world
+whether or not a wall opened; so a bump retried and found still blocked waits ``BUMP_BACKOFF`` times
+longer before its next retry (an exploring step into it meanwhile does not shorten that wait).
 """
 
 from __future__ import annotations
@@ -35,10 +40,10 @@ from sb3_incrl.core.sweeping import expected_backup
 
 
 class Optimism(NamedTuple):
-    """What the bonus of a pair is computed from: ``last[s, a]``, the learner step at which each pair was
-    last taken (or its state first acted from), ``now`` the learner's step, ``kappa`` the bonus per square
-    root of a step in reward units (0: no optimism), ``base`` the reward assumed for an untried pair, ``cap``
-    the most an optimistic pair may be worth."""
+    """What the bonus of a pair is computed from: ``last[s, a]``, the learner step from which each pair's
+    bonus grows (when it was last taken, or its state first acted from; for a retried bump, later), ``now``
+    the learner's step, ``kappa`` the bonus per square root of a step in reward units (0: no optimism),
+    ``base`` the reward assumed for an optimistic pair, ``cap`` the most an optimistic pair may be worth."""
 
     last: np.ndarray
     now: int
@@ -67,34 +72,42 @@ def optimistic_value(q: np.ndarray, model: ModelArrays, opt: Optimism, s: int, a
     if opt.kappa == 0.0:
         return -np.inf
     n = model.count[s, a]
-    if n == 0:
+    untried = n == 0
+    if untried:
         if not acted_from(model, s):
             return -np.inf
-        reward = opt.base
-    elif is_bump(model, s, a):
-        reward = model.reward_sum[s, a] / n
-    else:
+    elif not is_bump(model, s, a):
         return -np.inf
-    c = reward + opt.kappa * math.sqrt(max(opt.now - opt.last[s, a], 0))
+    c = opt.base + opt.kappa * math.sqrt(max(opt.now - opt.last[s, a], 0))
     other = -np.inf
     for b in range(q.shape[1]):
         if b != a:
             other = max(other, q[s, b])
     stay = c / (1.0 - gamma)
-    return min(stay if stay >= other else c + gamma * other, opt.cap)
+    if stay >= other:
+        return min(stay, opt.cap)
+    return min(c + gamma * other, opt.cap) if untried else -np.inf
+
+
+#: a bump retried and found still blocked waits BUMP_BACKOFF times longer than it had before its next retry
+BUMP_BACKOFF = 1000
 
 
 @nb.njit(cache=True, _nrt=False)
 def note_pair(q: np.ndarray, model: ModelArrays, last: np.ndarray, s: int, a: int, now: int, gamma: float) -> bool:
     """Pair (s, a) taken at ``now``, before the record holds it; whether the values of s's pairs must be
     propagated again: s is acted from for the first time (its untried pairs start waiting, and become
-    optimistic), or the pair was valued above its record by its bonus, which the step has just reset."""
+    optimistic), or the pair was valued above its record by its bonus, which the step has just reset (a bump
+    retried: for ``BUMP_BACKOFF`` times the wait it had)."""
     first = not acted_from(model, s)
     raised = not first and model.count[s, a] > 0 and q[s, a] > expected_backup(q, model, s, a, gamma)
     if first:
         for b in range(last.shape[1]):
             last[s, b] = now
-    last[s, a] = now
+    if not first and model.count[s, a] > 0 and is_bump(model, s, a):
+        last[s, a] = max(last[s, a], now + (BUMP_BACKOFF - 1) * (now - last[s, a]))
+    else:
+        last[s, a] = now
     return first or raised
 
 
@@ -165,7 +178,7 @@ def optimism_cap(q: np.ndarray, kappa: float, optimism: float) -> float:
 
 def bonus_weight(optimism: float, model: ModelArrays) -> tuple[float, float]:
     """(kappa in reward units: ``optimism`` x the largest recorded |reward|, the most common recorded reward:
-    what an untried pair is assumed to pay); (0, 0) before anything is recorded. One pass over the pairs."""
+    what an optimistic pair is assumed to pay); (0, 0) before anything is recorded. One pass over the pairs."""
     seen = model.count > 0
     if not seen.any():
         return 0.0, 0.0
