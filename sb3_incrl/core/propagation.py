@@ -177,6 +177,22 @@ def _queue_seeds(q, model, index, priority, pair, seeds, gamma, theta, rtol, ato
     return size, computed, left
 
 
+@nb.njit(cache=True, _nrt=False, inline="always")
+def predecessor_span(index: GraphIndex, to: np.ndarray, s: int) -> tuple[int, int]:
+    """Where the candidate predecessors of state ``s`` lie: (lo, n), the index's pairs of s, then the pairs changed
+    since it was built (``via[lo:]``, sorted by state in ``to``); n candidates in all."""
+    lo = int(np.searchsorted(to, s))
+    return lo, int(index.indptr[s + 1] - index.indptr[s]) + int(np.searchsorted(to, s, side="right")) - lo
+
+
+@nb.njit(cache=True, _nrt=False, inline="always")
+def predecessor(index: GraphIndex, via: np.ndarray, s: int, lo: int, k: int) -> int:
+    """The k-th candidate predecessor pair of ``s`` (:func:`predecessor_span`); whether it still leads to s is the
+    caller's check (``leads_to``)."""
+    start, stop = index.indptr[s], index.indptr[s + 1]
+    return index.pairs[start + k] if start + k < stop else via[lo + k - (stop - start)]
+
+
 @nb.njit(cache=True, _nrt=False)
 def _queue_loop(
     q, model, index, priority, pair, size, to, via, gamma, theta, rtol, atol, max_backups, opt, computed, written, left
@@ -187,9 +203,8 @@ def _queue_loop(
     n_actions = q.shape[1]
     while size > 0 and written < max_backups:
         s = pair[0] // n_actions  # the top pair's state: its backup may queue each of its predecessors
-        lo = np.searchsorted(to, s)
-        hi = np.searchsorted(to, s, side="right")
-        room = size + index.indptr[s + 1] - index.indptr[s] + hi - lo
+        lo, n = predecessor_span(index, to, s)
+        room = size + n
         if room > priority.size:
             return size, computed, written, left, room
         x = heap_pop(priority, pair, size)
@@ -207,8 +222,8 @@ def _queue_loop(
         written += 1
         if row_max(q, s) == before:
             continue  # V(s) did not move: no predecessor's backup changed
-        for j in range(index.indptr[s], index.indptr[s + 1] + hi - lo):
-            p = index.pairs[j] if j < index.indptr[s + 1] else via[lo + j - index.indptr[s + 1]]
+        for k in range(n):
+            p = predecessor(index, via, s, lo, k)
             if not index.listed[p] and leads_to(model, p // n_actions, p % n_actions, s):
                 size, change = check_and_queue(q, model, index, priority, pair, size, p, gamma, theta, rtol, atol, opt)
                 computed += 1
@@ -251,10 +266,9 @@ def with_predecessors(model: ModelArrays, index: GraphIndex, seeds: np.ndarray, 
     out = list(seeds)
     for x in seeds:
         s = x // n_actions
-        lo = np.searchsorted(to, s)
-        hi = np.searchsorted(to, s, side="right")
-        for j in range(index.indptr[s], index.indptr[s + 1] + hi - lo):
-            p = index.pairs[j] if j < index.indptr[s + 1] else via[lo + j - index.indptr[s + 1]]
+        lo, n = predecessor_span(index, to, s)
+        for k in range(n):
+            p = predecessor(index, via, s, lo, k)
             if leads_to(model, p // n_actions, p % n_actions, s):
                 out.append(p)
     return np.unique(np.array(out, np.int64))
