@@ -423,30 +423,26 @@ class IncrementalAdapt(BaseCallback):
     def _plan(self, pairs: np.ndarray | None) -> None:
         """A continual update between changes: the record's new pairs (None: every lagging pair) propagated, in Q
         and in the table the learner acts on (in one compiled call)."""
-        self.planning_backups += self.strategy.update.keep_consistent(
-            self.model.q_table,
-            self.model.env_model.arrays,
-            self.model.gamma,
-            pairs,
-            self._index,
-            self._changed.pairs,
-            self._optimism(),
-            self._q_plus,
-        )
+        self._keep_consistent(self.model.q_table, pairs, self._q_plus)
 
     def _plan_behaviour(self, pairs: np.ndarray | None) -> None:
         """An optimistic update: ``pairs`` (None: every pair it lags at) propagated in the table the learner acts
         on, with the bonus as last raised."""
-        if self._q_plus is None:
-            return
+        if self._q_plus is not None:
+            self._keep_consistent(self._q_plus, pairs, None)
+
+    def _keep_consistent(self, q: np.ndarray, pairs: np.ndarray | None, raised: np.ndarray | None) -> None:
+        """The update's continual plan of ``pairs`` in ``q`` (and ``raised``, if any), on the newest record, the
+        kept index and the bonus as last raised; its backups counted."""
         self.planning_backups += self.strategy.update.keep_consistent(
-            self._q_plus,
+            q,
             self.model.env_model.arrays,
             self.model.gamma,
             pairs,
             self._index,
             self._changed.pairs,
             self._optimism(),
+            raised,
         )
 
     def _on_step(self) -> bool:
