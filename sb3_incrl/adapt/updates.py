@@ -19,7 +19,7 @@ from sb3_incrl.core.detection import DetectionResult
 from sb3_incrl.core.model import ModelArrays
 from sb3_incrl.core.neighbourhood import GraphIndex
 from sb3_incrl.core.optimism import NO_OPTIMISM, Optimism
-from sb3_incrl.core.propagation import inconsistent_pairs, propagate_changes
+from sb3_incrl.core.propagation import propagate_changes
 from sb3_incrl.core.scheme import adapt_in_place, install_detection
 from sb3_incrl.validation import NON_NEGATIVE, POSITIVE, check_count, check_number
 
@@ -170,34 +170,27 @@ class Sweep(Update):
     def apply(self, q, model, detection, gamma, index=None, changed=None, consistent=False, optimism=NO_OPTIMISM):
         model, taken, _ = install_detection(model, detection)
         since = None if index is None else (taken if changed is None else changed)
-        if self.seeds == "changed":
-            seeds = taken
-        elif consistent:  # a consistent Q lags nowhere: the same seeds, in the same order, as the search would give
-            seeds = np.unique(taken)
-        else:
-            seeds = np.union1d(taken, self._lagging(q, model, gamma, optimism))
-        s = self._propagate(q, model, seeds, gamma, index, since, optimism)
+        # (a consistent Q lags nowhere: the propagation's seeds are the changed pairs, in order, as a search would give)
+        lagging = self.seeds == "model" and not consistent
+        s = self._propagate(q, model, taken, gamma, index, since, optimism, lagging=lagging)
         return UpdateResult(model, s.backups, s.sweeps, s.backups, s.delta_max, s.converged)
 
     def keep_consistent(self, q, model, gamma, pairs, index, changed, optimism=NO_OPTIMISM, raised=None):
-        if pairs is None and raised is not None:  # each table's own lagging pairs
-            q_part = self.keep_consistent(q, model, gamma, None, index, changed)
-            return q_part + self.keep_consistent(raised, model, gamma, None, index, changed, optimism)
-        if pairs is None:
-            pairs = self._lagging(q, model, gamma, optimism)
-        return self._propagate(q, model, pairs, gamma, index, changed, optimism, raised).backups  # (one call for both)
+        seeds = _NO_PAIRS if pairs is None else pairs  # None: each table's own lagging pairs
+        return self._propagate(q, model, seeds, gamma, index, changed, optimism, raised, pairs is None).backups
 
-    def _lagging(self, q: np.ndarray, model: ModelArrays, gamma: float, optimism: Optimism) -> np.ndarray:
-        return inconsistent_pairs(q, model, gamma, self.theta, self.rtol, self.atol, optimism)
-
-    def _propagate(self, q, model, seeds, gamma, index, since, optimism, raised=None):
+    def _propagate(self, q, model, seeds, gamma, index, since, optimism, raised=None, lagging=False):
         return propagate_changes(
-            q, model, seeds, gamma, self.theta, self.max_backups, index, since, self.rtol, self.atol, optimism, raised
-        )
+            q, model, seeds, gamma, self.theta, self.max_backups, index, since, self.rtol, self.atol, optimism, raised,
+            lagging,
+        )  # fmt: skip
 
     def __str__(self) -> str:
         return "sweep"
 
+
+#: the seeds of a continual plan of every lagging pair (:meth:`Sweep.keep_consistent` with ``pairs=None``)
+_NO_PAIRS = np.zeros(0, np.int64)
 
 #: where a :class:`Sweep` starts: the changed pairs and every pair Q lags the model at, or the changed pairs only
 SWEEP_SEEDS = ("model", "changed")

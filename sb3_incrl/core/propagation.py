@@ -105,8 +105,12 @@ def heap_pop(priority: np.ndarray, pair: np.ndarray, size: int) -> int:
 def residual(q: np.ndarray, model: ModelArrays, x: int, gamma: float, opt: Optimism) -> tuple[float, float]:
     """(value of flat pair x, |value - Q(x)|): its expected backup, or Q(x) for a pair the model never recorded;
     raised to its :func:`~sb3_incrl.core.optimism.optimistic_value` where that is larger."""
-    n_actions = q.shape[1]
-    s, a = x // n_actions, x % n_actions
+    return pair_residual(q, model, x // q.shape[1], x % q.shape[1], gamma, opt)
+
+
+@nb.njit(cache=True, _nrt=False, inline="always")  # a per-pair leaf: no reference counting
+def pair_residual(q: np.ndarray, model: ModelArrays, s: int, a: int, gamma: float, opt: Optimism) -> tuple[float, float]:
+    """:func:`residual` of pair (s, a) (a pass over every pair walks them without dividing flat indices)."""
     value = q[s, a] if model.count[s, a] == 0 else expected_backup(q, model, s, a, gamma)
     value = max(value, optimistic_value(q, model, opt, s, a, gamma))
     return value, abs(value - q[s, a])
@@ -234,26 +238,37 @@ def _queue_loop(
 @nb.njit(cache=True)
 def _propagate_arrays(
     q, raised, count, reward_sum, reward_last, successor, successor_count, successor_terminal, indptr, pairs, reached,
-    listed, seeds, edges, gamma, theta, rtol, atol, max_backups, last, now, kappa, base, cap,
+    listed, seeds, lagging, edges, gamma, theta, rtol, atol, max_backups, last, now, kappa, base, cap,
 ):  # fmt: skip
     """:func:`_propagate` with the model, the index and the optimism passed array by array (numba types a tuple of
     arrays in Python, microseconds a call, and a continual update propagates at many steps); with a non-empty
-    ``raised``, ``q`` is propagated without the optimism, then ``raised`` with it, from the same seeds. Returns q's
-    (pairs written, backups computed, largest residual left, converged) and the pairs written in ``raised``."""
+    ``raised``, ``q`` is propagated without the optimism, then ``raised`` with it. ``lagging``: each table's seeds
+    also hold its own lagging pairs (:func:`_lagging_into`, in the same call), else both start from ``seeds``.
+    Returns q's (pairs written, backups computed, largest residual left, converged) and the pairs written in
+    ``raised``."""
     model = ModelArrays(count, reward_sum, reward_last, successor, successor_count, successor_terminal)
     index = GraphIndex(indptr, pairs, reached, listed)
     opt = Optimism(last, now, kappa, base, cap)
+    q_opt = opt if raised.shape[0] == 0 else Optimism(last, 0, 0.0, 0.0, np.inf)  # (kappa 0: no pair is optimistic)
     to, via = changed_edges(model, edges)
-    seeds = with_predecessors(model, index, seeds, to, via)
+    q_seeds = with_predecessors(model, index, _seeds(q, model, seeds, lagging, gamma, theta, rtol, atol, q_opt), to, via)
+    written, computed, left, converged = _propagate(q, model, index, q_seeds, to, via, gamma, theta, rtol, atol,
+                                                    max_backups, q_opt)  # fmt: skip
     if raised.shape[0] == 0:
-        written, computed, left, converged = _propagate(q, model, index, seeds, to, via, gamma, theta, rtol, atol,
-                                                        max_backups, opt)  # fmt: skip
         return written, computed, left, converged, 0
-    none = Optimism(last, 0, 0.0, 0.0, np.inf)  # (kappa 0: no pair is optimistic)
-    written, computed, left, converged = _propagate(q, model, index, seeds, to, via, gamma, theta, rtol, atol,
-                                                    max_backups, none)  # fmt: skip
-    more = _propagate(raised, model, index, seeds, to, via, gamma, theta, rtol, atol, max_backups, opt)[0]
+    if lagging:
+        q_seeds = with_predecessors(model, index, _seeds(raised, model, seeds, True, gamma, theta, rtol, atol, opt), to,
+                                    via)  # fmt: skip
+    more = _propagate(raised, model, index, q_seeds, to, via, gamma, theta, rtol, atol, max_backups, opt)[0]
     return written, computed, left, converged, more
+
+
+@nb.njit(cache=True)
+def _seeds(q, model, seeds, lagging, gamma, theta, rtol, atol, opt):
+    """``seeds``, with ``lagging`` followed by the pairs whose residual in ``q`` is not negligible."""
+    if not lagging:
+        return seeds
+    return np.concatenate((seeds, _inconsistent(q, model, gamma, theta, rtol, atol, opt)))
 
 
 @nb.njit(cache=True)
@@ -290,11 +305,13 @@ def _inconsistent(
 def _lagging_into(q, model, gamma, theta, rtol, atol, opt, out) -> int:
     """Write into ``out`` the pairs whose residual is not :func:`negligible`; how many."""
     n = 0
-    for x in range(q.size):
-        value, change = residual(q, model, x, gamma, opt)
-        if not negligible(change, value, q[x // q.shape[1], x % q.shape[1]], theta, rtol, atol):
-            out[n] = x
-            n += 1
+    n_actions = q.shape[1]
+    for s in range(q.shape[0]):
+        for a in range(n_actions):
+            value, change = pair_residual(q, model, s, a, gamma, opt)
+            if not negligible(change, value, q[s, a], theta, rtol, atol):
+                out[n] = s * n_actions + a
+                n += 1
     return n
 
 
@@ -392,6 +409,7 @@ def propagate_changes(
     atol: float = 0.0,
     optimism: Optimism = NO_OPTIMISM,
     raised: np.ndarray | None = None,
+    lagging: bool = False,
 ) -> SweepResult:
     """Back up, in place on ``q``, every pair whose value the change of the ``changed`` pairs moves by more than is
     :func:`negligible`: ``theta``, or with ``rtol`` that fraction of the value where it is smaller, at least ``atol``.
@@ -409,6 +427,9 @@ def propagate_changes(
     ``raised``: the table an optimistic learner acts on (:mod:`~sb3_incrl.core.optimism`), propagated after ``q``
     from the same pairs in the same compiled call, with ``optimism``; ``q`` is then propagated without it (Q stays
     the record's values). The result is ``q``'s, but for ``backups``, the pairs written in both tables.
+
+    ``lagging``: start also from every pair whose value is not yet the newest model's (:func:`inconsistent_pairs`,
+    found in the same compiled call), in each table its own (``raised``'s with the optimism, ``q``'s then without).
     """
     changed = _check_arguments(q, model, changed, float(gamma), float(theta), max_backups)
     _check_tolerances(rtol, atol)
@@ -426,6 +447,7 @@ def propagate_changes(
         *model,
         *index,
         changed,
+        bool(lagging),
         edges,
         float(gamma),
         float(theta),
