@@ -98,6 +98,32 @@ def _slip_update(changes: Mapping[int, Sequence[float]]) -> DistributionStepWise
     return DistributionStepWiseUpdate(DiscreteScheduler(set(times)), [list(map(float, changes[t])) for t in times])
 
 
+def _time_limit(max_episode_steps: int | None) -> dict[str, Any]:
+    """``gymnasium.make``'s keyword for the time limit: none when ``max_episode_steps`` is None."""
+    return {} if max_episode_steps is None else {"max_episode_steps": max_episode_steps}
+
+
+def _slip_changing(
+    wrapper: Callable[..., ns_gym.base.NSWrapper],
+    base: gymnasium.Env,
+    slip: Sequence[float],
+    changes: Mapping[int, Sequence[float]] | None,
+    notify_drift: bool,
+) -> NSGymDiscrete:
+    """NS-Gym's ``wrapper`` around ``base`` with the slip distribution ``slip``, ``changes[t]`` after t steps of
+    the whole run (``global_time``; no change without ``changes``), NS-Gym's notification as the drift notice
+    when ``notify_drift``."""
+    env = wrapper(
+        base,
+        {"P": _slip_update(changes or {10**18: slip})},
+        change_notification=notify_drift,
+        delta_change_notification=notify_drift,
+        initial_prob_dist=list(slip),
+        persistent_params=True,
+    )
+    return NSGymDiscrete(env, notify_drift=notify_drift, global_time=True)
+
+
 def ns_frozen_lake(
     map_name: str = "8x8",
     slip: Sequence[float] = (1 / 3, 1 / 3, 1 / 3),
@@ -107,17 +133,8 @@ def ns_frozen_lake(
 ) -> NSGymDiscrete:
     """NS-Gym's FrozenLake whose slip distribution (intended, right of it, left of it) is ``slip``
     and becomes ``changes[t]`` after t steps of the whole run (``global_time``)."""
-    limit: dict[str, Any] = {} if max_episode_steps is None else {"max_episode_steps": max_episode_steps}
-    base = gymnasium.make("FrozenLake-v1", map_name=map_name, is_slippery=False, **limit)
-    env = ns_gym.wrappers.NSFrozenLakeWrapper(
-        base,
-        {"P": _slip_update(changes or {10**18: slip})},
-        change_notification=notify_drift,
-        delta_change_notification=notify_drift,
-        initial_prob_dist=list(slip),
-        persistent_params=True,
-    )
-    return NSGymDiscrete(env, notify_drift=notify_drift, global_time=True)
+    base = gymnasium.make("FrozenLake-v1", map_name=map_name, is_slippery=False, **_time_limit(max_episode_steps))
+    return _slip_changing(ns_gym.wrappers.NSFrozenLakeWrapper, base, slip, changes, notify_drift)
 
 
 def ns_cliff_walking(
@@ -127,17 +144,8 @@ def ns_cliff_walking(
     max_episode_steps: int | None = 1000,
 ) -> NSGymDiscrete:
     """NS-Gym's CliffWalking whose slip distribution (intended, right, left, back) becomes ``changes[t]``."""
-    limit: dict[str, Any] = {} if max_episode_steps is None else {"max_episode_steps": max_episode_steps}
-    base = gymnasium.make("CliffWalking-v1", **limit)
-    env = ns_gym.wrappers.NSCliffWalkingWrapper(
-        base,
-        {"P": _slip_update(changes or {10**18: slip})},
-        change_notification=notify_drift,
-        delta_change_notification=notify_drift,
-        initial_prob_dist=list(slip),
-        persistent_params=True,
-    )
-    return NSGymDiscrete(env, notify_drift=notify_drift, global_time=True)
+    base = gymnasium.make("CliffWalking-v1", **_time_limit(max_episode_steps))
+    return _slip_changing(ns_gym.wrappers.NSCliffWalkingWrapper, base, slip, changes, notify_drift)
 
 
 #: NS-Gym's builders by world name, for :func:`slip_change_tables`
