@@ -195,6 +195,20 @@ def check_cell(cell: Any, rows: int, cols: int, what: str) -> Cell:
     return row, col
 
 
+def check_render_mode(render_mode: str | None, modes: Sequence[str]) -> str | None:
+    """``render_mode`` when it is None or one of ``modes`` (the env's ``metadata["render_modes"]``)."""
+    if render_mode is not None and render_mode not in modes:
+        raise ValueError(f"render_mode {render_mode!r} is not supported; allowed: {modes} or None")
+    return render_mode
+
+
+def check_cell_px(cell_px: Any) -> int:
+    """``render_image``'s side of a cell in pixels: an int >= 1."""
+    if not (isinstance(cell_px, (int, np.integer)) and cell_px >= 1):
+        raise ValueError(f"render_image: cell_px must be an int >= 1, got {cell_px!r}")
+    return int(cell_px)
+
+
 def paint_cells(codes: np.ndarray, palette: np.ndarray, cell_px: int) -> np.ndarray:
     """RGB picture of a grid of palette indices, each cell a cell_px x cell_px square."""
     return palette[codes].repeat(cell_px, axis=0).repeat(cell_px, axis=1)
@@ -228,11 +242,7 @@ class GridMaze(gymnasium.Env):
         render_mode: str | None = None,
         hole_reward: float = 0.0,
     ) -> None:
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(
-                f"render_mode {render_mode!r} is not supported; allowed: {self.metadata['render_modes']} or None"
-            )
-        self.render_mode = render_mode
+        self.render_mode = check_render_mode(render_mode, self.metadata["render_modes"])
         self.goal_reward = float(goal_reward)
         self.wall_reward = float(wall_reward)
         self.step_reward = float(step_reward)
@@ -451,9 +461,8 @@ class GridMaze(gymnasium.Env):
 
         ``path`` holds cells (row, col) or states (ints, as returned by ``greedy_path``).
         """
-        if not (isinstance(cell_px, (int, np.integer)) and cell_px >= 1):
-            raise ValueError(f"render_image: cell_px must be an int >= 1, got {cell_px!r}")
-        return paint_cells(self._codes(path), _PALETTE, int(cell_px))
+        cell_px = check_cell_px(cell_px)
+        return paint_cells(self._codes(path), _PALETTE, cell_px)
 
     def _codes(self, path: Sequence[Sequence[int] | int] | None) -> np.ndarray:
         codes = np.where(self._walls, _WALL, _FREE)

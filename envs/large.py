@@ -35,7 +35,7 @@ from gymnasium import spaces
 from gymnasium.error import ResetNeeded
 from sb3_incrl.core.model import ModelArrays
 from sb3_incrl.core.table import TransitionTable, transition_table
-from sb3_incrl.envs.grid_maze import ACTION_NAMES, Cell, GridMaze, grid_table
+from sb3_incrl.envs.grid_maze import ACTION_NAMES, Cell, GridMaze, check_render_mode, grid_table
 
 KINDS = ("warehouse", "maze")
 MAX_SIZE = 1000
@@ -126,11 +126,7 @@ class LargeGrid(GridMaze):
             raise ValueError(f"gap={gap!r} must be in [0, 1)")
         if not 0.0 <= loops <= 1.0:
             raise ValueError(f"loops={loops!r} must be in [0, 1]")
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(
-                f"render_mode {render_mode!r} is not supported; allowed: {self.metadata['render_modes']} or None"
-            )
-        self.render_mode = render_mode
+        self.render_mode = check_render_mode(render_mode, self.metadata["render_modes"])
         self.goal_reward, self.wall_reward, self.step_reward = (
             float(goal_reward),
             float(wall_reward),

@@ -30,6 +30,8 @@ from sb3_incrl.envs.grid_maze import (
     Cell,
     GridMaze,
     check_cell,
+    check_cell_px,
+    check_render_mode,
     grid_table,
     paint_cells,
     parse_grid,
@@ -221,11 +223,7 @@ class Warehouse(gymnasium.Env):
         congestion_reward: float = -10.0,
         render_mode: str | None = None,
     ) -> None:
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(
-                f"render_mode {render_mode!r} is not supported; allowed: {self.metadata['render_modes']} or None"
-            )
-        self.render_mode = render_mode
+        self.render_mode = check_render_mode(render_mode, self.metadata["render_modes"])
         self.goal_reward = float(goal_reward)
         self.wall_reward = float(wall_reward)
         self.step_reward = float(step_reward)
@@ -476,9 +474,8 @@ class Warehouse(gymnasium.Env):
     ) -> np.ndarray:
         """RGB uint8 picture of the layout: pods, stations, each robot on its pod and, for the
         robots in ``routes`` (robot -> cells or states, e.g. from ``greedy_path``), its route."""
-        if not (isinstance(cell_px, (int, np.integer)) and cell_px >= 1):
-            raise ValueError(f"render_image: cell_px must be an int >= 1, got {cell_px!r}")
-        return paint_cells(self._codes(routes), _PALETTE, int(cell_px))
+        cell_px = check_cell_px(cell_px)
+        return paint_cells(self._codes(routes), _PALETTE, cell_px)
 
     def _codes(self, routes: dict[int, Sequence[Sequence[int] | int]] | None) -> np.ndarray:
         lookup = {WALL: _WALL, FLOOR: _FLOOR, POD: _POD, CLOSED: _CLOSED, CONGESTED: _CONGESTED}
