@@ -1,8 +1,10 @@
-"""Shared helpers: the paper's mazes, their drifts, and fast pre-training on their tables."""
+"""Shared helpers: the paper's mazes, their drifts, fast pre-training on their tables, and a benchmark run's summary."""
 
 from __future__ import annotations
 
 import functools
+import json
+from pathlib import Path
 from typing import NamedTuple
 
 import gymnasium as gym
@@ -10,6 +12,7 @@ import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 
 import sb3_incrl  # noqa: F401  (registers the environments)
+from sb3_incrl.cli import main
 from sb3_incrl.core.model import ModelArrays, empty_model
 from sb3_incrl.core.qlearning import EPSILON_GREEDY, run_episodes
 from sb3_incrl.core.rng import make_rng
@@ -89,3 +92,13 @@ class StopOnOptimalPath(BaseCallback):
             self.reached_at = self.num_timesteps
             return False
         return True
+
+
+def benchmark_summary(args: list[str], out: Path, *extra: str) -> dict:
+    """``sb3-incrl benchmark`` with ``args`` and ``extra`` into ``out``: its summary, with the runs computed and
+    resumed of ``timing.json``."""
+    assert main([*args, *extra, "--out", str(out)]) == 0
+    with open(out / "summary.json") as handle:
+        summary = json.load(handle)
+    timing = json.loads((out / "timing.json").read_text())
+    return {**summary, "computed_runs": timing["computed"]["runs"], "resumed_runs": timing["resumed"]["runs"]}

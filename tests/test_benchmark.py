@@ -15,21 +15,14 @@ from sb3_incrl.experiments.limits import physical_limit
 from sb3_incrl.experiments.methods import run_one
 from sb3_incrl.experiments.problems import PROBLEMS
 
+from conftest import benchmark_summary
+
 ARGS = ["benchmark", "--problems", "simple-maze", "--methods", "with,incremental", "--exploration", "epsilon_greedy",
         "--episodes", "40", "--jobs", "1", "--no-progress"]
 
 
-def _benchmark(out: Path, *extra: str) -> dict:
-    """The summary, with the runs computed and resumed of ``timing.json``."""
-    assert main([*ARGS, *extra, "--out", str(out)]) == 0
-    with open(out / "summary.json") as handle:
-        summary = json.load(handle)
-    timing = json.loads((out / "timing.json").read_text())
-    return {**summary, "computed_runs": timing["computed"]["runs"], "resumed_runs": timing["resumed"]["runs"]}
-
-
 def test_a_tiny_matrix_writes_files_that_load_back_and_resumes(tmp_path: Path, capsys) -> None:
-    summary = _benchmark(tmp_path, "--runs", "2")
+    summary = benchmark_summary(ARGS, tmp_path, "--runs", "2")
     assert summary["computed_runs"] == 2 and summary["resumed_runs"] == 0
     cells = {c["method"]: c for c in summary["cells"]}
     assert set(cells) == {"with", "incremental"}
@@ -52,7 +45,7 @@ def test_a_tiny_matrix_writes_files_that_load_back_and_resumes(tmp_path: Path, c
 
     run_file = tmp_path / "runs" / "simple-maze" / "epsilon_greedy" / "run_0001.json"
     mtime = run_file.stat().st_mtime_ns
-    more = _benchmark(tmp_path, "--runs", "3")  # resume: two runs kept, one computed
+    more = benchmark_summary(ARGS, tmp_path, "--runs", "3")  # resume: two runs kept, one computed
     assert more["resumed_runs"] == 2 and more["computed_runs"] == 1
     assert run_file.stat().st_mtime_ns == mtime
 
@@ -72,19 +65,19 @@ def test_bad_arguments_exit_2_with_a_message(argv: list[str], message: str, tmp_
 
 
 def test_an_out_holding_another_matrix_is_refused(tmp_path: Path, capsys) -> None:
-    _benchmark(tmp_path, "--runs", "1")
+    benchmark_summary(ARGS, tmp_path, "--runs", "1")
     other = [a if a != "with,incremental" else "with" for a in ARGS]
     assert main([*other, "--runs", "1", "--out", str(tmp_path)]) == 2
     assert "differs in: methods" in capsys.readouterr().err
 
 
 def test_a_damaged_run_file_is_named_and_recomputed_with_resume(tmp_path: Path, capsys) -> None:
-    first = _benchmark(tmp_path, "--runs", "1")
+    first = benchmark_summary(ARGS, tmp_path, "--runs", "1")
     damaged = tmp_path / "runs" / "simple-maze" / "epsilon_greedy" / "run_0000.json"
     damaged.write_text('{"problem": ')
     assert main([*ARGS, "--runs", "1", "--out", str(tmp_path)]) == 2
     assert "run_0000.json" in capsys.readouterr().err
-    again = _benchmark(tmp_path, "--runs", "1", "--resume")
+    again = benchmark_summary(ARGS, tmp_path, "--runs", "1", "--resume")
     assert again["computed_runs"] == 1
     assert [c["total_steps"] for c in again["cells"]] == [c["total_steps"] for c in first["cells"]]
 
@@ -92,7 +85,7 @@ def test_a_damaged_run_file_is_named_and_recomputed_with_resume(tmp_path: Path, 
 def test_the_published_pivots_pool_runs_show_their_cells_and_refuse_two_runs_that_disagree(tmp_path: Path) -> None:
     from sb3_incrl.experiments import benchmark
 
-    three = _benchmark(tmp_path / "three", "--runs", "3")
+    three = benchmark_summary(ARGS, tmp_path / "three", "--runs", "3")
     one = json.loads(json.dumps(three))
     one["cells"] = [{**c, "method": "without", "runs": 1, "runs_never_optimal": 1} for c in three["cells"][:1]]
     cells = benchmark.pooled_cells([three, three, one])  # the same cell twice is one measurement

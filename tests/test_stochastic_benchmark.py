@@ -23,6 +23,8 @@ from sb3_incrl.experiments.limits import behaviour_policy, expected_episode_leng
 from sb3_incrl.experiments.problems import PROBLEMS, STOCHASTIC_PROBLEMS
 from sb3_incrl.experiments.stochastic_methods import StochasticProtocol, run_one_stochastic
 
+from conftest import benchmark_summary
+
 
 def _two_states():
     """State 0, action 0: ends (reward 1) or goes to 1, 1/2 each; action 1 stays. State 1, action 0: ends with 1/4
@@ -83,17 +85,8 @@ ARGS = ["benchmark", "--problems", "ns-cliffwalking-slip", "--methods", "with,in
         "--jobs", "1", "--no-progress"]
 
 
-def _benchmark(out: Path, *extra: str) -> dict:
-    """The summary, with the runs computed and resumed of ``timing.json``."""
-    assert main([*ARGS, *extra, "--out", str(out)]) == 0
-    with open(out / "summary.json") as handle:
-        summary = json.load(handle)
-    timing = json.loads((out / "timing.json").read_text())
-    return {**summary, "computed_runs": timing["computed"]["runs"], "resumed_runs": timing["resumed"]["runs"]}
-
-
 def test_a_stochastic_matrix_writes_files_that_load_back_and_resumes(tmp_path: Path, capsys) -> None:
-    summary = _benchmark(tmp_path, "--runs", "2")
+    summary = benchmark_summary(ARGS, tmp_path, "--runs", "2")
     assert summary["computed_runs"] == 2 and summary["config"]["explorations"] == ["epsilon_greedy"]
     cells = {c["method"]: c for c in summary["cells"]}
     problem, protocol = STOCHASTIC_PROBLEMS["ns-cliffwalking-slip"], StochasticProtocol(episodes=30)
@@ -120,7 +113,7 @@ def test_a_stochastic_matrix_writes_files_that_load_back_and_resumes(tmp_path: P
 
     run_file = tmp_path / "runs" / "ns-cliffwalking-slip" / "epsilon_greedy" / "run_0001.json"
     mtime = run_file.stat().st_mtime_ns
-    more = _benchmark(tmp_path, "--runs", "3")
+    more = benchmark_summary(ARGS, tmp_path, "--runs", "3")
     assert more["resumed_runs"] == 2 and more["computed_runs"] == 1 and run_file.stat().st_mtime_ns == mtime
 
 
