@@ -11,9 +11,9 @@ Wrong types raise ``TypeError``, wrong values ``ValueError``; a ``bool`` is neve
 from __future__ import annotations
 
 import math
-from collections.abc import Collection, Iterable
+from collections.abc import Callable, Collection, Iterable, Mapping
 from numbers import Integral, Real
-from typing import Any, Literal, NamedTuple, overload
+from typing import Any, Literal, NamedTuple, TypeVar, overload
 
 import numba as nb
 import numpy as np
@@ -94,6 +94,26 @@ def check_choice(name: str, value: Any, allowed: Any) -> Any:
     if not isinstance(value, str | int) or value not in allowed:
         raise ValueError(f"{name}={value!r} is unknown; allowed: {sorted(allowed)}")
     return value
+
+
+_Built = TypeVar("_Built")
+
+
+def from_spec(
+    spec: Any, kind: type[_Built], aliases: Mapping[str, Callable[[], _Built]], classes: Mapping[str, type[_Built]]
+) -> _Built | None:
+    """What a config's ``spec`` names: ``spec`` itself if it is a ``kind``, the object of an alias, or the class
+    a one-key mapping ``{name: {param: value}}`` names built with those parameters; None for anything else
+    (the caller says what is allowed)."""
+    if isinstance(spec, kind):
+        return spec
+    if isinstance(spec, str) and spec in aliases:
+        return aliases[spec]()
+    if isinstance(spec, dict) and len(spec) == 1:
+        ((name, params),) = spec.items()
+        if name in classes and isinstance(params, dict):
+            return classes[name](**params)
+    return None
 
 
 def check_members(what: str, names: Iterable[Any], allowed: Collection[Any], refusal: str = "is unknown") -> None:

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from sb3_incrl.core.change_test import DEFAULT_FALSE_ALARM_RATE, threshold
-from sb3_incrl.validation import NON_NEGATIVE, check_count, check_number
+from sb3_incrl.validation import NON_NEGATIVE, check_count, check_number, from_spec
 
 
 class Test:
@@ -92,14 +92,9 @@ TEST_CLASSES: dict[str, type[Test]] = dict(TEST_ALIASES)  # type: ignore[arg-typ
 
 def as_test(spec: Any) -> Test:
     """A test from an object, an alias or a one-key mapping ``{name: {param: value}}``."""
-    if isinstance(spec, Test):
-        return spec
-    if isinstance(spec, str) and spec in TEST_ALIASES:
-        return TEST_ALIASES[spec]()
-    if isinstance(spec, dict) and len(spec) == 1:
-        ((name, params),) = spec.items()
-        if name in TEST_CLASSES and isinstance(params, dict):
-            return TEST_CLASSES[name](**params)
+    test = from_spec(spec, Test, TEST_ALIASES, TEST_CLASSES)
+    if test is not None:
+        return test
     raise ValueError(
         f"test={spec!r} is unknown; allowed: a Test (ExactTest(reward_tolerance), ChangeTest(false_alarm_rate), "
         f"AutoTest(false_alarm_rate, reward_tolerance, min_evidence)), an alias {sorted(TEST_ALIASES)} or a mapping "

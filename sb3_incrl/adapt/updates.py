@@ -21,7 +21,7 @@ from sb3_incrl.core.neighbourhood import GraphIndex
 from sb3_incrl.core.optimism import NO_OPTIMISM, Optimism
 from sb3_incrl.core.propagation import inconsistent_pairs, propagate_changes
 from sb3_incrl.core.scheme import adapt_in_place, install_detection
-from sb3_incrl.validation import NON_NEGATIVE, POSITIVE, check_count, check_number
+from sb3_incrl.validation import NON_NEGATIVE, POSITIVE, check_count, check_number, from_spec
 
 
 class UpdateResult(NamedTuple):
@@ -236,14 +236,9 @@ UPDATE_CLASSES: dict[str, type[Update]] = dict(UPDATE_ALIASES)  # type: ignore[a
 
 def as_update(spec: Any) -> Update:
     """An update from an object, an alias or a one-key mapping ``{name: {param: value}}``."""
-    if isinstance(spec, Update):
-        return spec
-    if isinstance(spec, str) and spec in UPDATE_ALIASES:
-        return UPDATE_ALIASES[spec]()
-    if isinstance(spec, dict) and len(spec) == 1:
-        ((name, params),) = spec.items()
-        if name in UPDATE_CLASSES and isinstance(params, dict):
-            return UPDATE_CLASSES[name](**params)
+    update = from_spec(spec, Update, UPDATE_ALIASES, UPDATE_CLASSES)
+    if update is not None:
+        return update
     raise ValueError(
         f"update={spec!r} is unknown; allowed: an Update (Neighbourhood(m, theta, max_sweeps), Sweep(theta, "
         f"max_backups), Remeasure(plan)), an alias {sorted(UPDATE_ALIASES)} or a mapping {{name: {{parameter: value}}}}"
