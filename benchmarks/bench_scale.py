@@ -177,6 +177,12 @@ def peak_rss_mib() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KiB on Linux
 
 
+def run_in_own_process(script: str, *args: str) -> dict:
+    """``script --one ARGS`` in a fresh Python process, so that its peak RSS is its own: the JSON it printed last."""
+    out = subprocess.run([sys.executable, script, "--one", *args], check=True, capture_output=True, text=True)
+    return json.loads(out.stdout.splitlines()[-1])
+
+
 def run_world(size: int, drift: str) -> dict:
     """One world and one drift in this process, so that the peak RSS is this run's own."""
     baseline = warm_up()
@@ -242,9 +248,7 @@ def main() -> None:
     results = []
     for size in args.sizes:
         for drift in DRIFTS:
-            out = subprocess.run([sys.executable, __file__, "--one", str(size), drift], check=True,
-                                 capture_output=True, text=True)
-            results.append(json.loads(out.stdout.splitlines()[-1]))
+            results.append(run_in_own_process(__file__, str(size), drift))
             print(f"size {size} {drift}: peak RSS {results[-1]['peak_rss_mib']:.0f} MiB "
                   f"(after imports and warm-up {results[-1]['baseline_rss_mib']:.0f} MiB)"
                   + (f", bytes per pair {results[-1]['bytes_per_pair']}" if results[-1]["bytes_per_pair"] else ""),

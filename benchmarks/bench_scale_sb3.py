@@ -36,8 +36,6 @@ import argparse
 import csv
 import json
 import resource
-import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -51,6 +49,8 @@ from sb3_incrl.envs import greedy_path
 from sb3_incrl.envs.large import LargeGrid, model_of_table, solve_table
 from sb3_incrl.experiments.results import publish_table
 from sb3_incrl.jsonio import write_json_atomic
+
+from bench_scale import peak_rss_mib, run_in_own_process
 
 ROOT = Path(__file__).resolve().parent.parent
 GAMMA, THETA = 0.99, 1e-12
@@ -99,10 +99,6 @@ class DriftAtFirstStep(gym.Wrapper):
             self.env.unwrapped.add_obstacle(self.cell)
             self.done = True
         return self.env.step(action)
-
-
-def peak_rss_mib() -> float:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
 def status_mib() -> tuple[float, float]:
@@ -236,9 +232,7 @@ def main() -> None:
     results = []
     for size in args.sizes:
         for detector in STRATEGIES:
-            out = subprocess.run([sys.executable, __file__, "--one", str(size), detector], check=True,
-                                 capture_output=True, text=True)
-            results.append(json.loads(out.stdout.splitlines()[-1]))
+            results.append(run_in_own_process(__file__, str(size), detector))
             print(results[-1], flush=True)
     rows = [["states", "detector", "detector steps", "drift pairs", "neighbourhood pairs", "sweep backups",
              "adapt ms", "adapt CPU ms", "route optimal after", "peak RSS MiB"]]
