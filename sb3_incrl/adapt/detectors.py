@@ -42,12 +42,13 @@ class TableWorld:
         model: ModelArrays,
         rho: float,
         max_steps: int,
-        episode_steps: int | None,
+        episode_steps: int,
         tolerance: float,
         stall_factor: float,
     ):
-        cap = self.episode_steps if episode_steps is None else episode_steps
-        return detect_drift_on_table(self.table, model, rho, max_steps, cap, tolerance, self.rng, stall_factor)
+        return detect_drift_on_table(
+            self.table, model, rho, max_steps, episode_steps, tolerance, self.rng, stall_factor
+        )
 
     def local(self, model: ModelArrays, states: np.ndarray, radius: int, max_steps: int, tolerance: float):
         return detect_local_on_table(
@@ -82,13 +83,14 @@ class EnvWorld:
         model: ModelArrays,
         rho: float,
         max_steps: int,
-        episode_steps: int | None,
+        episode_steps: int,
         tolerance: float,
         stall_factor: float,
     ):
-        cap = self.episode_steps if episode_steps is None else episode_steps
         return self._run(
-            lambda env: detect_drift(env, model, rho, max_steps, cap, tolerance, self.rng, self.seed, stall_factor)
+            lambda env: detect_drift(
+                env, model, rho, max_steps, episode_steps, tolerance, self.rng, self.seed, stall_factor
+            )
         )
 
     def local(self, model: ModelArrays, states: np.ndarray, radius: int, max_steps: int, tolerance: float):
@@ -158,7 +160,8 @@ class Uniform(Detector):
         check_number("stall_factor", self.stall_factor, NON_NEGATIVE)
 
     def detect(self, world, model, surprise, tolerance):
-        found = world.uniform(model, self.rho, self.max_steps, self.episode_steps, tolerance, self.stall_factor)
+        cap = world.episode_steps if self.episode_steps is None else self.episode_steps
+        found = world.uniform(model, self.rho, self.max_steps, cap, tolerance, self.stall_factor)
         return merge_detections(surprise, found)
 
     def __str__(self) -> str:
