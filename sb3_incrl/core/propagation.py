@@ -109,7 +109,9 @@ def residual(q: np.ndarray, model: ModelArrays, x: int, gamma: float, opt: Optim
 
 
 @nb.njit(cache=True, _nrt=False, inline="always")  # a per-pair leaf: no reference counting
-def pair_residual(q: np.ndarray, model: ModelArrays, s: int, a: int, gamma: float, opt: Optimism) -> tuple[float, float]:
+def pair_residual(
+    q: np.ndarray, model: ModelArrays, s: int, a: int, gamma: float, opt: Optimism
+) -> tuple[float, float]:
     """:func:`residual` of pair (s, a) (a pass over every pair walks them without dividing flat indices)."""
     value = q[s, a] if model.count[s, a] == 0 else expected_backup(q, model, s, a, gamma)
     value = max(value, optimistic_value(q, model, opt, s, a, gamma))
@@ -251,7 +253,9 @@ def _propagate_arrays(
     opt = Optimism(last, now, kappa, base, cap)
     q_opt = opt if raised.shape[0] == 0 else Optimism(last, 0, 0.0, 0.0, np.inf)  # (kappa 0: no pair is optimistic)
     to, via = changed_edges(model, edges)
-    q_seeds = with_predecessors(model, index, _seeds(q, model, seeds, lagging, gamma, theta, rtol, atol, q_opt), to, via)
+    q_seeds = with_predecessors(
+        model, index, _seeds(q, model, seeds, lagging, gamma, theta, rtol, atol, q_opt), to, via
+    )
     written, computed, left, converged = _propagate(q, model, index, q_seeds, to, via, gamma, theta, rtol, atol,
                                                     max_backups, q_opt)  # fmt: skip
     if raised.shape[0] == 0:
