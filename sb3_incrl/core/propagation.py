@@ -102,17 +102,10 @@ def heap_pop(priority: np.ndarray, pair: np.ndarray, size: int) -> int:
 
 
 @nb.njit(cache=True, _nrt=False, inline="always")  # a per-pair leaf: no reference counting
-def residual(q: np.ndarray, model: ModelArrays, x: int, gamma: float, opt: Optimism) -> tuple[float, float]:
-    """(value of flat pair x, |value - Q(x)|): its expected backup, or Q(x) for a pair the model never recorded;
-    raised to its :func:`~sb3_incrl.core.optimism.optimistic_value` where that is larger."""
-    return pair_residual(q, model, x // q.shape[1], x % q.shape[1], gamma, opt)
-
-
-@nb.njit(cache=True, _nrt=False, inline="always")  # a per-pair leaf: no reference counting
-def pair_residual(
-    q: np.ndarray, model: ModelArrays, s: int, a: int, gamma: float, opt: Optimism
-) -> tuple[float, float]:
-    """:func:`residual` of pair (s, a) (a pass over every pair walks them without dividing flat indices)."""
+def residual(q: np.ndarray, model: ModelArrays, s: int, a: int, gamma: float, opt: Optimism) -> tuple[float, float]:
+    """(value of pair (s, a), |value - Q(s, a)|): its expected backup, or Q(s, a) for a pair the model never
+    recorded; raised to its :func:`~sb3_incrl.core.optimism.optimistic_value` where that is larger. The pair comes
+    as (s, a): dividing a flat index costs more than the backup in the loops over pairs."""
     value = q[s, a] if model.count[s, a] == 0 else expected_backup(q, model, s, a, gamma)
     value = max(value, optimistic_value(q, model, opt, s, a, gamma))
     return value, abs(value - q[s, a])
@@ -128,14 +121,14 @@ def negligible(change: float, value: float, old: float, theta: float, rtol: floa
 
 
 @nb.njit(cache=True, _nrt=False, inline="always")
-def check_and_queue(q, model, index, priority, pair, size, x, gamma, theta, rtol, atol, opt):
-    """Compute the backup of flat pair x; queue x (marked in ``index.listed``) if its change is not
+def check_and_queue(q, model, index, priority, pair, size, x, s, a, gamma, theta, rtol, atol, opt):
+    """Compute the backup of flat pair x = (s, a); queue x (marked in ``index.listed``) if its change is not
     :func:`negligible` (the heap has room).
 
     Returns (heap size, the change left behind: 0 if queued).
     """
-    value, change = residual(q, model, x, gamma, opt)
-    if negligible(change, value, q[x // q.shape[1], x % q.shape[1]], theta, rtol, atol):
+    value, change = residual(q, model, s, a, gamma, opt)
+    if negligible(change, value, q[s, a], theta, rtol, atol):
         return size, change
     index.listed[x] = True
     heap_insert(priority, pair, size, change, x)
@@ -177,7 +170,10 @@ def _queue_seeds(q, model, index, priority, pair, seeds, gamma, theta, rtol, ato
     left = 0.0
     for x in seeds:
         if not index.listed[x]:
-            size, change = check_and_queue(q, model, index, priority, pair, size, x, gamma, theta, rtol, atol, opt)
+            s, a = x // q.shape[1], x % q.shape[1]
+            size, change = check_and_queue(
+                q, model, index, priority, pair, size, x, s, a, gamma, theta, rtol, atol, opt
+            )
             computed += 1
             left = max(left, change)
     return size, computed, left
@@ -218,20 +214,27 @@ def _queue_loop(
         if not index.listed[x]:  # a stale duplicate of a pair already backed up
             continue
         index.listed[x] = False
-        value, change = residual(q, model, x, gamma, opt)
+        a = x - s * n_actions
+        value, change = residual(q, model, s, a, gamma, opt)
         computed += 1
-        if negligible(change, value, q[s, x % n_actions], theta, rtol, atol):
+        if negligible(change, value, q[s, a], theta, rtol, atol):
             left = max(left, change)
             continue
         before = row_max(q, s)
-        q[s, x % n_actions] = value
+        q[s, a] = value
         written += 1
         if row_max(q, s) == before:
             continue  # V(s) did not move: no predecessor's backup changed
         for k in range(n):
             p = predecessor(index, via, s, lo, k)
-            if not index.listed[p] and leads_to(model, p // n_actions, p % n_actions, s):
-                size, change = check_and_queue(q, model, index, priority, pair, size, p, gamma, theta, rtol, atol, opt)
+            if index.listed[p]:
+                continue
+            ps = p // n_actions
+            pa = p - ps * n_actions
+            if leads_to(model, ps, pa, s):
+                size, change = check_and_queue(
+                    q, model, index, priority, pair, size, p, ps, pa, gamma, theta, rtol, atol, opt
+                )
                 computed += 1
                 left = max(left, change)
     return size, computed, written, left, 0
@@ -312,7 +315,7 @@ def _lagging_into(q, model, gamma, theta, rtol, atol, opt, out) -> int:
     n_actions = q.shape[1]
     for s in range(q.shape[0]):
         for a in range(n_actions):
-            value, change = pair_residual(q, model, s, a, gamma, opt)
+            value, change = residual(q, model, s, a, gamma, opt)
             if not negligible(change, value, q[s, a], theta, rtol, atol):
                 out[n] = s * n_actions + a
                 n += 1
