@@ -9,9 +9,11 @@ every step of a run, not the cost of an adaptation. And the stationary slippery 
 learned for 100,000 steps first, where the default's automatic test is the statistical change test
 (and its continual sweep plans the varying records); the paper's exact test is not run there, the default
 without its continual sweep (``update=Sweep()``) is, to part the change test's cost from the sweep's. Per world,
-``--repeats`` rounds of: plain ``learn``, ``learn`` with ``IncrementalAdapt()`` (the default strategy), with
-``IncrementalAdapt.paper()``; the fastest round of each (in CPU time) is kept (the machine is shared), and the
-overhead is its per-step time over plain ``learn``'s, minus 1. Writes
+``--repeats`` rounds of (each variant on its own copy of the well-learned model, as in one long run): plain
+``learn``, ``learn`` with ``IncrementalAdapt()`` (the default strategy), with ``IncrementalAdapt.paper()``, and for
+scale the peers that plan at every step (``DynaQ``, ``DynaQPlus``, ``PrioritizedSweepingQ`` with the benchmarks'
+50 planning steps, started from the same Q and model); the fastest round of each (in CPU time) is kept (the
+machine is shared), and the overhead is its per-step time over plain ``learn``'s, minus 1. Writes
 ``docs/results/callback_overhead.csv`` (the table) and ``.json`` (the raw times).
 """
 
@@ -27,7 +29,7 @@ import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 
 import sb3_incrl.envs  # noqa: F401  (registers the worlds)
-from sb3_incrl import IncrementalAdapt, TabularQ
+from sb3_incrl import DynaQ, DynaQPlus, IncrementalAdapt, PrioritizedSweepingQ, TabularQ
 from sb3_incrl.adapt import Sweep
 from sb3_incrl.envs.large import LargeGrid, model_of_table, solve_table
 from sb3_incrl.jsonio import write_json_atomic
@@ -49,6 +51,14 @@ VARIANTS = {
     "+ IncrementalAdapt()": lambda: [IncrementalAdapt()],
     "+ IncrementalAdapt.paper()": lambda: [IncrementalAdapt.paper()],
     "+ IncrementalAdapt(update=Sweep())": lambda: [IncrementalAdapt(update=Sweep())],
+}
+
+
+#: the peers that plan at every real step, as the benchmarks run them (``BASELINES.planning_steps``: 50)
+PEERS = {
+    "DynaQ.learn (50 planning steps)": DynaQ,
+    "DynaQPlus.learn (50 planning steps)": DynaQPlus,
+    "PrioritizedSweepingQ.learn (50 planning steps)": PrioritizedSweepingQ,
 }
 
 
@@ -94,6 +104,14 @@ def well_learned(name: str) -> TabularQ:
     return model
 
 
+def copy_of(name: str, model: TabularQ, cls: type[TabularQ] = TabularQ) -> TabularQ:
+    """A ``cls`` learner on its own copy of world ``name``, with the Q of ``model`` and a copy of its model."""
+    peer = cls("TabularPolicy", world(name), gamma=GAMMA, exploration_initial_eps=0.1, exploration_final_eps=0.1, seed=0)
+    peer.q_table[:] = model.q_table
+    peer.env_model.arrays = type(model.env_model.arrays)(*(x.copy() for x in model.env_model.arrays))
+    return peer
+
+
 def seconds_per_step(model: TabularQ, make_callbacks, steps: int) -> float:
     callbacks = make_callbacks()
     started = time.process_time()  # CPU time: on a shared machine, waiting for a core is not a cost
@@ -104,15 +122,23 @@ def seconds_per_step(model: TabularQ, make_callbacks, steps: int) -> float:
 
 
 def measure(name: str, steps: int, repeats: int) -> dict[str, float]:
+    """The fastest round of each variant and peer. Each learns on its own copy of the well-learned model, so that
+    what a callback carries from one round to the next (the default's optimism: the waits of its pairs) is its own,
+    as in one long run, and not reset by another variant's callback in between."""
     model = well_learned(name)
-    model.learn(2_000)  # warm-up: compile and load every kernel once
     variants = {variant: VARIANTS[variant] for variant in WORLD_VARIANTS[name]}
-    for make in variants.values():
-        seconds_per_step(model, make, 500)
-    best = {variant: np.inf for variant in variants}
+    learners = {variant: copy_of(name, model) for variant in variants}
+    peers = {label: copy_of(name, model, cls) for label, cls in PEERS.items()}
+    for variant, make in variants.items():  # warm-up: compile and load every kernel once
+        seconds_per_step(learners[variant], make, 2_000)
+    for peer in peers.values():
+        seconds_per_step(peer, list, 2_000)
+    best = {variant: np.inf for variant in [*variants, *peers]}
     for _ in range(repeats):
         for variant, make in variants.items():
-            best[variant] = min(best[variant], seconds_per_step(model, make, steps))
+            best[variant] = min(best[variant], seconds_per_step(learners[variant], make, steps))
+        for label, peer in peers.items():
+            best[label] = min(best[label], seconds_per_step(peer, list, steps))
     return best
 
 
