@@ -11,7 +11,7 @@ import pytest
 
 from sb3_incrl.core.model import ModelArrays, empty_model, record_transition
 from sb3_incrl.core.neighbourhood import graph_index, neighbourhood
-from sb3_incrl.core.propagation import heap_pop, heap_push, propagate_changes
+from sb3_incrl.core.propagation import heap_pop, heap_push, inconsistent_pairs, propagate_changes
 from sb3_incrl.core.sweeping import sweep_in_place
 from sb3_incrl.core.table import TransitionTable
 from sb3_incrl.envs import greedy_path
@@ -296,3 +296,25 @@ def test_a_value_moved_before_the_propagation_reaches_the_predecessors() -> None
     assert q[1, 0] == 0.0 and q[1, 1] == 3.0
     assert q[0, 0] == pytest.approx(GAMMA * 3.0)  # V(1) fell from 4 to 3 before the propagation began
     assert result.backups == 2
+
+
+def test_lagging_seeds_are_the_pairs_q_lags_the_model_at(corridor: Change) -> None:
+    """``lagging=True`` starts also from every pair whose value is not the newest model's, found in the same call:
+    the same Q as seeding those pairs by hand (``inconsistent_pairs``), and Q* of the new table, where the changed
+    pairs alone leave a value Q-learning left behind (here: pairs far from the change, lowered by 1)."""
+    lagged = corridor.q_old.copy()
+    still = np.abs(corridor.q_star - corridor.q_old).max(axis=1) == 0  # states whose values the change does not move
+    successor = corridor.model.successor[:, :, 0]
+    away = corridor.recorded & still[:, None] & still[np.maximum(successor, 0)]
+    far = np.flatnonzero(away.reshape(-1))[::20][:5]
+    assert far.size == 5
+    lagged.reshape(-1)[far] -= 1.0
+    by_hand, at_once, changed_only = lagged.copy(), lagged.copy(), lagged.copy()
+    seeds = np.union1d(corridor.changed, inconsistent_pairs(by_hand, corridor.model, GAMMA, THETA))
+    propagate_changes(by_hand, corridor.model, seeds, GAMMA, THETA, 10**7)
+    result = propagate_changes(at_once, corridor.model, corridor.changed, GAMMA, THETA, 10**7, lagging=True)
+    propagate_changes(changed_only, corridor.model, corridor.changed, GAMMA, THETA, 10**7)
+    assert result.converged
+    np.testing.assert_array_equal(at_once, by_hand)
+    assert corridor.error(at_once) < 1e-4
+    assert corridor.error(changed_only) > 0.5  # the lowered pairs away from the change stay lowered
