@@ -86,6 +86,19 @@ def test_the_bonus_weight_is_in_units_of_the_largest_reward_and_an_untried_pair_
     assert refresh_every(40) == 100 and refresh_every(40_000) == 800
 
 
+def test_an_untried_pair_pays_what_a_step_pays_even_where_bumps_are_most_of_the_record() -> None:
+    # a corridor: each state has one move on and two walls; the walls' -100 is the most common reward by pairs
+    model = empty_model(4, 3)
+    for s in range(3):
+        record_transition(model, s, 0, 0.0, s + 1, False)
+        for a in (1, 2):
+            record_transition(model, s, a, -100.0, s, False)
+    assert bonus_weight(1e-3, model) == (pytest.approx(0.1), 0.0)
+    only_bumps = empty_model(2, 2)
+    record_transition(only_bumps, 0, 1, -100.0, 0, False)
+    assert bonus_weight(1e-3, only_bumps) == (pytest.approx(0.1), -100.0)
+
+
 def test_q_stays_the_record_values_and_the_learner_acts_on_the_raised_table() -> None:
     q, arrays = pretrained("sb3_incrl/SimpleMaze-v0")
     model = TabularQ("TabularPolicy", "sb3_incrl/SimpleMaze-v0", exploration_initial_eps=0.1, seed=0)

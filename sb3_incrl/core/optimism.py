@@ -11,16 +11,17 @@ record cannot tell whether a better route lies behind them:
 - a pair recorded as a **bump**: one outcome, back to its own state, not terminal (a wall that may have
   opened: what it pays if it has is the usual reward, not the bump's penalty).
 
-Each pays ``base``, the most common recorded reward, plus the bonus; it is valued as staying where it is,
-if that is worth more than what its record says; ``tau`` is the steps the pair has waited (an untried
-pair: since its state was first acted from, or since learning started). While the learned route is worth
-more than the bonus, nothing changes; the longer a pair waits, the more it is worth, until the learner
-goes and tries it. The value is the fixed point of that self-loop: ``c / (1 - gamma)`` when staying is the
-state's best choice (``c`` = base + bonus), else, for an untried pair, ``c + gamma * V_other`` (``V_other``
-the state's best other pair; a bump keeps its record's value until staying wins), and never more than
-``cap``, the most the learner has seen the world pay (the largest of Q's values and of the recorded
-|rewards|): the bonus grows without bound, and uncapped, after a long stationary phase every waiting pair
-would outbid every route (Dyna-Q+'s failure on LoCA).
+Each pays ``base``, the most common reward of the recorded pairs that are not bumps (what a step pays),
+plus the bonus; it is valued as staying where it is, if that is worth more than what its record says;
+``tau`` is the steps the pair has waited (an untried pair: since its state was first acted from, or since
+learning started). While the learned route is worth more than the bonus, nothing changes; the longer a
+pair waits, the more it is worth, until the learner goes and tries it. The value is the fixed point of
+that self-loop: ``c / (1 - gamma)`` when staying is the state's best choice (``c`` = base + bonus), else,
+for an untried pair, ``c + gamma * V_other`` (``V_other`` the state's best other pair; a bump keeps its
+record's value until staying wins), and never more than ``cap``, the most the learner has seen the world
+pay (the largest of Q's values and of the recorded |rewards|): the bonus grows without bound, and
+uncapped, after a long stationary phase every waiting pair would outbid every route (Dyna-Q+'s failure
+on LoCA).
 
 Every wall within reach is retried once its bonus outbids the route, which costs steps on every world
 whether or not a wall opened; so a bump retried and found still blocked waits ``BUMP_BACKOFF`` times
@@ -176,12 +177,25 @@ def optimism_cap(q: np.ndarray, kappa: float, optimism: float) -> float:
     return max(float(q.max()), kappa / optimism) if kappa else 0.0
 
 
+def bump_pairs(model: ModelArrays) -> np.ndarray:
+    """bool[S, A]: the recorded pairs whose record is a bump (:func:`~sb3_incrl.core.model.is_bump`, array-wise)."""
+    successor = model.successor
+    single = np.ones(model.count.shape, np.bool_) if successor.shape[2] == 1 else successor[..., 1] < 0
+    back = successor[..., 0] == np.arange(successor.shape[0])[:, None]
+    return (model.count > 0) & single & back & ~model.successor_terminal[..., 0]
+
+
 def bonus_weight(optimism: float, model: ModelArrays) -> tuple[float, float]:
-    """(kappa in reward units: ``optimism`` x the largest recorded |reward|, the most common recorded reward:
-    what an optimistic pair is assumed to pay); (0, 0) before anything is recorded. One pass over the pairs."""
+    """(kappa in reward units: ``optimism`` x the largest recorded |reward|, the most common reward of the recorded
+    pairs that are not bumps, what a step pays: what an optimistic pair is assumed to pay); (0, 0) before anything is
+    recorded. Bumps are left out of that count: in a corridor maze about half the pairs are walls, and a count over
+    every pair could make the bump's penalty the "usual" reward (the bonus then outgrows it only after ~10^5 steps).
+    Only bumps recorded: the most common of theirs. One pass over the pairs."""
     seen = model.count > 0
     if not seen.any():
         return 0.0, 0.0
     rewards = model.reward_sum[seen] / model.count[seen]
-    values, counts = np.unique(np.round(rewards, 9), return_counts=True)
+    moves = seen & ~bump_pairs(model)
+    usual = model.reward_sum[moves] / model.count[moves] if moves.any() else rewards
+    values, counts = np.unique(np.round(usual, 9), return_counts=True)
     return optimism * float(np.abs(rewards).max()), float(values[np.argmax(counts)])
