@@ -177,12 +177,15 @@ def optimism_cap(q: np.ndarray, kappa: float, optimism: float) -> float:
     return max(float(q.max()), kappa / optimism) if kappa else 0.0
 
 
+@nb.njit(cache=True)
 def bump_pairs(model: ModelArrays) -> np.ndarray:
-    """bool[S, A]: the recorded pairs whose record is a bump (:func:`~sb3_incrl.core.model.is_bump`, array-wise)."""
-    successor = model.successor
-    single = np.ones(model.count.shape, np.bool_) if successor.shape[2] == 1 else successor[..., 1] < 0
-    back = successor[..., 0] == np.arange(successor.shape[0])[:, None]
-    return (model.count > 0) & single & back & ~model.successor_terminal[..., 0]
+    """bool[S, A]: the recorded pairs whose record is a bump (:func:`~sb3_incrl.core.model.is_bump`)."""
+    n_states, n_actions = model.count.shape
+    out = np.zeros((n_states, n_actions), np.bool_)
+    for s in range(n_states):
+        for a in range(n_actions):
+            out[s, a] = model.count[s, a] > 0 and is_bump(model, s, a)
+    return out
 
 
 def bonus_weight(optimism: float, model: ModelArrays) -> tuple[float, float]:
