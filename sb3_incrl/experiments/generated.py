@@ -484,8 +484,9 @@ class Plan(NamedTuple):
     n: int
 
 
-#: candidates drawn per cell beyond ``n``, for worlds whose pre-training never reaches the optimum
-SPARE_FRACTION = 0.5
+#: candidates drawn per cell beyond ``n``, for worlds whose pre-training never reaches the optimum (on the held-out
+#: lakes about 2 in 3 do not: with 0.5, 10 of 30 candidates made the cells of `hole-on-route`)
+SPARE_FRACTION = 3.0
 
 
 def make_plan(
