@@ -256,26 +256,25 @@ def _propagate_arrays(
     opt = Optimism(last, now, kappa, base, cap)
     q_opt = opt if raised.shape[0] == 0 else Optimism(last, 0, 0.0, 0.0, np.inf)  # (kappa 0: no pair is optimistic)
     to, via = changed_edges(model, edges)
-    q_seeds = with_predecessors(
-        model, index, _seeds(q, model, seeds, lagging, gamma, theta, rtol, atol, q_opt), to, via
-    )
+    q_seeds = _table_seeds(q, model, index, seeds, lagging, to, via, gamma, theta, rtol, atol, q_opt)
     written, computed, left, converged = _propagate(q, model, index, q_seeds, to, via, gamma, theta, rtol, atol,
                                                     max_backups, q_opt)  # fmt: skip
     if raised.shape[0] == 0:
         return written, computed, left, converged, 0
-    if lagging:
-        q_seeds = with_predecessors(model, index, _seeds(raised, model, seeds, True, gamma, theta, rtol, atol, opt), to,
-                                    via)  # fmt: skip
-    more = _propagate(raised, model, index, q_seeds, to, via, gamma, theta, rtol, atol, max_backups, opt)[0]
+    raised_seeds = (
+        _table_seeds(raised, model, index, seeds, True, to, via, gamma, theta, rtol, atol, opt) if lagging else q_seeds
+    )
+    more = _propagate(raised, model, index, raised_seeds, to, via, gamma, theta, rtol, atol, max_backups, opt)[0]
     return written, computed, left, converged, more
 
 
 @nb.njit(cache=True)
-def _seeds(q, model, seeds, lagging, gamma, theta, rtol, atol, opt):
-    """``seeds``, with ``lagging`` followed by the pairs whose residual in ``q`` is not negligible."""
-    if not lagging:
-        return seeds
-    return np.concatenate((seeds, _inconsistent(q, model, gamma, theta, rtol, atol, opt)))
+def _table_seeds(q, model, index, seeds, lagging, to, via, gamma, theta, rtol, atol, opt):
+    """Where the propagation in table ``q`` starts: ``seeds`` (with ``lagging``, also the pairs whose residual in ``q``
+    is not negligible) and their states' recorded predecessors (:func:`with_predecessors`)."""
+    if lagging:
+        seeds = np.concatenate((seeds, _inconsistent(q, model, gamma, theta, rtol, atol, opt)))
+    return with_predecessors(model, index, seeds, to, via)
 
 
 @nb.njit(cache=True)
