@@ -19,6 +19,7 @@ import numpy as np
 import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.base_class import BaseAlgorithm, maybe_make_env
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList, ProgressBarCallback
 from stable_baselines3.common.env_util import is_wrapped
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.policies import BasePolicy
@@ -48,6 +49,17 @@ from sb3_incrl.validation import (
 from sb3_incrl.vec_env import TabularVecEnv
 
 SelfTabularQ = TypeVar("SelfTabularQ", bound="TabularQ")
+
+
+def last_callback(callback: BaseCallback) -> BaseCallback:
+    """The callback that runs last at each step: a ``CallbackList``'s last, the progress bar aside (it only
+    draws), looked for inside nested lists."""
+    while isinstance(callback, CallbackList):
+        working = [c for c in callback.callbacks if not isinstance(c, ProgressBarCallback)]
+        if not working:
+            return callback
+        callback = working[-1]
+    return callback
 
 
 #: the allowed range of each numeric hyperparameter (checked at construction and on load)
@@ -214,6 +226,11 @@ class TabularQ(BaseAlgorithm):
         self._adaptation_state_of: Callable[[], dict[str, Any]] | None = None
         #: saves a callback asked for during the current step, written once the step is learned
         self._saves_after_step: list[tuple[Any, ...]] | None = None
+        #: the callback that runs last at each step of the current ``learn``: the one that may record and learn a
+        #: step in its own compiled call (no callback runs between it and the update), see :meth:`step_learned`
+        self.last_callback: BaseCallback | None = None
+        #: (alpha, sum of |TD error|, first environment that did not fit) of the step that callback learned
+        self._learned: tuple[float, float, int] | None = None
 
     def _setup_model(self) -> None:
         self._setup_lr_schedule()
@@ -281,32 +298,36 @@ class TabularQ(BaseAlgorithm):
         total_timesteps, callback = self._setup_learn(
             total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar
         )
-        callback.on_training_start(locals(), globals())
-        assert self.env is not None and self._last_obs is not None
-        env = self.env
-        code = self._exploration_code()
-        obs = self.policy.state_indices(self._last_obs).reshape(-1)
-        while self.num_timesteps < total_timesteps:
-            self.exploration_rate = self.exploration_schedule(self._current_progress_remaining)
-            actions = self._select_actions(obs, code)
-            env_actions = self.policy.env_actions(actions)
-            env_obs, rewards, dones, infos = env.step(env_actions)
-            new_obs = self.policy.state_indices(env_obs)
-            check_finite_rewards(rewards, obs, actions, self.num_timesteps + 1)
-            self.num_timesteps += env.num_envs
-            callback.update_locals(locals())
-            self._saves_after_step = []
-            try:
-                continue_training = callback.on_step()
-                self._finish_step(obs, actions, rewards, new_obs, dones, infos, log_interval)
-                obs = new_obs
-                self._last_obs = cast(np.ndarray, env_obs)
-            finally:
-                saves, self._saves_after_step = self._saves_after_step, None
-            for args in saves:
-                self.save(*args)
-            if not continue_training:
-                break
+        self.last_callback, self._learned = last_callback(callback), None
+        try:
+            callback.on_training_start(locals(), globals())
+            assert self.env is not None and self._last_obs is not None
+            env = self.env
+            code = self._exploration_code()
+            obs = self.policy.state_indices(self._last_obs).reshape(-1)
+            while self.num_timesteps < total_timesteps:
+                self.exploration_rate = self.exploration_schedule(self._current_progress_remaining)
+                actions = self._select_actions(obs, code)
+                env_actions = self.policy.env_actions(actions)
+                env_obs, rewards, dones, infos = env.step(env_actions)
+                new_obs = self.policy.state_indices(env_obs)
+                check_finite_rewards(rewards, obs, actions, self.num_timesteps + 1)
+                self.num_timesteps += env.num_envs
+                callback.update_locals(locals())
+                self._saves_after_step = []
+                try:
+                    continue_training = callback.on_step()
+                    self._finish_step(obs, actions, rewards, new_obs, dones, infos, log_interval)
+                    obs = new_obs
+                    self._last_obs = cast(np.ndarray, env_obs)
+                finally:
+                    saves, self._saves_after_step = self._saves_after_step, None
+                for args in saves:
+                    self.save(*args)
+                if not continue_training:
+                    break
+        finally:  # (the chain holds the loop's locals and globals: not kept past learn, nor copied with the model)
+            self.last_callback, self._learned = None, None
         callback.on_training_end()
         return self
 
@@ -347,12 +368,17 @@ class TabularQ(BaseAlgorithm):
         infos: list[dict[str, Any]],
         any_done: bool,
     ) -> None:
-        """Record the transitions and apply the Q-learning update, for every environment."""
+        """Record the transitions and apply the Q-learning update, for every environment (unless the last
+        callback did, :meth:`step_learned`)."""
         next_obs, terminals = self.true_successors(new_obs, dones, infos)
-        alpha = self._learning_rate()
-        abs_td, stopped = learn_batch(
-            self.q_table, self.env_model.arrays, obs, actions, rewards, next_obs, terminals, alpha, self.gamma
-        )
+        learned, self._learned = self._learned, None
+        if learned is None:
+            alpha = self._learning_rate()
+            abs_td, stopped = learn_batch(
+                self.q_table, self.env_model.arrays, obs, actions, rewards, next_obs, terminals, alpha, self.gamma
+            )
+        else:
+            alpha, abs_td, stopped = learned
         start = 0
         while stopped >= 0:  # a pair met more next states than the model has slots: grow, go on
             self.env_model.grow()
@@ -374,6 +400,14 @@ class TabularQ(BaseAlgorithm):
         self._abs_td_sum += abs_td
         self._n_td += obs.shape[0]
         self._after_update(obs, actions, rewards, next_obs, terminals, dones)
+
+    def step_learned(self, alpha: float, abs_td: float, stopped: int) -> None:
+        """The last callback (:attr:`last_callback`) recorded and learned this step with ``alpha`` (the learning
+        rate now, ``_learning_rate()``) in its own compiled call, as the update would have: the update takes
+        its result (sum of |TD error|, first environment that did not fit the model or -1) instead. Saves one
+        compiled call a step: IncrementalAdapt judges a step against the record, and a quiet step is learned in
+        the same call."""
+        self._learned = (alpha, abs_td, stopped)
 
     def _select_actions(self, obs: np.ndarray, code: int) -> np.ndarray:
         """The behaviour policy's actions for one VecEnv step (a hook: policy reuse chooses otherwise), on
@@ -479,6 +513,8 @@ class TabularQ(BaseAlgorithm):
             "_saves_after_step",
             "_adaptation_state_of",
             "behaviour_q",
+            "last_callback",
+            "_learned",
         ]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:

@@ -35,7 +35,7 @@ from sb3_incrl.core.model import (
 from sb3_incrl.core.neighbourhood import GraphIndex, PairLog, graph_index
 from sb3_incrl.core.optimism import NO_OPTIMISM, Optimism, bonus_weight, note_steps, optimism_cap, refresh_every
 from sb3_incrl.core.rng import make_rng
-from sb3_incrl.core.step_test import DEPARTED, ENDED, NEW_EDGES, NOTED, VARIED, judge_steps, note_and_judge
+from sb3_incrl.core.step_test import DEPARTED, ENDED, NEW_EDGES, NOTED, VARIED, judge_and_learn, judge_steps
 from sb3_incrl.jsonio import write_json_atomic
 from sb3_incrl.validation import check_detector_spaces
 
@@ -51,6 +51,8 @@ MERGE_WINDOW = 10_000
 #: a continual update plans the pairs whose stochastic record the learner moved once this many are queued (one
 #: propagation call for a batch of steps: each step moves its pair's mean, mostly by less than theta)
 PLAN_BATCH = 32
+#: what the per-step call is given for the optimistic update's note when there is none (empty, typed as the real ones)
+NO_NOTE = (np.zeros((0, 0)), np.zeros((0, 0), np.int64))
 
 DetectorEnv = gym.Env | Callable[[], gym.Env]
 #: one vectorised step as the model records it: states, actions, rewards, next states, terminals
@@ -189,6 +191,8 @@ class IncrementalAdapt(BaseCallback):
         self._index: GraphIndex | None = None
         self._changed = PairLog()
         self._edges = np.full(1, -1, np.int64)
+        self._n_envs = 1  # the training env's number of environments (cached: SB3's ``training_env`` is a call)
+        self._runs_last = False  # whether this callback runs last in the current learn and reads no notice
         self._observed: ModelArrays | None = None
         self._shown_deterministic = False
         self._drift = np.zeros((0, 0), np.bool_)
@@ -261,14 +265,19 @@ class IncrementalAdapt(BaseCallback):
             self._next_check = now + check.every
         self._index, self._changed = graph_index(arrays), PairLog()  # kept while the model changes: O(pairs) once
         self._scratch(arrays)
-        self._edges = np.full(self.training_env.num_envs, -1, np.int64)
-        self._noted_pairs = np.empty(self.training_env.num_envs * self.model.q_table.shape[1] + 1, np.int64)
+        self._n_envs = self.training_env.num_envs
+        self._edges = np.full(self._n_envs, -1, np.int64)
+        self._noted_pairs = np.empty(self._n_envs * self.model.q_table.shape[1] + 1, np.int64)
         self._start_optimism(arrays)
         if self.strategy.update.continual and not self._swept:  # Q made the record's values, once per model
             self._plan(None)
             self._swept = True
         if isinstance(self.strategy.test, AutoTest) and self._monitor is None and record_varies(arrays):
             self._monitor = self._new_monitor()
+
+    def _on_training_start(self) -> None:
+        # a notice is read at every step, before the update
+        self._runs_last = self.model.last_callback is self and self.notice_key is None
 
     def state(self) -> dict[str, Any]:
         """What this callback carries from one step to the next, as plain data: the detector's random stream,
@@ -395,7 +404,7 @@ class IncrementalAdapt(BaseCallback):
         if asked:
             noted = self._noted_pairs
             self._new_pairs.extend(noted[: int(np.argmax(noted < 0))].tolist())
-        self._clock += self.training_env.num_envs
+        self._clock += self._n_envs
         if self._clock >= self._next_refresh:
             self._next_refresh = self._clock + refresh_every(self._last.size)
             self._bonus_at = self._clock
@@ -448,13 +457,13 @@ class IncrementalAdapt(BaseCallback):
     def _on_step(self) -> bool:
         exact = self._monitor is None  # (the change test, once it judges, judges every later step)
         if exact:  # judged first: an optimistic update's note is made in the same compiled call
-            step, code = self._judge(note=self._last is not None)
+            step, code = self._judge(note=self._last is not None, learn=self._learns_quiet_step())
         elif self._last is not None:
             self._note_step()
         if self._replan:
             self._replan_stochastic()
             if exact:  # judged again on the record the re-plan wrote
-                step, code = self._judge(note=False)
+                step, code = self._judge(note=False, learn=False)
         if self._new_pairs or len(self._moved_pairs) >= PLAN_BATCH:  # recorded after their step's callback
             self._plan(np.asarray(self._new_pairs + self._moved_pairs, np.int64))
             self._new_pairs, self._moved_pairs = [], []
@@ -473,19 +482,37 @@ class IncrementalAdapt(BaseCallback):
         self._notified = False
         return True
 
-    def _judge(self, note: bool) -> tuple[Step, int]:
-        """The exact test's judgement of this step (:func:`~sb3_incrl.core.step_test.judge_steps`): the step as
+    def _learns_quiet_step(self) -> bool:
+        """Whether a step the exact test finds nothing in may be recorded and learned in the judgement's call
+        (:meth:`~sb3_incrl.algorithm.TabularQ.step_learned`), exactly as the update would after this callback: it
+        runs last (no callback runs between it and the update) and none of its own work on Q, the record or the
+        raised table is due before the update (queued pairs to plan, a re-plan, the bonus's raise, a notice,
+        a check)."""
+        return (
+            self._runs_last
+            and not self._new_pairs
+            and not self._replan
+            and len(self._moved_pairs) < PLAN_BATCH
+            and (self._last is None or self._clock + self._n_envs < self._next_refresh)
+            and not self._notified
+            and (self.strategy.check is None or self.model.num_timesteps < self._next_check)
+        )
+
+    def _judge(self, note: bool, learn: bool) -> tuple[Step, int]:
+        """The exact test's judgement of this step (:func:`~sb3_incrl.core.step_test.judge_and_learn`): the step as
         judged and its bits; with ``note``, the optimistic update's note of the step's pairs in the same call,
-        then :meth:`_noted`."""
-        loc = self.locals
-        tolerance, arrays = self.strategy.test.reward_tolerance, self.model.env_model.arrays
+        then :meth:`_noted`; with ``learn``, a step with no bit recorded and learned in that call too."""
+        loc, model = self.locals, self.model
+        tolerance, arrays = self.strategy.test.reward_tolerance, model.env_model.arrays
         step = (loc["obs"], loc["actions"], loc["rewards"], loc["new_obs"], loc["dones"])
-        if note:
-            assert self._q_plus is not None and self._last is not None
-            noting = (self._q_plus, self._last, self._clock, self.model.gamma, self._noted_pairs)
-            code = note_and_judge(*arrays, *step, tolerance, True, self._edges, *noting)
-        else:
-            code = judge_steps(*arrays, *step, tolerance, True, self._edges)
+        behaviour, last = (self._q_plus, self._last) if note else NO_NOTE
+        alpha = model._learning_rate() if learn else 0.0
+        code, abs_td, stopped = judge_and_learn(
+            *arrays, *step, tolerance, self._edges, behaviour, last, self._clock, model.gamma, self._noted_pairs,
+            model.q_table, alpha,
+        )  # fmt: skip
+        if learn and not code:
+            model.step_learned(alpha, abs_td, stopped)
         asked = bool(code & NOTED)
         if code & ENDED:  # an episode ended: judge the true last states
             step = self._observed_step()

@@ -9,9 +9,12 @@ import gymnasium as gym
 import numpy as np
 import pytest
 from stable_baselines3 import PPO
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList, ProgressBarCallback
+from stable_baselines3.common.env_util import make_vec_env
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 from sb3_incrl import IncrementalAdapt, TabularQ
+from sb3_incrl.algorithm import last_callback
 from sb3_incrl.adapt import ExactTest, Neighbourhood, Uniform
 from sb3_incrl.core.model import empty_model
 from sb3_incrl.core.qlearning import EPSILON_GREEDY, run_episodes
@@ -150,6 +153,61 @@ def test_same_seed_same_adaptation() -> None:
 
     (q1, h1), (q2, h2) = run(), run()
     assert np.array_equal(q1, q2) and h1 == h2 and len(h1) == 1
+
+
+class CountedQ(TabularQ):
+    """TabularQ counting the steps a callback recorded and learned in its own compiled call."""
+
+    learned_by_callback = 0
+
+    def step_learned(self, alpha: float, abs_td: float, stopped: int) -> None:
+        self.learned_by_callback += 1
+        super().step_learned(alpha, abs_td, stopped)
+
+
+class AfterAdapt(BaseCallback):
+    """A callback after IncrementalAdapt: the update must then learn every step itself (this one runs in between)."""
+
+    def _on_step(self) -> bool:
+        return True
+
+
+@pytest.mark.filterwarnings("ignore:rich is experimental")
+@pytest.mark.parametrize("make", [IncrementalAdapt, IncrementalAdapt.paper], ids=["default", "paper"])
+@pytest.mark.parametrize("n_envs", [1, 2])
+def test_a_step_learned_in_the_judgement_call_is_the_update_s_step(make, n_envs: int) -> None:
+    """IncrementalAdapt last in the chain learns a quiet step in its judgement's compiled call: the same run, bit for
+    bit (Q, model, random stream, the drift's record), as when a callback after it leaves every step to the update."""
+
+    def run(extra: list[BaseCallback]) -> tuple[CountedQ, IncrementalAdapt]:
+        env = make_vec_env(lambda: drifting(MAZE, PAPER_DRIFT), n_envs=n_envs, seed=4)
+        model = CountedQ("TabularPolicy", env, learning_rate=ALPHA, exploration_initial_eps=EPSILON,
+                         exploration_final_eps=EPSILON, seed=4)  # fmt: skip
+        q, arrays = pretrained(MAZE, 4)
+        model.q_table[:] = q
+        model.env_model.arrays = arrays
+        adapt = make()
+        model.learn(3_000, callback=[adapt, *extra], progress_bar=not extra)  # (a bar after it: it only draws)
+        return model, adapt
+
+    (fused, by_call), (apart, by_update) = run([]), run([AfterAdapt()])
+    assert fused.last_callback is None  # (the chain is not kept past learn)
+    assert fused.learned_by_callback > 2_000 // n_envs and apart.learned_by_callback == 0
+    assert np.array_equal(fused.q_table, apart.q_table)
+    assert all(np.array_equal(x, y) for x, y in zip(fused.env_model.arrays, apart.env_model.arrays, strict=True))
+    assert np.array_equal(fused._rng, apart._rng) and fused._episode_num == apart._episode_num
+    drop = ("adapt_seconds",)
+    assert len(by_call.history) >= 1
+    assert [{k: v for k, v in r.items() if k not in drop} for r in by_call.history] == [
+        {k: v for k, v in r.items() if k not in drop} for r in by_update.history
+    ]
+
+
+def test_the_last_callback_is_the_chain_s_last_a_progress_bar_aside() -> None:
+    first, second = AfterAdapt(), AfterAdapt()
+    assert last_callback(CallbackList([first, CallbackList([second, ProgressBarCallback()])])) is second
+    assert last_callback(CallbackList([first, ProgressBarCallback()])) is first
+    assert last_callback(second) is second
 
 
 def test_trigger_pair_the_detector_missed_is_a_drift_pair_of_its_own() -> None:

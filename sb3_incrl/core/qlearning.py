@@ -130,8 +130,8 @@ def act_batch(q: np.ndarray, obs: np.ndarray, exploration: int, param: float, rn
     return actions
 
 
-@nb.njit(cache=True)
-def learn_batch(
+@nb.njit(cache=True, _nrt=False, inline="always")
+def learn_steps(
     q: np.ndarray,
     model: ModelArrays,
     obs: np.ndarray,
@@ -146,7 +146,9 @@ def learn_batch(
 
     Returns (sum of |TD error|, index of the first environment whose transition did not
     fit the model's successor slots, or -1). Environments from that index on are left
-    untouched so that the caller can grow the model and call again on the rest.
+    untouched so that the caller can grow the model and call again on the rest. Inlined into
+    ``learn_batch`` and into the adaptation callback's per-step call, which learns a quiet step
+    itself (:func:`~sb3_incrl.core.step_test.judge_and_learn`).
     """
     abs_td = 0.0
     for i in range(obs.shape[0]):
@@ -154,6 +156,22 @@ def learn_batch(
             return abs_td, i
         abs_td += abs(q_update(q, obs[i], actions[i], rewards[i], next_obs[i], terminals[i], alpha, gamma))
     return abs_td, -1
+
+
+@nb.njit(cache=True)
+def learn_batch(
+    q: np.ndarray,
+    model: ModelArrays,
+    obs: np.ndarray,
+    actions: np.ndarray,
+    rewards: np.ndarray,
+    next_obs: np.ndarray,
+    terminals: np.ndarray,
+    alpha: float,
+    gamma: float,
+) -> tuple[float, int]:
+    """:func:`learn_steps`, for ``TabularQ``'s update."""
+    return learn_steps(q, model, obs, actions, rewards, next_obs, terminals, alpha, gamma)
 
 
 @nb.njit(cache=True)

@@ -3,20 +3,22 @@
 For each environment's step: the exact drift test's verdict against the record
 (:func:`~sb3_incrl.core.model.drift_test`), and whether it adds an edge to the model's graph (a successor the record lacks), so that a kept
 predecessor index (:class:`~sb3_incrl.core.neighbourhood.GraphIndex`) knows the pairs that changed.
-The model's arrays are passed one by one: numba types a tuple of arrays in Python, several
-microseconds a call, and this runs at every step.
+A step it finds nothing in is recorded and learned in the same call (:func:`judge_and_learn`), so that
+such a step costs one compiled call, not two. The model's arrays are passed one by one: numba types a
+tuple of arrays in Python, several microseconds a call, and this runs at every step.
 """
 
 from __future__ import annotations
 
 # numba caches compiled code per source file, so a cached caller does not see a change to model.py's drift_test /
-# rewards_agree or to optimism.py's note_taken: this file is edited with them (last: the float32 absolute
-# tolerance, REWARD_ATOL; the optimistic update's note folded into the judgement)
+# rewards_agree, to optimism.py's note_taken or to qlearning.py's learn_steps: this file is edited with them (last:
+# a quiet step recorded and learned in the judgement's call, judge_and_learn)
 import numba as nb
 import numpy as np
 
 from sb3_incrl.core.model import DEPARTS, VARIES, ModelArrays, drift_test
 from sb3_incrl.core.optimism import note_taken
+from sb3_incrl.core.qlearning import learn_steps
 
 #: bits of :func:`judge_steps`' result: a step departs, meets a record that varies, adds an edge; an episode
 #: ended (nothing judged); the note asks for pairs to be propagated again
@@ -75,7 +77,7 @@ def judge_steps(
 
 
 @nb.njit(cache=True, _nrt=False)  # called at every step: no reference counting
-def note_and_judge(
+def judge_and_learn(
     count: np.ndarray,
     reward_sum: np.ndarray,
     reward_last: np.ndarray,
@@ -88,24 +90,37 @@ def note_and_judge(
     next_obs: np.ndarray,
     terminals: np.ndarray,
     tolerance: float,
-    stop_at_end: bool,
     edges: np.ndarray,
     behaviour: np.ndarray,
     last: np.ndarray,
     now: int,
     gamma: float,
     noted: np.ndarray,
-) -> int:
-    """An optimistic update's step in one compiled call: the step's pairs noted as taken at learner step ``now``
-    (:func:`~sb3_incrl.core.optimism.note_taken` on the table the learner acts on, ``behaviour``, and ``last``;
-    the pairs to propagate again written to ``noted``, then -1), then :func:`judge_steps`; its bits, with
-    ``NOTED`` if the note asked for pairs."""
+    q: np.ndarray,
+    alpha: float,
+) -> tuple[int, float, int]:
+    """A step's per-step work in one compiled call (each array a call passes costs about 0.1 us to unbox, so one
+    call that passes the record once beats three; flags too cost a slot each, so an empty ``behaviour`` and a zero
+    ``alpha`` say "no note", "no learning"): the optimistic update's note of the step's pairs as taken at learner
+    step ``now`` (:func:`~sb3_incrl.core.optimism.note_taken` on the table the learner acts on, ``behaviour``,
+    and ``last``; the pairs to propagate again written to ``noted``, then -1); the exact test's judgement
+    (:func:`judge_steps`, stopping at an episode's end); and, with ``alpha`` > 0, a step it finds nothing in (no
+    bit set) recorded and learned with ``alpha`` as ``TabularQ``'s update would
+    (:func:`~sb3_incrl.core.qlearning.learn_steps`). Returns (the bits, with ``NOTED`` if the note asked for
+    pairs; then, if the step was learned, its sum of |TD error| and first environment that did not fit, else
+    (0, -1))."""
     model = ModelArrays(count, reward_sum, reward_last, successor, successor_count, successor_terminal)
-    code = NOTED if note_taken(behaviour, model, last, obs, actions, now, gamma, noted) > 0 else 0
-    return code | judge_steps(
+    code = 0
+    if behaviour.size > 0 and note_taken(behaviour, model, last, obs, actions, now, gamma, noted) > 0:
+        code = NOTED
+    code |= judge_steps(
         count, reward_sum, reward_last, successor, successor_count, successor_terminal, obs, actions, rewards,
-        next_obs, terminals, tolerance, stop_at_end, edges,
+        next_obs, terminals, tolerance, True, edges,
     )  # fmt: skip
+    if alpha > 0.0 and code == 0:
+        abs_td, stopped = learn_steps(q, model, obs, actions, rewards, next_obs, terminals, alpha, gamma)
+        return code, abs_td, stopped
+    return code, 0.0, -1
 
 
 @nb.njit(cache=True, _nrt=False)
