@@ -2,7 +2,8 @@
 
     python benchmarks/bench_callback.py [--steps 20000] [--repeats 5]
 
-Worlds: the paper's Maze-v0 and a 100 x 100 ``LargeGrid`` warehouse, both deterministic and
+Worlds: the paper's Maze-v0, a 100 x 100 ``LargeGrid`` warehouse and the first held-out instance of two
+generated families (``sb3-incrl benchmark --suite generated``: a corridor maze, rooms), all deterministic and
 stationary, the learner started well-learned (Q and model of the true table) and acting
 epsilon-greedy (0.1), so every step is judged and none departs: this is the callback's cost on
 every step of a run, not the cost of an adaptation. And the stationary slippery FrozenLake 8x8,
@@ -13,7 +14,10 @@ without its continual sweep (``update=Sweep()``) is, to part the change test's c
 ``learn``, ``learn`` with ``IncrementalAdapt()`` (the default strategy), with ``IncrementalAdapt.paper()``, and for
 scale the peers that plan at every step (``DynaQ``, ``DynaQPlus``, ``PrioritizedSweepingQ`` with the benchmarks'
 50 planning steps, started from the same Q and model); the fastest round of each (in CPU time) is kept (the
-machine is shared), and the overhead is its per-step time over plain ``learn``'s, minus 1. Writes
+machine is shared), and the overhead is its per-step time over plain ``learn``'s, minus 1: the cost of a quiet
+stretch of steps. The work beside it, free of the machine's noise: the Q-values written from the model per step,
+over every round (the peers' planning; the default's continual plans, which now and then propagate a wall's raised
+bonus far, so a round that meets one is slower). Writes
 ``docs/results/callback_overhead.csv`` (the table) and ``.json`` (the raw times).
 """
 
@@ -31,7 +35,9 @@ from stable_baselines3.common.callbacks import BaseCallback
 import sb3_incrl.envs  # noqa: F401  (registers the worlds)
 from sb3_incrl import DynaQ, DynaQPlus, IncrementalAdapt, PrioritizedSweepingQ, TabularQ
 from sb3_incrl.adapt import Sweep
+from sb3_incrl.envs.generated import instances
 from sb3_incrl.envs.large import LargeGrid, model_of_table, solve_table
+from sb3_incrl.experiments.generated import SETS, Settings
 from sb3_incrl.jsonio import write_json_atomic
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -66,11 +72,12 @@ PEERS = {
 SLIPPERY = "FrozenLake 8x8, slippery"
 #: the default without its continual sweep (``Sweep(continual=True)``): in the slippery lake, the change test's share
 NO_SWEEP = "+ IncrementalAdapt(update=Sweep())"
+#: generated worlds (family, a drift placed on it): the world before the drift, the held-out set's first instance
+GENERATED = {"generated corridor maze": ("corridor-maze", "block-long"), "generated rooms": ("rooms", "block-short")}
 #: what runs on each world: the paper's exact test would take the slippery lake's outcomes for drifts; a continual
 #: sweep plans nothing in a deterministic world that does not change
 WORLD_VARIANTS = {
-    "Maze-v0": [v for v in VARIANTS if v != NO_SWEEP],
-    "LargeGrid 100 x 100": [v for v in VARIANTS if v != NO_SWEEP],
+    **{name: [v for v in VARIANTS if v != NO_SWEEP] for name in ("Maze-v0", "LargeGrid 100 x 100", *GENERATED)},
     SLIPPERY: [v for v in VARIANTS if v != "+ IncrementalAdapt.paper()"],
 }
 
@@ -80,6 +87,9 @@ def world(name: str) -> gym.Env:
         return gym.make("sb3_incrl/Maze-v0")
     if name == SLIPPERY:
         return gym.make("FrozenLake-v1", map_name="8x8", is_slippery=True)
+    if name in GENERATED:
+        instance = instances(*GENERATED[name], SETS["held-out"][0], 1)[0]
+        return instance.make_env(False, Settings().episode_steps)
     return gym.wrappers.TimeLimit(LargeGrid(size=100, seed=0), 10_000)
 
 
@@ -92,8 +102,8 @@ def well_learned(name: str) -> TabularQ:
     if name == SLIPPERY:
         model.learn(100_000, callback=IncrementalAdapt())
         return model
-    table = env.unwrapped.table() if name != "Maze-v0" else None
-    if table is None:
+    table = env.unwrapped.table() if name == "LargeGrid 100 x 100" else None
+    if table is None:  # a GridMaze
         from sb3_incrl.core.table import TransitionTable
 
         u = env.unwrapped
@@ -112,17 +122,24 @@ def copy_of(name: str, model: TabularQ, cls: type[TabularQ] = TabularQ) -> Tabul
     return peer
 
 
-def seconds_per_step(model: TabularQ, make_callbacks, steps: int) -> float:
+def backups_so_far(model: TabularQ, callbacks: list) -> int:
+    """Q-values written from the model: a planner's own count, or the callbacks' plans between changes."""
+    return int(getattr(model, "planning_backups", 0)) + sum(int(getattr(c, "planning_backups", 0)) for c in callbacks)
+
+
+def seconds_per_step(model: TabularQ, make_callbacks, steps: int) -> tuple[float, int]:
+    """(CPU seconds per step, Q-values written from the model) of ``steps`` steps of ``learn``."""
     callbacks = make_callbacks()
+    before = backups_so_far(model, callbacks)
     started = time.process_time()  # CPU time: on a shared machine, waiting for a core is not a cost
     model.learn(steps, callback=callbacks, reset_num_timesteps=False)
     elapsed = time.process_time() - started
     assert all(not c.history for c in callbacks), "a stationary world raised a drift"
-    return elapsed / steps
+    return elapsed / steps, backups_so_far(model, callbacks) - before
 
 
-def measure(name: str, steps: int, repeats: int) -> dict[str, float]:
-    """The fastest round of each variant and peer. Each learns on its own copy of the well-learned model, so that
+def measure(name: str, steps: int, repeats: int) -> tuple[dict[str, float], dict[str, float]]:
+    """The fastest round of each variant and peer, and its backups per step over every round. Each learns on its own copy of the well-learned model, so that
     what a callback carries from one round to the next (the default's optimism: the waits of its pairs) is its own,
     as in one long run, and not reset by another variant's callback in between."""
     model = well_learned(name)
@@ -133,13 +150,14 @@ def measure(name: str, steps: int, repeats: int) -> dict[str, float]:
         seconds_per_step(learners[variant], make, 2_000)
     for peer in peers.values():
         seconds_per_step(peer, list, 2_000)
-    best = {variant: np.inf for variant in [*variants, *peers]}
+    runs = {**{variant: (learners[variant], make) for variant, make in variants.items()},
+            **{label: (peer, list) for label, peer in peers.items()}}  # fmt: skip
+    best, backups = {label: np.inf for label in runs}, dict.fromkeys(runs, 0)
     for _ in range(repeats):
-        for variant, make in variants.items():
-            best[variant] = min(best[variant], seconds_per_step(learners[variant], make, steps))
-        for label, peer in peers.items():
-            best[label] = min(best[label], seconds_per_step(peer, list, steps))
-    return best
+        for label, (learner, make) in runs.items():
+            seconds, written = seconds_per_step(learner, make, steps)
+            best[label], backups[label] = min(best[label], seconds), backups[label] + written
+    return best, {label: n / (repeats * steps) for label, n in backups.items()}
 
 
 def main() -> None:
@@ -147,19 +165,19 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=20_000)
     parser.add_argument("--repeats", type=int, default=5)
     args = parser.parse_args()
-    raw, rows = {}, [["world", "learn", "us per step", "overhead"]]
+    raw, rows = {}, [["world", "learn", "us per step", "overhead", "backups per step"]]
     for name in WORLD_VARIANTS:
-        best = measure(name, args.steps, args.repeats)
-        raw[name] = best
+        best, backups = measure(name, args.steps, args.repeats)
+        raw[name] = {"seconds": best, "backups_per_step": backups}
         plain = best["TabularQ.learn"]
         for variant, seconds in best.items():
             overhead = "" if variant == "TabularQ.learn" else f"{100 * (seconds / plain - 1):+.1f} %"
-            rows.append([name, variant, f"{1e6 * seconds:.2f}", overhead])
+            rows.append([name, variant, f"{1e6 * seconds:.2f}", overhead, f"{backups[variant]:.2f}"])
     for row in rows:
         print(" | ".join(row))
     out = ROOT / "docs" / "results"
     out.mkdir(parents=True, exist_ok=True)
-    write_json_atomic(out / "callback_overhead.json", {"steps": args.steps, "repeats": args.repeats, "seconds": raw})
+    write_json_atomic(out / "callback_overhead.json", {"steps": args.steps, "repeats": args.repeats, "worlds": raw})
     with open(out / "callback_overhead.csv", "w", newline="") as f:
         csv.writer(f).writerows(rows)
 
