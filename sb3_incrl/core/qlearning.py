@@ -131,7 +131,7 @@ def act_batch(q: np.ndarray, obs: np.ndarray, exploration: int, param: float, rn
 
 
 @nb.njit(cache=True, _nrt=False, inline="always")
-def learn_steps(
+def learn_batch(
     q: np.ndarray,
     model: ModelArrays,
     obs: np.ndarray,
@@ -146,8 +146,8 @@ def learn_steps(
 
     Returns (sum of |TD error|, index of the first environment whose transition did not
     fit the model's successor slots, or -1). Environments from that index on are left
-    untouched so that the caller can grow the model and call again on the rest. Inlined into
-    ``learn_batch`` and into the adaptation callback's per-step call, which learns a quiet step
+    untouched so that the caller can grow the model and call again on the rest. ``TabularQ``'s
+    update calls it; the adaptation callback's per-step call inlines it, to learn a quiet step
     itself (:func:`~sb3_incrl.core.step_test.judge_and_learn`).
     """
     abs_td = 0.0
@@ -156,22 +156,6 @@ def learn_steps(
             return abs_td, i
         abs_td += abs(q_update(q, obs[i], actions[i], rewards[i], next_obs[i], terminals[i], alpha, gamma))
     return abs_td, -1
-
-
-@nb.njit(cache=True)
-def learn_batch(
-    q: np.ndarray,
-    model: ModelArrays,
-    obs: np.ndarray,
-    actions: np.ndarray,
-    rewards: np.ndarray,
-    next_obs: np.ndarray,
-    terminals: np.ndarray,
-    alpha: float,
-    gamma: float,
-) -> tuple[float, int]:
-    """:func:`learn_steps`, for ``TabularQ``'s update."""
-    return learn_steps(q, model, obs, actions, rewards, next_obs, terminals, alpha, gamma)
 
 
 @nb.njit(cache=True)

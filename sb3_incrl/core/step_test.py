@@ -11,14 +11,14 @@ tuple of arrays in Python, several microseconds a call, and this runs at every s
 from __future__ import annotations
 
 # numba caches compiled code per source file, so a cached caller does not see a change to model.py's drift_test /
-# rewards_agree, to optimism.py's note_taken or to qlearning.py's learn_steps: this file is edited with them (last:
+# rewards_agree, to optimism.py's note_taken or to qlearning.py's learn_batch: this file is edited with them (last:
 # a quiet step recorded and learned in the judgement's call, judge_and_learn)
 import numba as nb
 import numpy as np
 
 from sb3_incrl.core.model import DEPARTS, VARIES, ModelArrays, drift_test
 from sb3_incrl.core.optimism import note_taken
-from sb3_incrl.core.qlearning import learn_steps
+from sb3_incrl.core.qlearning import learn_batch
 
 #: bits of :func:`judge_steps`' result: a step departs, meets a record that varies, adds an edge; an episode
 #: ended (nothing judged); the note asks for pairs to be propagated again
@@ -106,7 +106,7 @@ def judge_and_learn(
     and ``last``; the pairs to propagate again written to ``noted``, then -1); the exact test's judgement
     (:func:`judge_steps`, stopping at an episode's end); and, with ``alpha`` > 0, a step it finds nothing in (no
     bit set) recorded and learned with ``alpha`` as ``TabularQ``'s update would
-    (:func:`~sb3_incrl.core.qlearning.learn_steps`). Returns (the bits, with ``NOTED`` if the note asked for
+    (:func:`~sb3_incrl.core.qlearning.learn_batch`). Returns (the bits, with ``NOTED`` if the note asked for
     pairs; then, if the step was learned, its sum of |TD error| and first environment that did not fit, else
     (0, -1))."""
     model = ModelArrays(count, reward_sum, reward_last, successor, successor_count, successor_terminal)
@@ -118,7 +118,7 @@ def judge_and_learn(
         next_obs, terminals, tolerance, True, edges,
     )  # fmt: skip
     if alpha > 0.0 and code == 0:
-        abs_td, stopped = learn_steps(q, model, obs, actions, rewards, next_obs, terminals, alpha, gamma)
+        abs_td, stopped = learn_batch(q, model, obs, actions, rewards, next_obs, terminals, alpha, gamma)
         return code, abs_td, stopped
     return code, 0.0, -1
 
