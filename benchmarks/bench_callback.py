@@ -1,6 +1,6 @@
 """What ``IncrementalAdapt`` adds to ``TabularQ.learn``'s per-step cost, measured in one run.
 
-    python benchmarks/bench_callback.py [--steps 20000] [--repeats 5]
+    python benchmarks/bench_callback.py [--steps 20000] [--repeats 15]
 
 Worlds: the paper's Maze-v0, a 100 x 100 ``LargeGrid`` warehouse and the first held-out instance of two
 generated families (``sb3-incrl benchmark --suite generated``: a corridor maze, rooms), all deterministic and
@@ -13,12 +13,13 @@ without its continual sweep (``update=Sweep()``) is, to part the change test's c
 ``--repeats`` rounds of (each variant on its own copy of the well-learned model, as in one long run): plain
 ``learn``, ``learn`` with ``IncrementalAdapt()`` (the default strategy), with ``IncrementalAdapt.paper()``, and for
 scale the peers that plan at every step (``DynaQ``, ``DynaQPlus``, ``PrioritizedSweepingQ`` with the benchmarks'
-50 planning steps, started from the same Q and model); the fastest round of each (in CPU time) is kept (the
-machine is shared), and the overhead is its per-step time over plain ``learn``'s, minus 1: the cost of a quiet
-stretch of steps. The work beside it, free of the machine's noise: the Q-values written from the model per step,
+50 planning steps, started from the same Q and model), timed in CPU time. A variant's overhead is the median over
+the rounds of its time over plain ``learn``'s in the same round, minus 1: the rounds are interleaved, so a slower
+spell of the shared machine slows both sides of a ratio, where the fastest rounds of two variants may come from
+different spells. Beside it, the work, free of the machine's noise: the Q-values written from the model per step
 over every round (the peers' planning; the default's continual plans, which now and then propagate a wall's raised
 bonus far, so a round that meets one is slower). Writes
-``docs/results/callback_overhead.csv`` (the table) and ``.json`` (the raw times).
+``docs/results/callback_overhead.csv`` (the table) and ``.json`` (every round's time).
 """
 
 from __future__ import annotations
@@ -138,10 +139,11 @@ def seconds_per_step(model: TabularQ, make_callbacks, steps: int) -> tuple[float
     return elapsed / steps, backups_so_far(model, callbacks) - before
 
 
-def measure(name: str, steps: int, repeats: int) -> tuple[dict[str, float], dict[str, float]]:
-    """The fastest round of each variant and peer, and its backups per step over every round. Each learns on its own copy of the well-learned model, so that
-    what a callback carries from one round to the next (the default's optimism: the waits of its pairs) is its own,
-    as in one long run, and not reset by another variant's callback in between."""
+def measure(name: str, steps: int, repeats: int) -> tuple[dict[str, list[float]], dict[str, float]]:
+    """Each round's seconds per step of each variant and peer, and their backups per step over every round. Each
+    learns on its own copy of the well-learned model, so that what a callback carries from one round to the next
+    (the default's optimism: the waits of its pairs) is its own, as in one long run, and not reset by another
+    variant's callback in between."""
     model = well_learned(name)
     variants = {variant: VARIANTS[variant] for variant in WORLD_VARIANTS[name]}
     learners = {variant: copy_of(name, model) for variant in variants}
@@ -152,27 +154,35 @@ def measure(name: str, steps: int, repeats: int) -> tuple[dict[str, float], dict
         seconds_per_step(peer, list, 2_000)
     runs = {**{variant: (learners[variant], make) for variant, make in variants.items()},
             **{label: (peer, list) for label, peer in peers.items()}}  # fmt: skip
-    best, backups = {label: np.inf for label in runs}, dict.fromkeys(runs, 0)
+    rounds: dict[str, list[float]] = {label: [] for label in runs}
+    backups = dict.fromkeys(runs, 0)
     for _ in range(repeats):
         for label, (learner, make) in runs.items():
             seconds, written = seconds_per_step(learner, make, steps)
-            best[label], backups[label] = min(best[label], seconds), backups[label] + written
-    return best, {label: n / (repeats * steps) for label, n in backups.items()}
+            rounds[label].append(seconds)
+            backups[label] += written
+    return rounds, {label: n / (repeats * steps) for label, n in backups.items()}
+
+
+def median_overhead(times: list[float], plain: list[float]) -> float:
+    """The median over rounds of a round's time over plain ``learn``'s in the same round, minus 1: the two ran
+    seconds apart, so a slower spell of the shared machine slows both."""
+    return float(np.median(np.asarray(times) / np.asarray(plain))) - 1.0
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=20_000)
-    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--repeats", type=int, default=15)
     args = parser.parse_args()
-    raw, rows = {}, [["world", "learn", "us per step", "overhead", "backups per step"]]
+    raw, rows = {}, [["world", "learn", "us per step (median round)", "overhead (median)", "backups per step"]]
     for name in WORLD_VARIANTS:
-        best, backups = measure(name, args.steps, args.repeats)
-        raw[name] = {"seconds": best, "backups_per_step": backups}
-        plain = best["TabularQ.learn"]
-        for variant, seconds in best.items():
-            overhead = "" if variant == "TabularQ.learn" else f"{100 * (seconds / plain - 1):+.1f} %"
-            rows.append([name, variant, f"{1e6 * seconds:.2f}", overhead, f"{backups[variant]:.2f}"])
+        rounds, backups = measure(name, args.steps, args.repeats)
+        raw[name] = {"seconds": rounds, "backups_per_step": backups}
+        plain = rounds["TabularQ.learn"]
+        for variant, times in rounds.items():
+            overhead = "" if variant == "TabularQ.learn" else f"{100 * median_overhead(times, plain):+.1f} %"
+            rows.append([name, variant, f"{1e6 * float(np.median(times)):.2f}", overhead, f"{backups[variant]:.2f}"])
     for row in rows:
         print(" | ".join(row))
     out = ROOT / "docs" / "results"
