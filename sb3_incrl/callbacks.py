@@ -14,7 +14,7 @@ import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_incrl.adapt.detectors import Detector, EnvWorld, NoDetector
-from sb3_incrl.adapt.strategy import Strategy
+from sb3_incrl.adapt.strategy import Periodic, Strategy
 from sb3_incrl.adapt.tests import AutoTest
 from sb3_incrl.adapt.updates import UpdateResult
 from sb3_incrl.algorithm import TabularQ
@@ -464,7 +464,7 @@ class IncrementalAdapt(BaseCallback):
             self._replan_stochastic()
             if exact:  # judged again on the record the re-plan wrote
                 step, code = self._judge(note=False, learn=False)
-        if self._new_pairs or len(self._moved_pairs) >= PLAN_BATCH:  # recorded after their step's callback
+        if self._plan_due():  # recorded after their step's callback
             self._plan(np.asarray(self._new_pairs + self._moved_pairs, np.int64))
             self._new_pairs, self._moved_pairs = [], []
         if not exact:
@@ -476,8 +476,8 @@ class IncrementalAdapt(BaseCallback):
             return True
         if self._notified or (self.notice_key is not None and self._noticed()):
             self.adapt(*step, cause="notice")
-        elif self.strategy.check is not None and self.model.num_timesteps >= self._next_check:
-            self._next_check = self.model.num_timesteps + self.strategy.check.every
+        elif (check := self._due_check()) is not None:
+            self._next_check = self.model.num_timesteps + check.every
             self.adapt(*step, cause="check")
         self._notified = False
         return True
@@ -490,13 +490,21 @@ class IncrementalAdapt(BaseCallback):
         a check)."""
         return (
             self._runs_last
-            and not self._new_pairs
+            and not self._plan_due()
             and not self._replan
-            and len(self._moved_pairs) < PLAN_BATCH
             and (self._last is None or self._clock + self._n_envs < self._next_refresh)
             and not self._notified
-            and (self.strategy.check is None or self.model.num_timesteps < self._next_check)
+            and self._due_check() is None
         )
+
+    def _plan_due(self) -> bool:
+        """Whether this step plans queued pairs before the update: new pairs of the record, or a batch of moved ones."""
+        return bool(self._new_pairs) or len(self._moved_pairs) >= PLAN_BATCH
+
+    def _due_check(self) -> Periodic | None:
+        """The periodic check if it runs at this step, else None."""
+        check = self.strategy.check
+        return check if check is not None and self.model.num_timesteps >= self._next_check else None
 
     def _judge(self, note: bool, learn: bool) -> tuple[Step, int]:
         """The exact test's judgement of this step (:func:`~sb3_incrl.core.step_test.judge_and_learn`): the step as
