@@ -76,6 +76,22 @@ def test_a_bump_retried_and_still_blocked_waits_backoff_times_longer() -> None:
     assert last[0, 0] == 400
 
 
+def test_a_step_asks_for_a_plan_only_for_a_new_state_or_a_bump_valued_above_its_record() -> None:
+    model = two_state_model()
+    record_transition(model, 0, 0, 0.0, 0, False)  # the move now varies: 1 (terminal, reward 1) or back to 0
+    last = np.zeros((2, 3), np.int64)
+    backup = 0.5 + 0.5 * GAMMA * 2.0  # half of reward 1, half of gamma x V(0) = 2 (the untried pair's)
+    q = np.array([[backup + 0.3, 1.5, 2.0], [0.0, 0.0, 0.0]])  # the moved pair above its record, the bump too
+    # the varying move stands above its record (its mean moved): the continual plan of moved records follows that
+    assert not note_pair(q, model, last, 0, 0, 10, GAMMA)
+    # the bump valued above its record (-1 + gamma x 2) by its bonus, which the step resets: its state planned again
+    assert note_pair(q, model, last, 0, 1, 10, GAMMA)
+    q[0, 1] = -1.0 + GAMMA * 2.0  # the bump at its record: nothing to plan
+    assert not note_pair(q, model, last, 0, 1, 20, GAMMA)
+    assert note_pair(q, model, last, 1, 0, 30, GAMMA)  # state 1 acted from for the first time: its pairs wait now
+    assert (last[1] == 30).all()
+
+
 def test_the_bonus_weight_is_in_units_of_the_largest_reward_and_an_untried_pair_pays_the_usual_one() -> None:
     model = empty_model(3, 2)
     for s in range(3):

@@ -98,14 +98,17 @@ BUMP_BACKOFF = 1000
 def note_pair(q: np.ndarray, model: ModelArrays, last: np.ndarray, s: int, a: int, now: int, gamma: float) -> bool:
     """Pair (s, a) taken at ``now``, before the record holds it; whether the values of s's pairs must be
     propagated again: s is acted from for the first time (its untried pairs start waiting, and become
-    optimistic), or the pair was valued above its record by its bonus, which the step has just reset (a bump
-    retried: for ``BUMP_BACKOFF`` times the wait it had)."""
+    optimistic), or the pair is a bump valued above its record by its bonus, which the step has just reset (a
+    bump retried waits ``BUMP_BACKOFF`` times the wait it had). Only a bump: any other recorded pair is valued
+    by its record alone, and one that stands above it lags a stochastic record's moving mean, which the
+    continual plan of moved records follows (asking here would plan at about every other step of such a world)."""
     first = not acted_from(model, s)
-    raised = not first and model.count[s, a] > 0 and q[s, a] > expected_backup(q, model, s, a, gamma)
+    bump = model.count[s, a] > 0 and is_bump(model, s, a)  # (a recorded pair: s was acted from)
+    raised = bump and q[s, a] > expected_backup(q, model, s, a, gamma)
     if first:
         for b in range(last.shape[1]):
             last[s, b] = now
-    if not first and model.count[s, a] > 0 and is_bump(model, s, a):
+    if bump:
         last[s, a] = max(last[s, a], now + (BUMP_BACKOFF - 1) * (now - last[s, a]))
     else:
         last[s, a] = now

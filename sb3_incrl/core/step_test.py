@@ -12,7 +12,7 @@ from __future__ import annotations
 
 # numba caches compiled code per source file, so a cached caller does not see a change to model.py's drift_test /
 # rewards_agree, to optimism.py's note_taken or to qlearning.py's learn_batch: this file is edited with them (last:
-# a quiet step recorded and learned in the judgement's call, judge_and_learn)
+# note_pair's "raised" asked only of a bump)
 import numba as nb
 import numpy as np
 

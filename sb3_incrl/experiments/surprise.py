@@ -51,6 +51,9 @@ SURPRISED = 1
 NEW_PAIR = 2
 REFRESH = 3
 
+# numba caches compiled code per source file, so a cached caller does not see a change to optimism.py's note_pair:
+# this file is edited with it (last: note_pair's "raised" asked only of a bump)
+
 
 @nb.njit(cache=True)
 def steps_until_surprise(
