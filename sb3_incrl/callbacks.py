@@ -457,7 +457,10 @@ class IncrementalAdapt(BaseCallback):
     def _on_step(self) -> bool:
         exact = self._monitor is None  # (the change test, once it judges, judges every later step)
         if exact:  # judged first: an optimistic update's note is made in the same compiled call
-            step, code = self._judge(note=self._last is not None, learn=self._learns_quiet_step())
+            quiet = self._learns_quiet_step()
+            step, code = self._judge(note=self._last is not None, learn=quiet)
+            if quiet and not code and not self._new_pairs:
+                return True  # learned in the judgement's call, and nothing else was due (_learns_quiet_step)
         elif self._last is not None:
             self._note_step()
         if self._replan:
