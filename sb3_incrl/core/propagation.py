@@ -102,11 +102,15 @@ def heap_pop(priority: np.ndarray, pair: np.ndarray, size: int) -> int:
 
 
 @nb.njit(cache=True, _nrt=False, inline="always")  # a per-pair leaf: no reference counting
-def residual(q: np.ndarray, model: ModelArrays, s: int, a: int, gamma: float, opt: Optimism) -> tuple[float, float]:
+def residual(
+    q: np.ndarray, model: ModelArrays, s: int, a: int, gamma: float, opt: Optimism, v: np.ndarray
+) -> tuple[float, float]:
     """(value of pair (s, a), |value - Q(s, a)|): its expected backup, or Q(s, a) for a pair the model never
-    recorded; raised to its :func:`~sb3_incrl.core.optimism.optimistic_value` where that is larger. The pair comes
-    as (s, a): dividing a flat index costs more than the backup in the loops over pairs."""
-    value = q[s, a] if model.count[s, a] == 0 else expected_backup(q, model, s, a, gamma)
+    recorded; raised to its :func:`~sb3_incrl.core.optimism.optimistic_value` where that is larger. The backup
+    bootstraps from ``v``'s rows: Q itself, or in a pass that writes nothing, V = max_a Q as a (S, 1) table
+    (the same maxima, found once per state instead of once per successor of every pair). The pair comes as
+    (s, a): dividing a flat index costs more than the backup in the loops over pairs."""
+    value = q[s, a] if model.count[s, a] == 0 else expected_backup(v, model, s, a, gamma)
     value = max(value, optimistic_value(q, model, opt, s, a, gamma))
     return value, abs(value - q[s, a])
 
@@ -127,7 +131,7 @@ def check_and_queue(q, model, index, priority, pair, size, x, s, a, gamma, theta
 
     Returns (heap size, the change left behind: 0 if queued).
     """
-    value, change = residual(q, model, s, a, gamma, opt)
+    value, change = residual(q, model, s, a, gamma, opt, q)
     if negligible(change, value, q[s, a], theta, rtol, atol):
         return size, change
     index.listed[x] = True
@@ -215,7 +219,7 @@ def _queue_loop(
             continue
         index.listed[x] = False
         a = x - s * n_actions
-        value, change = residual(q, model, s, a, gamma, opt)
+        value, change = residual(q, model, s, a, gamma, opt, q)
         computed += 1
         if negligible(change, value, q[s, a], theta, rtol, atol):
             left = max(left, change)
@@ -304,17 +308,21 @@ def _inconsistent(
     q: np.ndarray, model: ModelArrays, gamma: float, theta: float, rtol: float, atol: float, opt: Optimism
 ) -> np.ndarray:
     out = np.empty(q.size, np.int64)
-    return out[: _lagging_into(q, model, gamma, theta, rtol, atol, opt, out)]
+    v = np.empty((q.shape[0], 1))
+    return out[: _lagging_into(q, model, gamma, theta, rtol, atol, opt, out, v)]
 
 
 @nb.njit(cache=True, _nrt=False)  # the pass over every pair: no reference counting
-def _lagging_into(q, model, gamma, theta, rtol, atol, opt, out) -> int:
-    """Write into ``out`` the pairs whose residual is not :func:`negligible`; how many."""
+def _lagging_into(q, model, gamma, theta, rtol, atol, opt, out, v) -> int:
+    """Write into ``out`` the pairs whose residual is not :func:`negligible`; how many. ``v``: room for
+    max_a Q, (S, 1)."""
     n = 0
     n_actions = q.shape[1]
     for s in range(q.shape[0]):
+        v[s, 0] = row_max(q, s)
+    for s in range(q.shape[0]):
         for a in range(n_actions):
-            value, change = residual(q, model, s, a, gamma, opt)
+            value, change = residual(q, model, s, a, gamma, opt, v)
             if not negligible(change, value, q[s, a], theta, rtol, atol):
                 out[n] = s * n_actions + a
                 n += 1
