@@ -24,6 +24,7 @@ from stable_baselines3.common.env_util import is_wrapped
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.save_util import save_to_zip_file
+from stable_baselines3.common import utils as sb3_utils
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.common.utils import check_for_correct_spaces, safe_mean
 from stable_baselines3.common.vec_env import VecEnv
@@ -81,6 +82,19 @@ def checked_hyperparameters(values: Mapping[str, Any]) -> dict[str, Any]:
     }
     checked["exploration"] = check_choice("exploration", values["exploration"], EXPLORATIONS)
     return checked
+
+
+def is_constant_schedule(schedule: Schedule) -> bool:
+    """Whether ``schedule`` is SB3's schedule of a float (``FloatSchedule(ConstantSchedule(x))``, SB3 >= 2.6): its
+    value never changes. (Any other callable, or an older SB3's closure, is asked at every step.)"""
+    constant = getattr(sb3_utils, "ConstantSchedule", None)
+    wrapper = getattr(sb3_utils, "FloatSchedule", None)
+    return (
+        constant is not None
+        and wrapper is not None
+        and type(schedule) is wrapper
+        and type(getattr(schedule, "value_schedule", None)) is constant
+    )
 
 
 def check_learning_rate(learning_rate: Any) -> None:
@@ -231,6 +245,8 @@ class TabularQ(BaseAlgorithm):
         self.last_callback: BaseCallback | None = None
         #: (alpha, sum of |TD error|, first environment that did not fit) of the step that callback learned
         self._learned: tuple[float, float, int] | None = None
+        #: (a constant learning-rate schedule, its checked value): alpha at every step without calling it
+        self._constant_rate: tuple[Schedule | None, float] = (None, 0.0)
 
     def _setup_model(self) -> None:
         self._setup_lr_schedule()
@@ -348,7 +364,7 @@ class TabularQ(BaseAlgorithm):
         with the step recorded, exactly as an uninterrupted run would (skipping it would leave
         ``_last_obs`` behind the env and record a transition that never happened).
         """
-        any_done = bool(dones.any())
+        any_done = np.count_nonzero(dones) > 0  # (a C count: ndarray.any() is a ufunc reduction, ~1 us a step)
         self._train_step(obs, actions, rewards, new_obs, dones, infos, any_done)
         self._update_current_progress_remaining(self.num_timesteps, self._total_timesteps)
         if any_done:
@@ -455,13 +471,20 @@ class TabularQ(BaseAlgorithm):
         )
 
     def _learning_rate(self) -> float:
-        """alpha now: the schedule's value, refused unless in (0, 1] (NaN or 5.0 would poison the table)."""
-        alpha = self.lr_schedule(self._current_progress_remaining)
+        """alpha now: the schedule's value, refused unless in (0, 1] (NaN or 5.0 would poison the table). A constant
+        rate (SB3's schedule of a float) is checked once and then read back: it is asked for at every step, and
+        SB3's two nested schedule calls cost about 0.4 us."""
+        schedule = self.lr_schedule
+        if schedule is self._constant_rate[0]:
+            return self._constant_rate[1]
+        alpha = schedule(self._current_progress_remaining)
         if not 0.0 < alpha <= 1.0:
             raise ValueError(
                 f"the learning_rate schedule returned {alpha!r} at progress_remaining="
                 f"{self._current_progress_remaining:.6g} (timestep {self.num_timesteps}); allowed: {UNIT_OPEN_LOW}"
             )
+        if is_constant_schedule(schedule):
+            self._constant_rate = (schedule, alpha)
         return alpha
 
     def predict(
@@ -515,6 +538,7 @@ class TabularQ(BaseAlgorithm):
             "behaviour_q",
             "last_callback",
             "_learned",
+            "_constant_rate",
         ]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:

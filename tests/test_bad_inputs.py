@@ -131,6 +131,18 @@ def test_a_learning_rate_schedule_is_checked_when_evaluated(schedule, message) -
     assert np.isfinite(model.q_table).all() and np.abs(model.q_table).max() <= 1.0
 
 
+def test_a_constant_rate_is_read_back_as_the_schedule_would_give_it_and_a_new_schedule_is_asked_again() -> None:
+    constant = TabularQ("TabularPolicy", ScriptedEnv(), learning_rate=0.5, seed=3).learn(600)
+    called = TabularQ("TabularPolicy", ScriptedEnv(), learning_rate=lambda progress: 0.5, seed=3).learn(600)
+    assert np.array_equal(constant.q_table, called.q_table) and constant.q_table.max() > 0.4
+    constant.learning_rate = 0.25  # what SB3's load does with custom_objects={"learning_rate": ...}
+    constant._setup_lr_schedule()
+    assert constant._learning_rate() == 0.25
+    constant.lr_schedule = lambda progress: float("nan")  # a schedule set by hand is asked (and checked) again
+    with pytest.raises(ValueError, match="returned nan"):
+        constant.learn(10, reset_num_timesteps=False)
+
+
 def test_exploration_fraction_zero_means_the_final_value_at_once() -> None:
     model = TabularQ("TabularPolicy", ScriptedEnv(), exploration_fraction=0.0, exploration_final_eps=0.2, seed=0)
     assert model.exploration_rate == 0.2
