@@ -193,6 +193,7 @@ class IncrementalAdapt(BaseCallback):
         self._edges = np.full(1, -1, np.int64)
         self._n_envs = 1  # the training env's number of environments (cached: SB3's ``training_env`` is a call)
         self._runs_last = False  # whether this callback runs last in the current learn and reads no notice
+        self._q_table = np.empty((0, 0))  # the model's Q-table during a learn call
         self._observed: ModelArrays | None = None
         self._shown_deterministic = False
         self._drift = np.zeros((0, 0), np.bool_)
@@ -278,6 +279,7 @@ class IncrementalAdapt(BaseCallback):
     def _on_training_start(self) -> None:
         # a notice is read at every step, before the update
         self._runs_last = self.model.last_callback is self and self.notice_key is None
+        self._q_table = self.model.q_table  # (the policy's view, fixed for the learn call: a property at every step)
 
     def state(self) -> dict[str, Any]:
         """What this callback carries from one step to the next, as plain data: the detector's random stream,
@@ -520,7 +522,7 @@ class IncrementalAdapt(BaseCallback):
         alpha = model._learning_rate() if learn else 0.0
         code, abs_td, stopped = judge_and_learn(
             *arrays, *step, tolerance, self._edges, behaviour, last, self._clock, model.gamma, self._noted_pairs,
-            model.q_table, alpha,
+            self._q_table, alpha,
         )  # fmt: skip
         if learn and not code:
             model.step_learned(alpha, abs_td, stopped)
