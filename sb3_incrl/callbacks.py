@@ -35,7 +35,7 @@ from sb3_incrl.core.model import (
 from sb3_incrl.core.neighbourhood import GraphIndex, PairLog, graph_index
 from sb3_incrl.core.optimism import NO_OPTIMISM, Optimism, bonus_weight, note_steps, optimism_cap, refresh_every
 from sb3_incrl.core.rng import make_rng
-from sb3_incrl.core.step_test import DEPARTED, ENDED, NEW_EDGES, NOTED, VARIED, judge_and_learn, judge_steps
+from sb3_incrl.core.step_test import DEPARTED, NEW_EDGES, NOTED, VARIED, judge_and_learn
 from sb3_incrl.jsonio import write_json_atomic
 from sb3_incrl.validation import check_detector_spaces
 
@@ -517,7 +517,11 @@ class IncrementalAdapt(BaseCallback):
         then :meth:`_noted`; with ``learn``, a step with no bit recorded and learned in that call too."""
         loc, model = self.locals, self.model
         tolerance, arrays = self.strategy.test.reward_tolerance, model.env_model.arrays
-        step = (loc["obs"], loc["actions"], loc["rewards"], loc["new_obs"], loc["dones"])
+        dones = loc["dones"]
+        if np.count_nonzero(dones):  # an episode ended: its true last state, not the next episode's first
+            step = self._observed_step()
+        else:
+            step = (loc["obs"], loc["actions"], loc["rewards"], loc["new_obs"], dones)
         behaviour, last = (self._q_plus, self._last) if note else NO_NOTE
         alpha = model._learning_rate() if learn else 0.0
         code, abs_td, stopped = judge_and_learn(
@@ -527,9 +531,6 @@ class IncrementalAdapt(BaseCallback):
         if learn and not code:
             model.step_learned(alpha, abs_td, stopped)
         asked = bool(code & NOTED)
-        if code & ENDED:  # an episode ended: judge the true last states
-            step = self._observed_step()
-            code = judge_steps(*arrays, *step, tolerance, False, self._edges)
         if note:
             self._noted(asked)
         return step, code & ~NOTED

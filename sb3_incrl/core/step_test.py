@@ -12,7 +12,7 @@ from __future__ import annotations
 
 # numba caches compiled code per source file, so a cached caller does not see a change to model.py's drift_test /
 # rewards_agree, to optimism.py's note_taken or to qlearning.py's learn_batch: this file is edited with them (last:
-# note_pair's "raised" asked only of a bump)
+# an episode's last step judged once, with its true last state)
 import numba as nb
 import numpy as np
 
@@ -20,9 +20,9 @@ from sb3_incrl.core.model import DEPARTS, VARIES, ModelArrays, drift_test
 from sb3_incrl.core.optimism import note_taken
 from sb3_incrl.core.qlearning import learn_batch
 
-#: bits of :func:`judge_steps`' result: a step departs, meets a record that varies, adds an edge; an episode
-#: ended (nothing judged); the note asks for pairs to be propagated again
-DEPARTED, VARIED, NEW_EDGES, ENDED, NOTED = 1, 2, 4, 8, 16
+#: bits of :func:`judge_steps`' result: a step departs, meets a record that varies, adds an edge; the note asks for
+#: pairs to be propagated again
+DEPARTED, VARIED, NEW_EDGES, NOTED = 1, 2, 4, 16
 
 
 @nb.njit(cache=True, _nrt=False)
@@ -51,19 +51,11 @@ def judge_steps(
     next_obs: np.ndarray,
     terminals: np.ndarray,
     tolerance: float,
-    stop_at_end: bool,
     edges: np.ndarray,
 ) -> int:
-    """The bits above for one vectorised step; ``edges`` gets the flat pairs that add an edge, then -1.
-
-    ``stop_at_end``: return ``ENDED`` at once if a step ended an episode (``terminals`` are then
-    ``dones``, whose next observations are the next episode's: judge again with the true ones).
-    """
+    """The bits above for one vectorised step as the model records it (an episode's last step with its true last
+    state, not the next episode's first); ``edges`` gets the flat pairs that add an edge, then -1."""
     model = ModelArrays(count, reward_sum, reward_last, successor, successor_count, successor_terminal)
-    if stop_at_end:
-        for i in range(obs.shape[0]):
-            if terminals[i]:
-                return ENDED
     code = 0
     for i in range(obs.shape[0]):
         verdict = drift_test(model, obs[i], actions[i], rewards[i], next_obs[i], terminals[i], tolerance)
@@ -104,7 +96,7 @@ def judge_and_learn(
     ``alpha`` say "no note", "no learning"): the optimistic update's note of the step's pairs as taken at learner
     step ``now`` (:func:`~sb3_incrl.core.optimism.note_taken` on the table the learner acts on, ``behaviour``,
     and ``last``; the pairs to propagate again written to ``noted``, then -1); the exact test's judgement
-    (:func:`judge_steps`, stopping at an episode's end); and, with ``alpha`` > 0, a step it finds nothing in (no
+    (:func:`judge_steps`); and, with ``alpha`` > 0, a step it finds nothing in (no
     bit set) recorded and learned with ``alpha`` as ``TabularQ``'s update would
     (:func:`~sb3_incrl.core.qlearning.learn_batch`). Returns (the bits, with ``NOTED`` if the note asked for
     pairs; then, if the step was learned, its sum of |TD error| and first environment that did not fit, else
@@ -115,7 +107,7 @@ def judge_and_learn(
         code = NOTED
     code |= judge_steps(
         count, reward_sum, reward_last, successor, successor_count, successor_terminal, obs, actions, rewards,
-        next_obs, terminals, tolerance, True, edges,
+        next_obs, terminals, tolerance, edges,
     )  # fmt: skip
     if alpha > 0.0 and code == 0:
         abs_td, stopped = learn_batch(q, model, obs, actions, rewards, next_obs, terminals, alpha, gamma)
