@@ -302,7 +302,9 @@ class TabularQ(BaseAlgorithm):
 
         ``callback.on_step()`` runs after each vectorised step, before the update, with the
         loop's locals ``obs``, ``actions``, ``rewards``, ``new_obs``, ``dones`` and ``infos``
-        (as in SB3's off-policy loop, so a callback may still change the table the update uses).
+        (as in SB3's off-policy loop, so a callback may still change the table the update uses),
+        and ``next_obs``, ``terminals``: the step's next states and terminals as the model records
+        them (:meth:`true_successors`), found once for the callbacks and the update.
         A callback returning False stops ``learn`` after that step's update, so that
         ``learn(..., reset_num_timesteps=False)`` resumes from where the env is.
         ``obs``, ``actions`` and ``new_obs`` are table indices (0-based: for a
@@ -329,11 +331,13 @@ class TabularQ(BaseAlgorithm):
                 new_obs = self.policy.state_indices(env_obs)
                 check_finite_rewards(rewards, obs, actions, self.num_timesteps + 1)
                 self.num_timesteps += env.num_envs
+                any_done = np.count_nonzero(dones) > 0  # (a C count: ndarray.any() is a ufunc reduction, ~1 us)
+                next_obs, terminals = self.true_successors(new_obs, dones, infos) if any_done else (new_obs, dones)
                 callback.update_locals(locals())
                 self._saves_after_step = []
                 try:
                     continue_training = callback.on_step()
-                    self._finish_step(obs, actions, rewards, new_obs, dones, infos, log_interval)
+                    self._finish_step(obs, actions, rewards, next_obs, terminals, dones, infos, any_done, log_interval)
                     obs = new_obs
                     self._last_obs = cast(np.ndarray, env_obs)
                 finally:
@@ -352,9 +356,11 @@ class TabularQ(BaseAlgorithm):
         obs: np.ndarray,
         actions: np.ndarray,
         rewards: np.ndarray,
-        new_obs: np.ndarray,
+        next_obs: np.ndarray,
+        terminals: np.ndarray,
         dones: np.ndarray,
         infos: list[dict[str, Any]],
+        any_done: bool,
         log_interval: int | None,
     ) -> None:
         """Record and learn the step just taken, then count its finished episodes.
@@ -364,12 +370,11 @@ class TabularQ(BaseAlgorithm):
         with the step recorded, exactly as an uninterrupted run would (skipping it would leave
         ``_last_obs`` behind the env and record a transition that never happened).
         """
-        any_done = np.count_nonzero(dones) > 0  # (a C count: ndarray.any() is a ufunc reduction, ~1 us a step)
-        self._train_step(obs, actions, rewards, new_obs, dones, infos, any_done)
+        self._train_step(obs, actions, rewards, next_obs, terminals, dones)
         self._update_current_progress_remaining(self.num_timesteps, self._total_timesteps)
         if any_done:
             self._update_info_buffer(infos, dones)
-            for _ in range(int(dones.sum())):
+            for _ in range(np.count_nonzero(dones)):
                 self._episode_num += 1
                 if log_interval is not None and self._episode_num % log_interval == 0:
                     self.dump_logs()
@@ -379,14 +384,12 @@ class TabularQ(BaseAlgorithm):
         obs: np.ndarray,
         actions: np.ndarray,
         rewards: np.ndarray,
-        new_obs: np.ndarray,
+        next_obs: np.ndarray,
+        terminals: np.ndarray,
         dones: np.ndarray,
-        infos: list[dict[str, Any]],
-        any_done: bool,
     ) -> None:
-        """Record the transitions and apply the Q-learning update, for every environment (unless the last
-        callback did, :meth:`step_learned`)."""
-        next_obs, terminals = self.true_successors(new_obs, dones, infos)
+        """Record the transitions (next states and terminals as :meth:`true_successors` gives them) and apply the
+        Q-learning update, for every environment (unless the last callback did, :meth:`step_learned`)."""
         learned, self._learned = self._learned, None
         if learned is None:
             alpha = self._learning_rate()

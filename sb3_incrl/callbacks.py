@@ -427,9 +427,8 @@ class IncrementalAdapt(BaseCallback):
 
     def _observed_step(self) -> Step:
         """This vectorised step as the model will record it: (s, a, r, s', terminal) per environment."""
-        loc = self.locals
-        next_obs, terminals = self.model.true_successors(loc["new_obs"], loc["dones"], loc["infos"])
-        return loc["obs"], loc["actions"], loc["rewards"], next_obs, terminals
+        loc = self.locals  # (TabularQ.learn finds the true successors once, for the callbacks and the update)
+        return loc["obs"], loc["actions"], loc["rewards"], loc["next_obs"], loc["terminals"]
 
     def _plan(self, pairs: np.ndarray | None) -> None:
         """A continual update between changes: the record's new pairs (None: every lagging pair) propagated, in Q
@@ -517,11 +516,7 @@ class IncrementalAdapt(BaseCallback):
         then :meth:`_noted`; with ``learn``, a step with no bit recorded and learned in that call too."""
         loc, model = self.locals, self.model
         tolerance, arrays = self.strategy.test.reward_tolerance, model.env_model.arrays
-        dones = loc["dones"]
-        if np.count_nonzero(dones):  # an episode ended: its true last state, not the next episode's first
-            step = self._observed_step()
-        else:
-            step = (loc["obs"], loc["actions"], loc["rewards"], loc["new_obs"], dones)
+        step = (loc["obs"], loc["actions"], loc["rewards"], loc["next_obs"], loc["terminals"])  # _observed_step
         behaviour, last = (self._q_plus, self._last) if note else NO_NOTE
         alpha = model._learning_rate() if learn else 0.0
         code, abs_td, stopped = judge_and_learn(
