@@ -18,13 +18,13 @@ from typing import Any, ClassVar, NamedTuple, TypeVar, cast
 import numpy as np
 import torch as th
 from gymnasium import spaces
+from stable_baselines3.common import utils as sb3_utils
 from stable_baselines3.common.base_class import BaseAlgorithm, maybe_make_env
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList, ProgressBarCallback
 from stable_baselines3.common.env_util import is_wrapped
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.save_util import save_to_zip_file
-from stable_baselines3.common import utils as sb3_utils
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.common.utils import check_for_correct_spaces, safe_mean
 from stable_baselines3.common.vec_env import VecEnv
@@ -331,7 +331,7 @@ class TabularQ(BaseAlgorithm):
                 new_obs = self.policy.state_indices(env_obs)
                 check_finite_rewards(rewards, obs, actions, self.num_timesteps + 1)
                 self.num_timesteps += env.num_envs
-                any_done = np.count_nonzero(dones) > 0  # (a C count: ndarray.any() is a ufunc reduction, ~1 us)
+                any_done = bool(np.count_nonzero(dones))  # (a C count: ndarray.any() is a ufunc reduction, ~1 us)
                 next_obs, terminals = self.true_successors(new_obs, dones, infos) if any_done else (new_obs, dones)
                 callback.update_locals(locals())
                 self._saves_after_step = []

@@ -514,9 +514,9 @@ class IncrementalAdapt(BaseCallback):
         """The exact test's judgement of this step (:func:`~sb3_incrl.core.step_test.judge_and_learn`): the step as
         judged and its bits; with ``note``, the optimistic update's note of the step's pairs in the same call,
         then :meth:`_noted`; with ``learn``, a step with no bit recorded and learned in that call too."""
-        loc, model = self.locals, self.model
+        model = self.model
         tolerance, arrays = self.strategy.test.reward_tolerance, model.env_model.arrays
-        step = (loc["obs"], loc["actions"], loc["rewards"], loc["next_obs"], loc["terminals"])  # _observed_step
+        step = self._observed_step()
         behaviour, last = (self._q_plus, self._last) if note else NO_NOTE
         alpha = model._learning_rate() if learn else 0.0
         code, abs_td, stopped = judge_and_learn(

@@ -22,7 +22,7 @@ from sb3_incrl.core.qlearning import learn_batch
 
 #: bits of :func:`judge_steps`' result: a step departs, meets a record that varies, adds an edge; the note asks for
 #: pairs to be propagated again
-DEPARTED, VARIED, NEW_EDGES, NOTED = 1, 2, 4, 16
+DEPARTED, VARIED, NEW_EDGES, NOTED = 1, 2, 4, 8
 
 
 @nb.njit(cache=True, _nrt=False)
