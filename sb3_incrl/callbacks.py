@@ -456,21 +456,22 @@ class IncrementalAdapt(BaseCallback):
         )
 
     def _on_step(self) -> bool:
-        exact = self._monitor is None  # (the change test, once it judges, judges every later step)
-        if exact:  # judged first: an optimistic update's note is made in the same compiled call
+        monitor = self._monitor
+        exact = monitor is None  # (the change test, once it judges, judges every later step)
+        if monitor is None:  # judged first: an optimistic update's note is made in the same compiled call
             quiet = self._learns_quiet_step()
             step, code = self._judge(note=self._last is not None, learn=quiet)
             if quiet and not code and not self._new_pairs:
                 return True  # learned in the judgement's call, and nothing else was due (_learns_quiet_step)
+        elif self._learns_quiet_step() and monitor.idle():
+            return self._test_quiet_step()
         elif self._last is not None:
             self._note_step()
         if self._replan:
             self._replan_stochastic()
             if exact:  # judged again on the record the re-plan wrote
                 step, code = self._judge(note=False, learn=False)
-        if self._plan_due():  # recorded after their step's callback
-            self._plan(np.asarray(self._new_pairs + self._moved_pairs, np.int64))
-            self._new_pairs, self._moved_pairs = [], []
+        self._plan_queued()
         if not exact:
             if self._notified or (self.notice_key is not None and self._noticed()):
                 self._warn_notice()
@@ -487,19 +488,55 @@ class IncrementalAdapt(BaseCallback):
         return True
 
     def _learns_quiet_step(self) -> bool:
-        """Whether a step the exact test finds nothing in may be recorded and learned in the judgement's call
+        """Whether a step its test finds nothing in may be recorded and learned in the test's call
         (:meth:`~sb3_incrl.algorithm.TabularQ.step_learned`), exactly as the update would after this callback: it
         runs last (no callback runs between it and the update) and none of its own work on Q, the record or the
         raised table is due before the update (queued pairs to plan, a re-plan, the bonus's raise, a notice,
-        a check)."""
+        a check: only the exact test runs one)."""
         return (
             self._runs_last
             and not self._plan_due()
             and not self._replan
             and (self._last is None or self._clock + self._n_envs < self._next_refresh)
             and not self._notified
-            and self._due_check() is None
+            and (self._monitor is not None or self._due_check() is None)
         )
+
+    def _test_quiet_step(self) -> bool:
+        """A step of the change test with nothing due (:meth:`_learns_quiet_step`) and nothing to flush: the
+        optimistic update's note, the test and, when neither finds anything, the step's learning, in one compiled
+        call (:meth:`~sb3_incrl.core.change_test.ChangeMonitor.observe_quiet`); then, as at any step, the plan of
+        the pairs the note asked for and this step's pairs queued (:meth:`_statistical_step`)."""
+        model, monitor = self.model, self._monitor
+        assert monitor is not None  # the change test runs
+        behaviour, last = NO_NOTE if self._last is None or self._q_plus is None else (self._q_plus, self._last)
+        alpha = model._learning_rate()
+        model.env_model.arrays, asked, learned = monitor.observe_quiet(
+            model.env_model.arrays, *self._observed_step(), _doubled, (behaviour, last, self._clock, self._noted_pairs),
+            self._q_table, alpha, model.gamma,
+        )  # fmt: skip
+        if learned is not None:
+            model.step_learned(alpha, *learned)
+        if self._last is not None:
+            self._noted(asked > 0)
+        self._plan_queued()
+        if self.strategy.update.continual:
+            self._queue_tested(monitor)
+        return True
+
+    def _plan_queued(self) -> None:
+        """The queued pairs planned, if a plan is due (:meth:`_plan_due`): they were recorded after their step's
+        callback."""
+        if self._plan_due():
+            self._plan(np.asarray(self._new_pairs + self._moved_pairs, np.int64))
+            self._new_pairs, self._moved_pairs = [], []
+
+    def _queue_tested(self, monitor: ChangeMonitor) -> None:
+        """A continual update: the pairs of the step the change test just tested queued for a plan, and its new
+        edges told to the index (what :meth:`_queue_moves` and :meth:`_judged` do for the exact test)."""
+        self._moved_pairs.extend(monitor.pairs.tolist())
+        if monitor.edges[0] >= 0:
+            self._new_edges(monitor.edges)
 
     def _plan_due(self) -> bool:
         """Whether this step plans queued pairs before the update: new pairs of the record, or a batch of moved ones."""
@@ -713,9 +750,7 @@ class IncrementalAdapt(BaseCallback):
         change = None if drift is None else self._adapt_to_change(drift)
         self.model.env_model.arrays = monitor.observe(self.model.env_model.arrays, *step, _doubled)
         if queue:
-            self._moved_pairs.extend(monitor.pairs.tolist())  # (what _queue_moves computes, written by the test)
-            if monitor.edges[0] >= 0:
-                self._new_edges(monitor.edges)
+            self._queue_tested(monitor)
         if change is not None:
             self._record_change(monitor.cause, *change)
         return True

@@ -21,6 +21,7 @@ from sb3_incrl.core.qlearning import EPSILON_GREEDY, run_episodes
 from sb3_incrl.core.table import TransitionTable
 from sb3_incrl.core.rng import make_rng
 from sb3_incrl.envs import DriftSchedule
+from sb3_incrl.envs.toy_text import ToyTextDrifts
 
 from conftest import StopOnOptimalPath, Table, drifted_env, greedy_steps, pretrained, table_of
 
@@ -198,6 +199,37 @@ def test_a_step_learned_in_the_judgement_call_is_the_update_s_step(make, n_envs:
     assert np.array_equal(fused._rng, apart._rng) and fused._episode_num == apart._episode_num
     drop = ("adapt_seconds",)
     assert len(by_call.history) >= 1
+    assert [{k: v for k, v in r.items() if k not in drop} for r in by_call.history] == [
+        {k: v for k, v in r.items() if k not in drop} for r in by_update.history
+    ]
+
+
+@pytest.mark.parametrize("n_envs", [1, 2])
+def test_a_step_learned_in_the_change_test_s_call_is_the_update_s_step(n_envs: int) -> None:
+    """Under the change test (a slippery lake: the default's automatic test turns statistical), IncrementalAdapt last
+    in the chain makes the optimistic note, the test and the learning of a quiet step one compiled call: the same
+    run, bit for bit, as when a callback after it leaves every step to the update, through a slip change it finds."""
+
+    def run(extra: list[BaseCallback]) -> tuple[CountedQ, IncrementalAdapt]:
+        def lake() -> gym.Env:
+            lake = ToyTextDrifts(gym.make("FrozenLake-v1", map_name="8x8", is_slippery=True))
+            return DriftSchedule(lake, drifts=[{"at_timestep": 3_000, "kind": "set_slip", "p": 0.0}])
+
+        env = make_vec_env(lake, n_envs=n_envs, seed=2)
+        model = CountedQ("TabularPolicy", env, learning_rate=ALPHA, gamma=0.95, exploration_initial_eps=EPSILON,
+                         exploration_final_eps=EPSILON, seed=2)  # fmt: skip
+        adapt = IncrementalAdapt()
+        model.learn(10_000, callback=[adapt, *extra])
+        return model, adapt
+
+    (fused, by_call), (apart, by_update) = run([]), run([AfterAdapt()])
+    assert fused.learned_by_callback > 6_000 // n_envs and apart.learned_by_callback == 0
+    assert np.array_equal(fused.q_table, apart.q_table)
+    assert all(np.array_equal(x, y) for x, y in zip(fused.env_model.arrays, apart.env_model.arrays, strict=True))
+    assert np.array_equal(fused._rng, apart._rng) and fused._episode_num == apart._episode_num
+    assert by_call.planning_backups == by_update.planning_backups > 0
+    drop = ("adapt_seconds",)
+    assert [r["cause"] for r in by_call.history][:1] == ["change"]
     assert [{k: v for k, v in r.items() if k not in drop} for r in by_call.history] == [
         {k: v for k, v in r.items() if k not in drop} for r in by_update.history
     ]

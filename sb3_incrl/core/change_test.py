@@ -49,7 +49,11 @@ import numba as nb
 import numpy as np
 
 from sb3_incrl.core.model import ModelArrays
-from sb3_incrl.core.step_test import new_edges  # numba caches per file: edit this file with new_edges
+from sb3_incrl.core.optimism import note_taken
+from sb3_incrl.core.qlearning import learn_batch
+
+# numba caches per file: edit this file with new_edges, note_taken and learn_batch
+from sb3_incrl.core.step_test import new_edges
 
 #: no change found in this step
 NO_CHANGE = 0
@@ -479,6 +483,75 @@ def change_test_batch(
     return -1
 
 
+@nb.njit(cache=True, _nrt=False)  # called at every step: no reference counting
+def note_test_and_learn(
+    count: np.ndarray,
+    reward_sum: np.ndarray,
+    reward_last: np.ndarray,
+    successor: np.ndarray,
+    successor_count: np.ndarray,
+    successor_terminal: np.ndarray,
+    successor_cusum: np.ndarray,
+    cycle_total: np.ndarray,
+    cycle_count: np.ndarray,
+    reward_n: np.ndarray,
+    reward_mean: np.ndarray,
+    reward_m2: np.ndarray,
+    reward_values: np.ndarray,
+    reward_value_n: np.ndarray,
+    reward_varied: np.ndarray,
+    reward_cusum: np.ndarray,
+    cycle_rewards: np.ndarray,
+    cycle_value_n: np.ndarray,
+    cycle_reward_sum: np.ndarray,
+    cycle_reward_sq: np.ndarray,
+    cycle_residual_sum: np.ndarray,
+    obs: np.ndarray,
+    actions: np.ndarray,
+    rewards: np.ndarray,
+    next_obs: np.ndarray,
+    terminals: np.ndarray,
+    h: float,
+    verdicts: np.ndarray,
+    edges: np.ndarray,
+    pairs: np.ndarray,
+    behaviour: np.ndarray,
+    last: np.ndarray,
+    now: int,
+    gamma: float,
+    noted: np.ndarray,
+    q: np.ndarray,
+    alpha: float,
+) -> tuple[int, int, int, bool, float, int]:
+    """A step's per-step work under the change test in one compiled call (each array a call passes costs about
+    0.1 us to unbox: one call that passes the record once beats three): the optimistic update's note of the step's
+    pairs as taken at learner step ``now`` (:func:`~sb3_incrl.core.optimism.note_taken` on the table the learner
+    acts on, ``behaviour``, and ``last``; the pairs to propagate again written to ``noted``; an empty
+    ``behaviour``: no note); :func:`change_test_batch` from the first environment; and, with ``alpha`` > 0, a step
+    in which neither finds anything (no pair to propagate, no verdict, no new edge, a slot for every successor)
+    recorded and learned with ``alpha`` as ``TabularQ``'s update would (:func:`~sb3_incrl.core.qlearning.
+    learn_batch`). Returns (the pairs the note asked for, the first environment without a free slot or -1, the
+    alarms (verdicts other than ``NO_CHANGE``; 0 while a slot is missing), whether the step was learned, then its sum
+    of |TD error| and first environment that did not fit, or (0, -1))."""
+    model = ModelArrays(count, reward_sum, reward_last, successor, successor_count, successor_terminal)
+    asked = 0
+    if behaviour.size > 0:
+        asked = note_taken(behaviour, model, last, obs, actions, now, gamma, noted)
+    full = change_test_batch(
+        count, reward_sum, reward_last, successor, successor_count, successor_terminal, successor_cusum, cycle_total,
+        cycle_count, reward_n, reward_mean, reward_m2, reward_values, reward_value_n, reward_varied, reward_cusum,
+        cycle_rewards, cycle_value_n, cycle_reward_sum, cycle_reward_sq, cycle_residual_sum, obs, actions, rewards,
+        next_obs, terminals, h, 0, verdicts, edges, pairs,
+    )  # fmt: skip
+    alarms = 0
+    for i in range(verdicts.shape[0] if full < 0 else 0):
+        alarms += verdicts[i] != NO_CHANGE
+    if alpha == 0.0 or asked > 0 or full >= 0 or alarms > 0 or edges[0] >= 0:
+        return asked, full, alarms, False, 0.0, -1
+    abs_td, stopped = learn_batch(q, model, obs, actions, rewards, next_obs, terminals, alpha, gamma)
+    return asked, full, 0, True, abs_td, stopped
+
+
 class ChangeMonitor:
     """The statistical change test over a learner's steps, for a callback that sees each step
     *before* the model records it (SB3's ``on_step``): a changed pair's record is replaced at
@@ -510,7 +583,7 @@ class ChangeMonitor:
         """Replace the records of the pairs found changed at the last step (re-measuring: forget the
         others'); the (S, A) mask of the pairs to adapt at, or None. A step with nothing to flush allocates
         nothing (this runs at every step)."""
-        if not self._pending and not (self.remeasuring and self._last_pairs is not None):
+        if self.idle():
             self.cause, self._last_pairs = "remeasure", None
             return None
         drift = np.zeros(model.count.shape, np.bool_)
@@ -529,6 +602,11 @@ class ChangeMonitor:
         self._last_pairs = None
         return drift if drift.any() else None
 
+    def idle(self) -> bool:
+        """Whether :meth:`flush` has nothing to replace or re-measure at this step (nothing found changed at the
+        last step, not re-measuring): then a step may be tested by :meth:`observe_quiet`."""
+        return not self._pending and not (self.remeasuring and self._last_pairs is not None)
+
     def observe(
         self,
         model: ModelArrays,
@@ -542,11 +620,62 @@ class ChangeMonitor:
         """Test one vectorised step (``obs``, ``actions``, ``next_obs``: int64 table indices, ``terminals`` bool,
         as ``TabularQ.learn`` has them), and write :attr:`edges` and :attr:`pairs` in the same compiled call;
         ``grow(model) -> model`` makes room for new successors. Returns the model."""
-        n = obs.shape[0]
+        self._room(obs.shape[0])
+        return self._tested(model, obs, actions, rewards, next_obs, terminals, grow, 0)
+
+    def observe_quiet(
+        self,
+        model: ModelArrays,
+        obs: np.ndarray,
+        actions: np.ndarray,
+        rewards: np.ndarray,
+        next_obs: np.ndarray,
+        terminals: np.ndarray,
+        grow: Callable[[ModelArrays], ModelArrays],
+        note: tuple[np.ndarray, np.ndarray, int, np.ndarray],
+        q: np.ndarray,
+        alpha: float,
+        gamma: float,
+    ) -> tuple[ModelArrays, int, tuple[float, int] | None]:
+        """:meth:`flush` and :meth:`observe` of a step while the monitor is :meth:`idle`, in one compiled call
+        (:func:`note_test_and_learn`) with the optimistic update's ``note`` (the table the learner acts on, its
+        ``last`` steps, the learner step, room for the pairs it asks for; an empty table: no note) and, when the
+        step holds nothing for the note or the test, its recording and learning in ``q`` with ``alpha`` (0: not
+        learned). Returns (the model, how many pairs the note asked for, the learned step's (sum of |TD error|,
+        first environment that did not fit) or None: the caller's update learns it)."""
+        if not self.idle():  # a step after an alarm flushes first: its record is replaced before the next test
+            raise RuntimeError("observe_quiet() needs an idle monitor (idle()); flush() and observe() this step")
+        self.cause = "remeasure"  # (what flush() sets when idle; _pend sets the last pairs)
+        self._room(obs.shape[0])
+        stats, (behaviour, last, now, noted) = self._fit(model), note
+        asked, full, alarms, learned, abs_td, stopped = note_test_and_learn(
+            *model, *stats, obs, actions, rewards, next_obs, terminals, self.h, self._verdicts, self.edges,
+            self.pairs, behaviour, last, now, gamma, noted, q, alpha,
+        )  # fmt: skip
+        if full >= 0:
+            return self._tested(grow(model), obs, actions, rewards, next_obs, terminals, grow, full), asked, None
+        self._pend(obs, actions, next_obs, terminals, alarms)
+        return model, asked, (abs_td, stopped) if learned else None
+
+    def _room(self, n: int) -> None:
+        """Per-environment vectors for a step of ``n`` environments (kept: this runs at every step)."""
         if self._verdicts.shape[0] != n:
             self._verdicts, self.edges, self.pairs = (np.empty(n, np.int64) for _ in range(3))
+
+    def _tested(
+        self,
+        model: ModelArrays,
+        obs: np.ndarray,
+        actions: np.ndarray,
+        rewards: np.ndarray,
+        next_obs: np.ndarray,
+        terminals: np.ndarray,
+        grow: Callable[[ModelArrays], ModelArrays],
+        start: int,
+    ) -> ModelArrays:
+        """The step tested from environment ``start`` on, the model grown whenever a successor finds no free slot;
+        its verdicts pending. Returns the model."""
         verdicts, edges, pairs = self._verdicts, self.edges, self.pairs  # every entry written below
-        start = 0
         while True:
             stats = self._fit(model)
             full = change_test_batch(
@@ -556,13 +685,21 @@ class ChangeMonitor:
                 break
             start = full
             model = grow(model)
+        self._pend(obs, actions, next_obs, terminals, int(np.count_nonzero(verdicts)))
+        return model
+
+    def _pend(
+        self, obs: np.ndarray, actions: np.ndarray, next_obs: np.ndarray, terminals: np.ndarray, alarms: int
+    ) -> None:
+        """The step's ``alarms`` (its verdicts) kept until the model holds the step (:meth:`flush` replaces their
+        records)."""
         self._last_pairs = (obs, actions)
-        if np.count_nonzero(verdicts):
+        verdicts = self._verdicts
+        if alarms:
             for i in np.flatnonzero(verdicts):
                 self._pending.append(
                     (int(obs[i]), int(actions[i]), int(verdicts[i]), int(next_obs[i]), bool(terminals[i]))
                 )
-        return model
 
     def state(self) -> dict[str, Any]:
         """What the monitor carries from one step to the next, as plain data (lists and arrays)."""
