@@ -100,46 +100,80 @@ class ChangeStats(NamedTuple):
     cycle_residual_sum: np.ndarray
 
 
-def empty_stats(n_states: int, n_actions: int, slots: int) -> ChangeStats:
-    """Statistics of a model in which no pair was taken yet."""
+class StatsBlocks(NamedTuple):
+    """The arrays a :class:`ChangeStats` is made of (:func:`stats_of`): the statistics of one dtype and shape stacked
+    in one block, so that a compiled call passes 7 arrays, not 15 (numba unboxes each argument, about 0.1 us, and
+    the change test runs at every step)."""
+
+    successor_cusum: np.ndarray  # (S, A) float
+    cycle_total: np.ndarray  # (S, A) int
+    slot_counts: np.ndarray  # (3, S, A, K) int: cycle_count, reward_n, cycle_rewards
+    slot_sums: np.ndarray  # (6, S, A, K) float: reward_{mean,m2,cusum}, cycle_{reward_sum,reward_sq,residual_sum}
+    reward_varied: np.ndarray  # (S, A, K) bool
+    reward_values: np.ndarray  # (S, A, K, REWARD_VALUES) float
+    value_counts: np.ndarray  # (2, S, A, K, REWARD_VALUES) int: reward_value_n, cycle_value_n
+
+
+def empty_blocks(n_states: int, n_actions: int, slots: int) -> StatsBlocks:
+    """The blocks of statistics of a model in which no pair was taken yet."""
     pair, slot = (n_states, n_actions), (n_states, n_actions, slots)
     value = (*slot, REWARD_VALUES)
-    return ChangeStats(
-        successor_cusum=np.zeros(pair),
-        cycle_total=np.zeros(pair, np.int64),
-        cycle_count=np.zeros(slot, np.int64),
-        reward_n=np.zeros(slot, np.int64),
-        reward_mean=np.zeros(slot),
-        reward_m2=np.zeros(slot),
-        reward_values=np.zeros(value),
-        reward_value_n=np.zeros(value, np.int64),
-        reward_varied=np.zeros(slot, np.bool_),
-        reward_cusum=np.zeros(slot),
-        cycle_rewards=np.zeros(slot, np.int64),
-        cycle_value_n=np.zeros(value, np.int64),
-        cycle_reward_sum=np.zeros(slot),
-        cycle_reward_sq=np.zeros(slot),
-        cycle_residual_sum=np.zeros(slot),
+    return StatsBlocks(
+        np.zeros(pair),
+        np.zeros(pair, np.int64),
+        np.zeros((3, *slot), np.int64),
+        np.zeros((6, *slot)),
+        np.zeros(slot, np.bool_),
+        np.zeros(value),
+        np.zeros((2, *value), np.int64),
     )
 
 
-def stats_for(model: ModelArrays) -> ChangeStats:
-    """Statistics for an existing record: the successor test reads the model's counts; the reward
-    streams start empty (the model keeps one mean per pair, not per slot), so the reward test
-    starts itself from the next rewards."""
-    return empty_stats(*model.successor.shape)
+@nb.njit(cache=True, inline="always")  # inlined: a compiled caller takes the blocks and views them at no cost
+def stats_of(
+    successor_cusum: np.ndarray,
+    cycle_total: np.ndarray,
+    slot_counts: np.ndarray,
+    slot_sums: np.ndarray,
+    reward_varied: np.ndarray,
+    reward_values: np.ndarray,
+    value_counts: np.ndarray,
+) -> ChangeStats:
+    """The statistics as views of their blocks (:class:`StatsBlocks`, passed one by one)."""
+    return ChangeStats(
+        successor_cusum,
+        cycle_total,
+        slot_counts[0],
+        slot_counts[1],
+        slot_sums[0],
+        slot_sums[1],
+        reward_values,
+        value_counts[0],
+        reward_varied,
+        slot_sums[2],
+        slot_counts[2],
+        value_counts[1],
+        slot_sums[3],
+        slot_sums[4],
+        slot_sums[5],
+    )
 
 
-def with_more_stat_slots(stats: ChangeStats, slots: int) -> ChangeStats:
-    """A copy of ``stats`` with ``slots`` successor slots (grow it with the model)."""
+def empty_stats(n_states: int, n_actions: int, slots: int) -> ChangeStats:
+    """Statistics of a model in which no pair was taken yet (views of their :func:`empty_blocks`)."""
+    return stats_of(*empty_blocks(n_states, n_actions, slots))
+
+
+def with_more_stat_slots(stats: ChangeStats, slots: int) -> StatsBlocks:
+    """The blocks of a copy of ``stats`` with ``slots`` successor slots (grow it with the model)."""
     n_states, n_actions, k = stats.cycle_count.shape
-    grown = empty_stats(n_states, n_actions, slots)
-    for old, new in zip(stats, grown):
+    blocks = empty_blocks(n_states, n_actions, slots)
+    for old, new in zip(stats, stats_of(*blocks)):
         if old.ndim >= 3:  # per slot (S, A, K) or per slot and value (S, A, K, REWARD_VALUES)
             new[:, :, :k] = old
         else:
             new[:] = old
-    return grown
+    return blocks
 
 
 def threshold(false_alarm_rate: float) -> float:
@@ -421,19 +455,11 @@ def change_test_batch(
     successor_terminal: np.ndarray,
     successor_cusum: np.ndarray,
     cycle_total: np.ndarray,
-    cycle_count: np.ndarray,
-    reward_n: np.ndarray,
-    reward_mean: np.ndarray,
-    reward_m2: np.ndarray,
-    reward_values: np.ndarray,
-    reward_value_n: np.ndarray,
+    slot_counts: np.ndarray,
+    slot_sums: np.ndarray,
     reward_varied: np.ndarray,
-    reward_cusum: np.ndarray,
-    cycle_rewards: np.ndarray,
-    cycle_value_n: np.ndarray,
-    cycle_reward_sum: np.ndarray,
-    cycle_reward_sq: np.ndarray,
-    cycle_residual_sum: np.ndarray,
+    reward_values: np.ndarray,
+    value_counts: np.ndarray,
     obs: np.ndarray,
     actions: np.ndarray,
     rewards: np.ndarray,
@@ -449,29 +475,14 @@ def change_test_batch(
     step's new edges into ``edges`` (:func:`~sb3_incrl.core.step_test.new_edges`) and the flat pair s * A + a of
     each environment's step into ``pairs``, in one call.
 
-    The model's arrays, then the statistics', are passed one by one (``*model, *stats``): numba types a tuple
-    of arrays in Python, microseconds a call, and this runs at every step. Writes the verdicts; returns -1,
+    The model's arrays, then the statistics' blocks, are passed one by one (``*model, *blocks``,
+    :class:`StatsBlocks`): numba types a tuple of arrays in Python, microseconds a call, and this runs at every
+    step. Writes the verdicts; returns -1,
     or the index of the first environment whose new successor finds no free slot (from there on nothing is
     tested: grow the model and the statistics, go on from there).
     """
     model = ModelArrays(count, reward_sum, reward_last, successor, successor_count, successor_terminal)
-    stats = ChangeStats(
-        successor_cusum,
-        cycle_total,
-        cycle_count,
-        reward_n,
-        reward_mean,
-        reward_m2,
-        reward_values,
-        reward_value_n,
-        reward_varied,
-        reward_cusum,
-        cycle_rewards,
-        cycle_value_n,
-        cycle_reward_sum,
-        cycle_reward_sq,
-        cycle_residual_sum,
-    )
+    stats = stats_of(successor_cusum, cycle_total, slot_counts, slot_sums, reward_varied, reward_values, value_counts)
     new_edges(model, obs, actions, next_obs, edges)
     for i in range(obs.shape[0]):
         pairs[i] = obs[i] * count.shape[1] + actions[i]
@@ -493,19 +504,11 @@ def note_test_and_learn(
     successor_terminal: np.ndarray,
     successor_cusum: np.ndarray,
     cycle_total: np.ndarray,
-    cycle_count: np.ndarray,
-    reward_n: np.ndarray,
-    reward_mean: np.ndarray,
-    reward_m2: np.ndarray,
-    reward_values: np.ndarray,
-    reward_value_n: np.ndarray,
+    slot_counts: np.ndarray,
+    slot_sums: np.ndarray,
     reward_varied: np.ndarray,
-    reward_cusum: np.ndarray,
-    cycle_rewards: np.ndarray,
-    cycle_value_n: np.ndarray,
-    cycle_reward_sum: np.ndarray,
-    cycle_reward_sq: np.ndarray,
-    cycle_residual_sum: np.ndarray,
+    reward_values: np.ndarray,
+    value_counts: np.ndarray,
     obs: np.ndarray,
     actions: np.ndarray,
     rewards: np.ndarray,
@@ -539,9 +542,8 @@ def note_test_and_learn(
         asked = note_taken(behaviour, model, last, obs, actions, now, gamma, noted)
     full = change_test_batch(
         count, reward_sum, reward_last, successor, successor_count, successor_terminal, successor_cusum, cycle_total,
-        cycle_count, reward_n, reward_mean, reward_m2, reward_values, reward_value_n, reward_varied, reward_cusum,
-        cycle_rewards, cycle_value_n, cycle_reward_sum, cycle_reward_sq, cycle_residual_sum, obs, actions, rewards,
-        next_obs, terminals, h, 0, verdicts, edges, pairs,
+        slot_counts, slot_sums, reward_varied, reward_values, value_counts, obs, actions, rewards, next_obs, terminals,
+        h, 0, verdicts, edges, pairs,
     )  # fmt: skip
     alarms = 0
     for i in range(verdicts.shape[0] if full < 0 else 0):
@@ -568,6 +570,9 @@ class ChangeMonitor:
         self.remeasure = remeasure
         self.remeasuring = False
         self.stats: ChangeStats | None = None
+        #: the blocks the statistics are views of (:meth:`_fit`), and the statistics made of them
+        self._blocks: StatsBlocks | None = None
+        self._blocked: ChangeStats | None = None
         self._pending: list[tuple[int, int, int, int, bool]] = []
         self._last_pairs: tuple[np.ndarray, np.ndarray] | None = None
         #: what the last :meth:`observe` wrote, per environment: the flat pairs of the steps that add an edge to
@@ -575,7 +580,7 @@ class ChangeMonitor:
         self.edges = np.empty(0, np.int64)
         self.pairs = np.empty(0, np.int64)
         self._verdicts = np.empty(0, np.int64)
-        self._fitted: tuple[ModelArrays | None, ChangeStats | None] = (None, None)  # the last model _fit checked
+        self._fitted: tuple[Any, Any, StatsBlocks | None] = (None, None, None)  # what _fit last checked
         #: why the last mask :meth:`flush` returned was given: "change" (found by the test) or "remeasure"
         self.cause = "change"
 
@@ -588,12 +593,12 @@ class ChangeMonitor:
             return None
         drift = np.zeros(model.count.shape, np.bool_)
         for s, a, verdict, s_next, terminal in self._pending:
-            replace_record(model, self._fit(model), s, a, verdict, s_next, terminal)
+            replace_record(model, self._fit(model)[0], s, a, verdict, s_next, terminal)
             drift[s, a] = True
         self._pending.clear()
         self.cause = "change" if drift.any() else "remeasure"
         if drift.any() and self.remeasure:
-            forget_records(model, self._fit(model), drift)
+            forget_records(model, self._fit(model)[0], drift)
             self.remeasuring = True
         elif self.remeasuring and self._last_pairs is not None:
             until = estimator_window(self.h)
@@ -647,9 +652,9 @@ class ChangeMonitor:
             raise RuntimeError("observe_quiet() needs an idle monitor (idle()); flush() and observe() this step")
         self.cause = "remeasure"  # (what flush() sets when idle; _pend sets the last pairs)
         self._room(obs.shape[0])
-        stats, (behaviour, last, now, noted) = self._fit(model), note
+        blocks, (behaviour, last, now, noted) = self._fit(model)[1], note
         asked, full, alarms, learned, abs_td, stopped = note_test_and_learn(
-            *model, *stats, obs, actions, rewards, next_obs, terminals, self.h, self._verdicts, self.edges,
+            *model, *blocks, obs, actions, rewards, next_obs, terminals, self.h, self._verdicts, self.edges,
             self.pairs, behaviour, last, now, gamma, noted, q, alpha,
         )  # fmt: skip
         if full >= 0:
@@ -677,9 +682,19 @@ class ChangeMonitor:
         its verdicts pending. Returns the model."""
         verdicts, edges, pairs = self._verdicts, self.edges, self.pairs  # every entry written below
         while True:
-            stats = self._fit(model)
             full = change_test_batch(
-                *model, *stats, obs, actions, rewards, next_obs, terminals, self.h, start, verdicts, edges, pairs
+                *model,
+                *self._fit(model)[1],
+                obs,
+                actions,
+                rewards,
+                next_obs,
+                terminals,
+                self.h,
+                start,
+                verdicts,
+                edges,
+                pairs,
             )
             if full < 0:
                 break
@@ -728,33 +743,51 @@ class ChangeMonitor:
         self.remeasuring, self.cause = bool(state["remeasuring"]), str(state["cause"])
         self._pending = [(s, a, v, s2, bool(t)) for s, a, v, s2, t in pending]
         self._last_pairs = last
-        self.stats = None if state["stats"] is None else _checked_stats(state["stats"])
+        self.stats = None
+        if state["stats"] is not None:
+            self._keep(_checked_stats(state["stats"]))
 
-    def _fit(self, model: ModelArrays) -> ChangeStats:
-        """The statistics, made or grown to the model's shape (checked once per model and statistics objects: a
-        record's arrays never change shape, and this runs at every step)."""
-        fitted_model, fitted_stats = self._fitted
-        if fitted_model is model and fitted_stats is self.stats and fitted_stats is not None:
-            return fitted_stats
+    def _fit(self, model: ModelArrays) -> tuple[ChangeStats, StatsBlocks]:
+        """The statistics, made or grown to the model's shape, and the blocks they are views of (what the compiled
+        calls take; statistics set from outside are copied into blocks). Checked once per model and statistics
+        objects: a record's arrays never change shape, and this runs at every step."""
+        fitted_model, fitted_stats, fitted_blocks = self._fitted
+        if fitted_model is model and fitted_stats is self.stats and fitted_blocks is not None:
+            return self.stats, fitted_blocks
+        slots = model.successor.shape[2]
         if self.stats is None or self.stats.cycle_count.shape[:2] != model.count.shape:
-            self.stats = stats_for(model)
-        elif self.stats.cycle_count.shape[2] < model.successor.shape[2]:
-            self.stats = with_more_stat_slots(self.stats, model.successor.shape[2])
-        self._fitted = (model, self.stats)
-        return self.stats
+            # for an existing record too: the successor test reads the model's counts, and the reward streams
+            # start empty (the model keeps one mean per pair, not per slot), to start from the next rewards
+            blocks = empty_blocks(*model.successor.shape)
+        elif self.stats is not self._blocked or self.stats.cycle_count.shape[2] < slots:
+            blocks = with_more_stat_slots(self.stats, max(slots, self.stats.cycle_count.shape[2]))
+        else:
+            assert self._blocks is not None  # (the statistics are the views of the kept blocks)
+            blocks = self._blocks
+        self._keep(blocks)
+        assert self.stats is not None  # (the views of ``blocks``)
+        self._fitted = (model, self.stats, blocks)
+        return self.stats, blocks
+
+    def _keep(self, blocks: StatsBlocks) -> None:
+        """Statistics from now on: views of ``blocks`` (made once per blocks)."""
+        if blocks is not self._blocks:
+            self._blocks = blocks
+            self.stats = self._blocked = stats_of(*blocks)
 
 
-def _checked_stats(saved: Mapping[str, Any]) -> ChangeStats:
-    """Saved statistics as a ChangeStats of their own copies; ``ValueError`` unless every array has the
-    dtype and shape of statistics of that size (compiled code reads them unchecked)."""
+def _checked_stats(saved: Mapping[str, Any]) -> StatsBlocks:
+    """Saved statistics copied into blocks of their own; ``ValueError`` unless every array has the dtype and shape
+    of statistics of that size (compiled code reads them unchecked)."""
     if set(saved) != set(ChangeStats._fields):
         raise ValueError(f"change statistics with fields {sorted(saved)}, expected {sorted(ChangeStats._fields)}")
     count = np.asarray(saved["cycle_count"])
     if count.ndim != 3:
         raise ValueError(f"change statistics of shape {count.shape}, expected (states, actions, slots)")
-    template = empty_stats(*count.shape)
-    for name, like in zip(ChangeStats._fields, template):
+    blocks = empty_blocks(*count.shape)
+    for name, like in zip(ChangeStats._fields, stats_of(*blocks)):
         array = saved[name]
         if not isinstance(array, np.ndarray) or array.dtype != like.dtype or array.shape != like.shape:
             raise ValueError(f"change statistic {name!r} is not a {like.dtype} array of shape {like.shape}")
-    return ChangeStats(*(np.array(saved[name]) for name in ChangeStats._fields))
+        like[...] = array
+    return blocks
