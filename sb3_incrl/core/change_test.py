@@ -477,9 +477,8 @@ def change_test_batch(
 
     The model's arrays, then the statistics' blocks, are passed one by one (``*model, *blocks``,
     :class:`StatsBlocks`): numba types a tuple of arrays in Python, microseconds a call, and this runs at every
-    step. Writes the verdicts; returns -1,
-    or the index of the first environment whose new successor finds no free slot (from there on nothing is
-    tested: grow the model and the statistics, go on from there).
+    step. Writes the verdicts; returns -1, or the index of the first environment whose new successor finds no
+    free slot (from there on nothing is tested: grow the model and the statistics, go on from there).
     """
     model = ModelArrays(count, reward_sum, reward_last, successor, successor_count, successor_terminal)
     stats = stats_of(successor_cusum, cycle_total, slot_counts, slot_sums, reward_varied, reward_values, value_counts)
@@ -570,9 +569,8 @@ class ChangeMonitor:
         self.remeasure = remeasure
         self.remeasuring = False
         self.stats: ChangeStats | None = None
-        #: the blocks the statistics are views of (:meth:`_fit`), and the statistics made of them
-        self._blocks: StatsBlocks | None = None
-        self._blocked: ChangeStats | None = None
+        #: the statistics as views of their blocks, and the blocks (what the compiled calls take; :meth:`_fit`)
+        self._packed: tuple[ChangeStats, StatsBlocks] | None = None
         self._pending: list[tuple[int, int, int, int, bool]] = []
         self._last_pairs: tuple[np.ndarray, np.ndarray] | None = None
         #: what the last :meth:`observe` wrote, per environment: the flat pairs of the steps that add an edge to
@@ -580,7 +578,7 @@ class ChangeMonitor:
         self.edges = np.empty(0, np.int64)
         self.pairs = np.empty(0, np.int64)
         self._verdicts = np.empty(0, np.int64)
-        self._fitted: tuple[Any, Any, StatsBlocks | None] = (None, None, None)  # what _fit last checked
+        self._fitted: ModelArrays | None = None  # the model _fit last checked
         #: why the last mask :meth:`flush` returned was given: "change" (found by the test) or "remeasure"
         self.cause = "change"
 
@@ -682,19 +680,9 @@ class ChangeMonitor:
         its verdicts pending. Returns the model."""
         verdicts, edges, pairs = self._verdicts, self.edges, self.pairs  # every entry written below
         while True:
+            blocks = self._fit(model)[1]
             full = change_test_batch(
-                *model,
-                *self._fit(model)[1],
-                obs,
-                actions,
-                rewards,
-                next_obs,
-                terminals,
-                self.h,
-                start,
-                verdicts,
-                edges,
-                pairs,
+                *model, *blocks, obs, actions, rewards, next_obs, terminals, self.h, start, verdicts, edges, pairs
             )
             if full < 0:
                 break
@@ -751,29 +739,24 @@ class ChangeMonitor:
         """The statistics, made or grown to the model's shape, and the blocks they are views of (what the compiled
         calls take; statistics set from outside are copied into blocks). Checked once per model and statistics
         objects: a record's arrays never change shape, and this runs at every step."""
-        fitted_model, fitted_stats, fitted_blocks = self._fitted
-        if fitted_model is model and fitted_stats is self.stats and fitted_blocks is not None:
-            return self.stats, fitted_blocks
+        packed, stats = self._packed, self.stats
+        if model is self._fitted and packed is not None and packed[0] is stats:
+            return packed
         slots = model.successor.shape[2]
-        if self.stats is None or self.stats.cycle_count.shape[:2] != model.count.shape:
+        if stats is None or stats.cycle_count.shape[:2] != model.count.shape:
             # for an existing record too: the successor test reads the model's counts, and the reward streams
             # start empty (the model keeps one mean per pair, not per slot), to start from the next rewards
-            blocks = empty_blocks(*model.successor.shape)
-        elif self.stats is not self._blocked or self.stats.cycle_count.shape[2] < slots:
-            blocks = with_more_stat_slots(self.stats, max(slots, self.stats.cycle_count.shape[2]))
-        else:
-            assert self._blocks is not None  # (the statistics are the views of the kept blocks)
-            blocks = self._blocks
-        self._keep(blocks)
-        assert self.stats is not None  # (the views of ``blocks``)
-        self._fitted = (model, self.stats, blocks)
-        return self.stats, blocks
+            self._keep(empty_blocks(*model.successor.shape))
+        elif packed is None or packed[0] is not stats or stats.cycle_count.shape[2] < slots:
+            self._keep(with_more_stat_slots(stats, max(slots, stats.cycle_count.shape[2])))
+        self._fitted = model
+        assert self._packed is not None  # (kept above, or already the statistics' own)
+        return self._packed
 
     def _keep(self, blocks: StatsBlocks) -> None:
-        """Statistics from now on: views of ``blocks`` (made once per blocks)."""
-        if blocks is not self._blocks:
-            self._blocks = blocks
-            self.stats = self._blocked = stats_of(*blocks)
+        """Statistics from now on: views of ``blocks``."""
+        self._packed = (stats_of(*blocks), blocks)
+        self.stats = self._packed[0]
 
 
 def _checked_stats(saved: Mapping[str, Any]) -> StatsBlocks:
