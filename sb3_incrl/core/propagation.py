@@ -288,15 +288,44 @@ def with_predecessors(model: ModelArrays, index: GraphIndex, seeds: np.ndarray, 
     the record did not hold yet (an untried pair at its initial value, a pair whose outcome changed) moves V(s)
     outside the propagation, which compares V(s) only before and after its own writes."""
     n_actions = model.count.shape[1]
-    out = list(seeds)
+    room = seeds.size
+    for x in seeds:
+        room += predecessor_span(index, to, x // n_actions)[1]
+    out = np.empty(room, np.int64)  # (an array, not a list: numba's lists and np.unique cost microseconds a plan)
+    out = out[: _with_predecessors_into(model, index, seeds, to, via, out)]
+    out.sort()
+    return out[: _dedupe_sorted(out)]
+
+
+@nb.njit(cache=True, _nrt=False)  # the loop over candidates: no reference counting
+def _with_predecessors_into(model, index, seeds, to, via, out) -> int:
+    """Write into ``out`` the seeds, then each recorded pair that leads to a seed's state; how many."""
+    n_actions = model.count.shape[1]
+    for n in range(seeds.size):
+        out[n] = seeds[n]
+    n = seeds.size
     for x in seeds:
         s = x // n_actions
-        lo, n = predecessor_span(index, to, s)
-        for k in range(n):
+        lo, span = predecessor_span(index, to, s)
+        for k in range(span):
             p = predecessor(index, via, s, lo, k)
             if leads_to(model, p // n_actions, p % n_actions, s):
-                out.append(p)
-    return np.unique(np.array(out, np.int64))
+                out[n] = p
+                n += 1
+    return n
+
+
+@nb.njit(cache=True, _nrt=False)
+def _dedupe_sorted(a: np.ndarray) -> int:
+    """Compact the sorted ``a`` to its distinct values, in place; how many (np.unique without numba's lists)."""
+    if a.size == 0:
+        return 0
+    n = 1
+    for i in range(1, a.size):
+        if a[i] != a[n - 1]:
+            a[n] = a[i]
+            n += 1
+    return n
 
 
 #: ``raised`` of :func:`_propagate_arrays` when there is no raised table
