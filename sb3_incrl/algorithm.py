@@ -30,7 +30,7 @@ from stable_baselines3.common.utils import check_for_correct_spaces, safe_mean
 from stable_baselines3.common.vec_env import VecEnv
 from stable_baselines3.common.vec_env.patch_gym import _patch_env
 
-from sb3_incrl.core.qlearning import EXPLORATIONS, act_batch, learn_batch
+from sb3_incrl.core.qlearning import EXPLORATIONS, act_batch, learn_batch_arrays
 from sb3_incrl.core.rng import make_rng
 from sb3_incrl.env_model import EnvModel
 from sb3_incrl.model_file import file_name, read_model_zip, restore, to_json_data
@@ -393,8 +393,8 @@ class TabularQ(BaseAlgorithm):
         learned, self._learned = self._learned, None
         if learned is None:
             alpha = self._learning_rate()
-            abs_td, stopped = learn_batch(
-                self.q_table, self.env_model.arrays, obs, actions, rewards, next_obs, terminals, alpha, self.gamma
+            abs_td, stopped = learn_batch_arrays(
+                self.q_table, *self.env_model.arrays, obs, actions, rewards, next_obs, terminals, alpha, self.gamma
             )
         else:
             alpha, abs_td, stopped = learned
@@ -402,9 +402,9 @@ class TabularQ(BaseAlgorithm):
         while stopped >= 0:  # a pair met more next states than the model has slots: grow, go on
             self.env_model.grow()
             start += stopped
-            more, stopped = learn_batch(
+            more, stopped = learn_batch_arrays(
                 self.q_table,
-                self.env_model.arrays,
+                *self.env_model.arrays,
                 obs[start:],
                 actions[start:],
                 rewards[start:],

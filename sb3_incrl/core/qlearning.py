@@ -158,6 +158,17 @@ def learn_batch(
     return abs_td, -1
 
 
+@nb.njit(cache=True, _nrt=False)
+def learn_batch_arrays(
+    q, count, reward_sum, reward_last, successor, successor_count, successor_terminal, obs, actions, rewards, next_obs,
+    terminals, alpha, gamma,
+):  # fmt: skip
+    """:func:`learn_batch` called from Python, the record passed field by field (``*model``): numba types a named
+    tuple in Python at every call (about 0.8 us), and ``TabularQ``'s update calls this at every step."""
+    model = ModelArrays(count, reward_sum, reward_last, successor, successor_count, successor_terminal)
+    return learn_batch(q, model, obs, actions, rewards, next_obs, terminals, alpha, gamma)
+
+
 @nb.njit(cache=True)
 def table_step(
     q: np.ndarray, model: ModelArrays, table: TransitionTable, s: int, a: int, alpha: float, gamma: float
