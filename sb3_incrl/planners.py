@@ -159,17 +159,9 @@ class _Planning(TabularQ):
         dones: np.ndarray,
     ) -> None:
         plan_batch(
-            self.q_table,
-            self.env_model.arrays,
-            self.planner,
-            obs,
-            actions,
-            np.asarray(rewards, np.float64),
-            next_obs,
-            np.asarray(terminals, np.bool_),
-            self.gamma,
-            self._rng,
-        )
+            self.q_table, *self.env_model.arrays, *self.planner, obs, actions, np.asarray(rewards, np.float64), next_obs,
+            np.asarray(terminals, np.bool_), self.gamma, self._rng,
+        )  # fmt: skip
 
 
 class DynaQ(_Planning):
@@ -299,9 +291,13 @@ class PRQL(TabularQ):
 
     @property
     def reuse(self) -> Reuse:
-        """The reuse state as the compiled code takes it (views of the saved attributes)."""
-        arrays = {name: getattr(self, f"reuse_{name}") for name in _REUSE_ARRAYS}
-        return Reuse(nu=self.nu, upsilon=self.upsilon, delta_tau=self.delta_tau, **arrays)
+        """The reuse state as the compiled code takes it (views of the saved attributes; built twice a step, so
+        the attributes by name, not by getattr)."""
+        return Reuse(
+            self.reuse_q_old, self.nu, self.upsilon, self.delta_tau, self.reuse_gains, self.reuse_uses,
+            self.reuse_schedule, self.reuse_reusing, self.reuse_psi, self.reuse_gain, self.reuse_discount,
+            self.reuse_starting,
+        )  # fmt: skip
 
     def _excluded_save_params(self) -> list[str]:
         return [*super()._excluded_save_params(), "_old_q_table"]
@@ -316,7 +312,7 @@ class PRQL(TabularQ):
         return result
 
     def _select_actions(self, obs: np.ndarray, code: int) -> np.ndarray:
-        return reuse_actions(self.q_table, self.reuse, obs, code, self.exploration_rate, self._rng)
+        return reuse_actions(self.q_table, *self.reuse, obs, code, self.exploration_rate, self._rng)
 
     def _after_update(
         self,
@@ -327,4 +323,4 @@ class PRQL(TabularQ):
         terminals: np.ndarray,
         dones: np.ndarray,
     ) -> None:
-        reuse_after_step(self.reuse, np.asarray(rewards, np.float64), np.asarray(dones, np.bool_), self.gamma)
+        reuse_after_step(*self.reuse, np.asarray(rewards, np.float64), np.asarray(dones, np.bool_), self.gamma)

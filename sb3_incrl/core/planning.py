@@ -106,13 +106,20 @@ def new_planner(
     visited = model.count > 0
     if method == "dyna_q_plus":
         visited = np.repeat(visited.any(axis=1, keepdims=True), n_actions, axis=1)
-    for pair in np.flatnonzero(visited):
-        know_pair(planner, pair)
+    know_pairs(planner, np.flatnonzero(visited))
     index_predecessors(planner, model)
     return planner
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, _nrt=False)
+def know_pairs(planner: Planner, pairs: np.ndarray) -> None:
+    """:func:`know_pair` for each of ``pairs``, in order (one compiled call: a planner over a large pre-trained
+    model knows millions of pairs)."""
+    for pair in pairs:
+        know_pair(planner, pair)
+
+
+@nb.njit(cache=True, _nrt=False)
 def know_pair(planner: Planner, pair: int) -> None:
     """Add a pair to the ones the Dyna methods draw from (once)."""
     if planner.position[pair] < 0:
@@ -131,7 +138,7 @@ def index_predecessors(planner: Planner, model: ModelArrays) -> None:
     planner.predecessors[: pairs.shape[0]] = pairs
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, _nrt=False)
 def keep_newest(model: ModelArrays, s: int, a: int, r: float, s_next: int, terminal: bool, tolerance: float) -> bool:
     """After the real step was recorded: if the pair's record holds anything else (another successor, or a
     reward more than ``tolerance`` away), keep only this step. Returns whether the step's edge is new."""
@@ -158,7 +165,7 @@ def keep_newest(model: ModelArrays, s: int, a: int, r: float, s_next: int, termi
     return model.successor_count[s, a, k] == 1
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, _nrt=False)
 def random_known_pair(planner: Planner, rng: np.ndarray) -> int:
     """A pair drawn uniformly among the known ones."""
     n = planner.counters[N_KNOWN]
@@ -205,7 +212,7 @@ def dyna_q_plus_step(
     planner.counters[BACKUPS] += planner.steps
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, _nrt=False)
 def heap_swap(planner: Planner, i: int, j: int) -> None:
     pair_i, pair_j = planner.heap_pair[i], planner.heap_pair[j]
     planner.heap_pair[i], planner.heap_pair[j] = pair_j, pair_i
@@ -214,7 +221,7 @@ def heap_swap(planner: Planner, i: int, j: int) -> None:
     planner.heap_where[pair_i] = j
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, _nrt=False)
 def queue_pair(planner: Planner, pair: int, priority: float) -> None:
     """Insert a pair with ``priority``, or raise its priority if it is queued lower (max-heap, sift up)."""
     i = planner.heap_where[pair]
@@ -231,7 +238,7 @@ def queue_pair(planner: Planner, pair: int, priority: float) -> None:
         i = (i - 1) // 2
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, _nrt=False)
 def pop_top_pair(planner: Planner) -> int:
     """Remove and return the queued pair of highest priority (the queue must not be empty)."""
     top = planner.heap_pair[0]
@@ -262,7 +269,7 @@ def queue_if_urgent(q: np.ndarray, model: ModelArrays, planner: Planner, s: int,
         queue_pair(planner, s * q.shape[1] + a, priority)
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, _nrt=False)
 def sweeping_step(
     q: np.ndarray, model: ModelArrays, planner: Planner, s: int, a: int, new_edge: bool, gamma: float, rng: np.ndarray
 ) -> None:
@@ -284,7 +291,7 @@ def sweeping_step(
             queue_if_urgent(q, model, planner, p // n_actions, p % n_actions, gamma)
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, _nrt=False)
 def plan_step(
     q: np.ndarray, model: ModelArrays, planner: Planner, s: int, a: int, new_edge: bool, gamma: float, rng: np.ndarray
 ) -> None:
@@ -298,7 +305,7 @@ def plan_step(
         sweeping_step(q, model, planner, s, a, new_edge, gamma, rng)
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, _nrt=False)
 def after_real_step(
     q: np.ndarray,
     model: ModelArrays,
@@ -318,20 +325,18 @@ def after_real_step(
     plan_step(q, model, planner, s, a, new_edge, gamma, rng)
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, _nrt=False)
 def plan_batch(
-    q: np.ndarray,
-    model: ModelArrays,
-    planner: Planner,
-    obs: np.ndarray,
-    actions: np.ndarray,
-    rewards: np.ndarray,
-    next_obs: np.ndarray,
-    terminals: np.ndarray,
-    gamma: float,
-    rng: np.ndarray,
-) -> None:
-    """``after_real_step`` for each environment of a VecEnv step (after ``learn_batch`` recorded and learned it)."""
+    q, count, reward_sum, reward_last, successor, successor_count, successor_terminal, method, steps, kappa, theta,
+    tolerance, known, position, counters, last_tried, heap_pair, heap_priority, heap_where, indptr, predecessors, obs,
+    actions, rewards, next_obs, terminals, gamma, rng,
+):  # fmt: skip
+    """``after_real_step`` for each environment of a VecEnv step (after ``learn_batch`` recorded and learned it),
+    with the record and the planner passed field by field (``*model, *planner``): numba types a named tuple in
+    Python at every call, about 1 us for the record's and 2 us for the planner's, and this runs at every step."""
+    model = ModelArrays(count, reward_sum, reward_last, successor, successor_count, successor_terminal)
+    planner = Planner(method, steps, kappa, theta, tolerance, known, position, counters, last_tried, heap_pair,
+                      heap_priority, heap_where, indptr, predecessors)  # fmt: skip
     for i in range(obs.shape[0]):
         after_real_step(q, model, planner, obs[i], actions[i], rewards[i], next_obs[i], terminals[i], gamma, rng)
 

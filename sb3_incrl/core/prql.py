@@ -140,9 +140,13 @@ def end_episode(reuse: Reuse, i: int) -> None:
 
 @nb.njit(cache=True)
 def reuse_actions(
-    q: np.ndarray, reuse: Reuse, obs: np.ndarray, exploration: int, param: float, rng: np.ndarray
-) -> np.ndarray:
-    """``reuse_action`` for each environment of a VecEnv step, starting the episodes that begin."""
+    q, q_old, nu, upsilon, delta_tau, gains, uses, schedule, reusing, psi, gain, discount, starting, obs, exploration,
+    param, rng,
+):  # fmt: skip
+    """``reuse_action`` for each environment of a VecEnv step, starting the episodes that begin. The reuse state
+    comes field by field (``*reuse``): numba types a named tuple in Python at every call (about 2 us for this one),
+    and this runs at every step."""
+    reuse = Reuse(q_old, nu, upsilon, delta_tau, gains, uses, schedule, reusing, psi, gain, discount, starting)
     actions = np.empty(obs.shape[0], np.int64)
     for i in range(obs.shape[0]):
         if reuse.starting[i]:
@@ -152,8 +156,12 @@ def reuse_actions(
 
 
 @nb.njit(cache=True)
-def reuse_after_step(reuse: Reuse, rewards: np.ndarray, dones: np.ndarray, gamma: float) -> None:
-    """After a VecEnv step: each environment's gain, and the end of the episodes that ended."""
+def reuse_after_step(
+    q_old, nu, upsilon, delta_tau, gains, uses, schedule, reusing, psi, gain, discount, starting, rewards, dones, gamma
+):  # fmt: skip
+    """After a VecEnv step: each environment's gain, and the end of the episodes that ended (the reuse state field
+    by field, as :func:`reuse_actions` takes it)."""
+    reuse = Reuse(q_old, nu, upsilon, delta_tau, gains, uses, schedule, reusing, psi, gain, discount, starting)
     for i in range(rewards.shape[0]):
         note_reward(reuse, i, rewards[i], gamma)
         if dones[i]:
