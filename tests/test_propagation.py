@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from sb3_incrl.core.model import ModelArrays, empty_model, record_transition
-from sb3_incrl.core.neighbourhood import graph_index, neighbourhood
-from sb3_incrl.core.propagation import heap_pop, heap_push, inconsistent_pairs, propagate_changes
+from sb3_incrl.core.neighbourhood import changed_edges, graph_index, neighbourhood
+from sb3_incrl.core.propagation import heap_pop, heap_push, inconsistent_pairs, propagate_changes, with_predecessors
 from sb3_incrl.core.sweeping import sweep_in_place
 from sb3_incrl.core.table import TransitionTable
 from sb3_incrl.envs import greedy_path
@@ -318,3 +318,33 @@ def test_lagging_seeds_are_the_pairs_q_lags_the_model_at(corridor: Change) -> No
     np.testing.assert_array_equal(at_once, by_hand)
     assert corridor.error(at_once) < 1e-4
     assert corridor.error(changed_only) > 0.5  # the lowered pairs away from the change stay lowered
+
+
+def test_seeds_with_predecessors_are_every_pair_leading_to_a_seed_s_state() -> None:
+    """``with_predecessors`` (the seeds of a plan, filled without numba's lists): the seeds and every recorded pair
+    that leads to a seed's state, sorted and distinct, as a brute-force scan of the record gives them; with the
+    index of an older record and the edges gained since it was built (``changed_edges``), and with repeated
+    seeds."""
+    rng = np.random.default_rng(3)
+    n_states, n_actions = 40, 3
+    model = empty_model(n_states, n_actions, slots=3)
+    for _ in range(150):
+        record_transition(
+            model, int(rng.integers(n_states)), int(rng.integers(n_actions)), 0.0, int(rng.integers(n_states)), False
+        )
+    index = graph_index(model)  # built here; the record then gains edges the index does not hold
+    gained = []
+    for _ in range(60):
+        s, a = int(rng.integers(n_states)), int(rng.integers(n_actions))
+        if model.count[s, a] > 0 and (model.successor[s, a] < 0).any():
+            record_transition(model, s, a, 0.0, int(rng.integers(n_states)), False)
+            gained.append(s * n_actions + a)
+    assert len(gained) > 10
+    to, via = changed_edges(model, np.array(gained, np.int64))
+    seeds = rng.integers(n_states * n_actions, size=25).astype(np.int64)
+    seeds = np.concatenate((seeds, seeds[:5]))  # repeated seeds
+    leads = (model.successor[:, :, :, None] == (seeds // n_actions)[None, None, None, :]).any(axis=(2, 3))
+    expected = np.union1d(seeds, np.flatnonzero(leads.reshape(-1)))
+    got = with_predecessors(model, index, seeds, to, via)
+    np.testing.assert_array_equal(got, expected)
+    assert with_predecessors(model, index, np.zeros(0, np.int64), to, via).size == 0
