@@ -77,19 +77,18 @@ def per_step(world: str, variant: str, steps: int) -> float:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--worlds", nargs="+", default=list(WORLDS), help="bench_callback worlds")
-    parser.add_argument("--steps", type=int, default=10_000, help="counted steps (the difference of the two runs)")
+    parser.add_argument("--steps", type=int, default=10_000, help="steps counted per variant")
     parser.add_argument("--jobs", type=int, default=2, help="variants counted at once (a process each)")
     parser.add_argument("--child", nargs=3, metavar=("WORLD", "VARIANT", "STEPS"), help=argparse.SUPPRESS)
     args = parser.parse_args()
+    sys.path.insert(0, str(HERE))  # bench_callback's worlds and variants
     if args.child:
-        sys.path.insert(0, str(HERE))
         learn_in_child(args.child[0], args.child[1], int(args.child[2]))
         return
     if shutil.which("valgrind") is None or shutil.which("callgrind_control") is None:
         raise SystemExit("bench_instructions needs valgrind (apt install valgrind); bench_callback measures time")
     if args.steps < 1:
         raise SystemExit(f"--steps {args.steps} must be >= 1")
-    sys.path.insert(0, str(HERE))
     from bench_callback import WORLD_VARIANTS
 
     worlds = args.worlds

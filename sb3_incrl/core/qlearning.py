@@ -3,7 +3,7 @@ lines 1-11 of its Algorithm 3), compiled.
 
 Every function here works on numpy arrays and a random stream of :mod:`sb3_incrl.core.rng`
 (its state is an array, updated in place, so one seeded stream drives both the SB3 adapter
-and the batch engine). ``TabularQ`` calls ``act_batch`` / ``learn_batch`` once per vectorised
+and the batch engine). ``TabularQ`` calls ``act_batch`` / ``learn_batch_arrays`` once per vectorised
 environment step; the batch engine calls ``run_episodes`` for whole runs: both end in the
 same ``select_action``, ``q_update`` and ``record_transition``.
 
