@@ -435,15 +435,20 @@ class IncrementalAdapt(BaseCallback):
         and in the table the learner acts on (in one compiled call)."""
         self._keep_consistent(self.model.q_table, pairs, self._q_plus)
 
-    def _plan_behaviour(self, pairs: np.ndarray | None) -> None:
+    def _plan_behaviour(self, pairs: np.ndarray | None, check: bool = False) -> None:
         """An optimistic update: ``pairs`` (None: every pair it lags at) propagated in the table the learner acts
-        on, with the bonus as last raised."""
+        on, with the bonus as last raised (``check``: pairs a detector gave, see :meth:`_keep_consistent`)."""
         if self._q_plus is not None:
-            self._keep_consistent(self._q_plus, pairs, None)
+            self._keep_consistent(self._q_plus, pairs, None, check)
 
-    def _keep_consistent(self, q: np.ndarray, pairs: np.ndarray | None, raised: np.ndarray | None) -> None:
+    def _keep_consistent(
+        self, q: np.ndarray, pairs: np.ndarray | None, raised: np.ndarray | None, check: bool = False
+    ) -> None:
         """The update's continual plan of ``pairs`` in ``q`` (and ``raised``, if any), on the newest record, the
-        kept index and the bonus as last raised; its backups counted."""
+        kept index and the bonus as last raised; its backups counted. Unchecked unless ``check``: between changes
+        every argument is this callback's own (its tables and record, taken up checked; pairs its kernels wrote)
+        and a plan may come at every few steps; the pairs of a detection (which a user's detector may give) are
+        checked."""
         self.planning_backups += self.strategy.update.keep_consistent(
             q,
             self.model.env_model.arrays,
@@ -453,6 +458,7 @@ class IncrementalAdapt(BaseCallback):
             self._changed.pairs,
             self._optimism(),
             raised,
+            check=check,
         )
 
     def _on_step(self) -> bool:
@@ -979,7 +985,7 @@ class IncrementalAdapt(BaseCallback):
         self.model.env_model.arrays = result.model
         self._swept = self._swept and result.converged
         self._track_edges(taken)
-        self._plan_behaviour(taken if self._consistent() else None)  # (the index told of the taken pairs' edges)
+        self._plan_behaviour(taken if self._consistent() else None, check=True)  # (the index knows taken's edges)
         self.model.detector_timesteps += detection.steps
         if detection.varying and not self._warned_varies:
             self._warned_varies = True

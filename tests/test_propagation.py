@@ -60,10 +60,11 @@ class Change:
         assert steps is not None
         return steps
 
-    def propagate(self, theta: float = THETA, max_backups: int = 10**7, kept_index: bool = True):
+    def propagate(self, theta: float = THETA, max_backups: int = 10**7, kept_index: bool = True, check: bool = True):
         q = self.q_old.copy()
         index = graph_index(self.old_model) if kept_index else None
-        result = propagate_changes(q, self.model, self.changed, self.gamma, theta, max_backups, index)
+        changed = self.changed.astype(np.int64)
+        result = propagate_changes(q, self.model, changed, self.gamma, theta, max_backups, index, check=check)
         return q, result
 
     def neighbourhood_sweep(self, m: int, theta: float = THETA):
@@ -160,6 +161,17 @@ def test_a_kept_index_and_a_fresh_one_give_the_same_q(corridor: Change) -> None:
     q_kept, kept = corridor.propagate(kept_index=True)
     q_fresh, fresh = corridor.propagate(kept_index=False)
     assert np.array_equal(q_kept, q_fresh) and kept.backups == fresh.backups
+
+
+@pytest.mark.parametrize("kept_index", [True, False])
+def test_unchecked_arguments_give_the_checked_result(corridor: Change, kept_index: bool) -> None:
+    """check=False (a caller's own arrays, as IncrementalAdapt's continual plans pass them) skips only the checks:
+    the same Q and counts, and the new Q* reached."""
+    (q_checked, checked), (q_unchecked, unchecked) = (
+        corridor.propagate(kept_index=kept_index, check=check) for check in (True, False)
+    )
+    assert np.array_equal(q_checked, q_unchecked) and checked[1:] == unchecked[1:]
+    assert checked.backups > 0 and corridor.error(q_unchecked) < 1e-4
 
 
 def test_the_index_marks_are_left_clean(corridor: Change) -> None:

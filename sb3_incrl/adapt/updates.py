@@ -71,10 +71,13 @@ class Update:
         changed: np.ndarray,
         optimism: Optimism = NO_OPTIMISM,
         raised: np.ndarray | None = None,
+        check: bool = True,
     ) -> int:
         """Between changes (an update that plans continually): propagate the new ``pairs`` of the record, or with
         ``pairs=None`` every pair Q lags the model at; returns the pairs written. ``raised``: also the table an
-        optimistic learner acts on, after Q, with ``optimism`` (Q itself then without it). Default: nothing."""
+        optimistic learner acts on, after Q, with ``optimism`` (Q itself then without it). ``check=False``: the
+        caller built the arguments (the arrays IncrementalAdapt keeps), so they are not checked
+        (:func:`~sb3_incrl.core.propagation.propagate_changes`). Default: nothing."""
         return 0
 
     @property
@@ -175,14 +178,14 @@ class Sweep(Update):
         s = self._propagate(q, model, taken, gamma, index, since, optimism, lagging=lagging)
         return UpdateResult(model, s.backups, s.sweeps, s.backups, s.delta_max, s.converged)
 
-    def keep_consistent(self, q, model, gamma, pairs, index, changed, optimism=NO_OPTIMISM, raised=None):
+    def keep_consistent(self, q, model, gamma, pairs, index, changed, optimism=NO_OPTIMISM, raised=None, check=True):
         seeds = _NO_PAIRS if pairs is None else pairs  # None: each table's own lagging pairs
-        return self._propagate(q, model, seeds, gamma, index, changed, optimism, raised, pairs is None).backups
+        return self._propagate(q, model, seeds, gamma, index, changed, optimism, raised, pairs is None, check).backups
 
-    def _propagate(self, q, model, seeds, gamma, index, since, optimism, raised=None, lagging=False):
+    def _propagate(self, q, model, seeds, gamma, index, since, optimism, raised=None, lagging=False, check=True):
         return propagate_changes(
             q, model, seeds, gamma, self.theta, self.max_backups, index, since, self.rtol, self.atol, optimism, raised,
-            lagging,
+            lagging, check,
         )  # fmt: skip
 
     def __str__(self) -> str:

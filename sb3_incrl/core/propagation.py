@@ -453,6 +453,7 @@ def propagate_changes(
     optimism: Optimism = NO_OPTIMISM,
     raised: np.ndarray | None = None,
     lagging: bool = False,
+    check: bool = True,
 ) -> SweepResult:
     """Back up, in place on ``q``, every pair whose value the change of the ``changed`` pairs moves by more than is
     :func:`negligible`: ``theta``, or with ``rtol`` that fraction of the value where it is smaller, at least ``atol``.
@@ -473,35 +474,29 @@ def propagate_changes(
 
     ``lagging``: start also from every pair whose value is not yet the newest model's (:func:`inconsistent_pairs`,
     found in the same compiled call), in each table its own (``raised``'s with the optimism, ``q``'s then without).
+
+    ``check=False`` skips the checks of the arguments (and their conversion: each must already be of the type a
+    check gives, the pairs int64, the numbers floats and ints), for a caller that built them itself and plans
+    at many steps, where the checks cost more than a small plan (IncrementalAdapt's continual plans: about
+    7 us of Python a plan, and a large warehouse plans at one step in six). Arguments the checks would refuse
+    may then crash the interpreter, as scipy's ``check_finite=False`` may.
     """
-    changed = _check_arguments(q, model, changed, float(gamma), float(theta), max_backups)
-    _check_tolerances(rtol, atol)
-    _check_optimism(optimism, q, gamma)
-    if raised is not None:
-        _check_table(raised, model, "raised")
+    if check:
+        changed = _check_arguments(q, model, changed, float(gamma), float(theta), max_backups)
+        _check_tolerances(rtol, atol)
+        _check_optimism(optimism, q, gamma)
+        if raised is not None:
+            _check_table(raised, model, "raised")
+        gamma, theta, rtol, atol, max_backups = float(gamma), float(theta), float(rtol), float(atol), int(max_backups)
+        optimism = Optimism(optimism.last, int(optimism.now), *(float(x) for x in optimism[2:]))
     if index is None:
         index, since_index = graph_index(model), None
-    if index.listed.size != q.size or index.indptr.size != q.shape[0] + 1:
+    if check and (index.listed.size != q.size or index.indptr.size != q.shape[0] + 1):
         raise ValueError(f"the index is of a model with {index.indptr.size - 1} states, not {q.shape[0]}")
-    edges = changed if since_index is None else _check_pairs(since_index, q.size)
+    edges = changed if since_index is None else _check_pairs(since_index, q.size) if check else since_index
     written, computed, left, converged, more = _propagate_arrays(
-        q,
-        NO_RAISED if raised is None else raised,
-        *model,
-        *index,
-        changed,
-        bool(lagging),
-        edges,
-        float(gamma),
-        float(theta),
-        float(rtol),
-        float(atol),
-        int(max_backups),
-        optimism.last,
-        int(optimism.now),
-        float(optimism.kappa),
-        float(optimism.base),
-        float(optimism.cap),
-    )
+        q, NO_RAISED if raised is None else raised, *model, *index, changed, bool(lagging), edges, gamma, theta, rtol,
+        atol, max_backups, *optimism,
+    )  # fmt: skip
     backups = int(written) + int(more)
     return SweepResult(q, int(written > 0), backups, float(left), bool(converged), int(computed))
