@@ -168,6 +168,7 @@ class IncrementalAdapt(BaseCallback):
         refuse_old_keywords(old)
         super().__init__(verbose)
         self.strategy = Strategy.of(test, detector, update, check)
+        self._reward_tolerance = self.strategy.test.reward_tolerance  # (the exact test's, read at every step)
         if notice_key is not None and not isinstance(notice_key, str):
             raise TypeError(f"notice_key={notice_key!r} must be a string (an info key) or None")
         if notice_key is not None and not self.strategy.test.exact:
@@ -466,7 +467,7 @@ class IncrementalAdapt(BaseCallback):
         exact = monitor is None  # (the change test, once it judges, judges every later step)
         if monitor is None:  # judged first: an optimistic update's note is made in the same compiled call
             quiet = self._learns_quiet_step()
-            step, code = self._judge(note=self._last is not None, learn=quiet)
+            step, code = self._judge(self._last is not None, quiet)
             if quiet and not code and not self._new_pairs:
                 return True  # learned in the judgement's call, and nothing else was due (_learns_quiet_step)
         elif self._learns_quiet_step() and monitor.idle():
@@ -476,7 +477,7 @@ class IncrementalAdapt(BaseCallback):
         if self._replan:
             self._replan_stochastic()
             if exact:  # judged again on the record the re-plan wrote
-                step, code = self._judge(note=False, learn=False)
+                step, code = self._judge(False, False)
         self._plan_queued()
         if not exact:
             if self._notified or (self.notice_key is not None and self._noticed()):
@@ -499,13 +500,16 @@ class IncrementalAdapt(BaseCallback):
         runs last (no callback runs between it and the update) and none of its own work on Q, the record or the
         raised table is due before the update (queued pairs to plan, a re-plan, the bonus's raise, a notice,
         a check: only the exact test runs one)."""
-        return (
+        return (  # (_plan_due and _due_check inlined: this runs at every step, and a call costs ~0.1 us)
             self._runs_last
-            and not self._plan_due()
+            and not self._new_pairs
+            and len(self._moved_pairs) < PLAN_BATCH
             and not self._replan
             and (self._last is None or self._clock + self._n_envs < self._next_refresh)
             and not self._notified
-            and (self._monitor is not None or self._due_check() is None)
+            and (
+                self._monitor is not None or self.strategy.check is None or self.model.num_timesteps < self._next_check
+            )
         )
 
     def _test_quiet_step(self) -> bool:
@@ -513,19 +517,20 @@ class IncrementalAdapt(BaseCallback):
         optimistic update's note, the test and, when neither finds anything, the step's learning, in one compiled
         call (:meth:`~sb3_incrl.core.change_test.ChangeMonitor.observe_quiet`); then, as at any step, the plan of
         the pairs the note asked for and this step's pairs queued (:meth:`_statistical_step`)."""
-        model, monitor = self.model, self._monitor
+        model, monitor, loc = self.model, self._monitor, self.locals
         assert monitor is not None  # the change test runs
         behaviour, last = NO_NOTE if self._last is None or self._q_plus is None else (self._q_plus, self._last)
         alpha = model._learning_rate()
         model.env_model.arrays, asked, learned = monitor.observe_quiet(
-            model.env_model.arrays, *self._observed_step(), _doubled, (behaviour, last, self._clock, self._noted_pairs),
-            self._q_table, alpha, model.gamma,
+            model.env_model.arrays, loc["obs"], loc["actions"], loc["rewards"], loc["next_obs"], loc["terminals"],
+            _doubled, (behaviour, last, self._clock, self._noted_pairs), self._q_table, alpha, model.gamma,
         )  # fmt: skip
         if learned is not None:
             model.step_learned(alpha, *learned)
         if self._last is not None:
             self._noted(asked > 0)
-        self._plan_queued()
+        if asked:  # (nothing else makes a plan due: none was before this step, _learns_quiet_step)
+            self._plan_queued()
         if self.strategy.update.continual:
             self._queue_tested(monitor)
         return True
@@ -557,20 +562,21 @@ class IncrementalAdapt(BaseCallback):
         """The exact test's judgement of this step (:func:`~sb3_incrl.core.step_test.judge_and_learn`): the step as
         judged and its bits; with ``note``, the optimistic update's note of the step's pairs in the same call,
         then :meth:`_noted`; with ``learn``, a step with no bit recorded and learned in that call too."""
-        model = self.model
-        tolerance, arrays = self.strategy.test.reward_tolerance, model.env_model.arrays
-        step = self._observed_step()
+        model, loc = self.model, self.locals
+        step = loc["obs"], loc["actions"], loc["rewards"], loc["next_obs"], loc["terminals"]  # (_observed_step)
         behaviour, last = (self._q_plus, self._last) if note else NO_NOTE
         alpha = model._learning_rate() if learn else 0.0
         code, abs_td, stopped = judge_and_learn(
-            *arrays, *step, tolerance, self._edges, behaviour, last, self._clock, model.gamma, self._noted_pairs,
-            self._q_table, alpha,
+            *model.env_model.arrays, *step, self._reward_tolerance, self._edges, behaviour, last, self._clock,
+            model.gamma, self._noted_pairs, self._q_table, alpha,
         )  # fmt: skip
         if learn and not code:
             model.step_learned(alpha, abs_td, stopped)
-        asked = bool(code & NOTED)
         if note:
-            self._noted(asked)
+            if code & NOTED or self._clock + self._n_envs >= self._next_refresh:
+                self._noted(bool(code & NOTED))
+            else:  # (what _noted does when nothing was asked and no raise is due, without a call at every step)
+                self._clock += self._n_envs
         return step, code & ~NOTED
 
     def _judged(self, step: Step, code: int) -> bool:

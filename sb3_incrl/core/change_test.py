@@ -649,7 +649,8 @@ class ChangeMonitor:
         if not self.idle():  # a step after an alarm flushes first: its record is replaced before the next test
             raise RuntimeError("observe_quiet() needs an idle monitor (idle()); flush() and observe() this step")
         self.cause = "remeasure"  # (what flush() sets when idle; _pend sets the last pairs)
-        self._room(obs.shape[0])
+        if self._verdicts.shape[0] != obs.shape[0]:
+            self._room(obs.shape[0])
         blocks, (behaviour, last, now, noted) = self._fit(model)[1], note
         asked, full, alarms, learned, abs_td, stopped = note_test_and_learn(
             *model, *blocks, obs, actions, rewards, next_obs, terminals, self.h, self._verdicts, self.edges,
@@ -657,7 +658,10 @@ class ChangeMonitor:
         )  # fmt: skip
         if full >= 0:
             return self._tested(grow(model), obs, actions, rewards, next_obs, terminals, grow, full), asked, None
-        self._pend(obs, actions, next_obs, terminals, alarms)
+        if alarms:
+            self._pend(obs, actions, next_obs, terminals, alarms)
+        else:  # (_pend's whole work without alarms, at nearly every step)
+            self._last_pairs = (obs, actions)
         return model, asked, (abs_td, stopped) if learned else None
 
     def _room(self, n: int) -> None:
