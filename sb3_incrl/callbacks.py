@@ -37,7 +37,7 @@ from sb3_incrl.core.optimism import NO_OPTIMISM, Optimism, bonus_weight, note_st
 from sb3_incrl.core.rng import make_rng
 from sb3_incrl.core.step_test import DEPARTED, NEW_EDGES, NOTED, VARIED, judge_and_learn
 from sb3_incrl.jsonio import write_json_atomic
-from sb3_incrl.validation import check_detector_spaces
+from sb3_incrl.validation import check_detector_spaces, checked_pairs
 
 #: per-episode cap of the detector when the training env has no time limit to copy
 DEFAULT_DETECTOR_EPISODE_STEPS = 10_000
@@ -436,20 +436,17 @@ class IncrementalAdapt(BaseCallback):
         and in the table the learner acts on (in one compiled call)."""
         self._keep_consistent(self.model.q_table, pairs, self._q_plus)
 
-    def _plan_behaviour(self, pairs: np.ndarray | None, check: bool = False) -> None:
+    def _plan_behaviour(self, pairs: np.ndarray | None) -> None:
         """An optimistic update: ``pairs`` (None: every pair it lags at) propagated in the table the learner acts
-        on, with the bonus as last raised (``check``: pairs a detector gave, see :meth:`_keep_consistent`)."""
+        on, with the bonus as last raised."""
         if self._q_plus is not None:
-            self._keep_consistent(self._q_plus, pairs, None, check)
+            self._keep_consistent(self._q_plus, pairs, None)
 
-    def _keep_consistent(
-        self, q: np.ndarray, pairs: np.ndarray | None, raised: np.ndarray | None, check: bool = False
-    ) -> None:
+    def _keep_consistent(self, q: np.ndarray, pairs: np.ndarray | None, raised: np.ndarray | None) -> None:
         """The update's continual plan of ``pairs`` in ``q`` (and ``raised``, if any), on the newest record, the
-        kept index and the bonus as last raised; its backups counted. Unchecked unless ``check``: between changes
-        every argument is this callback's own (its tables and record, taken up checked; pairs its kernels wrote)
-        and a plan may come at every few steps; the pairs of a detection (which a user's detector may give) are
-        checked."""
+        kept index and the bonus as last raised; its backups counted. Unchecked (a plan may come at every few
+        steps): every argument is this callback's own, its tables and record taken up checked, the pairs written
+        by its kernels or a detection's, checked when it arrives (:meth:`_update`)."""
         self.planning_backups += self.strategy.update.keep_consistent(
             q,
             self.model.env_model.arrays,
@@ -459,7 +456,7 @@ class IncrementalAdapt(BaseCallback):
             self._changed.pairs,
             self._optimism(),
             raised,
-            check=check,
+            check=False,
         )
 
     def _on_step(self) -> bool:
@@ -978,6 +975,7 @@ class IncrementalAdapt(BaseCallback):
     def _update(self, detection: DetectionResult) -> UpdateResult:
         """The update in place on the model's Q and record, with the kept index; the detector's steps counted."""
         taken = detection.taken if detection.taken is not None else np.flatnonzero(detection.observed.count)
+        taken = checked_pairs(taken, self.model.q_table.size, "a detection's taken pairs")  # (a user's detector too)
         changed = np.concatenate([self._changed.pairs, taken])
         result = self.strategy.update.apply(
             self.model.q_table,
@@ -991,7 +989,7 @@ class IncrementalAdapt(BaseCallback):
         self.model.env_model.arrays = result.model
         self._swept = self._swept and result.converged
         self._track_edges(taken)
-        self._plan_behaviour(taken if self._consistent() else None, check=True)  # (the index knows taken's edges)
+        self._plan_behaviour(taken if self._consistent() else None)  # (the index told of the taken pairs' edges)
         self.model.detector_timesteps += detection.steps
         if detection.varying and not self._warned_varies:
             self._warned_varies = True

@@ -152,6 +152,20 @@ def first_outside(indices: np.ndarray, n: int) -> int:
     return -1
 
 
+def checked_pairs(pairs: Any, n_pairs: int, name: str) -> np.ndarray:
+    """``pairs`` as an int64 vector of flat pair indices s * A + a, refused unless they are integers in
+    [0, ``n_pairs``): compiled code indexes tables with them. An int64 vector is not copied (this runs at every
+    checked plan)."""
+    if not (isinstance(pairs, np.ndarray) and pairs.ndim == 1):
+        pairs = np.asarray(pairs).reshape(-1)
+    if pairs.size and pairs.dtype.kind not in "iu":  # (dtype.kind, not np.issubdtype: this runs at every plan)
+        raise TypeError(f"{name} must hold flat pair indices (integers s * A + a), got dtype {pairs.dtype}")
+    pairs = pairs.astype(np.int64, copy=False)
+    if first_outside(pairs, n_pairs) >= 0:
+        raise ValueError(f"{name} holds pairs outside [0, {n_pairs}): min {pairs.min()}, max {pairs.max()}")
+    return pairs
+
+
 @nb.njit(cache=True, _nrt=False)
 def first_non_finite(values: np.ndarray) -> int:
     """Index of the first NaN or infinite entry, or -1."""

@@ -156,6 +156,27 @@ def test_same_seed_same_adaptation() -> None:
     assert np.array_equal(q1, q2) and h1 == h2 and len(h1) == 1
 
 
+class OutOfRangeDetector(Uniform):
+    """A user's detector with a bug: the pairs it says it took lie outside the table."""
+
+    def detect(self, world, model, surprise, tolerance):
+        detection = super().detect(world, model, surprise, tolerance)
+        return detection._replace(taken=np.array([3, model.count.size + 7], np.int64))
+
+
+def test_a_detection_whose_pairs_lie_outside_the_table_is_refused() -> None:
+    """The callback plans between changes without checking its arguments (they are its own): a detection is
+    checked when it arrives, so a user's detector that names pairs outside the table gets a clear error, not a
+    crash, and the model keeps what it had."""
+    model = pretrained_model(drifting(MAZE, PAPER_DRIFT), MAZE, seed=4)
+    q_before = model.q_table.copy()
+    adapt = IncrementalAdapt(test=ExactTest(), detector=OutOfRangeDetector(), update=Neighbourhood())
+    with pytest.raises(ValueError, match=r"a detection's taken pairs holds pairs outside \[0, 1936\)"):
+        model.learn(1_000, callback=adapt)
+    assert not adapt.history and np.isfinite(model.q_table).all()
+    assert np.abs(model.q_table - q_before).max() < 1.0  # (Q-learning's steps before the drift, no update)
+
+
 class CountedQ(TabularQ):
     """TabularQ counting the steps a callback recorded and learned in its own compiled call."""
 

@@ -40,7 +40,7 @@ from sb3_incrl.core.neighbourhood import GraphIndex, changed_edges, graph_index,
 from sb3_incrl.core.optimism import NO_OPTIMISM, Optimism, optimistic_value
 from sb3_incrl.core.qlearning import row_max
 from sb3_incrl.core.sweeping import SweepResult, expected_backup
-from sb3_incrl.validation import first_outside
+from sb3_incrl.validation import checked_pairs
 
 
 @nb.njit(cache=True, inline="always")
@@ -406,7 +406,7 @@ def _check_tolerances(rtol: float, atol: float) -> None:
 def _check_arguments(q: np.ndarray, model: ModelArrays, changed: np.ndarray, gamma, theta, max_backups) -> np.ndarray:
     """Refuse, before compiled code, what would write out of bounds or never stop."""
     _check_table(q, model, "q")
-    changed = _check_pairs(changed, q.size)
+    changed = checked_pairs(changed, q.size, "changed")
     if not 0.0 <= gamma <= 1.0:
         raise ValueError(f"gamma={gamma!r} must be in [0, 1]")
     if not theta > 0.0:
@@ -424,19 +424,6 @@ def _check_table(q: np.ndarray, model: ModelArrays, name: str) -> None:
         raise ValueError(f"{name} is read-only: propagate_changes writes it in place")
     if q.shape != model.count.shape:
         raise ValueError(f"{name} is {q.shape} (states, actions), the model {model.count.shape}")
-
-
-def _check_pairs(changed: np.ndarray, n_pairs: int) -> np.ndarray:
-    """The flat pairs as int64, refused unless they are integers in [0, n_pairs) (this runs at every plan: no
-    conversion of an array that is already one)."""
-    if not (isinstance(changed, np.ndarray) and changed.ndim == 1):
-        changed = np.asarray(changed).reshape(-1)
-    if changed.size and changed.dtype.kind not in "iu":  # (dtype.kind, not np.issubdtype: this runs at every plan)
-        raise TypeError(f"changed must hold flat pair indices (integers s * A + a), got dtype {changed.dtype}")
-    changed = changed.astype(np.int64, copy=False)
-    if first_outside(changed, n_pairs) >= 0:
-        raise ValueError(f"changed holds pairs outside [0, {n_pairs}): min {changed.min()}, max {changed.max()}")
-    return changed
 
 
 def propagate_changes(
@@ -493,7 +480,9 @@ def propagate_changes(
         index, since_index = graph_index(model), None
     if check and (index.listed.size != q.size or index.indptr.size != q.shape[0] + 1):
         raise ValueError(f"the index is of a model with {index.indptr.size - 1} states, not {q.shape[0]}")
-    edges = changed if since_index is None else _check_pairs(since_index, q.size) if check else since_index
+    edges = (
+        changed if since_index is None else checked_pairs(since_index, q.size, "since_index") if check else since_index
+    )
     written, computed, left, converged, more = _propagate_arrays(
         q, NO_RAISED if raised is None else raised, *model, *index, changed, bool(lagging), edges, gamma, theta, rtol,
         atol, max_backups, *optimism,
