@@ -417,10 +417,8 @@ class IncrementalAdapt(BaseCallback):
             self._plan_behaviour(None)
 
     def _pairs_of(self, state: dict[str, Any], key: str) -> list[int]:
-        pairs = [int(x) for x in state.get(key, [])]
-        if any(not 0 <= x < self.model.q_table.size for x in pairs):
-            raise ValueError(f"{key}={pairs!r} holds pairs outside [0, {self.model.q_table.size})")
-        return pairs
+        """A saved state's queued pairs, checked (the plans that take them are not)."""
+        return checked_pairs(np.asarray(state.get(key, []), np.int64), self.model.q_table.size, key).tolist()
 
     def notify_drift(self) -> None:
         """Announce a drift: the detector runs at the next step, whether the learner is surprised or not."""

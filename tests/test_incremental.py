@@ -177,6 +177,15 @@ def test_a_detection_whose_pairs_lie_outside_the_table_is_refused() -> None:
     assert np.abs(model.q_table - q_before).max() < 1.0  # (Q-learning's steps before the drift, no update)
 
 
+@pytest.mark.parametrize("key", ["new_pairs", "moved_pairs"])
+def test_saved_queued_pairs_outside_the_table_are_refused(key: str) -> None:
+    """The pairs a saved state queues for a plan are checked when it is taken up (the plans are not)."""
+    model = pretrained_model(drifting(MAZE, []), MAZE)
+    model.adaptation_state = {key: [5, model.q_table.size]}
+    with pytest.raises(ValueError, match=rf"cannot be taken up: {key} holds pairs outside \[0, 1936\)"):
+        model.learn(10, callback=IncrementalAdapt())
+
+
 class CountedQ(TabularQ):
     """TabularQ counting the steps a callback recorded and learned in its own compiled call."""
 
