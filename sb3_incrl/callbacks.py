@@ -282,6 +282,13 @@ class IncrementalAdapt(BaseCallback):
         self._runs_last = self.model.last_callback is self and self.notice_key is None
         self._q_table = self.model.q_table  # (the policy's view, fixed for the learn call: a property at every step)
 
+    def update_locals(self, locals_: dict[str, Any]) -> None:
+        """The loop's locals kept by reference, as :meth:`on_training_start` keeps them, not copied into the
+        dict held: SB3's ``update_locals`` updates that dict with itself (``locals()`` of the same frame is one
+        dict up to Python 3.12), about 1,900 instructions a step, 2 % of a small world's step. From Python 3.13
+        ``locals()`` is a new snapshot at each call; this keeps the newest. No callback is a child of this one."""
+        self.locals = locals_
+
     def state(self) -> dict[str, Any]:
         """What this callback carries from one step to the next, as plain data: the detector's random stream,
         the next periodic check, the changes so far and the change test's statistics. A save of its model
