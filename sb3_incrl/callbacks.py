@@ -20,6 +20,7 @@ from sb3_incrl.adapt.updates import UpdateResult
 from sb3_incrl.algorithm import TabularQ
 from sb3_incrl.core.change_test import ChangeMonitor
 from sb3_incrl.core.detection import DetectionResult, merge_detections
+from sb3_incrl.core.entry import StepKernel
 from sb3_incrl.core.local_detection import detect_online
 from sb3_incrl.core.model import (
     DEPARTS,
@@ -215,6 +216,8 @@ class IncrementalAdapt(BaseCallback):
         self._next_refresh = 0
         self._bonus_at = 0  # the learner step the bonus was last raised at: it stays as then until the next raise
         self._noted_pairs = np.empty(1, np.int64)  # the pairs a step's note asks to propagate again, then -1
+        #: the judgement, called through its compiled entry point (no numba dispatch at every step)
+        self._judge_kernel = StepKernel(judge_and_learn, at=6)
         self._kappa = 0.0
         self._base = 0.0
         self._cap = 0.0  # the most an optimistic pair may be worth, as at the last raise
@@ -568,10 +571,11 @@ class IncrementalAdapt(BaseCallback):
         step = loc["obs"], loc["actions"], loc["rewards"], loc["next_obs"], loc["terminals"]  # (_observed_step)
         behaviour, last = (self._q_plus, self._last) if note else NO_NOTE
         alpha = model._learning_rate() if learn else 0.0
-        code, abs_td, stopped = judge_and_learn(
-            *model.env_model.arrays, *step, self._reward_tolerance, self._edges, behaviour, last, self._clock,
-            model.gamma, self._noted_pairs, self._q_table, alpha,
-        )  # fmt: skip
+        arrays = model.env_model.arrays
+        code, abs_td, stopped = self._judge_kernel.run(arrays, (
+            *arrays, *step, self._reward_tolerance, self._edges, behaviour, last, self._clock, model.gamma,
+            self._noted_pairs, self._q_table, alpha,
+        ))  # fmt: skip
         if learn and not code:
             model.step_learned(alpha, abs_td, stopped)
         if note:

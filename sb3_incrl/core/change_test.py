@@ -48,6 +48,7 @@ from typing import Any, NamedTuple
 import numba as nb
 import numpy as np
 
+from sb3_incrl.core.entry import StepKernel
 from sb3_incrl.core.model import ModelArrays
 from sb3_incrl.core.optimism import note_taken
 from sb3_incrl.core.qlearning import learn_batch
@@ -579,6 +580,9 @@ class ChangeMonitor:
         self.pairs = np.empty(0, np.int64)
         self._verdicts = np.empty(0, np.int64)
         self._fitted: ModelArrays | None = None  # the model _fit last checked
+        #: a quiet step's kernel, through its compiled entry point (no numba dispatch at every step; the statistics'
+        #: blocks and the vectors above are each of one type)
+        self._quiet_kernel = StepKernel(note_test_and_learn, at=13)
         #: why the last mask :meth:`flush` returned was given: "change" (found by the test) or "remeasure"
         self.cause = "change"
 
@@ -652,10 +656,10 @@ class ChangeMonitor:
         if self._verdicts.shape[0] != obs.shape[0]:
             self._room(obs.shape[0])
         blocks, (behaviour, last, now, noted) = self._fit(model)[1], note
-        asked, full, alarms, learned, abs_td, stopped = note_test_and_learn(
+        asked, full, alarms, learned, abs_td, stopped = self._quiet_kernel.run(model, (
             *model, *blocks, obs, actions, rewards, next_obs, terminals, self.h, self._verdicts, self.edges,
             self.pairs, behaviour, last, now, gamma, noted, q, alpha,
-        )  # fmt: skip
+        ))  # fmt: skip
         if full >= 0:
             return self._tested(grow(model), obs, actions, rewards, next_obs, terminals, grow, full), asked, None
         if alarms:
