@@ -170,6 +170,7 @@ class IncrementalAdapt(BaseCallback):
         super().__init__(verbose)
         self.strategy = Strategy.of(test, detector, update, check)
         self._reward_tolerance = self.strategy.test.reward_tolerance  # (the exact test's, read at every step)
+        self._continual = self.strategy.update.continual  # (read at every step of the change test)
         if notice_key is not None and not isinstance(notice_key, str):
             raise TypeError(f"notice_key={notice_key!r} must be a string (an info key) or None")
         if notice_key is not None and not self.strategy.test.exact:
@@ -415,8 +416,8 @@ class IncrementalAdapt(BaseCallback):
         the clock moved on; every so often the bonus raised where it has grown (one pass over the pairs)."""
         assert self._last is not None
         if asked:
-            noted = self._noted_pairs
-            self._new_pairs.extend(noted[: int(np.argmax(noted < 0))].tolist())
+            noted = self._noted_pairs.tolist()  # (a few pairs, then -1: a list search beats np.argmax(noted < 0))
+            self._new_pairs.extend(noted[: noted.index(-1)])
         self._clock += self._n_envs
         if self._clock >= self._next_refresh:
             self._next_refresh = self._clock + refresh_every(self._last.size)
@@ -533,10 +534,13 @@ class IncrementalAdapt(BaseCallback):
         if learned is not None:
             model.step_learned(alpha, *learned)
         if self._last is not None:
-            self._noted(asked > 0)
+            if asked or self._clock + self._n_envs >= self._next_refresh:
+                self._noted(asked > 0)
+            else:  # (what _noted does when nothing was asked and no raise is due, without a call at every step)
+                self._clock += self._n_envs
         if asked:  # (nothing else makes a plan due: none was before this step, _learns_quiet_step)
             self._plan_queued()
-        if self.strategy.update.continual:
+        if self._continual:
             self._queue_tested(monitor)
         return True
 

@@ -655,7 +655,10 @@ class ChangeMonitor:
         self.cause = "remeasure"  # (what flush() sets when idle; _pend sets the last pairs)
         if self._verdicts.shape[0] != obs.shape[0]:
             self._room(obs.shape[0])
-        blocks, (behaviour, last, now, noted) = self._fit(model)[1], note
+        packed, (behaviour, last, now, noted) = self._packed, note
+        if model is not self._fitted or packed is None or packed[0] is not self.stats:  # (_fit's fast case inlined)
+            packed = self._fit(model)
+        blocks = packed[1]
         asked, full, alarms, learned, abs_td, stopped = self._quiet_kernel.run(model, (
             *model, *blocks, obs, actions, rewards, next_obs, terminals, self.h, self._verdicts, self.edges,
             self.pairs, behaviour, last, now, gamma, noted, q, alpha,
