@@ -121,3 +121,14 @@ def test_learning_on_rewards_whose_dtype_and_layout_change_is_learning_on_sb3s_r
     for x, y in zip(ours.env_model.arrays, theirs.env_model.arrays):
         np.testing.assert_array_equal(x, y)
     assert our_callback.planning_backups == their_callback.planning_backups > 0
+
+
+def test_rewards_that_are_not_one_dimensional_go_to_numba_dispatch() -> None:
+    model = _learned()
+    step = _maze_step(model, 2)
+    record = _copied(model.env_model.arrays)
+    kernel = StepKernel(judge_and_learn, at=6)
+    kernel.run(record, _judge_args(model, record, step))
+    rewards = (*step[:2], step[2].reshape(2, 1), *step[3:])  # same dtype, one more dimension
+    with pytest.raises(numba.core.errors.TypingError):
+        kernel.run(record, _judge_args(model, record, rewards))

@@ -53,10 +53,11 @@ def entry_point(kernel: Any, args: Sequence[Any], any_layout: Collection[int] = 
 class StepKernel:
     """A kernel called at every step with the record's six arrays first and a step's five arrays (states, actions,
     rewards, next states, terminals) from ``at``: through its entry point while the record is the one it was
-    resolved for (checked by identity) and the step's rewards and terminals have its dtypes; resolved again
-    (:func:`entry_point`, the step's arrays in any layout) when they change. Every other array it takes must be of
-    one type for good: the caller's own, each made C-contiguous of its dtype. A step that is not 1-D arrays goes
-    through numba's dispatch, which types what it is or refuses it."""
+    resolved for (checked by identity) and the step's rewards and terminals are 1-D of its dtypes; resolved again
+    (:func:`entry_point`, the step's arrays in any layout) when they change. The step's states, actions and next
+    states must be 1-D int64 arrays at every call (``TabularQ.learn`` makes them so: table indices), and every
+    other array it takes of one type for good: the caller's own, each made C-contiguous of its dtype. Rewards or
+    terminals that are not 1-D arrays go through numba's dispatch, which types what they are or refuses them."""
 
     __slots__ = ("kernel", "at", "call", "record", "reward_dtype", "terminal_dtype")
 
@@ -71,7 +72,7 @@ class StepKernel:
         """The kernel's result for ``args``, whose first six are ``record``'s arrays."""
         rewards, terminals = args[self.at + 2], args[self.at + 4]
         try:
-            fits = (record is self.record and rewards.dtype is self.reward_dtype
+            fits = (record is self.record and rewards.dtype is self.reward_dtype and rewards.ndim == 1
                     and terminals.dtype is self.terminal_dtype and terminals.ndim == 1)  # fmt: skip
         except AttributeError:
             fits = False
